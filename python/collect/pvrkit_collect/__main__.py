@@ -1,0 +1,8 @@
+"""`python -m pvrkit_collect <subcommand> ...` (see cli.py)."""
+
+import sys
+
+from .cli import main
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,183 @@
+"""Command line: `python -m pvrkit_collect record ...` and `upright-reference ...`.
+
+`pvrkit record` (src/commands/record.rs) runs the first with every option
+spelled out. All input is checked before any work starts; a bad value gets one
+line on stderr starting with `error:` and exit code 2. A recording that fails
+once started exits 1; Ctrl-C (or SIGTERM) stops the workers, leaves only
+complete episode files, and exits 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import tempfile
+from pathlib import Path
+
+from . import __version__
+from .errors import RecordingError, UsageError
+from .rendering import QUALITIES, use_headless_gl
+
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors raised as UsageError (so they read `error: ...`)."""
+
+    def error(self, message: str):
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
+
+def _comma_list(value: str) -> list[str]:
+    items = [item.strip() for item in value.split(",") if item.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError("expected a comma-separated list")
+    return items
+
+
+def _non_negative(value: str) -> int:
+    number = int(value)
+    if number < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {number}")
+    return number
+
+
+def _positive(value: str) -> int:
+    number = int(value)
+    if number < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {number}")
+    return number
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .tasks import METAWORLD_MAX_PATH_LENGTH, PAPER_TASKS
+
+    parser = _Parser(prog="python -m pvrkit_collect", description="pvrkit's MetaWorld recorder (see data/README.md).")
+    parser.add_argument("--version", action="version", version=f"pvrkit-collect {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    record = commands.add_parser("record", help="record expert episodes into an MCAP archive")
+    record.add_argument("--out", required=True, type=Path, help="archive directory (created if missing)")
+    record.add_argument(
+        "--tasks",
+        type=_comma_list,
+        default=list(PAPER_TASKS),
+        help="comma-separated MetaWorld v3 task names without -v3 (default: the paper's ten)",
+    )
+    record.add_argument("--train-episodes", type=_non_negative, default=25, help="successful train episodes per task")
+    record.add_argument("--test-episodes", type=_non_negative, default=25, help="test episodes per task")
+    record.add_argument("--cameras", type=_comma_list, default=["corner"], help="comma-separated camera names")
+    record.add_argument("--image-size", type=_positive, default=224, help="square frame size in pixels")
+    record.add_argument(
+        "--max-steps",
+        type=_positive,
+        default=175,
+        help=f"step budget per episode (at most {METAWORLD_MAX_PATH_LENGTH}, MetaWorld's limit)",
+    )
+    record.add_argument("--post-success-steps", type=_non_negative, default=0, help="steps kept after the first success")
+    record.add_argument("--render", choices=QUALITIES, default="default", help="render quality")
+    record.add_argument(
+        "--descriptor-set",
+        required=True,
+        type=Path,
+        help="FileDescriptorSet of schemas/ (pvrkit schema export --out FILE)",
+    )
+    record.add_argument("--keep-failed", action="store_true", help="put failed train episodes in train/, not failed/")
+    record.add_argument("--workers", type=_positive, default=os.cpu_count() or 1, help="worker processes (default: one per core)")
+
+    reference = commands.add_parser(
+        "upright-reference",
+        help="render step 0 upright from a free camera placed like --camera (raw rgb8 bytes)",
+    )
+    reference.add_argument("--task", required=True)
+    reference.add_argument("--seed", required=True, type=int)
+    reference.add_argument("--camera", required=True)
+    reference.add_argument("--size", required=True, type=_positive)
+    reference.add_argument("--out", required=True, type=Path, help="file for the size*size*3 bytes, rows top to bottom")
+    reference.add_argument("--render", choices=QUALITIES, default="default", help="render quality")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    use_headless_gl()  # before anything imports mujoco, which reads MUJOCO_GL once
+    try:
+        args = build_parser().parse_args(argv)
+        if args.command == "record":
+            return record(args)
+        return upright_reference(args)
+    except UsageError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    except RecordingError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_FAILED
+
+
+def check_output_dir(out: Path) -> None:
+    """Creates `out` if needed and proves a file can be written in it."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise UsageError(f"cannot create the output directory {out}: {error.strerror}") from None
+    try:
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".pvrkit-write-test-"):
+            pass
+    except OSError as error:
+        raise UsageError(f"the output directory {out} is not writable: {error.strerror}") from None
+
+
+def record(args: argparse.Namespace) -> int:
+    from .archive import remove_stale_partials, scan
+    from .planner import Planner
+    from .recording import RecordSettings
+    from .runner import run_recording
+    from .schemas import SchemaError, Schemas
+    from .tasks import METAWORLD_MAX_PATH_LENGTH, validate_cameras, validate_tasks
+
+    # Every check before any work, cheapest first.
+    if args.max_steps > METAWORLD_MAX_PATH_LENGTH:
+        raise UsageError(f"--max-steps {args.max_steps} exceeds MetaWorld's limit of {METAWORLD_MAX_PATH_LENGTH} steps")
+    tasks = list(dict.fromkeys(args.tasks))
+    cameras = list(dict.fromkeys(args.cameras))
+    validate_tasks(tasks)
+    try:
+        Schemas.load(args.descriptor_set)
+    except SchemaError as error:
+        raise UsageError(str(error)) from None
+    validate_cameras(tasks, cameras)
+    check_output_dir(args.out)
+
+    settings = RecordSettings(
+        cameras=tuple(cameras),
+        image_size=args.image_size,
+        max_steps=args.max_steps,
+        post_success_steps=args.post_success_steps,
+        render=args.render,
+    )
+    archive = args.out
+    remove_stale_partials(archive, tasks)
+    existing = scan(archive, tasks, settings.metadata())
+    planner = Planner(archive, tasks, args.train_episodes, args.test_episodes, args.keep_failed, settings, existing)
+
+    # SIGTERM stops the run like Ctrl-C does.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    return run_recording(planner, archive, tasks, str(args.descriptor_set.resolve()), args.workers)
+
+
+def upright_reference(args: argparse.Namespace) -> int:
+    from .rendering import upright_reference as render_reference
+    from .tasks import quiet_library_warnings, validate_cameras, validate_tasks
+
+    validate_tasks([args.task])
+    validate_cameras([args.task], [args.camera])
+    quiet_library_warnings()
+    image = render_reference(args.task, args.seed, args.camera, args.size, args.render)
+    try:
+        args.out.write_bytes(image.tobytes())
+    except OSError as error:
+        raise UsageError(f"cannot write {args.out}: {error.strerror}") from None
+    return 0

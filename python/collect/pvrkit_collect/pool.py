@@ -1,0 +1,179 @@
+"""Worker processes that record one episode per job.
+
+A small pool of our own rather than `concurrent.futures` or
+`multiprocessing.Pool`, for three behaviours the recorder needs:
+
+- Ctrl-C (or SIGTERM) stops at once: workers ignore SIGINT and the parent
+  terminates them, instead of waiting for running episodes to finish;
+- a worker that dies (say, a crash in the GL driver) is reported with the
+  episode it was recording, instead of hanging the run;
+- each worker's environment (thread counts of the CPU rasteriser) is set
+  before it imports MuJoCo, because Mesa reads it once, when it loads.
+
+Workers are spawned, not forked: a forked child would inherit the parent's
+OpenGL and thread state, which EGL and llvmpipe do not survive.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from multiprocessing.connection import Connection, wait
+from typing import Any
+
+from .errors import RecordingError
+
+#: Variables that size the worker's thread pools, and why each is set:
+#: LP_NUM_THREADS: llvmpipe's rasteriser threads (Mesa's default: one per core),
+#: the one that matters; the rest keep numpy/BLAS from starting a thread per
+#: core in every worker for no work.
+THREAD_VARIABLES = ("LP_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def worker_environment(workers: int, cores: int | None = None) -> dict[str, str]:
+    """Thread settings for each of `workers` processes on `cores` cores.
+
+    Each worker gets an equal share of the cores for llvmpipe (at least one
+    rasteriser thread). Measured on 2 cores with 2 workers (docs/BENCHMARKS.md):
+    one thread each beats two each, which oversubscribes the cores. Variables
+    the user has set are left alone.
+    """
+    cores = cores or os.cpu_count() or 1
+    wanted = {
+        "LP_NUM_THREADS": str(max(1, cores // workers)),
+        "OMP_NUM_THREADS": "1",
+        "OPENBLAS_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+        "MUJOCO_GL": "egl",
+    }
+    return {key: value for key, value in wanted.items() if key not in os.environ}
+
+
+@dataclass
+class _Worker:
+    process: Any
+    conn: Connection
+
+
+class WorkerPool:
+    """`workers` processes, each running `handler(state, job)` per job, where
+    `state = setup(*setup_args)` is made once per process (on its first job, so
+    a failure there is reported like any other, with the job)."""
+
+    def __init__(self, workers: int, setup: Callable, setup_args: tuple, handler: Callable, environment: dict[str, str]):
+        context = multiprocessing.get_context("spawn")
+        self._workers: list[_Worker] = []
+        try:
+            for _ in range(workers):
+                parent, child = context.Pipe()
+                process = context.Process(
+                    target=_serve,
+                    args=(child, environment, setup, setup_args, handler),
+                    daemon=True,
+                )
+                process.start()
+                child.close()
+                self._workers.append(_Worker(process, parent))
+        except BaseException:
+            self.terminate()
+            raise
+
+    def __enter__(self) -> "WorkerPool":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.terminate()
+
+    def run(self, next_job: Callable[[], Any], on_result: Callable[[Any, Any], None]) -> None:
+        """Hands out `next_job()` to idle workers until it returns None with no
+        job running; calls `on_result(job, result)` in the parent as each ends.
+
+        `next_job` may return None while jobs run (it is asked again after each
+        result). A failed job raises RecordingError with the worker's traceback.
+        """
+        idle = list(self._workers)
+        busy: dict[Connection, tuple[_Worker, Any]] = {}
+        while True:
+            while idle:
+                job = next_job()
+                if job is None:
+                    break
+                worker = idle.pop()
+                worker.conn.send(job)
+                busy[worker.conn] = (worker, job)
+            if not busy:
+                return
+            sentinels = {worker.process.sentinel: conn for conn, (worker, _) in busy.items()}
+            ready = wait([*busy, *sentinels])
+            # A worker that sent its result and then exited has both ready:
+            # read results first, and only call it dead if nothing came.
+            for conn in [r for r in ready if r in busy] + [sentinels[r] for r in ready if r in sentinels]:
+                if conn not in busy:
+                    continue
+                worker, job = busy[conn]
+                if not conn.poll():
+                    raise RecordingError(f"a worker died (exit code {worker.process.exitcode}) while recording {_describe(job)}")
+                try:
+                    status, payload = conn.recv()
+                except EOFError:
+                    raise RecordingError(f"a worker died while recording {_describe(job)}") from None
+                del busy[conn]
+                idle.append(worker)
+                if status == "error":
+                    raise RecordingError(f"recording {_describe(job)} failed:\n{payload}")
+                on_result(job, payload)
+
+    def close(self) -> None:
+        """Lets idle workers exit and waits for them."""
+        for worker in self._workers:
+            try:
+                worker.conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        for worker in self._workers:
+            worker.process.join(timeout=10)
+        self.terminate()
+
+    def terminate(self) -> None:
+        """Stops every worker now (running episodes are lost; their files stay `.partial`)."""
+        for worker in self._workers:
+            if worker.process.is_alive():
+                worker.process.terminate()
+        for worker in self._workers:
+            worker.process.join()
+            worker.conn.close()
+        self._workers = []
+
+
+def _describe(job: Any) -> str:
+    if all(hasattr(job, key) for key in ("task", "split", "seed")):
+        return f"{job.task}/{job.split}/{job.seed}"
+    return repr(job)
+
+
+def _serve(conn: Connection, environment: dict[str, str], setup: Callable, setup_args: tuple, handler: Callable) -> None:
+    """A worker's main loop: jobs in, ("ok", result) or ("error", traceback) out."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    os.environ.update(environment)
+    state = None
+    while True:
+        try:
+            job = conn.recv()
+        except EOFError:  # the parent is gone
+            return
+        if job is None:
+            return
+        try:
+            if state is None:
+                state = setup(*setup_args)
+            reply = ("ok", handler(state, job))
+        except Exception:
+            reply = ("error", traceback.format_exc())
+        conn.send(reply)

@@ -1,0 +1,214 @@
+"""Recording one expert episode into one MCAP file.
+
+The loop follows the step semantics of data/README.md: step n is the state
+after n actions; its frames and observation are what the expert saw, its
+action what the expert did (clipped to [-1, 1], the action the env was given),
+and its reward, success and info what `env.step(action)` returned. The
+episode ends after the step with the first success plus `post_success_steps`
+steps, or after `max_steps` steps.
+
+Everything an episode depends on is its (task, seed) and the run's settings:
+a fresh env is made per episode with `gym.make(..., seed=seed)` and
+`env.reset(seed=seed)`, and the experts are deterministic, so the same seed
+gives the same actions, states and frames in any process, in any order.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from dataclasses import dataclass, field
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+
+from . import RECORDER, SCHEMA_VERSION
+from .archive import episode_path
+from .episode_file import EpisodeWriter, StepEncoder, time_ns
+from .rendering import CameraRig, apply_quality, render_settings_json, use_headless_gl
+from .schemas import Schemas
+from .tasks import env_name, make_env, make_expert, quiet_library_warnings
+
+
+@dataclass(frozen=True)
+class RecordSettings:
+    """The options shared by every episode of a run."""
+
+    cameras: tuple[str, ...]
+    image_size: int
+    max_steps: int
+    post_success_steps: int
+    render: str
+
+    def metadata(self) -> dict[str, str]:
+        """The settings as `pvrkit.episode` metadata values (also what a re-run compares)."""
+        return {
+            "cameras": ",".join(self.cameras),
+            "image_width": str(self.image_size),
+            "image_height": str(self.image_size),
+            "max_steps": str(self.max_steps),
+            "post_success_steps": str(self.post_success_steps),
+            "render_quality": self.render,
+        }
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    task: str
+    split: str  # where the file goes if the expert succeeds: train or test
+    failed_split: str  # where it goes if the expert fails: failed, or train with --keep-failed; test stays test
+    seed: int
+    archive: Path
+    settings: RecordSettings
+
+
+@dataclass
+class EpisodeResult:
+    job: EpisodeJob
+    path: Path
+    split: str
+    length: int
+    success: bool
+    first_success_step: int | None
+    frames: int
+    size: int
+    #: Seconds spent per concern, for the benchmark: setup (gym.make, reset, the
+    #: GL context and frame 0), render, physics (expert + env.step), encode
+    #: (protobuf), write (MCAP: chunks, zstd, file), commit (summary, fsync, rename).
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def software_versions() -> dict[str, str]:
+    return {
+        "metaworld_version": version("metaworld"),
+        "mujoco_version": version("mujoco"),
+        "gymnasium_version": version("gymnasium"),
+        "python_version": platform.python_version(),
+    }
+
+
+def record_episode(job: EpisodeJob, schemas: Schemas) -> EpisodeResult:
+    """Runs the episode and writes it to `<task>/<split>/<seed>.mcap`.
+
+    The split (train or failed) is known only once the episode is over, yet the
+    `pvrkit.episode` metadata that names it must precede every message in the
+    file. So the steps are encoded as they happen and kept in memory (about
+    26 MB per camera for 175 steps at 224x224), and the file is written in one
+    go at the end; that also keeps the `.partial` file's lifetime short.
+    """
+    settings = job.settings
+    timings = dict.fromkeys(("setup", "render", "physics", "encode", "write", "commit"), 0.0)
+    clock = time.perf_counter()
+
+    env = make_env(job.task, job.seed, settings.cameras[0], settings.image_size, settings.max_steps)
+    try:
+        render_settings = apply_quality(env.unwrapped.model, settings.render)
+        obs, _ = env.reset(seed=job.seed)
+        rig = CameraRig(env, list(settings.cameras))
+        expert = make_expert(job.task)
+        data = env.unwrapped.data
+        encoder = StepEncoder(schemas, settings.image_size)
+        now = time.perf_counter()
+        timings["setup"] += now - clock
+        clock = now
+
+        steps: list[tuple[int, list[bytes], bytes]] = []  # (time in ns, frames, Step)
+        first_success = None
+        while len(steps) < settings.max_steps:
+            n = len(steps)
+            sim_time = float(data.time)
+            frames = rig.render()
+            now = time.perf_counter()
+            # The first render also makes the GL context: count it as set-up.
+            timings["setup" if n == 0 else "render"] += now - clock
+            clock = now
+
+            action = np.clip(expert.get_action(obs), -1.0, 1.0).astype(np.float32)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            success = float(info["success"]) > 0
+            now = time.perf_counter()
+            timings["physics"] += now - clock
+            clock = now
+
+            nanos = time_ns(sim_time)
+            steps.append(
+                (
+                    nanos,
+                    [encoder.frame(camera, nanos, frame) for camera, frame in zip(settings.cameras, frames)],
+                    encoder.step(n, sim_time, obs, action, float(reward), success, info, bool(truncated)),
+                )
+            )
+            now = time.perf_counter()
+            timings["encode"] += now - clock
+            clock = now
+
+            if success and first_success is None:
+                first_success = n
+            if first_success is not None and n >= first_success + settings.post_success_steps:
+                break
+            if terminated or truncated:
+                break
+            obs = next_obs
+        metadata_base = {
+            "task": job.task,
+            "env_name": env_name(job.task),
+            "seed": str(job.seed),
+            **settings.metadata(),
+            "image_flip": ",".join(rig.image_flip),
+            "expert_policy": type(expert).__name__,
+            "render_settings": render_settings_json(render_settings),
+            "env_dt": repr(float(env.unwrapped.dt)),
+        }
+    finally:
+        env.close()
+
+    succeeded = first_success is not None
+    split = job.split if succeeded else job.failed_split
+    path = episode_path(job.archive, job.task, split, job.seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    metadata = {
+        **metadata_base,
+        "split": split,
+        **software_versions(),
+        "recorder": RECORDER,
+        "schema_version": SCHEMA_VERSION,
+    }
+    clock = time.perf_counter()
+    with EpisodeWriter(path, schemas, list(settings.cameras), metadata) as writer:
+        for n, (nanos, frames, step) in enumerate(steps):
+            writer.write_step(n, nanos, frames, step)
+        now = time.perf_counter()
+        timings["write"] += now - clock
+        clock = now
+        size = writer.commit(
+            {
+                "length": str(len(steps)),
+                "success": "true" if succeeded else "false",
+                "first_success_step": "" if first_success is None else str(first_success),
+            }
+        )
+    timings["commit"] += time.perf_counter() - clock
+
+    return EpisodeResult(
+        job=job,
+        path=path,
+        split=split,
+        length=len(steps),
+        success=succeeded,
+        first_success_step=first_success,
+        frames=len(steps) * len(settings.cameras),
+        size=size,
+        timings=timings,
+    )
+
+
+def worker_setup(descriptor_set: str) -> Schemas:
+    """Once per worker process: headless GL, quiet experts, the message classes."""
+    use_headless_gl()
+    quiet_library_warnings()
+    return Schemas.load(descriptor_set)
+
+
+def worker_record(schemas: Schemas, job: EpisodeJob) -> EpisodeResult:
+    return record_episode(job, schemas)

@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# One-time, idempotent set-up on a fresh Debian machine (as root or with sudo):
+# the apt packages for headless MuJoCo, the Python virtual environment `.venv/`
+# with pinned dependencies and pvrkit's Python package, and the release build of
+# the `pvrkit` binary, installed into `.venv/bin/` so that
+# `. .venv/bin/activate` gives a user everything.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+log() { printf '\033[1m[setup]\033[0m %s\n' "$*" >&2; }
+
+# 1. System packages: Mesa's EGL for headless rendering, a C compiler for -sys crates.
+apt_packages=(libegl1 libegl-mesa0 libgl1 python3-venv gcc pkg-config)
+missing=()
+for package in "${apt_packages[@]}"; do
+  dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q "install ok installed" || missing+=("$package")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  sudo_cmd=""; [ "$(id -u)" -ne 0 ] && sudo_cmd="sudo"
+  log "installing ${missing[*]}"
+  $sudo_cmd apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+# 2. Python: the simulator side (MetaWorld, MuJoCo) and the MCAP tools, pinned.
+python_bin="${PYTHON:-python3}"
+if [ ! -x .venv/bin/python ]; then
+  log "creating .venv with $($python_bin --version)"
+  "$python_bin" -m venv .venv
+fi
+stamp=.venv/.pvrkit-requirements
+want="$(cat python/requirements.txt python/requirements-dev.txt python/collect/pyproject.toml | sha256sum)"
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  log "installing Python dependencies"
+  .venv/bin/pip install -q --disable-pip-version-check -r python/requirements.txt -r python/requirements-dev.txt
+  .venv/bin/pip install -q --disable-pip-version-check --no-deps -e python/collect
+  echo "$want" > "$stamp"
+fi
+
+# 3. Rust: the release build, installed next to the venv's python.
+if ! command -v cargo >/dev/null 2>&1; then
+  echo "error: cargo not found; install Rust (https://rustup.rs) first" >&2
+  exit 1
+fi
+log "building pvrkit (release)"
+cargo build --release --locked --quiet
+install -m 755 target/release/pvrkit .venv/bin/pvrkit
+log "ready: . .venv/bin/activate, then pvrkit --help"

@@ -1,0 +1,221 @@
+//! `pvrkit archive info|validate`: what an archive holds, and whether it is sound.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Subcommand;
+use pvrkit::archive::{validate, Archive, Episode, EpisodeSummary};
+
+use super::progress;
+
+#[derive(Subcommand)]
+pub enum ArchiveCommand {
+    /// A table per task and split: episodes, successes, frames, image size,
+    /// cameras, bytes on disk. Reads metadata only, so it is quick.
+    Info {
+        /// The archive directory (as written by `pvrkit record --out`).
+        archive: PathBuf,
+        /// Also write the table as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Check every episode: schemas, step continuity, image sizes, metadata,
+    /// truncation. Prints each problem with its file; exits 1 if any.
+    Validate {
+        /// The archive directory.
+        archive: PathBuf,
+    },
+}
+
+pub fn run(command: ArchiveCommand) -> anyhow::Result<ExitCode> {
+    match command {
+        ArchiveCommand::Info { archive, json } => info(&archive, json),
+        ArchiveCommand::Validate { archive } => validate(&archive),
+    }
+}
+
+/// One row of `archive info`.
+#[derive(Default, serde::Serialize)]
+struct SplitRow {
+    task: String,
+    split: String,
+    episodes: u64,
+    successes: u64,
+    frames: u64,
+    truncated: u64,
+    image_size: String,
+    cameras: String,
+    render: String,
+    bytes: u64,
+}
+
+/// Joins distinct values with '/', so mixed settings show instead of hiding.
+fn merge(field: &mut String, value: &str) {
+    if !field.split('/').any(|existing| existing == value) {
+        if !field.is_empty() {
+            field.push('/');
+        }
+        field.push_str(value);
+    }
+}
+
+fn info(root: &std::path::Path, json: Option<PathBuf>) -> anyhow::Result<ExitCode> {
+    let archive = Archive::open(root)?;
+    let mut rows: BTreeMap<(String, String), SplitRow> = BTreeMap::new();
+    for file in &archive.episodes {
+        let summary = EpisodeSummary::read(&file.path)?;
+        let row = rows
+            .entry((file.task.clone(), file.split.clone()))
+            .or_insert_with(|| SplitRow {
+                task: file.task.clone(),
+                split: file.split.clone(),
+                ..Default::default()
+            });
+        row.episodes += 1;
+        row.bytes += summary.bytes;
+        let meta = &summary.meta;
+        merge(
+            &mut row.image_size,
+            &format!("{}x{}", meta.image_width, meta.image_height),
+        );
+        merge(&mut row.cameras, &meta.cameras.join(","));
+        merge(&mut row.render, &meta.render_quality);
+        match &summary.outcome {
+            Some(outcome) if !summary.truncated => {
+                row.frames += u64::from(outcome.length);
+                row.successes += u64::from(outcome.success);
+            }
+            _ => {
+                // A cut-off file has no outcome: count what it still holds.
+                let episode = Episode::read(&file.path)?;
+                row.frames += episode.steps.len() as u64;
+                row.successes += u64::from(episode.steps.iter().any(|r| r.step.success));
+                row.truncated += 1;
+            }
+        }
+    }
+    let rows: Vec<SplitRow> = rows.into_values().collect();
+    print!("{}", render_info(&archive, &rows));
+    if let Some(path) = json {
+        let text = serde_json::to_string_pretty(&rows)?;
+        std::fs::write(&path, text + "\n")
+            .map_err(|source| pvrkit::Error::io(&path, source))?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn render_info(archive: &Archive, rows: &[SplitRow]) -> String {
+    let header = [
+        "task",
+        "split",
+        "episodes",
+        "successes",
+        "frames",
+        "image",
+        "cameras",
+        "render",
+        "MB",
+    ];
+    let mut table: Vec<Vec<String>> = rows
+        .iter()
+        .map(|row| {
+            let episodes = if row.truncated > 0 {
+                format!("{} ({} truncated)", row.episodes, row.truncated)
+            } else {
+                row.episodes.to_string()
+            };
+            vec![
+                row.task.clone(),
+                row.split.clone(),
+                episodes,
+                row.successes.to_string(),
+                row.frames.to_string(),
+                row.image_size.clone(),
+                row.cameras.clone(),
+                row.render.clone(),
+                format!("{:.1}", row.bytes as f64 / 1e6),
+            ]
+        })
+        .collect();
+    let total_bytes: u64 = rows.iter().map(|row| row.bytes).sum();
+    let total = |f: fn(&SplitRow) -> u64| rows.iter().map(f).sum::<u64>().to_string();
+    table.push(vec![
+        "total".into(),
+        String::new(),
+        total(|row| row.episodes),
+        total(|row| row.successes),
+        total(|row| row.frames),
+        String::new(),
+        String::new(),
+        String::new(),
+        format!("{:.1}", total_bytes as f64 / 1e6),
+    ]);
+    let mut out = format!("archive {}\n\n", archive.root.display());
+    out.push_str(&markdown_table(&header, &table));
+    if !archive.ignored.is_empty() {
+        out.push_str(&format!(
+            "\n{} non-episode file(s) ignored (e.g. {}); `pvrkit archive validate` lists them\n",
+            archive.ignored.len(),
+            archive.ignored[0].display()
+        ));
+    }
+    out
+}
+
+/// A Markdown table with columns padded to line up in a terminal.
+pub fn markdown_table(header: &[&str], rows: &[Vec<String>]) -> String {
+    let mut widths: Vec<usize> = header.iter().map(|h| h.len()).collect();
+    for row in rows {
+        for (width, cell) in widths.iter_mut().zip(row) {
+            *width = (*width).max(cell.chars().count());
+        }
+    }
+    let line = |cells: Vec<String>| {
+        let padded: Vec<String> = cells
+            .iter()
+            .zip(&widths)
+            .map(|(cell, width)| format!("{cell:<width$}"))
+            .collect();
+        format!("| {} |\n", padded.join(" | "))
+    };
+    let mut out = line(header.iter().map(|h| h.to_string()).collect());
+    out.push_str(&line(widths.iter().map(|w| "-".repeat(*w)).collect()));
+    for row in rows {
+        out.push_str(&line(row.clone()));
+    }
+    out
+}
+
+fn validate(root: &std::path::Path) -> anyhow::Result<ExitCode> {
+    let archive = Archive::open(root)?;
+    let bar = progress::bar(archive.episodes.len() as u64, "episodes");
+    bar.set_prefix("validate");
+    let problems = validate::check_archive(&archive, &mut |_| bar.inc(1));
+    bar.finish_and_clear();
+    for problem in &problems {
+        println!("{problem}");
+    }
+    let files_with_problems = {
+        let mut paths: Vec<_> = problems.iter().map(|p| &p.path).collect();
+        paths.dedup();
+        paths.len()
+    };
+    if problems.is_empty() {
+        println!(
+            "{}: {} episode(s), no problems",
+            archive.root.display(),
+            archive.episodes.len()
+        );
+        Ok(ExitCode::SUCCESS)
+    } else {
+        println!(
+            "{}: {} problem(s) in {} file(s) of {} episode(s)",
+            archive.root.display(),
+            problems.len(),
+            files_with_problems,
+            archive.episodes.len()
+        );
+        Ok(ExitCode::FAILURE)
+    }
+}

@@ -1,0 +1,10 @@
+//! One file per subcommand: argument definitions (clap) and the glue from
+//! arguments to the library. Each `run` returns the process exit code.
+
+pub mod archive;
+pub mod cache;
+pub mod encode;
+mod progress;
+pub mod record;
+pub mod schema;
+pub mod stats;

@@ -1,0 +1,114 @@
+//! `pvrkit record`: MetaWorld expert rollouts into an MCAP archive.
+//!
+//! The simulator lives in Python, so this command checks nothing itself beyond
+//! argument types: it hands the parsed options to `python -m pvrkit_collect
+//! record` together with the schemas compiled into this binary, and returns the
+//! recorder's exit code.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum RenderQuality {
+    /// MetaWorld's own settings (shadows, 4x MSAA).
+    Default,
+    /// No shadows, no MSAA: several times faster on a CPU renderer.
+    Fast,
+}
+
+#[derive(Args)]
+pub struct RecordArgs {
+    /// Archive directory to write (created if missing; complete episodes already
+    /// there are kept and skipped).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Comma-separated MetaWorld v3 task names, without `-v3` [default: the
+    /// paper's ten tasks].
+    #[arg(long, value_delimiter = ',')]
+    pub tasks: Vec<String>,
+    /// Successful expert demonstrations per task in `train` (seeds 0, 1, ...).
+    #[arg(long, default_value_t = 25)]
+    pub train_episodes: u32,
+    /// Held-out episodes per task in `test` (seeds from 1000000).
+    #[arg(long, default_value_t = 25)]
+    pub test_episodes: u32,
+    /// Comma-separated camera names; `corner*` cameras are flipped upright.
+    #[arg(long, value_delimiter = ',', default_value = "corner")]
+    pub cameras: Vec<String>,
+    /// Square image size in pixels.
+    #[arg(long, default_value_t = 224)]
+    pub image_size: u32,
+    /// Step budget per episode.
+    #[arg(long, default_value_t = 175)]
+    pub max_steps: u32,
+    /// Steps to keep recording after the first success.
+    #[arg(long, default_value_t = 0)]
+    pub post_success_steps: u32,
+    /// Put failed expert episodes in `train` instead of `failed`.
+    #[arg(long)]
+    pub keep_failed: bool,
+    /// Render quality, recorded in each episode's metadata.
+    #[arg(long, value_enum, default_value_t = RenderQuality::Default)]
+    pub render: RenderQuality,
+    /// Worker processes [default: one per core].
+    #[arg(long)]
+    pub workers: Option<u32>,
+}
+
+impl RecordArgs {
+    /// The recorder's command line (`python -m pvrkit_collect record ...`).
+    fn to_collect_args(&self, descriptor_set: &std::path::Path) -> Vec<String> {
+        let mut args = vec![
+            "record".to_string(),
+            "--out".into(),
+            self.out.display().to_string(),
+            "--train-episodes".into(),
+            self.train_episodes.to_string(),
+            "--test-episodes".into(),
+            self.test_episodes.to_string(),
+            "--cameras".into(),
+            self.cameras.join(","),
+            "--image-size".into(),
+            self.image_size.to_string(),
+            "--max-steps".into(),
+            self.max_steps.to_string(),
+            "--post-success-steps".into(),
+            self.post_success_steps.to_string(),
+            "--render".into(),
+            match self.render {
+                RenderQuality::Default => "default".into(),
+                RenderQuality::Fast => "fast".into(),
+            },
+            "--descriptor-set".into(),
+            descriptor_set.display().to_string(),
+        ];
+        if !self.tasks.is_empty() {
+            args.push("--tasks".into());
+            args.push(self.tasks.join(","));
+        }
+        if self.keep_failed {
+            args.push("--keep-failed".into());
+        }
+        if let Some(workers) = self.workers {
+            args.push("--workers".into());
+            args.push(workers.to_string());
+        }
+        args
+    }
+}
+
+pub fn run(args: RecordArgs) -> anyhow::Result<ExitCode> {
+    let mut descriptor_file =
+        tempfile::NamedTempFile::new().context("creating a temporary schema file")?;
+    std::io::Write::write_all(&mut descriptor_file, pvrkit::proto::DESCRIPTOR_SET)
+        .context("writing the temporary schema file")?;
+    let status = pvrkit::python::run_collect(&args.to_collect_args(descriptor_file.path()), &[])?;
+    Ok(match status.code() {
+        Some(0) => ExitCode::SUCCESS,
+        Some(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),
+        None => anyhow::bail!("the Python recorder was killed by a signal ({status})"),
+    })
+}

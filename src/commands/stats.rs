@@ -1,0 +1,338 @@
+//! `pvrkit stats`: paired tests of two conditions from a results file, so a
+//! claim like "TE beats FLARE" can be checked from the evaluation results.
+//!
+//! The numbers come from `pvrkit::stats` (SciPy-matched); this file reads the
+//! arguments, prints the Markdown table and writes the JSON.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Args;
+use serde_json::{json, Value};
+
+use pvrkit::stats::table::{read_pairs, Layout, PairGroup, PairSpec};
+use pvrkit::stats::{compare_paired, BootstrapConfig, Interval, PairedComparison};
+
+const EXAMPLES: &str = "\
+Layouts:
+  long  one row per result; --condition names the column that holds the
+        condition, --value the number, --key the columns that make a pair:
+
+          pvr,augment,task,seed,success
+          r3m,te,assembly,0,0.84
+          r3m,flare,assembly,0,0.72
+          ...
+
+        pvrkit stats --input results.csv --condition augment --value success \\
+            --pair te,flare --key pvr,task,seed --by task
+
+  wide  one row per pair, one column per condition:
+
+          task,seed,te,flare
+          assembly,0,0.84,0.72
+          ...
+
+        pvrkit stats --input results.parquet --pair te,flare --by task
+
+Differences are A - B for --pair A,B. The first table row pools every pair;
+with --by there is one more row per group. Rows are counted from 1 after the
+header in error messages.
+
+Columns: n pairs; means; IQM (25% trimmed mean, as rliable) of each condition
+and IQM(A) - IQM(B), each with a percentile bootstrap interval (pairs
+resampled, within each --by group for the pooled row); the Wilcoxon
+signed-rank test (W = min(R+, R-), two-sided p; exact for small samples) and
+the paired t-test (t, two-sided p). A test that is undefined for a row (say,
+every difference zero) shows n/a, with the reason listed below the table.";
+
+#[derive(Args)]
+#[command(after_long_help = EXAMPLES)]
+pub struct StatsArgs {
+    /// Results file: .csv (with a header row) or .parquet.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// The two conditions to compare, as A,B (differences are A - B): values
+    /// of --condition in the long layout, column names in the wide layout.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub pair: Vec<String>,
+    /// Long layout: the column that holds each row's condition. Without it
+    /// the file is read in the wide layout.
+    #[arg(long, requires_all = ["value", "key"])]
+    pub condition: Option<String>,
+    /// Long layout: the column with the number to compare (e.g. success).
+    #[arg(long, requires = "condition")]
+    pub value: Option<String>,
+    /// Long layout: comma-separated columns that identify a pair, e.g.
+    /// pvr,task,seed (the --by columns are added to them).
+    #[arg(long, value_delimiter = ',', requires = "condition")]
+    pub key: Vec<String>,
+    /// Comma-separated columns to compare within as well, e.g. task.
+    #[arg(long, value_delimiter = ',')]
+    pub by: Vec<String>,
+    /// Bootstrap resamples for the IQM intervals.
+    #[arg(long, default_value_t = 10_000)]
+    pub bootstrap: usize,
+    /// Coverage of the bootstrap intervals.
+    #[arg(long, default_value_t = 0.95)]
+    pub confidence: f64,
+    /// Seed of the bootstrap's random generator (same seed, same intervals).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also write every number as JSON to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// One table row: a group (or all pairs) and what was computed on it.
+struct Row {
+    /// `None` for the pooled row.
+    label: Option<Vec<String>>,
+    comparison: PairedComparison,
+}
+
+pub fn run(args: StatsArgs) -> anyhow::Result<ExitCode> {
+    let [a, b] = <[String; 2]>::try_from(args.pair.clone())
+        .map_err(|pair| anyhow::anyhow!("--pair takes two conditions, A,B; got {}", pair.len()))?;
+    let layout = match (&args.condition, &args.value) {
+        (Some(condition), Some(value)) => Layout::Long {
+            condition: condition.clone(),
+            value: value.clone(),
+        },
+        _ => Layout::Wide,
+    };
+    let spec = PairSpec {
+        a: a.clone(),
+        b: b.clone(),
+        layout,
+        key: args.key.clone(),
+        by: args.by.clone(),
+    };
+    let bootstrap = BootstrapConfig {
+        resamples: args.bootstrap,
+        confidence: args.confidence,
+        seed: args.seed,
+    };
+
+    let table = read_pairs(&args.input, &spec)?;
+    let rows = compare_groups(&table.groups, !spec.by.is_empty(), &bootstrap)?;
+
+    print!("{}", markdown(&args, &a, &b, &rows, &bootstrap));
+    if let Some(path) = &args.json {
+        let report = json_report(&args, &a, &b, &rows, &bootstrap, table.rows);
+        let text = serde_json::to_string_pretty(&report)? + "\n";
+        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The pooled row (bootstrap stratified by group), then one row per group.
+fn compare_groups(
+    groups: &[PairGroup],
+    grouped: bool,
+    bootstrap: &BootstrapConfig,
+) -> anyhow::Result<Vec<Row>> {
+    let mut all_a = Vec::new();
+    let mut all_b = Vec::new();
+    let mut strata = Vec::new();
+    for (i, group) in groups.iter().enumerate() {
+        all_a.extend_from_slice(&group.a);
+        all_b.extend_from_slice(&group.b);
+        strata.extend(std::iter::repeat_n(i, group.a.len()));
+    }
+    let mut rows = vec![Row {
+        label: None,
+        comparison: compare_paired(&all_a, &all_b, grouped.then_some(&strata[..]), bootstrap)?,
+    }];
+    if grouped {
+        for group in groups {
+            rows.push(Row {
+                label: Some(group.label.clone()),
+                comparison: compare_paired(&group.a, &group.b, None, bootstrap)?,
+            });
+        }
+    }
+    Ok(rows)
+}
+
+fn row_name(row: &Row) -> String {
+    match &row.label {
+        None => "all".to_string(),
+        Some(label) => label.join(" / "),
+    }
+}
+
+fn markdown(
+    args: &StatsArgs,
+    a: &str,
+    b: &str,
+    rows: &[Row],
+    bootstrap: &BootstrapConfig,
+) -> String {
+    let measure = args.value.as_deref().unwrap_or("value");
+    let level = format_percent(bootstrap.confidence);
+    let mut out = format!(
+        "## {a} vs {b}: {measure} ({}, differences {a} - {b})\n\n",
+        args.input.display()
+    );
+    let group_header = if args.by.is_empty() {
+        "group".to_string()
+    } else {
+        args.by.join(" / ")
+    };
+    out += &format!(
+        "| {group_header} | n | mean {a} | mean {b} | mean diff | IQM {a} [{level} CI] | \
+         IQM {b} [{level} CI] | IQM diff [{level} CI] | Wilcoxon W | p (Wilcoxon) | t | p (t-test) |\n"
+    );
+    out += "|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|\n";
+    let mut notes = Vec::new();
+    for row in rows {
+        let c = &row.comparison;
+        let name = row_name(row);
+        let (w, p_w) = match &c.wilcoxon {
+            Ok(w) => (
+                format_number(w.statistic),
+                format!("{} ({})", format_p(w.pvalue), w.method.describe()),
+            ),
+            Err(e) => {
+                notes.push(format!("{name}: {e}"));
+                ("n/a".into(), "n/a".into())
+            }
+        };
+        let (t, p_t) = match &c.ttest {
+            Ok(t) => (format!("{:.3}", t.statistic), format_p(t.pvalue)),
+            Err(e) => {
+                notes.push(format!("{name}: {e}"));
+                ("n/a".into(), "n/a".into())
+            }
+        };
+        out += &format!(
+            "| {name} | {} | {:.4} | {:.4} | {:+.4} | {} | {} | {} | {w} | {p_w} | {t} | {p_t} |\n",
+            c.n,
+            c.mean_a,
+            c.mean_b,
+            c.mean_difference,
+            with_interval(c.iqm_a, &c.intervals.iqm_a, false),
+            with_interval(c.iqm_b, &c.intervals.iqm_b, false),
+            with_interval(c.iqm_difference, &c.intervals.iqm_difference, true),
+        );
+    }
+    let within = if args.by.is_empty() {
+        String::new()
+    } else {
+        format!(" (within each {} for the pooled row)", args.by.join(" / "))
+    };
+    out += &format!(
+        "\nBootstrap: percentile, {} resamples of pairs{within}, seed {}.\n",
+        bootstrap.resamples, bootstrap.seed
+    );
+    if !notes.is_empty() {
+        out += "\nn/a:\n";
+        for note in notes {
+            out += &format!("- {note}\n");
+        }
+    }
+    out
+}
+
+fn with_interval(estimate: f64, interval: &Interval, signed: bool) -> String {
+    if signed {
+        format!(
+            "{estimate:+.4} [{:+.4}, {:+.4}]",
+            interval.low, interval.high
+        )
+    } else {
+        format!("{estimate:.4} [{:.4}, {:.4}]", interval.low, interval.high)
+    }
+}
+
+/// Rank sums are multiples of 1/2: print them without trailing zeros.
+fn format_number(value: f64) -> String {
+    format!("{value}")
+}
+
+fn format_p(p: f64) -> String {
+    if p >= 1e-3 {
+        format!("{p:.4}")
+    } else {
+        format!("{p:.2e}")
+    }
+}
+
+fn format_percent(fraction: f64) -> String {
+    let percent = fraction * 100.0;
+    if (percent - percent.round()).abs() < 1e-9 {
+        format!("{percent:.0}%")
+    } else {
+        format!("{percent}%")
+    }
+}
+
+fn json_report(
+    args: &StatsArgs,
+    a: &str,
+    b: &str,
+    rows: &[Row],
+    bootstrap: &BootstrapConfig,
+    rows_read: usize,
+) -> Value {
+    let layout = match (&args.condition, &args.value) {
+        (Some(condition), Some(value)) => {
+            json!({"kind": "long", "condition": condition, "value": value, "key": args.key})
+        }
+        _ => json!({"kind": "wide"}),
+    };
+    let groups: Vec<Value> = rows
+        .iter()
+        .map(|row| {
+            let c = &row.comparison;
+            let group = match &row.label {
+                None => Value::Null,
+                Some(label) => Value::Object(
+                    args.by
+                        .iter()
+                        .cloned()
+                        .zip(label.iter().map(|v| Value::String(v.clone())))
+                        .collect(),
+                ),
+            };
+            let outcome = |result: Result<Value, String>| match result {
+                Ok(value) => value,
+                Err(error) => json!({"error": error}),
+            };
+            json!({
+                "label": row_name(row),
+                "group": group,
+                "n": c.n,
+                "mean_a": c.mean_a,
+                "mean_b": c.mean_b,
+                "mean_difference": c.mean_difference,
+                "iqm_a": c.iqm_a,
+                "iqm_b": c.iqm_b,
+                "iqm_difference": c.iqm_difference,
+                "bootstrap_intervals": c.intervals,
+                "wilcoxon": outcome(c.wilcoxon.as_ref().map(|w| json!(w)).map_err(|e| e.to_string())),
+                "ttest_rel": outcome(c.ttest.as_ref().map(|t| json!(t)).map_err(|e| e.to_string())),
+            })
+        })
+        .collect();
+    json!({
+        "pvrkit_version": pvrkit::VERSION,
+        "input": args.input.display().to_string(),
+        "rows_read": rows_read,
+        "a": a,
+        "b": b,
+        "difference": format!("{a} - {b}"),
+        "layout": layout,
+        "by": args.by,
+        "bootstrap": {
+            "method": "percentile",
+            "resamples": bootstrap.resamples,
+            "confidence": bootstrap.confidence,
+            "seed": bootstrap.seed,
+            "rng": "ChaCha8Rng::seed_from_u64",
+            "resampled": if args.by.is_empty() { "pairs" } else { "pairs, within each group for the pooled row" },
+        },
+        "groups": groups,
+    })
+}

@@ -1,0 +1,113 @@
+//! CLIP's visual tower (ViT-B/16) with its 512-d projection, in OpenAI's layout
+//! (`conv1`, `class_embedding`, `positional_embedding`, `ln_pre`,
+//! `transformer.resblocks.i.{ln_1,attn.in_proj_*,attn.out_proj,ln_2,mlp.c_fc,mlp.c_proj}`,
+//! `ln_post`, `proj`), without the `visual.` prefix. HF transformers' names are
+//! mapped to these by the checkpoint layer (checkpoint::Rename::HfClip).
+//! Output: `ln_post(x[:, 0]) @ proj`.
+
+use std::collections::BTreeMap;
+
+use candle_core::{Device, Tensor};
+use serde::Serialize;
+
+use super::vit::{get, Activation, Block, LayerNorm, Linear, Parts, VisionTransformer};
+
+/// CLIP's LayerNorm epsilon (torch's default).
+const EPS: f64 = 1e-5;
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ClipConfig {
+    pub image: usize,
+    pub patch: usize,
+    pub dim: usize,
+    pub depth: usize,
+    pub heads: usize,
+    pub mlp: usize,
+    pub proj_dim: usize,
+}
+
+impl ClipConfig {
+    /// OpenAI's ViT-B/16.
+    pub const fn base16() -> Self {
+        ClipConfig {
+            image: 224,
+            patch: 16,
+            dim: 768,
+            depth: 12,
+            heads: 12,
+            mlp: 3072,
+            proj_dim: 512,
+        }
+    }
+
+    fn tokens(&self) -> usize {
+        let g = self.image / self.patch;
+        g * g + 1
+    }
+
+    pub fn expected(&self) -> Vec<(String, Vec<usize>)> {
+        let (d, m, p) = (self.dim, self.mlp, self.patch);
+        let mut v = vec![
+            ("conv1.weight".to_string(), vec![d, 3, p, p]),
+            ("class_embedding".to_string(), vec![d]),
+            ("positional_embedding".to_string(), vec![self.tokens(), d]),
+            ("ln_pre.weight".to_string(), vec![d]),
+            ("ln_pre.bias".to_string(), vec![d]),
+        ];
+        for i in 0..self.depth {
+            let b = format!("transformer.resblocks.{i}");
+            let mut add = |n: &str, s: Vec<usize>| v.push((format!("{b}.{n}"), s));
+            add("ln_1.weight", vec![d]);
+            add("ln_1.bias", vec![d]);
+            add("attn.in_proj_weight", vec![3 * d, d]);
+            add("attn.in_proj_bias", vec![3 * d]);
+            add("attn.out_proj.weight", vec![d, d]);
+            add("attn.out_proj.bias", vec![d]);
+            add("ln_2.weight", vec![d]);
+            add("ln_2.bias", vec![d]);
+            add("mlp.c_fc.weight", vec![m, d]);
+            add("mlp.c_fc.bias", vec![m]);
+            add("mlp.c_proj.weight", vec![d, m]);
+            add("mlp.c_proj.bias", vec![d]);
+        }
+        v.push(("ln_post.weight".to_string(), vec![d]));
+        v.push(("ln_post.bias".to_string(), vec![d]));
+        v.push(("proj".to_string(), vec![d, self.proj_dim]));
+        v
+    }
+
+    pub fn build(&self, w: &BTreeMap<String, Tensor>, device: &Device) -> candle_core::Result<VisionTransformer> {
+        let get = |n: &str| get(w, n);
+        let mut blocks = Vec::with_capacity(self.depth);
+        for i in 0..self.depth {
+            let b = |n: &str| get(&format!("transformer.resblocks.{i}.{n}"));
+            blocks.push(Block {
+                norm1: LayerNorm::new(b("ln_1.weight")?, b("ln_1.bias")?, EPS, device)?,
+                qkv: Linear::new(b("attn.in_proj_weight")?, Some(b("attn.in_proj_bias")?), device)?,
+                proj: Linear::new(b("attn.out_proj.weight")?, Some(b("attn.out_proj.bias")?), device)?,
+                ls1: None,
+                norm2: LayerNorm::new(b("ln_2.weight")?, b("ln_2.bias")?, EPS, device)?,
+                fc1: Linear::new(b("mlp.c_fc.weight")?, Some(b("mlp.c_fc.bias")?), device)?,
+                fc2: Linear::new(b("mlp.c_proj.weight")?, Some(b("mlp.c_proj.bias")?), device)?,
+                ls2: None,
+            });
+        }
+        VisionTransformer::new(
+            Parts {
+                patch: self.patch,
+                image: self.image,
+                heads: self.heads,
+                patch_weight: get("conv1.weight")?,
+                patch_bias: None,
+                cls: get("class_embedding")?,
+                pos: get("positional_embedding")?,
+                pre_norm: Some(LayerNorm::new(get("ln_pre.weight")?, get("ln_pre.bias")?, EPS, device)?),
+                blocks,
+                norm: LayerNorm::new(get("ln_post.weight")?, get("ln_post.bias")?, EPS, device)?,
+                proj: Some(get("proj")?),
+                act: Activation::QuickGelu,
+            },
+            device,
+        )
+    }
+}

@@ -1,0 +1,261 @@
+//! The PVR zoo: frozen image encoders (candle), their preprocessing and checkpoint layouts.
+//!
+//! `load(id, weights, device)` gives a ready [`Encoder`] for any id of
+//! [`ids()`]: the registry (registry.rs) says which architecture, which
+//! preprocessing and which checkpoint layout; checkpoint.rs reads the file and
+//! normalises its keys; resnet.rs / vit.rs / clip.rs / pixels.rs run the batch.
+
+pub mod checkpoint;
+pub mod clip;
+pub mod closed_form;
+mod ops;
+pub mod pixels;
+pub mod preprocess;
+pub mod registry;
+pub mod resnet;
+pub mod vit;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+
+pub use crate::image::RgbImage;
+use crate::{Error, Result};
+use registry::{Arch, Entry, Weights};
+
+/// A frozen image encoder.
+pub trait Encoder: Send + Sync {
+    fn feature_dim(&self) -> usize;
+    /// Encodes a batch of frames (one forward pass); returns row-major
+    /// `frames.len() × feature_dim` values.
+    fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>>;
+}
+
+/// An encoder ready to run, with what identifies its outputs.
+pub struct LoadedPvr {
+    pub id: String,
+    pub encoder: Box<dyn Encoder>,
+    /// SHA-256 of the weights file (hex); `None` for built-in baselines.
+    pub weights_sha256: Option<String>,
+    pub weights_path: Option<PathBuf>,
+    /// Everything besides the weights that affects the outputs: architecture,
+    /// preprocessing, output definition, seed.
+    pub preprocessing: serde_json::Value,
+}
+
+/// The ids of every PVR, in registry order.
+pub fn ids() -> Vec<&'static str> {
+    registry::entries().iter().map(|e| e.id).collect()
+}
+
+/// The registry entry of `id`, or an error listing the valid ids.
+pub fn entry(id: &str) -> Result<Entry> {
+    registry::entry(id).ok_or_else(|| Error::UnknownPvr {
+        id: id.to_string(),
+        valid: ids().join(", "),
+    })
+}
+
+/// The environment variable naming the directory of `<id>.{safetensors,pth,pt}` weights.
+pub const WEIGHTS_ENV: &str = "PVRKIT_WEIGHTS";
+const WEIGHT_EXTENSIONS: [&str; 3] = ["safetensors", "pth", "pt"];
+
+/// Candidate weight files for `id` in `dir` (or `$PVRKIT_WEIGHTS`), in search order.
+pub fn weight_candidates(id: &str, dir: Option<&Path>) -> Vec<PathBuf> {
+    let dir = dir.map(Path::to_path_buf).or_else(|| std::env::var_os(WEIGHTS_ENV).map(PathBuf::from));
+    match dir {
+        Some(d) => WEIGHT_EXTENSIONS.iter().map(|e| d.join(format!("{id}.{e}"))).collect(),
+        None => vec![],
+    }
+}
+
+/// The weights file `load` would use for `id` without `--weights`, if present.
+pub fn find_weights(id: &str, dir: Option<&Path>) -> Option<PathBuf> {
+    weight_candidates(id, dir).into_iter().find(|p| p.is_file())
+}
+
+/// Loads PVR `id` onto `device`, with weights from `weights` or else
+/// `$PVRKIT_WEIGHTS/<id>.{safetensors,pth,pt}`.
+pub fn load(id: &str, weights: Option<&Path>, device: &Device) -> Result<LoadedPvr> {
+    let entry = entry(id)?;
+    let (tensors, path) = match &entry.weights {
+        Weights::None | Weights::Seeded { .. } => {
+            if let Some(w) = weights {
+                return Err(Error::InvalidArgument(format!(
+                    "PVR {id} is built in and takes no weights (got {})",
+                    w.display()
+                )));
+            }
+            let tensors = match (&entry.weights, &entry.arch) {
+                (Weights::Seeded { seed }, Arch::Resnet(c)) => {
+                    resnet::seeded_init(c, *seed).map_err(|e| model_error(id, "seeded init", e))?
+                }
+                _ => BTreeMap::new(),
+            };
+            (tensors, None)
+        }
+        Weights::File { published } => {
+            let path = match weights {
+                Some(p) => p.to_path_buf(),
+                None => find_weights(id, None).ok_or_else(|| {
+                    let looked = weight_candidates(id, None);
+                    Error::WeightsNotFound {
+                        id: id.to_string(),
+                        looked: if looked.is_empty() {
+                            format!("no --weights FILE given and ${WEIGHTS_ENV} is not set")
+                        } else {
+                            looked.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+                        },
+                        hint: format!("the authors publish the weights at {published}; pass --weights FILE or put the file at ${WEIGHTS_ENV}/{id}.pth"),
+                    }
+                })?,
+            };
+            (read_weights(&entry, &path)?, Some(path))
+        }
+    };
+    let encoder = build(&entry, &tensors, device)?;
+    let weights_sha256 = path.as_deref().map(sha256_file).transpose()?;
+    Ok(LoadedPvr {
+        id: id.to_string(),
+        encoder,
+        weights_sha256,
+        weights_path: path,
+        preprocessing: describe(&entry),
+    })
+}
+
+/// Reads `path` in `entry`'s published layout and checks it against the architecture.
+pub fn read_weights(entry: &Entry, path: &Path) -> Result<BTreeMap<String, Tensor>> {
+    let layout = entry.layout.ok_or_else(|| {
+        Error::InvalidArgument(format!("PVR {} is built in and takes no weights", entry.id))
+    })?;
+    let checkpoint = checkpoint::Checkpoint::open(path)?;
+    let (nesting, raw) = checkpoint.load(layout.nesting)?;
+    let (tensors, _) = layout.normalise(nesting, raw)?;
+    checkpoint::check(entry.id, path, &entry.arch.expected(), &tensors)?;
+    Ok(tensors)
+}
+
+/// Builds `entry`'s encoder from canonical, checked tensors.
+pub fn build(entry: &Entry, tensors: &BTreeMap<String, Tensor>, device: &Device) -> Result<Box<dyn Encoder>> {
+    let id = entry.id;
+    let net = match &entry.arch {
+        Arch::Pixels => return Ok(Box::new(pixels::Pixels)),
+        Arch::Resnet(c) => Net::Resnet(resnet::ResNet::new(c, tensors, device).map_err(|e| model_error(id, "building ResNet", e))?),
+        Arch::Vit(c) => Net::Vit(c.build(tensors, device).map_err(|e| model_error(id, "building ViT", e))?),
+        Arch::Clip(c) => Net::Vit(c.build(tensors, device).map_err(|e| model_error(id, "building CLIP", e))?),
+    };
+    let preprocess = entry
+        .preprocess
+        .clone()
+        .ok_or_else(|| Error::InvalidArgument(format!("PVR {id} has no preprocessing")))?;
+    Ok(Box::new(Network {
+        id: id.to_string(),
+        preprocess,
+        net,
+        device: device.clone(),
+        dim: entry.arch.feature_dim(),
+    }))
+}
+
+/// What identifies an entry's outputs besides its weights.
+pub fn describe(entry: &Entry) -> serde_json::Value {
+    let output = match &entry.arch {
+        Arch::Pixels => "32x32 area-averaged RGB, (y, x, c), /255",
+        Arch::Resnet(c) if c.fc.is_some() => "fc(global average pool)",
+        Arch::Resnet(_) => "global average pool",
+        Arch::Vit(_) => "class token after the final norm",
+        Arch::Clip(_) => "ln_post(class token) @ proj",
+    };
+    serde_json::json!({
+        "pvr": entry.id,
+        "arch": entry.arch,
+        "preprocess": entry.preprocess,
+        "weights": entry.weights,
+        "output": output,
+        "feature_dim": entry.arch.feature_dim(),
+    })
+}
+
+fn model_error(id: &str, context: &str, source: candle_core::Error) -> Error {
+    Error::Model {
+        id: id.to_string(),
+        context: context.to_string(),
+        source,
+    }
+}
+
+/// SHA-256 of a file, hex.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    use sha2::{Digest, Sha256};
+    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut hasher = Sha256::new();
+    std::io::copy(&mut file, &mut hasher).map_err(|e| Error::io(path, e))?;
+    Ok(hex::encode(hasher.finalize()))
+}
+
+enum Net {
+    Resnet(resnet::ResNet),
+    Vit(vit::VisionTransformer),
+}
+
+/// A neural PVR: preprocessing, then one batched forward pass.
+struct Network {
+    id: String,
+    preprocess: preprocess::Preprocess,
+    net: Net,
+    device: Device,
+    dim: usize,
+}
+
+impl Network {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match &self.net {
+            Net::Resnet(m) => m.forward(x),
+            Net::Vit(m) => m.forward(x),
+        }
+    }
+}
+
+impl Encoder for Network {
+    fn feature_dim(&self) -> usize {
+        self.dim
+    }
+
+    fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>> {
+        if frames.is_empty() {
+            return Ok(vec![]);
+        }
+        let (data, w, h) = self.preprocess.apply_batch(frames)?;
+        let run = || -> candle_core::Result<Vec<f32>> {
+            let x = Tensor::from_vec(data, (frames.len(), 3, h as usize, w as usize), &self.device)?;
+            let y = self.forward(&x)?;
+            y.to_dtype(DType::F32)?.flatten_all()?.to_vec1()
+        };
+        let out = run().map_err(|e| model_error(&self.id, "forward pass", e))?;
+        if out.len() != frames.len() * self.dim {
+            return Err(Error::InvalidArgument(format!(
+                "encoder {} returned {} values for {} frames of dimension {}",
+                self.id,
+                out.len(),
+                frames.len(),
+                self.dim
+            )));
+        }
+        Ok(out)
+    }
+}
+
+/// Runs a model on an already-preprocessed NCHW batch (for parity tests and benchmarks).
+pub fn forward_preprocessed(encoder_entry: &Entry, tensors: &BTreeMap<String, Tensor>, x: &Tensor) -> Result<Tensor> {
+    let device = x.device().clone();
+    let id = encoder_entry.id;
+    let y = match &encoder_entry.arch {
+        Arch::Resnet(c) => resnet::ResNet::new(c, tensors, &device).and_then(|m| m.forward(x)),
+        Arch::Vit(c) => c.build(tensors, &device).and_then(|m| m.forward(x)),
+        Arch::Clip(c) => c.build(tensors, &device).and_then(|m| m.forward(x)),
+        Arch::Pixels => return Err(Error::InvalidArgument("pixels has no network".into())),
+    };
+    y.map_err(|e| model_error(id, "forward pass", e))
+}

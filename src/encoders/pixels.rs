@@ -1,0 +1,106 @@
+//! The `pixels` baseline: each frame area-averaged to 32 x 32 RGB, flattened
+//! row-major as (y, x, channel) and scaled to [0, 1] → 3072-d.
+//!
+//! Area averaging is exact box filtering: output pixel (X, Y) is the mean of the
+//! input over [X·w/32, (X+1)·w/32) × [Y·h/32, (Y+1)·h/32), partial pixels
+//! weighted by their covered fraction (OpenCV's INTER_AREA, PIL's BOX), so any
+//! frame size works and a 128 x 128 frame averages exact 4 x 4 blocks.
+
+use crate::image::RgbImage;
+use crate::Result;
+
+use super::preprocess::check_image;
+use super::Encoder;
+
+pub const SIDE: usize = 32;
+
+pub struct Pixels;
+
+/// The box-filter weights of output sample `o` over `n` inputs: (index, weight) pairs summing to 1.
+fn box_taps(o: usize, n: usize) -> Vec<(usize, f64)> {
+    let scale = n as f64 / SIDE as f64;
+    let (lo, hi) = (o as f64 * scale, (o + 1) as f64 * scale);
+    let mut taps = Vec::new();
+    let mut i = lo.floor() as usize;
+    while (i as f64) < hi && i < n {
+        let covered = (hi.min(i as f64 + 1.0) - lo.max(i as f64)).max(0.0);
+        if covered > 0.0 {
+            taps.push((i, covered / scale));
+        }
+        i += 1;
+    }
+    taps
+}
+
+impl Pixels {
+    fn encode_one(image: &RgbImage, out: &mut [f32]) {
+        let (w, h) = (image.width as usize, image.height as usize);
+        let xs: Vec<Vec<(usize, f64)>> = (0..SIDE).map(|o| box_taps(o, w)).collect();
+        let ys: Vec<Vec<(usize, f64)>> = (0..SIDE).map(|o| box_taps(o, h)).collect();
+        for (oy, ty) in ys.iter().enumerate() {
+            for (ox, tx) in xs.iter().enumerate() {
+                let mut acc = [0f64; 3];
+                for &(y, wy) in ty {
+                    for &(x, wx) in tx {
+                        let px = &image.data[(y * w + x) * 3..(y * w + x) * 3 + 3];
+                        for c in 0..3 {
+                            acc[c] += wy * wx * f64::from(px[c]);
+                        }
+                    }
+                }
+                for c in 0..3 {
+                    out[(oy * SIDE + ox) * 3 + c] = (acc[c] / 255.0) as f32;
+                }
+            }
+        }
+    }
+}
+
+impl Encoder for Pixels {
+    fn feature_dim(&self) -> usize {
+        SIDE * SIDE * 3
+    }
+
+    fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>> {
+        use rayon::prelude::*;
+        for f in frames {
+            check_image(f)?;
+        }
+        let dim = self.feature_dim();
+        let mut out = vec![0f32; frames.len() * dim];
+        out.par_chunks_mut(dim)
+            .zip(frames.par_iter())
+            .for_each(|(o, f)| Pixels::encode_one(f, o));
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn block_average_of_a_128_frame() {
+        let mut data = vec![0u8; 128 * 128 * 3];
+        // Top-left 4x4 block: values 0..16 in red.
+        for y in 0..4 {
+            for x in 0..4 {
+                data[(y * 128 + x) * 3] = (y * 4 + x) as u8;
+            }
+        }
+        let f = Pixels.encode(&[RgbImage { width: 128, height: 128, data }]).unwrap();
+        assert_eq!(f.len(), 3072);
+        assert!((f[0] - 7.5 / 255.0).abs() < 1e-7);
+        assert_eq!(f[1], 0.0);
+    }
+
+    #[test]
+    fn taps_cover_each_output_fully() {
+        for n in [1, 20, 32, 37, 128, 500] {
+            for o in 0..SIDE {
+                let s: f64 = box_taps(o, n).iter().map(|t| t.1).sum();
+                assert!((s - 1.0).abs() < 1e-9, "n={n} o={o} s={s}");
+            }
+        }
+    }
+}

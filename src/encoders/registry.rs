@@ -1,0 +1,360 @@
+//! The PVR zoo (the paper's Table I plus two baselines that need no weights):
+//! for each id, its architecture, preprocessing, the checkpoint layout its
+//! authors publish and where they publish it. Each layout was checked against
+//! the authors' public loading code; the `source` lines say where.
+
+use serde::Serialize;
+
+use super::checkpoint::{Layout, Rename};
+use super::clip::ClipConfig;
+use super::preprocess::{InputRange, Interpolation, Preprocess, CLIP_MEAN, CLIP_STD, HALF, IMAGENET_MEAN, IMAGENET_STD, SWAV_STD};
+use super::resnet::ResNetConfig;
+use super::vit::VitConfig;
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Arch {
+    /// 32 x 32 area-averaged RGB in [0, 1] (pixels.rs).
+    Pixels,
+    Resnet(ResNetConfig),
+    Vit(VitConfig),
+    Clip(ClipConfig),
+}
+
+impl Arch {
+    pub fn feature_dim(&self) -> usize {
+        match self {
+            Arch::Pixels => super::pixels::SIDE * super::pixels::SIDE * 3,
+            Arch::Resnet(c) => c.feature_dim(),
+            Arch::Vit(c) => c.dim,
+            Arch::Clip(c) => c.proj_dim,
+        }
+    }
+
+    /// Canonical names and shapes of the tensors the architecture needs.
+    pub fn expected(&self) -> Vec<(String, Vec<usize>)> {
+        match self {
+            Arch::Pixels => vec![],
+            Arch::Resnet(c) => c.expected(),
+            Arch::Vit(c) => c.expected(),
+            Arch::Clip(c) => c.expected(),
+        }
+    }
+
+    pub fn describe(&self) -> String {
+        match self {
+            Arch::Pixels => "32x32 area average".to_string(),
+            Arch::Resnet(c) => {
+                let depth = if c.bottleneck {
+                    3 * c.blocks.iter().sum::<usize>() + 2
+                } else {
+                    2 * c.blocks.iter().sum::<usize>() + 2
+                };
+                match c.fc {
+                    Some(fc) => format!("ResNet-{depth} + fc {}→{fc}", c.pooled_dim()),
+                    None => format!("ResNet-{depth}"),
+                }
+            }
+            Arch::Vit(c) => format!(
+                "ViT-B/{}{}",
+                c.patch,
+                if c.layer_scale { " LayerScale" } else { "" }
+            ),
+            Arch::Clip(c) => format!("CLIP ViT-B/{} + proj {}", c.patch, c.proj_dim),
+        }
+    }
+}
+
+/// Where an entry's weights come from.
+#[derive(Clone, Debug, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Weights {
+    /// None needed.
+    None,
+    /// Built in from the project's seeded RNG.
+    Seeded { seed: u64 },
+    /// A local file in the published layout; `published` says where its authors put it.
+    File { published: &'static str },
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Entry {
+    pub id: &'static str,
+    /// The method and its authors' repository.
+    pub method: &'static str,
+    pub arch: Arch,
+    pub preprocess: Option<Preprocess>,
+    pub layout: Option<Layout>,
+    pub weights: Weights,
+    /// Which public code the layout and preprocessing were checked against, and choices made.
+    pub source: &'static str,
+}
+
+const fn imagenet_bilinear() -> Preprocess {
+    Preprocess::resize_crop(256, Interpolation::Bilinear, 224, IMAGENET_MEAN, IMAGENET_STD)
+}
+
+const fn imagenet_bicubic() -> Preprocess {
+    Preprocess::resize_crop(256, Interpolation::Bicubic, 224, IMAGENET_MEAN, IMAGENET_STD)
+}
+
+const fn resnet50_with_fc(fc: usize) -> ResNetConfig {
+    ResNetConfig {
+        fc: Some(fc),
+        ..ResNetConfig::resnet50()
+    }
+}
+
+const PLAIN: Layout = Layout {
+    nesting: &[""],
+    select: &[],
+    strip: &[],
+    drop: &[],
+    rename: Rename::None,
+};
+
+/// Every entry, in Table I order after the two baselines.
+pub fn entries() -> Vec<Entry> {
+    vec![
+        Entry {
+            id: "pixels",
+            method: "downsampled frames (baseline)",
+            arch: Arch::Pixels,
+            preprocess: None,
+            layout: None,
+            weights: Weights::None,
+            source: "pvrkit's own baseline: each frame area-averaged to 32x32 RGB, (y, x, c) order, /255",
+        },
+        Entry {
+            id: "random-resnet18",
+            method: "randomly initialised ResNet-18 (baseline)",
+            arch: Arch::Resnet(ResNetConfig::resnet18()),
+            preprocess: Some(imagenet_bilinear()),
+            layout: None,
+            weights: Weights::Seeded { seed: 0 },
+            source: "torchvision's init (Kaiming normal fan_out for convolutions, BN 1/0) from ChaCha8Rng seed 0, Box–Muller normals; ImageNet eval transform",
+        },
+        Entry {
+            id: "mocov2-resnet50",
+            method: "MoCo v2 (facebookresearch/moco)",
+            arch: Arch::Resnet(ResNetConfig::resnet50()),
+            preprocess: Some(imagenet_bilinear()),
+            layout: Some(Layout {
+                nesting: &["state_dict"],
+                select: &["module.encoder_q."],
+                drop: &["fc."],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://dl.fbaipublicfiles.com/moco/moco_checkpoints/moco_v2_800ep/moco_v2_800ep_pretrain.pth.tar",
+            },
+            source: "main_lincls.py: checkpoint['state_dict'], keep module.encoder_q.* except encoder_q.fc (the MLP head), strip the prefix; val transform Resize(256) CenterCrop(224) ImageNet mean/std",
+        },
+        Entry {
+            id: "densecl-resnet50",
+            method: "DenseCL (WXinlong/DenseCL)",
+            arch: Arch::Resnet(ResNetConfig::resnet50()),
+            preprocess: Some(imagenet_bilinear()),
+            layout: Some(Layout {
+                nesting: &["state_dict", ""],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://huggingface.co/xinlongwang/DenseCL/resolve/main/densecl_r50_imagenet_200ep.pth",
+            },
+            source: "tools/extract_backbone_weights.py writes {'state_dict': torchvision names, 'author': 'DenseCL'}; ImageNet eval transform (bilinear, as torchvision ResNets)",
+        },
+        Entry {
+            id: "swav-resnet50",
+            method: "SwAV (facebookresearch/swav)",
+            arch: Arch::Resnet(ResNetConfig::resnet50()),
+            preprocess: Some(Preprocess::resize_crop(256, Interpolation::Bilinear, 224, IMAGENET_MEAN, SWAV_STD)),
+            layout: Some(Layout {
+                nesting: &["", "state_dict"],
+                strip: &["module."],
+                drop: &["projection_head", "prototypes"],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://dl.fbaipublicfiles.com/deepcluster/swav_800ep_pretrain.pth.tar",
+            },
+            source: "hubconf.py / eval_linear.py: bare state dict (or ['state_dict']), strip module., load into torchvision resnet50 with strict=False (projection_head, prototypes unused; its padding layer + padding 2 equals torchvision's padding 3); eval_linear.py normalises with std (0.228, 0.224, 0.225)",
+        },
+        Entry {
+            id: "vicregl-resnet50",
+            method: "VICRegL, alpha 0.9 (facebookresearch/VICRegL)",
+            arch: Arch::Resnet(ResNetConfig::resnet50()),
+            preprocess: Some(imagenet_bilinear()),
+            layout: Some(PLAIN),
+            weights: Weights::File {
+                published: "https://dl.fbaipublicfiles.com/vicregl/resnet50_alpha0.9.pth",
+            },
+            source: "hubconf.py resnet50_alpha0p9: bare backbone state dict loaded strict into resnet.py (torchvision names, no fc, global average pool); evaluate.py val transform Resize(256) CenterCrop(224) ImageNet",
+        },
+        Entry {
+            id: "vfs-resnet50",
+            method: "VFS (xvjiarui/VFS)",
+            arch: Arch::Resnet(ResNetConfig::resnet50()),
+            preprocess: Some(imagenet_bilinear()),
+            layout: Some(Layout {
+                nesting: &["state_dict", ""],
+                select: &["backbone."],
+                rename: Rename::MmactionResnet,
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://github.com/xvjiarui/VFS/releases/download/v0.1-rc1/r50_nc_sgd_cos_100e_r5_1xNx2_k400-d7ce3ad0.pth",
+            },
+            source: "tools/convert_weights/convert_to_pretrained.py: ['state_dict'], keep backbone.*, mmaction2 ResNet names to torchvision (files it already converted load as they are); VFS has no image-level eval transform, so the ImageNet one (its img_norm_cfg is ImageNet mean/std)",
+        },
+        Entry {
+            id: "vip-resnet50",
+            method: "VIP (facebookresearch/vip)",
+            arch: Arch::Resnet(resnet50_with_fc(1024)),
+            preprocess: Some(Preprocess {
+                range: InputRange::Times255Div255IfMaxAbove2,
+                ..imagenet_bilinear()
+            }),
+            layout: Some(Layout {
+                nesting: &["vip"],
+                select: &["module.convnet."],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://pytorch.s3.amazonaws.com/models/rl/vip/model.pt",
+            },
+            source: "vip/__init__.py load_vip: torch.load(model.pt)['vip'] into DataParallel(VIP): module.convnet.* with fc 2048→1024 kept; examples: Resize(256) CenterCrop(224) ToTensor, x255, model divides by 255 if max > 2 and normalises (ImageNet)",
+        },
+        Entry {
+            id: "r3m-resnet50",
+            method: "R3M (facebookresearch/r3m)",
+            arch: Arch::Resnet(ResNetConfig::resnet50()),
+            preprocess: Some(Preprocess {
+                range: InputRange::Times255Div255,
+                ..imagenet_bilinear()
+            }),
+            layout: Some(Layout {
+                nesting: &["r3m"],
+                select: &["module.convnet."],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "Google Drive id 1Xu0ssuG0N1zjZS54wmWzJ7-nb0-7XzbA (model.pt of r3m_50, from r3m/__init__.py load_r3m)",
+            },
+            source: "r3m/__init__.py load_r3m: torch.load(model.pt)['r3m'] minus lang_enc/lang_rew, module.convnet.* (fc = Identity); example.py: Resize(256) CenterCrop(224) ToTensor, x255; forward divides by 255 and normalises (ImageNet)",
+        },
+        Entry {
+            id: "mae-vitb16",
+            method: "MAE (facebookresearch/mae)",
+            arch: Arch::Vit(VitConfig::base16()),
+            preprocess: Some(imagenet_bicubic()),
+            layout: Some(Layout {
+                nesting: &["model"],
+                drop: &["decoder", "mask_token"],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://dl.fbaipublicfiles.com/mae/pretrain/mae_pretrain_vit_base.pth",
+            },
+            source: "main_linprobe.py: checkpoint['model'] into models_vit (timm names), decoder and mask_token unused; val transform Resize(256, bicubic) CenterCrop(224) ImageNet; CLS token after norm (global_pool=False)",
+        },
+        Entry {
+            id: "vc1-vitb16",
+            method: "VC-1 (facebookresearch/eai-vc)",
+            arch: Arch::Vit(VitConfig::base16()),
+            preprocess: Some(imagenet_bicubic()),
+            layout: Some(Layout {
+                nesting: &["model"],
+                drop: &["decoder", "mask_token"],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://dl.fbaipublicfiles.com/eai-vc/vc1_vitb.pth",
+            },
+            source: "vc_models/models/vit/vit.py load_mae_encoder: torch.load()['model'] minus decoder*/mask_token, use_cls=True (CLS after norm); transforms.vit_transforms: Resize(256, bicubic) CenterCrop(224) ImageNet",
+        },
+        Entry {
+            id: "dino-vitb16",
+            method: "DINO (facebookresearch/dino)",
+            arch: Arch::Vit(VitConfig::base16()),
+            preprocess: Some(imagenet_bicubic()),
+            layout: Some(Layout {
+                nesting: &["", "teacher"],
+                strip: &["module.", "backbone."],
+                drop: &["head."],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://dl.fbaipublicfiles.com/dino/dino_vitbase16_pretrain/dino_vitbase16_pretrain.pth",
+            },
+            source: "utils.load_pretrained_weights: bare backbone state dict (or a full checkpoint's ['teacher']), strip module. and backbone.; eval_linear.py val transform Resize(256, interpolation=3) CenterCrop(224) ImageNet; CLS after norm",
+        },
+        Entry {
+            id: "ibot-vitb16",
+            method: "iBOT (bytedance/ibot)",
+            arch: Arch::Vit(VitConfig::base16()),
+            preprocess: Some(imagenet_bicubic()),
+            layout: Some(Layout {
+                nesting: &["state_dict", "teacher"],
+                strip: &["module.", "backbone."],
+                drop: &["head.", "masked_embed"],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://lf3-nlp-opensource.bytetos.com/obj/nlp-opensource/archive/2022/ibot/vitb_16/checkpoint_teacher.pth",
+            },
+            source: "analysis/combine_ckpt.py reads the backbone file's ['state_dict']; utils.load_pretrained_weights strips module./backbone.; masked_embed (MIM token) and head unused; eval_linear.py Resize(256, interpolation=3) CenterCrop(224) ImageNet",
+        },
+        Entry {
+            id: "dinov2-vitb14",
+            method: "DINOv2 (facebookresearch/dinov2)",
+            arch: Arch::Vit(VitConfig::dinov2_base14()),
+            preprocess: Some(imagenet_bicubic()),
+            layout: Some(Layout {
+                nesting: &[""],
+                drop: &["mask_token"],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth",
+            },
+            source: "dinov2/hub/backbones.py: bare state dict, strict, LayerScale (ls1/ls2.gamma), 518-px pos_embed resized at 224 by interpolate_pos_encoding (bicubic, offset 0.1, no antialias); data/transforms.py eval: Resize(256, bicubic) CenterCrop(224) ImageNet; x_norm_clstoken",
+        },
+        Entry {
+            id: "vit-vitb16",
+            method: "supervised ViT-B/16 (timm vit_base_patch16_224.augreg2_in21k_ft_in1k)",
+            arch: Arch::Vit(VitConfig::base16()),
+            preprocess: Some(Preprocess::resize_crop(248, Interpolation::Bicubic, 224, HALF, HALF)),
+            layout: Some(Layout {
+                nesting: &[""],
+                drop: &["head."],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://huggingface.co/timm/vit_base_patch16_224.augreg2_in21k_ft_in1k (model.safetensors)",
+            },
+            source: "timm pretrained_cfg: crop_pct 0.9 (Resize(int(224/0.9)=248), bicubic), mean = std = 0.5; head dropped, CLS token after norm",
+        },
+        Entry {
+            id: "clip-vitb16",
+            method: "CLIP ViT-B/16 (openai/CLIP)",
+            arch: Arch::Clip(ClipConfig::base16()),
+            preprocess: Some(Preprocess::resize_crop(224, Interpolation::Bicubic, 224, CLIP_MEAN, CLIP_STD)),
+            layout: Some(Layout {
+                nesting: &[""],
+                select: &["visual."],
+                rename: Rename::HfClip,
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://openaipublic.azureedge.net/clip/models/5806e77cd80f8b59890b7e101eabd078d9fb84e6937f9e85e4ecb61988df416f/ViT-B-16.pt (TorchScript: run `pvrkit pvr convert`), or HF openai/clip-vit-base-patch16 model.safetensors",
+            },
+            source: "clip/model.py VisionTransformer: ln_post(x[:, 0]) @ proj, QuickGELU, LayerNorm eps 1e-5; clip.py _transform: Resize(224, bicubic) CenterCrop(224) CLIP mean/std; text tower dropped",
+        },
+    ]
+}
+
+/// The entry for `id`, if any.
+pub fn entry(id: &str) -> Option<Entry> {
+    entries().into_iter().find(|e| e.id == id)
+}

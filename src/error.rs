@@ -1,0 +1,180 @@
+//! The library's error type: every variant says what went wrong and where
+//! (which file, which episode, which offset), so the CLI can print it as is.
+
+use std::path::PathBuf;
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+
+    #[error("{path}: not a pvrkit archive directory ({reason})")]
+    NotAnArchive { path: PathBuf, reason: String },
+
+    #[error("{path}: corrupt MCAP data at byte offset {offset}: {reason}")]
+    CorruptMcap {
+        path: PathBuf,
+        offset: u64,
+        reason: String,
+    },
+
+    #[error("{path}: {reason}")]
+    BadEpisode { path: PathBuf, reason: String },
+
+    #[error("{path}: message on {topic} at log time {log_time_ns} ns does not decode as {schema}: {reason}")]
+    BadMessage {
+        path: PathBuf,
+        topic: String,
+        schema: String,
+        log_time_ns: u64,
+        reason: String,
+    },
+
+    #[error("{0}")]
+    InvalidArgument(String),
+
+    #[error("{program}: {reason}")]
+    External { program: String, reason: String },
+
+    #[error("{path}: locked by another writer ({holder}); wait for it to finish, or remove the file if that process is gone")]
+    CacheLocked { path: PathBuf, holder: String },
+
+    #[error("{path}: this cache holds features of another key ({found}); refusing to mix them with {wanted}. Use another --cache directory")]
+    CacheKeyMismatch {
+        path: PathBuf,
+        found: String,
+        wanted: String,
+    },
+
+    #[error("{path}: {reason}")]
+    BadCache { path: PathBuf, reason: String },
+
+    #[error("{path}: {source}")]
+    Parquet {
+        path: PathBuf,
+        #[source]
+        source: parquet::errors::ParquetError,
+    },
+
+    #[error("{path}: {source}")]
+    Arrow {
+        path: PathBuf,
+        #[source]
+        source: arrow::error::ArrowError,
+    },
+
+    #[error("{episode}, step {step}: the encoder output holds NaN or Inf (feature {index})")]
+    NonFiniteFeature {
+        episode: String,
+        step: usize,
+        index: usize,
+    },
+
+    /// A statistic was given fewer values than it is defined for.
+    #[error("{test}: needs at least {min} values, got {n}")]
+    TooFewValues {
+        test: &'static str,
+        n: usize,
+        min: usize,
+    },
+
+    #[error("{test}: {sample}[{index}] is {value}, not a finite number")]
+    NonFiniteValue {
+        test: &'static str,
+        sample: &'static str,
+        index: usize,
+        value: f64,
+    },
+
+    #[error("{test}: the paired samples have different lengths ({x_len} and {y_len})")]
+    LengthMismatch {
+        test: &'static str,
+        x_len: usize,
+        y_len: usize,
+    },
+
+    #[error("{test}: {sample} is constant (every value is {value}), so the correlation is undefined")]
+    ConstantInput {
+        test: &'static str,
+        sample: &'static str,
+        value: f64,
+    },
+
+    #[error("{test}: all {n} paired differences are {value}, so {consequence}")]
+    ConstantDifferences {
+        test: &'static str,
+        n: usize,
+        value: f64,
+        consequence: &'static str,
+    },
+
+    #[error("{function}: {reason}")]
+    NumericalFailure {
+        function: &'static str,
+        reason: String,
+    },
+
+    /// A results table (CSV/Parquet) that cannot be used as a whole.
+    #[error("{path}: {reason}")]
+    BadTable { path: PathBuf, reason: String },
+
+    #[error("{path}: column {column:?}: {reason}")]
+    BadColumn {
+        path: PathBuf,
+        column: String,
+        reason: String,
+    },
+
+    /// `row` counts data rows from 1, after the header.
+    #[error("{path}: row {row}, column {column:?}: {reason}")]
+    BadCell {
+        path: PathBuf,
+        row: usize,
+        column: String,
+        reason: String,
+    },
+
+    #[error("unknown PVR id {id:?}; valid ids: {valid}")]
+    UnknownPvr { id: String, valid: String },
+
+    #[error("no weights for PVR {id}: looked in {looked}; {hint}")]
+    WeightsNotFound {
+        id: String,
+        looked: String,
+        hint: String,
+    },
+
+    #[error("{path}: cannot read as a checkpoint: {reason}")]
+    BadCheckpoint { path: PathBuf, reason: String },
+
+    #[error("{path}: weights do not fit PVR {id}: {report}")]
+    WeightsMismatch {
+        path: PathBuf,
+        id: String,
+        report: String,
+    },
+
+    #[error("encoder {id}: {context}: {source}")]
+    Model {
+        id: String,
+        context: String,
+        #[source]
+        source: candle_core::Error,
+    },
+}
+
+impl Error {
+    /// Wraps an I/O error with the path it concerns.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}

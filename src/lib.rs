@@ -1,0 +1,21 @@
+//! pvrkit: record expert demonstrations once, encode them once per frozen
+//! pre-trained visual representation (PVR), then measure, probe, train and
+//! evaluate from the feature cache.
+//!
+//! The modules follow the data flow (see ARCHITECTURE.md):
+//! `archive` (MCAP demos) → `cache` (Parquet features) → `metrics` / `probe` /
+//! `policy`, with `stats` for the paper's statistics.
+
+pub mod archive;
+pub mod cache;
+pub mod encoders;
+pub mod error;
+pub mod image;
+pub mod proto;
+pub mod python;
+pub mod stats;
+
+pub use error::{Error, Result};
+
+/// The pvrkit version, recorded in every file pvrkit writes.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

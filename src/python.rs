@@ -1,0 +1,65 @@
+//! Finding and running the project's Python (the simulator side: MetaWorld,
+//! MuJoCo). Subcommands that need the simulator run `python -m pvrkit_collect`
+//! from the project's virtual environment.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, ExitStatus};
+
+use crate::{Error, Result};
+
+/// Environment variable that names the Python interpreter to use.
+pub const PYTHON_ENV: &str = "PVRKIT_PYTHON";
+
+/// The interpreter of the project's virtual environment: `$PVRKIT_PYTHON`, else
+/// the `.venv/bin/python` next to (or above) the running binary, else the one
+/// under the current directory.
+pub fn interpreter() -> Result<PathBuf> {
+    if let Some(explicit) = std::env::var_os(PYTHON_ENV) {
+        return Ok(PathBuf::from(explicit));
+    }
+    let mut searched = Vec::new();
+    let exe_dir = std::env::current_exe()
+        .ok()
+        .and_then(|exe| exe.parent().map(Path::to_path_buf));
+    let starts = exe_dir.into_iter().chain(std::env::current_dir().ok());
+    for start in starts {
+        for dir in start.ancestors() {
+            // The binary installed into the venv itself: .venv/bin/pvrkit.
+            let beside = dir.join("python");
+            if dir.ends_with(".venv/bin") && beside.exists() {
+                return Ok(beside);
+            }
+            let candidate = dir.join(".venv/bin/python");
+            if candidate.exists() {
+                return Ok(candidate);
+            }
+            searched.push(candidate);
+        }
+    }
+    Err(Error::External {
+        program: "python".into(),
+        reason: format!(
+            "no pvrkit virtual environment found (looked for {}); run the README's set-up \
+             (scripts/setup.sh) or set {PYTHON_ENV}",
+            searched
+                .first()
+                .map(|p| p.display().to_string())
+                .unwrap_or_else(|| ".venv/bin/python".into())
+        ),
+    })
+}
+
+/// Runs `python -m pvrkit_collect <args>` with the inherited terminal and
+/// returns its exit status.
+pub fn run_collect(args: &[String], envs: &[(&str, &Path)]) -> Result<ExitStatus> {
+    let python = interpreter()?;
+    let mut command = Command::new(&python);
+    command.arg("-m").arg("pvrkit_collect").args(args);
+    for (key, value) in envs {
+        command.env(key, value);
+    }
+    command.status().map_err(|source| Error::External {
+        program: python.display().to_string(),
+        reason: format!("could not start the Python recorder: {source}"),
+    })
+}

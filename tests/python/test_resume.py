@@ -1,0 +1,107 @@
+"""Files appear only when complete; re-runs skip them and redo the rest.
+
+- a re-run leaves complete episodes untouched and deletes stale `.partial` files;
+- a recorder killed outright (SIGKILL) leaves only complete `.mcap` files, plus
+  partials that the next run deletes and records again;
+- Ctrl-C stops the recorder with exit code 130 and no partial file.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from conftest import TASK, collect, record, record_args, recorder_env
+from mcap.reader import make_reader
+
+# Test episodes are always kept, and 30 steps are enough here.
+SHORT = dict(train_episodes=0, max_steps=30)
+
+
+def complete_files(archive):
+    return sorted(archive.glob("*/*/*.mcap"))
+
+
+def assert_complete(path):
+    with open(path, "rb") as stream:
+        reader = make_reader(stream)
+        assert reader.get_summary() is not None, path
+        names = [record.name for record in reader.iter_metadata()]
+    assert names == ["pvrkit.episode", "pvrkit.outcome"], path
+
+
+def test_rerun_skips_complete_and_redoes_partial(tmp_path, descriptor_set):
+    record(tmp_path, descriptor_set, test_episodes=1, **SHORT)
+    done = tmp_path / TASK / "test" / "1000000.mcap"
+    before = done.stat()
+    stale = tmp_path / TASK / "test" / "1000001.mcap.partial"
+    stale.write_bytes(b"half an episode")
+
+    result = record(tmp_path, descriptor_set, test_episodes=2, **SHORT)
+    assert "recorded 1 episodes (1 already complete, skipped)" in result.stderr
+    assert not stale.exists()
+    assert done.stat().st_mtime_ns == before.st_mtime_ns and done.stat().st_ino == before.st_ino
+    for path in complete_files(tmp_path):
+        assert_complete(path)
+    assert [p.name for p in complete_files(tmp_path)] == ["1000000.mcap", "1000001.mcap"]
+
+
+def start(out, descriptor_set, **options):
+    return subprocess.Popen(
+        [sys.executable, "-m", "pvrkit_collect", *record_args(out, descriptor_set, **options)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=recorder_env(),
+        start_new_session=True,  # its own process group, like a shell job
+    )
+
+
+def wait_for_first_file(out, process, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while not complete_files(out):
+        assert process.poll() is None, process.communicate()[1]
+        assert time.monotonic() < deadline, "no episode completed in time"
+        time.sleep(0.05)
+
+
+def test_killed_recorder_leaves_complete_files(tmp_path, descriptor_set):
+    options = dict(test_episodes=6, **SHORT)
+    process = start(tmp_path, descriptor_set, **options)
+    wait_for_first_file(tmp_path, process)
+    os.killpg(process.pid, signal.SIGKILL)
+    process.communicate()
+    survivors = complete_files(tmp_path)
+    assert 1 <= len(survivors) < 6
+    for path in survivors:
+        assert_complete(path)
+
+    result = record(tmp_path, descriptor_set, **options)
+    assert f"({len(survivors)} already complete, skipped)" in result.stderr
+    assert len(complete_files(tmp_path)) == 6
+    assert not list(tmp_path.rglob("*.partial"))
+
+
+def test_ctrl_c_exits_cleanly(tmp_path, descriptor_set):
+    process = start(tmp_path, descriptor_set, test_episodes=6, **SHORT)
+    wait_for_first_file(tmp_path, process)
+    os.killpg(process.pid, signal.SIGINT)  # what a terminal sends the whole job
+    _, stderr = process.communicate(timeout=30)
+    assert process.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr, stderr
+    assert not list(tmp_path.rglob("*.partial"))
+    for path in complete_files(tmp_path):
+        assert_complete(path)
+
+
+def test_failed_train_seeds_go_to_failed_until_the_cap(tmp_path, descriptor_set):
+    # Two steps are too few for any expert: every train seed fails.
+    result = collect(*record_args(tmp_path, descriptor_set, train_episodes=1, max_steps=2))
+    assert result.returncode == 0, result.stderr
+    assert "warning: drawer-open: only 0 of 1 train episodes succeeded after trying 14 seeds" in result.stderr
+    assert not (tmp_path / TASK / "train").exists()
+    failed = sorted(int(p.stem) for p in (tmp_path / TASK / "failed").glob("*.mcap"))
+    assert failed == list(range(14))

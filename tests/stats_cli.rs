@@ -1,0 +1,342 @@
+//! `pvrkit stats` end to end: the real binary on the results fixtures of
+//! `scripts/fixtures/make_stats_fixtures.py`, its numbers against SciPy's.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use assert_cmd::Command;
+use predicates::prelude::*;
+use serde_json::Value;
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/stats")
+        .join(name)
+}
+
+fn pvrkit() -> Command {
+    Command::cargo_bin("pvrkit").expect("the pvrkit binary")
+}
+
+const LONG: [&str; 10] = [
+    "--condition",
+    "augment",
+    "--value",
+    "success",
+    "--pair",
+    "te,flare",
+    "--key",
+    "pvr,task,seed",
+    "--by",
+    "task",
+];
+
+/// Runs `pvrkit stats` with `args` plus `--json`, returns (stdout, JSON).
+fn run_stats(input: &Path, args: &[&str]) -> (String, Value) {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let json_path = dir.path().join("stats.json");
+    let output = pvrkit()
+        .arg("stats")
+        .arg("--input")
+        .arg(input)
+        .args(args)
+        .arg("--json")
+        .arg(&json_path)
+        .output()
+        .expect("running pvrkit");
+    assert!(
+        output.status.success(),
+        "pvrkit stats failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let json = std::fs::read_to_string(&json_path).expect("the JSON report");
+    (
+        String::from_utf8(output.stdout).expect("UTF-8 output"),
+        serde_json::from_str(&json).expect("valid JSON"),
+    )
+}
+
+fn group<'a>(report: &'a Value, label: &str) -> &'a Value {
+    report["groups"]
+        .as_array()
+        .expect("groups")
+        .iter()
+        .find(|g| g["label"] == label)
+        .unwrap_or_else(|| panic!("no group {label} in {report}"))
+}
+
+fn assert_close(actual: &Value, expected: &Value, what: &str) {
+    let (a, e) = (actual.as_f64(), expected.as_f64());
+    let (Some(a), Some(e)) = (a, e) else {
+        panic!("{what}: {actual} vs {expected}");
+    };
+    assert!(
+        (a - e).abs() <= 1e-6 * e.abs().min(1.0),
+        "{what}: pvrkit {a}, scipy {e}"
+    );
+}
+
+#[test]
+fn long_layout_matches_scipy_per_group_and_pooled() {
+    let (stdout, report) = run_stats(&fixture("results_long.csv"), &LONG);
+    let expected: Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture("results_long_expected.json")).expect("expected numbers"),
+    )
+    .expect("valid JSON");
+
+    let expected_groups = expected["groups"].as_object().expect("groups");
+    assert_eq!(
+        report["groups"].as_array().map(Vec::len),
+        Some(expected_groups.len())
+    );
+    for (label, want) in expected_groups {
+        let got = group(&report, label);
+        assert_eq!(got["n"], want["n"], "{label}: n");
+        for field in ["mean_a", "mean_b", "mean_difference", "iqm_a", "iqm_b"] {
+            assert_close(&got[field], &want[field], &format!("{label} {field}"));
+        }
+        for test in ["wilcoxon", "ttest_rel"] {
+            if want[test].is_null() {
+                let error = got[test]["error"].as_str().unwrap_or_default();
+                assert!(
+                    error.contains("all 8 paired differences are 0"),
+                    "{label} {test}: {error}"
+                );
+                continue;
+            }
+            for field in ["statistic", "pvalue"] {
+                assert_close(
+                    &got[test][field],
+                    &want[test][field],
+                    &format!("{label} {test} {field}"),
+                );
+            }
+        }
+    }
+
+    // The Markdown table shows the same numbers.
+    assert!(
+        stdout.contains("| task | n | mean te | mean flare | mean diff |"),
+        "{stdout}"
+    );
+    let assembly = stdout
+        .lines()
+        .find(|l| l.starts_with("| assembly |"))
+        .expect("an assembly row");
+    // SciPy: W = 0, p = 0.03125 (exact, ties); t = 3.8711, p = 0.006123.
+    assert!(assembly.contains("| 8 |"), "{assembly}");
+    assert!(
+        assembly.contains("| 0 | 0.0312 (exact, ties) | 3.871 | 0.0061 |"),
+        "{assembly}"
+    );
+    assert!(assembly.contains("| 0.6750 ["), "{assembly}");
+    let pooled = stdout
+        .lines()
+        .find(|l| l.starts_with("| all |"))
+        .expect("a pooled row");
+    assert!(
+        pooled.contains("| 24 |")
+            && pooled.contains("| 14 | 0.0156 (normal approx.) | 2.764 | 0.0110 |"),
+        "{pooled}"
+    );
+    let box_close = stdout
+        .lines()
+        .find(|l| l.starts_with("| box-close |"))
+        .expect("box-close");
+    assert!(
+        box_close.ends_with("| n/a | n/a | n/a | n/a |"),
+        "{box_close}"
+    );
+    assert!(
+        stdout.contains("- box-close: paired t-test: all 8 paired differences are 0"),
+        "{stdout}"
+    );
+}
+
+#[test]
+fn bootstrap_intervals_are_seeded_and_bracket_the_estimate() {
+    let (_, first) = run_stats(&fixture("results_long.csv"), &LONG);
+    let (_, again) = run_stats(&fixture("results_long.csv"), &LONG);
+    assert_eq!(first, again, "same seed, same report");
+    let mut other_seed = LONG.to_vec();
+    other_seed.extend(["--seed", "7"]);
+    let (_, other) = run_stats(&fixture("results_long.csv"), &other_seed);
+    assert_ne!(
+        group(&first, "all")["bootstrap_intervals"],
+        group(&other, "all")["bootstrap_intervals"]
+    );
+    for g in first["groups"].as_array().expect("groups") {
+        for (estimate, interval) in [
+            ("iqm_a", "iqm_a"),
+            ("iqm_b", "iqm_b"),
+            ("iqm_difference", "iqm_difference"),
+        ] {
+            let value = g[estimate].as_f64().expect("estimate");
+            let low = g["bootstrap_intervals"][interval]["low"]
+                .as_f64()
+                .expect("low");
+            let high = g["bootstrap_intervals"][interval]["high"]
+                .as_f64()
+                .expect("high");
+            assert!(
+                low <= value + 1e-12 && value <= high + 1e-12,
+                "{}: {estimate} {value} not in [{low}, {high}]",
+                g["label"]
+            );
+        }
+    }
+}
+
+#[test]
+fn wide_csv_and_parquet_give_the_long_layout_numbers() {
+    let (_, long) = run_stats(&fixture("results_long.csv"), &LONG);
+    let (_, wide) = run_stats(
+        &fixture("results_wide.csv"),
+        &["--pair", "te,flare", "--by", "task"],
+    );
+
+    // The same pairs as Parquet, numbers typed (Int64 seed, Float64 results).
+    let dir = tempfile::tempdir().expect("temp dir");
+    let parquet_path = dir.path().join("results.parquet");
+    write_parquet(&fixture("results_wide.csv"), &parquet_path);
+    let (_, parquet) = run_stats(&parquet_path, &["--pair", "te,flare", "--by", "task"]);
+
+    for label in ["all", "assembly", "drawer-open", "box-close"] {
+        let want = group(&long, label);
+        for report in [&wide, &parquet] {
+            let got = group(report, label);
+            for field in ["n", "mean_a", "mean_b", "iqm_a", "iqm_b", "iqm_difference"] {
+                assert_close(&got[field], &want[field], &format!("{label} {field}"));
+            }
+            if want["wilcoxon"]["pvalue"].is_f64() {
+                assert_close(
+                    &got["wilcoxon"]["pvalue"],
+                    &want["wilcoxon"]["pvalue"],
+                    label,
+                );
+                assert_close(
+                    &got["ttest_rel"]["pvalue"],
+                    &want["ttest_rel"]["pvalue"],
+                    label,
+                );
+            }
+        }
+    }
+}
+
+/// Copies the wide CSV fixture (task,seed,te,flare) into a typed Parquet file.
+fn write_parquet(csv: &Path, out: &Path) {
+    use arrow::array::{ArrayRef, Float64Array, Int64Array, StringArray};
+    use arrow::record_batch::RecordBatch;
+    let text = std::fs::read_to_string(csv).expect("wide CSV");
+    let (mut task, mut seed, mut te, mut flare) = (vec![], vec![], vec![], vec![]);
+    for line in text.lines().skip(1) {
+        let cells: Vec<&str> = line.split(',').collect();
+        task.push(cells[0].to_string());
+        seed.push(cells[1].parse::<i64>().expect("seed"));
+        te.push(cells[2].parse::<f64>().expect("te"));
+        flare.push(cells[3].parse::<f64>().expect("flare"));
+    }
+    let columns: Vec<(&str, ArrayRef)> = vec![
+        ("task", Arc::new(StringArray::from(task))),
+        ("seed", Arc::new(Int64Array::from(seed))),
+        ("te", Arc::new(Float64Array::from(te))),
+        ("flare", Arc::new(Float64Array::from(flare))),
+    ];
+    let batch = RecordBatch::try_from_iter(columns).expect("batch");
+    let file = std::fs::File::create(out).expect("parquet file");
+    let mut writer =
+        parquet::arrow::ArrowWriter::try_new(file, batch.schema(), None).expect("writer");
+    writer.write(&batch).expect("write");
+    writer.close().expect("close");
+}
+
+/// Runs `pvrkit stats --input <csv with `content`> args`, expecting failure.
+fn stats_error(content: &str, args: &[&str]) -> String {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let path = dir.path().join("bad.csv");
+    std::fs::write(&path, content).expect("writing the CSV");
+    let output = pvrkit()
+        .arg("stats")
+        .arg("--input")
+        .arg(&path)
+        .args(args)
+        .output()
+        .expect("running pvrkit");
+    assert!(
+        !output.status.success(),
+        "expected a failure for {content:?}"
+    );
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+#[test]
+fn bad_input_names_file_row_and_column() {
+    let wide = ["--pair", "te,flare"];
+    let error = stats_error("task,te,flare\na,0.5,0.4\nb,0.6,oops\n", &wide);
+    assert!(
+        error.contains("bad.csv: row 2, column \"flare\": \"oops\" is not a number"),
+        "{error}"
+    );
+
+    let error = stats_error("task,te,flare\na,0.5,0.4\nb,,0.3\n", &wide);
+    assert!(
+        error.contains("row 2, column \"te\": empty cell"),
+        "{error}"
+    );
+
+    let error = stats_error("task,te,flare\na,0.5,0.4\n", &["--pair", "te,film"]);
+    assert!(
+        error.contains("column \"film\": no such column (the file has: task, te, flare)"),
+        "{error}"
+    );
+
+    let long = [
+        "--condition",
+        "augment",
+        "--value",
+        "success",
+        "--pair",
+        "te,flare",
+        "--key",
+        "seed",
+    ];
+    let error = stats_error(
+        "augment,seed,success\nte,0,0.5\nflare,0,0.4\nte,1,0.7\n",
+        &long,
+    );
+    assert!(
+        error.contains("row 3 (augment=te, seed=1) has no augment=flare partner"),
+        "{error}"
+    );
+
+    let error = stats_error(
+        "augment,seed,success\nte,0,0.5\nflare,0,0.4\nte,0,0.7\n",
+        &long,
+    );
+    assert!(
+        error.contains("rows 1 and 3 both hold augment=te for seed=0"),
+        "{error}"
+    );
+
+    let error = stats_error("augment,seed,success\nte,0,0.5\nnone,0,0.4\n", &long);
+    assert!(
+        error.contains("no row has the condition \"flare\" (values present: te, none)"),
+        "{error}"
+    );
+
+    let error = stats_error("task,te,flare\na,0.5,0.4\n", &["--pair", "te,flare,none"]);
+    assert!(error.contains("--pair takes two conditions"), "{error}");
+}
+
+#[test]
+fn help_documents_both_layouts() {
+    pvrkit()
+        .args(["stats", "--help"])
+        .assert()
+        .success()
+        .stdout(predicate::str::contains(
+            "--condition augment --value success",
+        ))
+        .stdout(predicate::str::contains("wide  one row per pair"));
+}
