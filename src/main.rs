@@ -28,6 +28,9 @@ enum Command {
     /// Inspect a feature cache.
     #[command(subcommand)]
     Cache(commands::cache::CacheCommand),
+    /// The PVR zoo: list the encoders, inspect and convert checkpoint files.
+    #[command(subcommand)]
+    Pvr(commands::pvr::PvrCommand),
     /// The protobuf schemas pvrkit writes and reads.
     #[command(subcommand)]
     Schema(commands::schema::SchemaCommand),
@@ -43,6 +46,7 @@ fn main() -> std::process::ExitCode {
         Command::Archive(command) => commands::archive::run(command),
         Command::Encode(args) => commands::encode::run(args),
         Command::Cache(command) => commands::cache::run(command),
+        Command::Pvr(command) => commands::pvr::run(command),
         Command::Schema(command) => commands::schema::run(command),
         Command::Stats(args) => commands::stats::run(args),
     };

@@ -137,12 +137,15 @@ fn chunk_offsets(bytes: &[u8]) -> Vec<usize> {
 
 #[test]
 fn a_file_cut_mid_chunk_is_recovered_up_to_its_last_complete_chunk() {
-    let archive = Archive::open(tiny_archive()).expect("archive");
+    // Full-size frames, so that one episode spans several chunks.
+    let source = scratch("truncated-source").join("archive");
+    common::record_sized(&source, "drawer-open", 1, 0, 224);
+    let archive = Archive::open(&source).expect("archive");
     let file = archive.select("drawer-open", "train").next().unwrap();
     let complete = Episode::read(&file.path).unwrap();
     let bytes = std::fs::read(&file.path).unwrap();
     let chunks = chunk_offsets(&bytes);
-    assert!(chunks.len() >= 2, "the recorder writes several chunks per episode");
+    assert!(chunks.len() >= 3, "a 224x224 episode spans several chunks");
     let last = *chunks.last().unwrap();
 
     let damaged_root = scratch("truncated");

@@ -162,6 +162,14 @@ fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
         .tempfile_in(dir)
         .map_err(|source| Error::io(dir, source))?;
     std::io::Write::write_all(&mut temp, bytes).map_err(|source| Error::io(path, source))?;
+    // Temp files are private (0600); the cache is for everyone who can read the directory.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        temp.as_file()
+            .set_permissions(std::fs::Permissions::from_mode(0o644))
+            .map_err(|source| Error::io(path, source))?;
+    }
     temp.as_file()
         .sync_all()
         .map_err(|source| Error::io(path, source))?;

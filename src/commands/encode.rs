@@ -233,13 +233,21 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
             leftover.iter().take(5).map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
         );
     }
-    println!(
-        "{}: encoded {encoded} episode(s), {unchanged} unchanged, {skipped} skipped; {frames} frames in {seconds:.1} s ({:.1} frames/s), {:.1} MB written to {}",
-        pvr.id,
-        frames as f64 / seconds.max(1e-9),
-        bytes as f64 / 1e6,
-        cache.dir.display()
-    );
+    if encoded == 0 {
+        println!(
+            "{}: nothing to encode: {unchanged} episode(s) unchanged, {skipped} skipped in {}",
+            pvr.id,
+            cache.dir.display()
+        );
+    } else {
+        println!(
+            "{}: encoded {encoded} episode(s) ({unchanged} unchanged, {skipped} skipped): {frames} frames in {seconds:.1} s, {:.1} frames/s, {:.2} MB written to {}",
+            pvr.id,
+            frames as f64 / seconds.max(1e-9),
+            bytes as f64 / 1e6,
+            cache.dir.display()
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }
 

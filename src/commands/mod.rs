@@ -5,6 +5,7 @@ pub mod archive;
 pub mod cache;
 pub mod encode;
 mod progress;
+pub mod pvr;
 pub mod record;
 pub mod schema;
 pub mod stats;

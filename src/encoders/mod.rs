@@ -131,10 +131,21 @@ pub fn read_weights(entry: &Entry, path: &Path) -> Result<BTreeMap<String, Tenso
         Error::InvalidArgument(format!("PVR {} is built in and takes no weights", entry.id))
     })?;
     let checkpoint = checkpoint::Checkpoint::open(path)?;
-    let (nesting, raw) = checkpoint.load(layout.nesting)?;
-    let (tensors, _) = layout.normalise(nesting, raw)?;
-    checkpoint::check(entry.id, path, &entry.arch.expected(), &tensors)?;
-    Ok(tensors)
+    let expected = entry.arch.expected();
+    let published = checkpoint.load(layout.nesting).and_then(|(nesting, raw)| {
+        let (tensors, _) = layout.normalise(nesting, raw)?;
+        checkpoint::check(entry.id, path, &expected, &tensors)?;
+        Ok(tensors)
+    });
+    match published {
+        Ok(tensors) => Ok(tensors),
+        // A file already in canonical names at the root (from `pvr convert` or
+        // `pvr synth-weights`) fits too; otherwise the published layout's error says most.
+        Err(error) => match checkpoint.load(&[""]) {
+            Ok((_, root)) if checkpoint::check(entry.id, path, &expected, &root).is_ok() => Ok(root),
+            _ => Err(error),
+        },
+    }
 }
 
 /// Builds `entry`'s encoder from canonical, checked tensors.
@@ -245,17 +256,4 @@ impl Encoder for Network {
         }
         Ok(out)
     }
-}
-
-/// Runs a model on an already-preprocessed NCHW batch (for parity tests and benchmarks).
-pub fn forward_preprocessed(encoder_entry: &Entry, tensors: &BTreeMap<String, Tensor>, x: &Tensor) -> Result<Tensor> {
-    let device = x.device().clone();
-    let id = encoder_entry.id;
-    let y = match &encoder_entry.arch {
-        Arch::Resnet(c) => resnet::ResNet::new(c, tensors, &device).and_then(|m| m.forward(x)),
-        Arch::Vit(c) => c.build(tensors, &device).and_then(|m| m.forward(x)),
-        Arch::Clip(c) => c.build(tensors, &device).and_then(|m| m.forward(x)),
-        Arch::Pixels => return Err(Error::InvalidArgument("pixels has no network".into())),
-    };
-    y.map_err(|e| model_error(id, "forward pass", e))
 }

@@ -58,6 +58,11 @@ pub fn tiny_archive() -> &'static Path {
 
 /// Records an archive with the tiny settings.
 pub fn record(out: &Path, tasks: &str, train: u32, test: u32) {
+    record_sized(out, tasks, train, test, TINY_SIZE);
+}
+
+/// Records an archive with the tiny settings but frames of `size`×`size`.
+pub fn record_sized(out: &Path, tasks: &str, train: u32, test: u32, size: u32) {
     run_ok(pvrkit().args([
         "record",
         "--out",
@@ -69,7 +74,7 @@ pub fn record(out: &Path, tasks: &str, train: u32, test: u32) {
         "--test-episodes",
         &test.to_string(),
         "--image-size",
-        &TINY_SIZE.to_string(),
+        &size.to_string(),
         "--workers",
         "2",
         // Shadows and MSAA cost most of the render time and matter to no test.

@@ -99,9 +99,9 @@ def test_ctrl_c_exits_cleanly(tmp_path, descriptor_set):
 
 def test_failed_train_seeds_go_to_failed_until_the_cap(tmp_path, descriptor_set):
     # Two steps are too few for any expert: every train seed fails.
-    result = collect(*record_args(tmp_path, descriptor_set, train_episodes=1, max_steps=2))
+    result = collect(*record_args(tmp_path, descriptor_set, train_episodes=2, max_steps=2))
     assert result.returncode == 0, result.stderr
-    assert "warning: drawer-open: only 0 of 1 train episodes succeeded after trying 14 seeds" in result.stderr
+    assert "warning: drawer-open: only 0 of 2 train episodes succeeded after trying 18 seeds" in result.stderr
     assert not (tmp_path / TASK / "train").exists()
     failed = sorted(int(p.stem) for p in (tmp_path / TASK / "failed").glob("*.mcap"))
-    assert failed == list(range(14))
+    assert failed == list(range(18))  # 4N + 10 tries

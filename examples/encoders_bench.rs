@@ -1,0 +1,71 @@
+//! Images/s of the encoders on closed-form weights, batch × 3 × 224 × 224, CPU.
+//! Run by bench/encoders_bench.py next to PyTorch; alone:
+//!
+//!     cargo run --release --example encoders_bench -- resnet50 32 3
+//!
+//! Arguments: model (resnet50 | vitb16), batch size, timed iterations (after one warm-up).
+//! Prints one JSON line.
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use pvrkit::encoders::{self, closed_form};
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let model = args.get(1).map(String::as_str).unwrap_or("resnet50");
+    let batch: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(32);
+    let iters: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(3);
+    let id = match model {
+        "resnet50" => "vicregl-resnet50",
+        "vitb16" => "dino-vitb16",
+        other => anyhow::bail!("unknown model {other} (resnet50 | vitb16)"),
+    };
+    let entry = encoders::entry(id)?;
+    let weights = closed_form::state_dict(&entry.arch.expected())?;
+    let net = Bench::new(&entry, &weights)?;
+    let x = Tensor::randn(0f32, 1f32, (batch, 3, 224, 224), &Device::Cpu)?;
+    net.forward(&x)?; // warm-up
+    let start = Instant::now();
+    for _ in 0..iters {
+        net.forward(&x)?;
+    }
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "{}",
+        serde_json::json!({
+            "impl": "pvrkit (candle)",
+            "model": model,
+            "batch": batch,
+            "iters": iters,
+            "seconds": secs,
+            "images_per_s": (batch * iters) as f64 / secs,
+            "rayon_threads": rayon::current_num_threads(),
+        })
+    );
+    Ok(())
+}
+
+/// The network alone, built once.
+struct Bench(Box<dyn Fn(&Tensor) -> pvrkit::Result<Tensor>>);
+
+impl Bench {
+    fn new(entry: &encoders::registry::Entry, w: &std::collections::BTreeMap<String, Tensor>) -> anyhow::Result<Self> {
+        use encoders::registry::Arch;
+        Ok(match &entry.arch {
+            Arch::Resnet(c) => {
+                let m = encoders::resnet::ResNet::new(c, w, &Device::Cpu)?;
+                Bench(Box::new(move |x| Ok(m.forward(x).map_err(|e| pvrkit::Error::InvalidArgument(e.to_string()))?)))
+            }
+            Arch::Vit(c) => {
+                let m = c.build(w, &Device::Cpu)?;
+                Bench(Box::new(move |x| Ok(m.forward(x).map_err(|e| pvrkit::Error::InvalidArgument(e.to_string()))?)))
+            }
+            _ => anyhow::bail!("not benchmarked"),
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> pvrkit::Result<Tensor> {
+        (self.0)(x)
+    }
+}

@@ -1,0 +1,238 @@
+//! The cache stage end to end: encode the tiny recorded archive with the real
+//! binary, and check incrementality, resumption, sharding and what outside
+//! readers see.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use common::{pvrkit, python, run_ok, scratch, tiny_archive};
+use pvrkit::cache::{read_episode_file, Cache, Selection};
+
+fn encode(cache: &Path, pvr: &str, extra: &[&str]) -> String {
+    let archive = tiny_archive().display().to_string();
+    let cache = cache.display().to_string();
+    let mut args = vec!["encode", "--archive", &archive, "--pvr", pvr, "--cache", &cache];
+    args.extend_from_slice(extra);
+    let output = run_ok(pvrkit().args(&args));
+    String::from_utf8_lossy(&output.stdout).into_owned()
+}
+
+/// Every cache file's rows, by relative path.
+fn contents(cache: &Path) -> Vec<(PathBuf, pvrkit::cache::EpisodeRows)> {
+    Cache::open(cache)
+        .expect("cache opens")
+        .stored()
+        .expect("files list")
+        .into_iter()
+        .map(|stored| {
+            let rows = read_episode_file(&stored.path).expect("file reads");
+            (stored.path.strip_prefix(cache).unwrap().to_path_buf(), rows)
+        })
+        .collect()
+}
+
+/// The tiny archive's test split through random-resnet18, uninterrupted.
+fn resnet_reference() -> &'static Path {
+    static CACHE: OnceLock<PathBuf> = OnceLock::new();
+    CACHE.get_or_init(|| {
+        let dir = scratch("encode-resnet-reference").join("cache");
+        encode(&dir, "random-resnet18", &["--splits", "test", "--batch", "16"]);
+        dir
+    })
+}
+
+#[test]
+fn pixels_cache_holds_every_frame_and_a_rerun_is_a_no_op() {
+    let dir = scratch("encode-pixels").join("cache");
+    let first = encode(&dir, "pixels", &[]);
+    assert!(first.contains("encoded 6 episode(s)"), "{first}");
+    let cache = Cache::open(&dir).unwrap();
+    let features = cache.load(&Selection::default()).unwrap();
+    let archive = pvrkit::archive::Archive::open(tiny_archive()).unwrap();
+    let mut frames = 0;
+    for file in &archive.episodes {
+        frames += pvrkit::archive::Episode::read(&file.path).unwrap().steps.len();
+    }
+    assert_eq!(features.rows(), frames);
+    assert_eq!(features.episodes.len(), 6);
+    assert!(features.values.iter().all(|v| (0.0..=1.0).contains(v)));
+
+    let modified = |dir: &Path| -> Vec<_> {
+        contents(dir)
+            .into_iter()
+            .map(|(path, _)| std::fs::metadata(dir.join(&path)).unwrap().modified().unwrap())
+            .collect()
+    };
+    let before = modified(&dir);
+    let second = encode(&dir, "pixels", &[]);
+    assert!(second.contains("nothing to encode: 6 episode(s) unchanged"), "{second}");
+    assert_eq!(modified(&dir), before, "no file was rewritten");
+}
+
+#[test]
+fn a_changed_episode_is_encoded_again() {
+    let archive_copy = scratch("encode-changed").join("archive");
+    let source = tiny_archive();
+    for file in pvrkit::archive::Archive::open(source).unwrap().episodes {
+        let target = archive_copy.join(file.path.strip_prefix(source).unwrap());
+        std::fs::create_dir_all(target.parent().unwrap()).unwrap();
+        std::fs::copy(&file.path, &target).unwrap();
+    }
+    let dir = archive_copy.parent().unwrap().join("cache");
+    let run = |dir: &Path| {
+        let output = run_ok(pvrkit().args([
+            "encode", "--archive", &archive_copy.display().to_string(), "--pvr", "pixels",
+            "--cache", &dir.display().to_string(),
+        ]));
+        String::from_utf8_lossy(&output.stdout).into_owned()
+    };
+    run(&dir);
+    // Replace one episode with another recording (a different file).
+    let a = archive_copy.join("drawer-open/train/0.mcap");
+    let b = archive_copy.join("drawer-open/train/1.mcap");
+    std::fs::copy(&b, &a).unwrap();
+    let again = run(&dir);
+    assert!(again.contains("encoded 1 episode(s) (5 unchanged"), "{again}");
+}
+
+#[test]
+fn two_shards_make_the_same_dataset_as_one_run() {
+    let whole = scratch("encode-shards-whole").join("cache");
+    encode(&whole, "pixels", &[]);
+    let sharded = scratch("encode-shards-split").join("cache");
+    let one = encode(&sharded, "pixels", &["--shard", "1/2"]);
+    let two = encode(&sharded, "pixels", &["--shard", "2/2"]);
+    assert!(!one.contains("encoded 6") && !two.contains("encoded 6"), "{one}{two}");
+    assert_eq!(contents(&whole), contents(&sharded));
+}
+
+#[test]
+fn random_resnet18_features_are_512_d_and_deterministic() {
+    let reference = resnet_reference();
+    let cache = Cache::open(reference).unwrap();
+    assert_eq!(cache.manifest.feature_dim, 512);
+    assert_eq!(cache.manifest.key.pvr, "random-resnet18");
+    let features = cache.load(&Selection::split("test")).unwrap();
+    assert_eq!(features.episodes.len(), 2);
+    // Frames differ, so features do.
+    assert_ne!(features.row(0), features.row(features.rows() - 1));
+}
+
+#[test]
+fn a_killed_encode_resumes_to_the_same_content() {
+    let dir = scratch("encode-killed").join("cache");
+    let archive = tiny_archive().display().to_string();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_pvrkit"))
+        .args([
+            "encode", "--archive", &archive, "--pvr", "random-resnet18", "--splits", "test",
+            "--batch", "16", "--cache", &dir.display().to_string(),
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill it once it has started writing (the manifest exists) but before it is done.
+    let started = Instant::now();
+    while !dir.join("_cache.json").exists() && started.elapsed() < Duration::from_secs(60) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let finished_early = child.try_wait().unwrap().is_some();
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(!finished_early, "the encode finished before it could be killed");
+    assert!(dir.join("_cache.lock").exists(), "a killed writer leaves its lock behind");
+
+    let resumed = encode(&dir, "random-resnet18", &["--splits", "test", "--batch", "16"]);
+    assert!(resumed.contains("encoded"), "{resumed}");
+    assert_eq!(contents(&dir), contents(resnet_reference()));
+    let leftovers: Vec<_> = walk(&dir).into_iter().filter(|p| {
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        name.starts_with(".tmp-") || name == "_cache.lock"
+    }).collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            out.extend(walk(&path));
+        } else {
+            out.push(path);
+        }
+    }
+    out
+}
+
+#[test]
+fn a_cache_of_another_pvr_is_refused() {
+    let dir = scratch("encode-mixed").join("cache");
+    encode(&dir, "pixels", &["--splits", "test"]);
+    let output = pvrkit()
+        .args([
+            "encode", "--archive", &tiny_archive().display().to_string(), "--pvr",
+            "random-resnet18", "--cache", &dir.display().to_string(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("another key") && stderr.contains("pixels"), "{stderr}");
+}
+
+#[test]
+fn an_unknown_pvr_lists_the_valid_ids() {
+    let output = pvrkit()
+        .args([
+            "encode", "--archive", &tiny_archive().display().to_string(), "--pvr", "resnet-9000",
+            "--cache", &scratch("encode-unknown").join("c").display().to_string(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("resnet-9000") && stderr.contains("mocov2-resnet50") && stderr.contains("random-resnet18"), "{stderr}");
+}
+
+#[test]
+fn pyarrow_pandas_and_duckdb_read_the_cache_as_documented() {
+    let dir = scratch("encode-readers").join("cache");
+    encode(&dir, "pixels", &[]);
+    let script = r#"
+import sys, json, pyarrow.dataset as ds, pandas as pd, duckdb
+root = sys.argv[1]
+table = ds.dataset(root, format="parquet").to_table()
+schema = {f.name: str(f.type) for f in table.schema}
+frame = pd.read_parquet(root)
+count = duckdb.sql(f"select count(*), count(distinct episode_id), max(progress) from read_parquet('{root}/**/*.parquet')").fetchall()[0]
+meta = ds.dataset(root, format="parquet").files
+import pyarrow.parquet as pq
+kv = pq.ParquetFile(meta[0]).metadata.metadata
+print(json.dumps({"schema": schema, "rows": table.num_rows, "pandas_rows": len(frame),
+    "feature_len": len(frame["feature"].iloc[0]), "duckdb": list(count),
+    "version": kv[b"pvrkit.version"].decode(), "key": json.loads(kv[b"pvrkit.key"])["pvr"]}))
+"#;
+    let output = run_ok(Command::new(python()).args(["-c", script, &dir.display().to_string()]));
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).expect("json");
+    let schema = &report["schema"];
+    assert_eq!(schema["episode_id"], "string");
+    assert_eq!(schema["seed"], "uint64");
+    assert_eq!(schema["step"], "uint32");
+    assert_eq!(schema["progress"], "float");
+    assert_eq!(schema["proprio"], "fixed_size_list<item: float not null>[4]");
+    assert_eq!(schema["feature"], "fixed_size_list<item: float not null>[3072]");
+    let rows = report["rows"].as_u64().unwrap();
+    assert_eq!(report["pandas_rows"].as_u64(), Some(rows));
+    assert_eq!(report["feature_len"], 3072);
+    assert_eq!(report["duckdb"][0].as_u64(), Some(rows));
+    assert_eq!(report["duckdb"][1], 6);
+    assert_eq!(report["duckdb"][2], 1.0);
+    assert_eq!(report["version"], pvrkit::VERSION);
+    assert_eq!(report["key"], "pixels");
+}
