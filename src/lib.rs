@@ -7,10 +7,12 @@
 //! `policy`, with `stats` for the paper's statistics.
 
 pub mod archive;
+pub mod augment;
 pub mod cache;
 pub mod encoders;
 pub mod error;
 pub mod image;
+pub mod metrics;
 pub mod proto;
 pub mod python;
 pub mod stats;

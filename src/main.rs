@@ -31,6 +31,8 @@ enum Command {
     /// The PVR zoo: list the encoders, inspect and convert checkpoint files.
     #[command(subcommand)]
     Pvr(commands::pvr::PvrCommand),
+    /// Short- and long-range temporal entanglement of a cache's features.
+    Metrics(commands::metrics::MetricsArgs),
     /// The protobuf schemas pvrkit writes and reads.
     #[command(subcommand)]
     Schema(commands::schema::SchemaCommand),
@@ -47,6 +49,7 @@ fn main() -> std::process::ExitCode {
         Command::Encode(args) => commands::encode::run(args),
         Command::Cache(command) => commands::cache::run(command),
         Command::Pvr(command) => commands::pvr::run(command),
+        Command::Metrics(args) => commands::metrics::run(args),
         Command::Schema(command) => commands::schema::run(command),
         Command::Stats(args) => commands::stats::run(args),
     };

@@ -129,7 +129,8 @@ fn vit_b16_matches_timm() {
     check_names("vit_b16", &config.expected(), &w);
     let model = config.build(&w, &Device::Cpu).unwrap();
     let x = model_input(2, 224);
-    assert_close("vit_b16", &model.forward(&x).unwrap(), f.tensor("output"), 1e-4);
+    assert_close("vit_b16 (CPU fast path)", &model.forward(&x).unwrap(), f.tensor("output"), 1e-4);
+    assert_close("vit_b16 (candle ops)", &model.forward_candle(&x).unwrap(), f.tensor("output"), 1e-4);
 }
 
 #[test]
@@ -160,7 +161,8 @@ fn clip_b16_matches_transformers() {
     check_names("clip_b16", &config.expected(), &w);
     let model = config.build(&w, &Device::Cpu).unwrap();
     let x = model_input(2, 224);
-    assert_close("clip_b16", &model.forward(&x).unwrap(), f.tensor("output"), 1e-4);
+    assert_close("clip_b16 (CPU fast path)", &model.forward(&x).unwrap(), f.tensor("output"), 1e-4);
+    assert_close("clip_b16 (candle ops)", &model.forward_candle(&x).unwrap(), f.tensor("output"), 1e-4);
 }
 
 fn to_image(t: &Tensor) -> RgbImage {

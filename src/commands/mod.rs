@@ -4,6 +4,7 @@
 pub mod archive;
 pub mod cache;
 pub mod encode;
+pub mod metrics;
 mod progress;
 pub mod pvr;
 pub mod record;

@@ -345,9 +345,83 @@ pub struct VisionTransformer {
     norm: LayerNorm,
     proj: Option<Tensor>,
     act: Activation,
+    /// The same network on plain buffers, used on the CPU (fast_vit.rs).
+    fast: Option<super::fast_vit::FastVit>,
+}
+
+fn host(t: &Tensor) -> candle_core::Result<Vec<f32>> {
+    t.flatten_all()?.to_vec1()
+}
+
+impl Linear {
+    fn fast(&self) -> candle_core::Result<super::fast_vit::Dense> {
+        let (inp, out) = self.weight_t.dims2()?;
+        Ok(super::fast_vit::Dense {
+            weight_t: host(&self.weight_t)?,
+            bias: self.bias.as_ref().map(host).transpose()?,
+            inp,
+            out,
+        })
+    }
+}
+
+impl LayerNorm {
+    fn fast(&self) -> candle_core::Result<super::fast_vit::Norm> {
+        Ok(super::fast_vit::Norm {
+            weight: host(&self.weight)?,
+            bias: host(&self.bias)?,
+            eps: self.eps,
+        })
+    }
 }
 
 impl VisionTransformer {
+    fn fast_copy(&self) -> candle_core::Result<super::fast_vit::FastVit> {
+        use super::fast_vit::{Dense, FastBlock, FastVit};
+        let blocks = self
+            .blocks
+            .iter()
+            .map(|b| {
+                Ok(FastBlock {
+                    norm1: b.norm1.fast()?,
+                    qkv: b.qkv.fast()?,
+                    proj: b.proj.fast()?,
+                    ls1: b.ls1.as_ref().map(host).transpose()?,
+                    norm2: b.norm2.fast()?,
+                    fc1: b.fc1.fast()?,
+                    fc2: b.fc2.fast()?,
+                    ls2: b.ls2.as_ref().map(host).transpose()?,
+                })
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let proj = match &self.proj {
+            Some(p) => {
+                let (inp, out) = p.dims2()?;
+                Some(Dense {
+                    weight_t: host(p)?,
+                    bias: None,
+                    inp,
+                    out,
+                })
+            }
+            None => None,
+        };
+        Ok(FastVit {
+            patch: self.patch,
+            image: self.image,
+            dim: self.dim,
+            heads: self.heads,
+            patch_embed: self.patch_embed.fast()?,
+            cls_pos: host(&self.cls_pos)?,
+            pos: host(&self.pos)?,
+            pre_norm: self.pre_norm.as_ref().map(LayerNorm::fast).transpose()?,
+            blocks,
+            norm: self.norm.fast()?,
+            proj,
+            quick_gelu: self.act == Activation::QuickGelu,
+        })
+    }
+
     pub(crate) fn new(p: Parts, device: &Device) -> candle_core::Result<Self> {
         let dim = p.patch_weight.dim(0)?;
         // The patch convolution is a matmul over flattened (c, y, x) patches.
@@ -356,7 +430,7 @@ impl VisionTransformer {
         // The class token's position embedding is a constant: add it once.
         let cls_pos = (p.cls.to_device(device)? + pos.i(0)?)?.reshape((1, 1, dim))?;
         let patch_pos = pos.narrow(0, 1, pos.dim(0)? - 1)?.unsqueeze(0)?.contiguous()?;
-        Ok(VisionTransformer {
+        let mut vit = VisionTransformer {
             patch: p.patch,
             image: p.image,
             dim,
@@ -369,7 +443,12 @@ impl VisionTransformer {
             norm: p.norm,
             proj: p.proj.map(|t| t.to_device(device)).transpose()?,
             act: p.act,
-        })
+            fast: None,
+        };
+        if device.is_cpu() {
+            vit.fast = Some(vit.fast_copy()?);
+        }
+        Ok(vit)
     }
 
     pub fn output_dim(&self) -> candle_core::Result<usize> {
@@ -404,7 +483,21 @@ impl VisionTransformer {
         Ok(t)
     }
 
+    /// [N, 3, image, image] → [N, output_dim]; on the CPU through fast_vit.rs.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let Some(fast) = &self.fast else {
+            return self.forward_candle(x);
+        };
+        let (n, c, h, w) = x.dims4()?;
+        if c != 3 || h != self.image || w != self.image {
+            candle_core::bail!("expected [N, 3, {0}, {0}] input, got {1:?}", self.image, x.dims());
+        }
+        let out = fast.forward(&host(x)?, n);
+        Tensor::from_vec(out, (n, self.output_dim()?), x.device())
+    }
+
+    /// The same forward pass in candle ops (any device).
+    pub fn forward_candle(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let t = self.tokens(x)?;
         let cls = self.norm.forward(&t.i((.., 0))?)?;
         match &self.proj {

@@ -1,0 +1,353 @@
+//! Temporal entanglement of PVR features (paper §IV, with its two slips fixed;
+//! DESIGN.md "Metrics").
+//!
+//! - Short-range: the cosine similarity of consecutive *task-centred*
+//!   features, f̃ = f − f̄_task, where f̄_task is the mean over every frame of
+//!   every episode of that task in the split.
+//! - Long-range: the cosine similarity of every pair n ≠ m of *raw* features
+//!   within an episode, averaged over the N(N−1) pairs (the paper's formula
+//!   divides by N, which is not what its reported values mean).
+//!
+//! Both are averaged over steps within an episode, then over the episodes of
+//! a task, then over tasks, so every episode and every task weighs the same
+//! whatever its length. The long-range sum uses Σ_{n≠m} u_n·u_m = |Σ u_n|² − N
+//! for unit vectors u_n, so it costs O(N d) per episode instead of O(N² d).
+
+use rayon::prelude::*;
+
+use crate::augment::Augmentation;
+use crate::cache::Features;
+use crate::{Error, Result};
+
+/// Entanglement of one task.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct TaskEntanglement {
+    pub task: String,
+    pub episodes: usize,
+    pub frames: usize,
+    pub short_range: f64,
+    pub long_range: f64,
+}
+
+/// Entanglement of every task and the average over tasks.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct Entanglement {
+    pub tasks: Vec<TaskEntanglement>,
+    pub short_range: f64,
+    pub long_range: f64,
+    pub episodes: usize,
+    pub frames: usize,
+    /// Width of the vectors measured (after augmentation).
+    pub dim: usize,
+}
+
+/// What to measure: the features, the features with an augmentation, or the
+/// augmentation vector alone.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Measured {
+    pub augmentation: Augmentation,
+    pub only_augmentation: bool,
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f64 {
+    // f32 products summed in f64 lanes: exact enough, and vectorises.
+    let mut sum = [0f64; 4];
+    let mut chunks_a = a.chunks_exact(4);
+    let mut chunks_b = b.chunks_exact(4);
+    for (x, y) in (&mut chunks_a).zip(&mut chunks_b) {
+        for lane in 0..4 {
+            sum[lane] += f64::from(x[lane] * y[lane]);
+        }
+    }
+    let tail: f64 = chunks_a
+        .remainder()
+        .iter()
+        .zip(chunks_b.remainder())
+        .map(|(x, y)| f64::from(x * y))
+        .sum();
+    sum.iter().sum::<f64>() + tail
+}
+
+fn zero_norm(episode: &str, step: usize, what: &str) -> Error {
+    Error::InvalidArgument(format!(
+        "episode {episode}, step {step}: the {what} feature vector has norm 0, so its cosine similarity is undefined"
+    ))
+}
+
+/// One episode's vectors (augmented as asked), row-major.
+fn episode_vectors(features: &Features, rows: std::ops::Range<usize>, measured: Measured) -> Vec<f32> {
+    let raw = &features.values[rows.start * features.dim..rows.end * features.dim];
+    match (measured.augmentation, measured.only_augmentation) {
+        (Augmentation::None, _) => raw.to_vec(),
+        (kind, only) => kind.apply_episode(raw, features.dim, only),
+    }
+}
+
+/// Short- and long-range entanglement of every task in `features`.
+pub fn entanglement(features: &Features, measured: Measured) -> Result<Entanglement> {
+    if features.episodes.is_empty() {
+        return Err(Error::InvalidArgument(
+            "no episode selected: the split is empty".into(),
+        ));
+    }
+    if measured.only_augmentation && measured.augmentation == Augmentation::None {
+        return Err(Error::InvalidArgument(
+            "measuring the augmentation alone needs an augmentation (te, te-paper-eq or flare)".into(),
+        ));
+    }
+    let dim = if measured.only_augmentation {
+        measured.augmentation.extra_dim(features.dim)
+    } else {
+        measured.augmentation.output_dim(features.dim)
+    };
+    let mut tasks = Vec::new();
+    for task in features.tasks() {
+        let episodes: Vec<_> = features.episodes.iter().filter(|e| e.task == task).collect();
+        if episodes.len() < 2 {
+            return Err(Error::InvalidArgument(format!(
+                "task {task} has {} episode in this split; entanglement needs at least 2 \
+                 (the task mean of a single episode would centre away its own trajectory)",
+                episodes.len()
+            )));
+        }
+        if let Some(short) = episodes.iter().find(|e| e.rows.len() < 2) {
+            return Err(Error::InvalidArgument(format!(
+                "episode {} has {} frame; entanglement needs at least 2 frames per episode",
+                short.id,
+                short.rows.len()
+            )));
+        }
+        let vectors: Vec<Vec<f32>> = episodes
+            .par_iter()
+            .map(|e| episode_vectors(features, e.rows.clone(), measured))
+            .collect();
+
+        // The task mean over all frames of all its episodes.
+        let frames: usize = episodes.iter().map(|e| e.rows.len()).sum();
+        let mut mean = vec![0f64; dim];
+        for episode in &vectors {
+            for row in episode.chunks_exact(dim) {
+                for (m, v) in mean.iter_mut().zip(row) {
+                    *m += f64::from(*v);
+                }
+            }
+        }
+        let mean: Vec<f32> = mean.iter().map(|m| (m / frames as f64) as f32).collect();
+
+        let per_episode: Vec<(f64, f64)> = episodes
+            .par_iter()
+            .zip(&vectors)
+            .map(|(episode, vectors)| episode_entanglement(&episode.id, vectors, dim, &mean))
+            .collect::<Result<_>>()?;
+        let count = per_episode.len() as f64;
+        tasks.push(TaskEntanglement {
+            task: task.clone(),
+            episodes: episodes.len(),
+            frames,
+            short_range: per_episode.iter().map(|p| p.0).sum::<f64>() / count,
+            long_range: per_episode.iter().map(|p| p.1).sum::<f64>() / count,
+        });
+    }
+    let count = tasks.len() as f64;
+    Ok(Entanglement {
+        short_range: tasks.iter().map(|t| t.short_range).sum::<f64>() / count,
+        long_range: tasks.iter().map(|t| t.long_range).sum::<f64>() / count,
+        episodes: tasks.iter().map(|t| t.episodes).sum(),
+        frames: tasks.iter().map(|t| t.frames).sum(),
+        tasks,
+        dim,
+    })
+}
+
+/// (short-range, long-range) of one episode's `rows × dim` vectors.
+fn episode_entanglement(id: &str, vectors: &[f32], dim: usize, task_mean: &[f32]) -> Result<(f64, f64)> {
+    let rows: Vec<&[f32]> = vectors.chunks_exact(dim).collect();
+    let centred: Vec<Vec<f32>> = rows
+        .iter()
+        .map(|row| row.iter().zip(task_mean).map(|(v, m)| v - m).collect())
+        .collect();
+    let centred_norms: Vec<f64> = centred.iter().map(|c| dot(c, c).sqrt()).collect();
+    let mut short = 0.0;
+    for n in 0..rows.len() - 1 {
+        let (a, b) = (centred_norms[n], centred_norms[n + 1]);
+        if a == 0.0 || b == 0.0 {
+            return Err(zero_norm(id, if a == 0.0 { n } else { n + 1 }, "task-centred"));
+        }
+        short += dot(&centred[n], &centred[n + 1]) / (a * b);
+    }
+    let mut unit_sum = vec![0f64; dim];
+    for (n, row) in rows.iter().enumerate() {
+        let norm = dot(row, row).sqrt();
+        if norm == 0.0 {
+            return Err(zero_norm(id, n, "raw"));
+        }
+        for (s, v) in unit_sum.iter_mut().zip(row.iter()) {
+            *s += f64::from(*v) / norm;
+        }
+    }
+    let count = rows.len() as f64;
+    let sum_squared: f64 = unit_sum.iter().map(|s| s * s).sum();
+    let long = (sum_squared - count) / (count * (count - 1.0));
+    Ok((short / (count - 1.0), long))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cache::EpisodeSpan;
+
+    /// Features from episodes given as lists of rows.
+    fn features(episodes: &[(&str, Vec<Vec<f32>>)]) -> Features {
+        let dim = episodes[0].1[0].len();
+        let mut out = Features {
+            dim,
+            ..Default::default()
+        };
+        for (index, (task, rows)) in episodes.iter().enumerate() {
+            let start = out.step.len();
+            for (n, row) in rows.iter().enumerate() {
+                out.values.extend_from_slice(row);
+                out.step.push(n as u32);
+                out.progress.push(0.0);
+                out.proprio.push([0.0; 4]);
+                out.action.push([0.0; 4]);
+                out.success.push(false);
+            }
+            out.episodes.push(EpisodeSpan {
+                id: format!("{task}/train/{index}"),
+                task: task.to_string(),
+                split: "train".into(),
+                seed: index as u64,
+                rows: start..out.step.len(),
+            });
+        }
+        out
+    }
+
+    const PLAIN: Measured = Measured {
+        augmentation: Augmentation::None,
+        only_augmentation: false,
+    };
+
+    /// Brute force over all pairs, straight from the definitions.
+    fn brute_force(features: &Features) -> (f64, f64) {
+        let cos = |a: &[f64], b: &[f64]| {
+            let d: f64 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+            d / (a.iter().map(|x| x * x).sum::<f64>().sqrt() * b.iter().map(|x| x * x).sum::<f64>().sqrt())
+        };
+        let (mut shorts, mut longs) = (Vec::new(), Vec::new());
+        for task in features.tasks() {
+            let episodes: Vec<_> = features.episodes.iter().filter(|e| e.task == task).collect();
+            let rows = |e: &EpisodeSpan| -> Vec<Vec<f64>> {
+                e.rows.clone().map(|r| features.row(r).iter().map(|&v| v as f64).collect()).collect()
+            };
+            let all: Vec<Vec<f64>> = episodes.iter().flat_map(|e| rows(e)).collect();
+            let mean: Vec<f64> = (0..features.dim).map(|k| all.iter().map(|r| r[k]).sum::<f64>() / all.len() as f64).collect();
+            let (mut s, mut l) = (0.0, 0.0);
+            for e in &episodes {
+                let r = rows(e);
+                let c: Vec<Vec<f64>> = r.iter().map(|row| row.iter().zip(&mean).map(|(a, b)| a - b).collect()).collect();
+                s += (0..r.len() - 1).map(|n| cos(&c[n], &c[n + 1])).sum::<f64>() / (r.len() - 1) as f64;
+                let mut pairs = 0.0;
+                for n in 0..r.len() {
+                    for m in 0..r.len() {
+                        if n != m {
+                            pairs += cos(&r[n], &r[m]);
+                        }
+                    }
+                }
+                l += pairs / (r.len() * (r.len() - 1)) as f64;
+            }
+            shorts.push(s / episodes.len() as f64);
+            longs.push(l / episodes.len() as f64);
+        }
+        (shorts.iter().sum::<f64>() / shorts.len() as f64, longs.iter().sum::<f64>() / longs.len() as f64)
+    }
+
+    #[test]
+    fn constant_features_are_fully_entangled() {
+        // Each episode constant, the two episodes different: centred features
+        // are constant within an episode too.
+        let f = features(&[("a", vec![vec![1.0, 2.0, 3.0]; 5]), ("a", vec![vec![3.0, 1.0, 0.0]; 4])]);
+        let result = entanglement(&f, PLAIN).unwrap();
+        assert!((result.long_range - 1.0).abs() < 1e-12);
+        assert!((result.short_range - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn orthogonal_frames_have_zero_long_range_similarity() {
+        let basis = |k: usize| (0..4).map(|i| if i == k { 1.0 } else { 0.0 }).collect::<Vec<f32>>();
+        let f = features(&[("a", (0..4).map(basis).collect()), ("a", (0..4).rev().map(basis).collect())]);
+        let result = entanglement(&f, PLAIN).unwrap();
+        assert!(result.long_range.abs() < 1e-12, "{}", result.long_range);
+    }
+
+    #[test]
+    fn a_hand_computed_example_matches_exactly() {
+        // Task mean of the 4 frames below is (1, 1); centred: (1,0),(0,1) | (-1,0),(0,-1).
+        let f = features(&[
+            ("a", vec![vec![2.0, 1.0], vec![1.0, 2.0]]),
+            ("a", vec![vec![0.0, 1.0], vec![1.0, 0.0]]),
+        ]);
+        let result = entanglement(&f, PLAIN).unwrap();
+        // Consecutive centred pairs are orthogonal in both episodes.
+        assert!(result.short_range.abs() < 1e-12);
+        // Raw: cos((2,1),(1,2)) = 4/5; cos((0,1),(1,0)) = 0; mean over episodes = 0.4.
+        assert!((result.long_range - 0.4).abs() < 1e-12, "{}", result.long_range);
+    }
+
+    #[test]
+    fn centring_is_per_task_not_per_episode() {
+        // Each episode drifts along +x from its own offset. Centred per
+        // episode, consecutive frames point opposite ways around the middle;
+        // centred per task (episodes far apart), they stay aligned.
+        let drift = |offset: f32| (0..4).map(|n| vec![offset + n as f32 * 0.1, 1.0]).collect::<Vec<_>>();
+        let f = features(&[("a", drift(0.0)), ("a", drift(10.0))]);
+        let result = entanglement(&f, PLAIN).unwrap();
+        assert!(result.short_range > 0.9, "per-task centring keeps episodes apart: {}", result.short_range);
+        let (short, long) = brute_force(&f);
+        assert!((result.short_range - short).abs() < 1e-6 && (result.long_range - long).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_fast_sums_match_brute_force_on_random_data() {
+        let mut state = 7u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 33) as f32 / (1u64 << 31) as f32) - 0.5
+        };
+        let mut episodes = Vec::new();
+        for (task, length) in [("a", 5), ("a", 9), ("b", 3), ("b", 7), ("b", 4)] {
+            episodes.push((task, (0..length).map(|_| (0..6).map(|_| next()).collect()).collect()));
+        }
+        let f = features(&episodes);
+        let result = entanglement(&f, PLAIN).unwrap();
+        let (short, long) = brute_force(&f);
+        assert!((result.short_range - short).abs() < 1e-6, "{} vs {short}", result.short_range);
+        assert!((result.long_range - long).abs() < 1e-6, "{} vs {long}", result.long_range);
+    }
+
+    #[test]
+    fn a_task_with_one_episode_and_one_frame_episodes_are_errors() {
+        let f = features(&[("a", vec![vec![1.0, 0.0], vec![0.0, 1.0]])]);
+        let error = entanglement(&f, PLAIN).unwrap_err().to_string();
+        assert!(error.contains("task a") && error.contains("at least 2"), "{error}");
+        let f = features(&[("a", vec![vec![1.0, 0.0]]), ("a", vec![vec![0.0, 1.0], vec![1.0, 1.0]])]);
+        let error = entanglement(&f, PLAIN).unwrap_err().to_string();
+        assert!(error.contains("a/train/0") && error.contains("1 frame"), "{error}");
+    }
+
+    #[test]
+    fn te_alone_is_the_same_for_every_pvr() {
+        let f = features(&[("a", vec![vec![1.0, 0.0]; 6]), ("a", vec![vec![0.0, 1.0]; 6])]);
+        let g = features(&[("a", vec![vec![5.0, 2.0, 1.0]; 6]), ("a", vec![vec![0.0, 1.0, 9.0]; 6])]);
+        let only = Measured { augmentation: Augmentation::Te, only_augmentation: true };
+        let a = entanglement(&f, only).unwrap();
+        let b = entanglement(&g, only).unwrap();
+        assert_eq!(a.dim, 64);
+        assert!((a.short_range - b.short_range).abs() < 1e-12 && (a.long_range - b.long_range).abs() < 1e-12);
+        // TE makes consecutive steps of constant features distinguishable.
+        let with_te = entanglement(&f, Measured { augmentation: Augmentation::Te, only_augmentation: false }).unwrap();
+        assert!(with_te.long_range < 1.0);
+    }
+}
