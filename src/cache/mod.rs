@@ -361,6 +361,8 @@ impl Cache {
             dim: self.manifest.feature_dim,
             ..Default::default()
         };
+        let total_rows: usize = episodes.iter().map(EpisodeRows::len).sum();
+        features.values.reserve_exact(total_rows * features.dim);
         for (rows, file) in episodes.into_iter().zip(&stored) {
             if rows.dim != features.dim {
                 return Err(bad_cache(
@@ -462,19 +464,22 @@ pub fn read_episode_file(path: &Path) -> Result<EpisodeRows> {
                 }
                 Some(_) => {}
             }
-            let start = values.len();
-            values.extend_from_slice(&feature[row * width..(row + 1) * width]);
+            let start = values.len() + row * width;
             let mut p = [0.0; PROPRIO_DIM];
             p.copy_from_slice(&proprio[row * PROPRIO_DIM..(row + 1) * PROPRIO_DIM]);
             let mut a = [0.0; ACTION_DIM];
             a.copy_from_slice(&action[row * ACTION_DIM..(row + 1) * ACTION_DIM]);
-            rows.push((steps.value(row), p, a, success.value(row), start..values.len()));
+            rows.push((steps.value(row), p, a, success.value(row), start..start + width));
         }
+        values.extend_from_slice(&feature[..batch.num_rows() * width]);
     }
     let Some((episode_id, task, split, seed, length)) = identity else {
         return Err(bad("holds no rows".into()));
     };
-    rows.sort_by_key(|row| row.0);
+    let in_order = rows.iter().enumerate().all(|(n, row)| row.0 as usize == n);
+    if !in_order {
+        rows.sort_by_key(|row| row.0);
+    }
     if rows.len() != length as usize || rows.iter().enumerate().any(|(n, row)| row.0 as usize != n)
     {
         return Err(bad(format!(
@@ -482,31 +487,29 @@ pub fn read_episode_file(path: &Path) -> Result<EpisodeRows> {
             rows.len()
         )));
     }
-    let mut episode = EpisodeRows {
+    let features = if in_order {
+        values
+    } else {
+        rows.iter().flat_map(|row| values[row.4.clone()].iter().copied()).collect()
+    };
+    if let Some(position) = features.iter().position(|value| !value.is_finite()) {
+        return Err(Error::NonFiniteFeature {
+            episode: format!("{episode_id} ({})", path.display()),
+            step: position / dim.max(1),
+            index: position % dim.max(1),
+        });
+    }
+    let episode = EpisodeRows {
         episode_id,
         task,
         split,
         seed,
-        proprio: Vec::with_capacity(rows.len()),
-        action: Vec::with_capacity(rows.len()),
-        success: Vec::with_capacity(rows.len()),
-        features: Vec::with_capacity(values.len()),
+        proprio: rows.iter().map(|row| row.1).collect(),
+        action: rows.iter().map(|row| row.2).collect(),
+        success: rows.iter().map(|row| row.3).collect(),
+        features,
         dim,
     };
-    for (step, proprio, action, success, range) in rows {
-        let feature = &values[range];
-        if let Some(index) = feature.iter().position(|value| !value.is_finite()) {
-            return Err(Error::NonFiniteFeature {
-                episode: format!("{} ({})", episode.episode_id, path.display()),
-                step: step as usize,
-                index,
-            });
-        }
-        episode.features.extend_from_slice(feature);
-        episode.proprio.push(proprio);
-        episode.action.push(action);
-        episode.success.push(success);
-    }
     Ok(episode)
 }
 

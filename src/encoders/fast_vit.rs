@@ -54,6 +54,9 @@ pub(crate) struct FastVit {
     pub quick_gelu: bool,
 }
 
+/// Rows per MLP chunk: big enough for efficient matmuls, small enough for the cache.
+const MLP_ROWS: usize = 512;
+
 fn threads() -> Parallelism {
     match rayon::current_num_threads() {
         1 => Parallelism::None,
@@ -168,7 +171,7 @@ impl FastVit {
         let mut attn = vec![0f32; m * d];
         let mut projected = vec![0f32; m * d];
         let mlp = self.blocks.first().map(|b| b.fc1.out).unwrap_or(0);
-        let mut hidden = vec![0f32; m * mlp];
+        let mut hidden = vec![0f32; MLP_ROWS.min(m) * mlp];
         for block in &self.blocks {
             layer_norm(&h, d, &block.norm1, &mut normed);
             matmul_bias(&normed, m, &block.qkv, &mut qkv);
@@ -176,18 +179,14 @@ impl FastVit {
             matmul_bias(&attn, m, &block.proj, &mut projected);
             residual(&mut h, &projected, d, block.ls1.as_deref());
             layer_norm(&h, d, &block.norm2, &mut normed);
-            matmul_bias(&normed, m, &block.fc1, &mut hidden);
-            let quick = self.quick_gelu;
-            hidden.par_chunks_mut(4096).for_each(|c| {
-                for v in c {
-                    *v = if quick {
-                        *v / (1.0 + (-1.702 * *v).exp())
-                    } else {
-                        (candle_core::cpu::erf::erf_f32(*v * std::f32::consts::FRAC_1_SQRT_2) + 1.0) * 0.5 * *v
-                    };
-                }
-            });
-            matmul_bias(&hidden, m, &block.fc2, &mut projected);
+            // The MLP in row chunks, so that its 4x wider hidden layer stays in cache.
+            for start in (0..m).step_by(MLP_ROWS) {
+                let rows = MLP_ROWS.min(m - start);
+                let hid = &mut hidden[..rows * mlp];
+                matmul_bias(&normed[start * d..(start + rows) * d], rows, &block.fc1, hid);
+                self.activation(hid);
+                matmul_bias(hid, rows, &block.fc2, &mut projected[start * d..(start + rows) * d]);
+            }
             residual(&mut h, &projected, d, block.ls2.as_deref());
         }
         // The class tokens, normed, then projected (CLIP).
@@ -202,6 +201,19 @@ impl FastVit {
             }
             None => out,
         }
+    }
+
+    fn activation(&self, hidden: &mut [f32]) {
+        let quick = self.quick_gelu;
+        hidden.par_chunks_mut(4096).for_each(|c| {
+            for v in c {
+                *v = if quick {
+                    *v / (1.0 + (-1.702 * *v).exp())
+                } else {
+                    (candle_core::cpu::erf::erf_f32(*v * std::f32::consts::FRAC_1_SQRT_2) + 1.0) * 0.5 * *v
+                };
+            }
+        });
     }
 
     /// Multi-head self-attention of every image; `qkv`: [N*T, 3D] → `out`: [N*T, D].

@@ -13,6 +13,8 @@
 //! whatever its length. The long-range sum uses Σ_{n≠m} u_n·u_m = |Σ u_n|² − N
 //! for unit vectors u_n, so it costs O(N d) per episode instead of O(N² d).
 
+use std::borrow::Cow;
+
 use rayon::prelude::*;
 
 use crate::augment::Augmentation;
@@ -49,21 +51,23 @@ pub struct Measured {
     pub only_augmentation: bool,
 }
 
-fn dot(a: &[f32], b: &[f32]) -> f64 {
-    // f32 products summed in f64 lanes: exact enough, and vectorises.
-    let mut sum = [0f64; 4];
-    let mut chunks_a = a.chunks_exact(4);
-    let mut chunks_b = b.chunks_exact(4);
+/// Dot product summed in f64: products of two f32 are exact in f64, so the
+/// sums below lose nothing to the cancellation in |a − μ|² = |a|² − 2a·μ + |μ|².
+fn dot<T: Copy + Into<f64>>(a: &[f32], b: &[T]) -> f64 {
+    const LANES: usize = 8;
+    let mut sum = [0f64; LANES];
+    let mut chunks_a = a.chunks_exact(LANES);
+    let mut chunks_b = b.chunks_exact(LANES);
     for (x, y) in (&mut chunks_a).zip(&mut chunks_b) {
-        for lane in 0..4 {
-            sum[lane] += f64::from(x[lane] * y[lane]);
+        for lane in 0..LANES {
+            sum[lane] += f64::from(x[lane]) * y[lane].into();
         }
     }
     let tail: f64 = chunks_a
         .remainder()
         .iter()
         .zip(chunks_b.remainder())
-        .map(|(x, y)| f64::from(x * y))
+        .map(|(&x, &y)| f64::from(x) * y.into())
         .sum();
     sum.iter().sum::<f64>() + tail
 }
@@ -75,11 +79,15 @@ fn zero_norm(episode: &str, step: usize, what: &str) -> Error {
 }
 
 /// One episode's vectors (augmented as asked), row-major.
-fn episode_vectors(features: &Features, rows: std::ops::Range<usize>, measured: Measured) -> Vec<f32> {
+fn episode_vectors(
+    features: &Features,
+    rows: std::ops::Range<usize>,
+    measured: Measured,
+) -> Cow<'_, [f32]> {
     let raw = &features.values[rows.start * features.dim..rows.end * features.dim];
     match (measured.augmentation, measured.only_augmentation) {
-        (Augmentation::None, _) => raw.to_vec(),
-        (kind, only) => kind.apply_episode(raw, features.dim, only),
+        (Augmentation::None, _) => Cow::Borrowed(raw),
+        (kind, only) => Cow::Owned(kind.apply_episode(raw, features.dim, only)),
     }
 }
 
@@ -117,7 +125,7 @@ pub fn entanglement(features: &Features, measured: Measured) -> Result<Entanglem
                 short.rows.len()
             )));
         }
-        let vectors: Vec<Vec<f32>> = episodes
+        let vectors: Vec<Cow<[f32]>> = episodes
             .par_iter()
             .map(|e| episode_vectors(features, e.rows.clone(), measured))
             .collect();
@@ -132,7 +140,7 @@ pub fn entanglement(features: &Features, measured: Measured) -> Result<Entanglem
                 }
             }
         }
-        let mean: Vec<f32> = mean.iter().map(|m| (m / frames as f64) as f32).collect();
+        let mean: Vec<f64> = mean.iter().map(|m| m / frames as f64).collect();
 
         let per_episode: Vec<(f64, f64)> = episodes
             .par_iter()
@@ -159,30 +167,33 @@ pub fn entanglement(features: &Features, measured: Measured) -> Result<Entanglem
     })
 }
 
-/// (short-range, long-range) of one episode's `rows × dim` vectors.
-fn episode_entanglement(id: &str, vectors: &[f32], dim: usize, task_mean: &[f32]) -> Result<(f64, f64)> {
+/// (short-range, long-range) of one episode's `rows × dim` vectors, from
+/// per-row dot products only (no centred copies): (a−μ)·(b−μ) = a·b − a·μ − b·μ + μ·μ.
+fn episode_entanglement(id: &str, vectors: &[f32], dim: usize, task_mean: &[f64]) -> Result<(f64, f64)> {
     let rows: Vec<&[f32]> = vectors.chunks_exact(dim).collect();
-    let centred: Vec<Vec<f32>> = rows
-        .iter()
-        .map(|row| row.iter().zip(task_mean).map(|(v, m)| v - m).collect())
-        .collect();
-    let centred_norms: Vec<f64> = centred.iter().map(|c| dot(c, c).sqrt()).collect();
+    let mean_squared: f64 = task_mean.iter().map(|m| m * m).sum();
+    let squared: Vec<f64> = rows.iter().map(|row| dot(row, row)).collect();
+    let with_mean: Vec<f64> = rows.iter().map(|row| dot(row, task_mean)).collect();
+    // Below this, a centred vector is zero up to rounding.
+    let tiny = |n: usize| 1e-12 * squared[n].max(mean_squared);
+    let centred_squared = |n: usize| squared[n] - 2.0 * with_mean[n] + mean_squared;
     let mut short = 0.0;
     for n in 0..rows.len() - 1 {
-        let (a, b) = (centred_norms[n], centred_norms[n + 1]);
-        if a == 0.0 || b == 0.0 {
-            return Err(zero_norm(id, if a == 0.0 { n } else { n + 1 }, "task-centred"));
+        let (a, b) = (centred_squared(n), centred_squared(n + 1));
+        if a <= tiny(n) || b <= tiny(n + 1) {
+            return Err(zero_norm(id, if a <= tiny(n) { n } else { n + 1 }, "task-centred"));
         }
-        short += dot(&centred[n], &centred[n + 1]) / (a * b);
+        let centred_dot = dot(rows[n], rows[n + 1]) - with_mean[n] - with_mean[n + 1] + mean_squared;
+        short += centred_dot / (a * b).sqrt();
     }
     let mut unit_sum = vec![0f64; dim];
     for (n, row) in rows.iter().enumerate() {
-        let norm = dot(row, row).sqrt();
-        if norm == 0.0 {
+        if squared[n] == 0.0 {
             return Err(zero_norm(id, n, "raw"));
         }
+        let inverse_norm = 1.0 / squared[n].sqrt();
         for (s, v) in unit_sum.iter_mut().zip(row.iter()) {
-            *s += f64::from(*v) / norm;
+            *s += f64::from(*v) * inverse_norm;
         }
     }
     let count = rows.len() as f64;

@@ -1,0 +1,789 @@
+//! The MLP of the paper's policies and of the progression probe, with a
+//! hand-written forward and backward pass on flat f32 buffers.
+//!
+//! Shape: LayerNorm (affine) on the input → Linear → ReLU → … → Linear →
+//! optional tanh. Weights are stored as PyTorch stores them (`[out, in]`,
+//! row-major) in ONE flat buffer, so Adam updates every parameter in a single
+//! pass and a training step allocates nothing once its buffers exist.
+//!
+//! Why not candle's autograd: on this MLP it runs at ~0.18× PyTorch on CPU;
+//! the time goes into graph building, many small ops and allocations around
+//! the matmuls. Here every matmul is one `gemm` call writing into a reused
+//! buffer (biases accumulate onto pre-filled rows), the element-wise parts are
+//! fused loops, and the first layer's backward skips a matmul altogether:
+//! with `u = γ⊙x̂ + β` the LayerNorm output and `G = dz₁ᵀ x̂`,
+//! `dW₁ = G⊙γ + s⊗β`, `dγ_j = Σ_k W₁[k,j] G[k,j]`, `dβ_j = Σ_k s_k W₁[k,j]`
+//! (`s` the bias gradient). So `dz₁·W₁` (as large as the forward matmul) is
+//! never formed; the input features are frozen and need no gradient.
+//!
+//! The loss is the mean squared error over batch × outputs. The paper's policy
+//! is a Gaussian with fixed σ = 0.1 whose mean is the network output; its
+//! negative log-likelihood is `Σ (a−μ)²/(2σ²) + const`, the MSE times a
+//! constant, and Adam's update is invariant to a constant factor on the loss
+//! (up to ε), so MSE trains the same policy.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use gemm::Parallelism;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::{Error, Result};
+
+/// PyTorch's `nn.LayerNorm` default.
+pub const LAYER_NORM_EPS: f32 = 1e-5;
+
+/// The safetensors metadata entry holding the [`MlpConfig`] as JSON.
+pub const CONFIG_METADATA_KEY: &str = "pvrkit.mlp";
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OutputActivation {
+    /// The last linear layer as it is (regression, e.g. the progression probe).
+    Identity,
+    /// tanh, bounding outputs to (−1, 1) as actions are.
+    Tanh,
+}
+
+/// The architecture.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct MlpConfig {
+    pub input_dim: usize,
+    /// Widths of the hidden layers (the paper's policy: 512, 256, 128).
+    pub hidden: Vec<usize>,
+    pub output_dim: usize,
+    pub output_activation: OutputActivation,
+}
+
+impl MlpConfig {
+    /// The paper's BC policy head for `input_dim` inputs and `actions` outputs.
+    pub fn paper_policy(input_dim: usize, actions: usize) -> Self {
+        MlpConfig {
+            input_dim,
+            hidden: vec![512, 256, 128],
+            output_dim: actions,
+            output_activation: OutputActivation::Tanh,
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        if self.input_dim == 0 || self.output_dim == 0 || self.hidden.contains(&0) {
+            return Err(Error::InvalidArgument(format!(
+                "MLP of input {} → hidden {:?} → output {}: every width must be at least 1",
+                self.input_dim, self.hidden, self.output_dim
+            )));
+        }
+        Ok(())
+    }
+
+    /// (in, out) of each linear layer.
+    fn layer_shapes(&self) -> Vec<(usize, usize)> {
+        let mut widths = vec![self.input_dim];
+        widths.extend(&self.hidden);
+        widths.push(self.output_dim);
+        widths.windows(2).map(|w| (w[0], w[1])).collect()
+    }
+}
+
+/// Where one linear layer lives in the flat parameter buffer.
+#[derive(Clone, Copy, Debug)]
+struct Slot {
+    inputs: usize,
+    outputs: usize,
+    weight: usize,
+    bias: usize,
+}
+
+impl Slot {
+    fn weight_len(&self) -> usize {
+        self.inputs * self.outputs
+    }
+}
+
+/// Offsets of every parameter: γ at `0..D`, β at `D..2D`, then per layer
+/// its weight `[out, in]` and bias `[out]`.
+#[derive(Clone, Debug)]
+struct Layout {
+    input_dim: usize,
+    layers: Vec<Slot>,
+    len: usize,
+}
+
+impl Layout {
+    fn new(config: &MlpConfig) -> Self {
+        let mut offset = 2 * config.input_dim;
+        let layers = config
+            .layer_shapes()
+            .into_iter()
+            .map(|(inputs, outputs)| {
+                let slot = Slot {
+                    inputs,
+                    outputs,
+                    weight: offset,
+                    bias: offset + inputs * outputs,
+                };
+                offset = slot.bias + outputs;
+                slot
+            })
+            .collect();
+        Layout {
+            input_dim: config.input_dim,
+            layers,
+            len: offset,
+        }
+    }
+
+    /// Tensor names and ranges, named as a PyTorch `state_dict` would be.
+    fn tensors(&self) -> Vec<(String, Vec<usize>, std::ops::Range<usize>)> {
+        let d = self.input_dim;
+        let mut out = vec![
+            ("norm.weight".to_string(), vec![d], 0..d),
+            ("norm.bias".to_string(), vec![d], d..2 * d),
+        ];
+        for (i, slot) in self.layers.iter().enumerate() {
+            out.push((
+                format!("layers.{i}.weight"),
+                vec![slot.outputs, slot.inputs],
+                slot.weight..slot.bias,
+            ));
+            out.push((format!("layers.{i}.bias"), vec![slot.outputs], slot.bias..slot.bias + slot.outputs));
+        }
+        out
+    }
+}
+
+/// The network: its architecture and all parameters in one buffer.
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    config: MlpConfig,
+    layout: Layout,
+    params: Vec<f32>,
+}
+
+impl Mlp {
+    /// A freshly initialised network, as PVM-Robotics initialises it:
+    /// orthogonal weights (gain 1), zero biases, LayerNorm γ = 1, β = 0.
+    pub fn new(config: MlpConfig, rng: &mut ChaCha8Rng) -> Result<Self> {
+        config.check()?;
+        let layout = Layout::new(&config);
+        let mut params = vec![0.0; layout.len];
+        params[..config.input_dim].fill(1.0);
+        for slot in &layout.layers {
+            let weight = orthogonal(slot.outputs, slot.inputs, rng);
+            params[slot.weight..slot.bias].copy_from_slice(&weight);
+        }
+        Ok(Mlp { config, layout, params })
+    }
+
+    /// [`Mlp::new`] from a seed.
+    pub fn seeded(config: MlpConfig, seed: u64) -> Result<Self> {
+        Mlp::new(config, &mut ChaCha8Rng::seed_from_u64(seed))
+    }
+
+    pub fn config(&self) -> &MlpConfig {
+        &self.config
+    }
+
+    /// Every parameter, in the layout of the safetensors file.
+    pub fn parameters(&self) -> &[f32] {
+        &self.params
+    }
+
+    /// Outputs of `rows` inputs (`inputs` is `rows × input_dim`), single-threaded:
+    /// the acting path, one observation at a time.
+    pub fn predict(&self, inputs: &[f32]) -> Result<Vec<f32>> {
+        let rows = self.rows_of(inputs)?;
+        let mut acts = Activations::default();
+        forward(&self.layout, &self.config, &self.params, inputs, rows, &mut acts, Parallelism::None);
+        Ok(acts.output().to_vec())
+    }
+
+    fn rows_of(&self, inputs: &[f32]) -> Result<usize> {
+        let d = self.config.input_dim;
+        if inputs.len() % d != 0 {
+            return Err(Error::InvalidArgument(format!(
+                "MLP input of {} values is not a whole number of {d}-d rows",
+                inputs.len()
+            )));
+        }
+        Ok(inputs.len() / d)
+    }
+
+    /// Writes the weights as safetensors (PyTorch state_dict names), with the
+    /// architecture and `metadata` in the header, atomically.
+    pub fn save(&self, path: &Path, metadata: &HashMap<String, String>) -> Result<()> {
+        let mut info = metadata.clone();
+        let config = serde_json::to_string(&self.config).map_err(|e| Error::InvalidArgument(e.to_string()))?;
+        info.insert(CONFIG_METADATA_KEY.to_string(), config);
+        let bytes: Vec<u8> = self.params.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let tensors = self.layout.tensors();
+        let views = tensors
+            .iter()
+            .map(|(name, shape, range)| {
+                let data = &bytes[range.start * 4..range.end * 4];
+                TensorView::new(Dtype::F32, shape.clone(), data).map(|view| (name.clone(), view))
+            })
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(|e| bad_weights(path, e))?;
+        let file = safetensors::serialize(views, Some(info)).map_err(|e| bad_weights(path, e))?;
+        write_atomically(path, &file)
+    }
+
+    /// Reads weights written by [`Mlp::save`], with the file's metadata.
+    pub fn load(path: &Path) -> Result<(Self, HashMap<String, String>)> {
+        let file = std::fs::read(path).map_err(|source| Error::io(path, source))?;
+        let (_, header) = SafeTensors::read_metadata(&file).map_err(|e| bad_weights(path, e))?;
+        let mut metadata = header.metadata().clone().unwrap_or_default();
+        let config_text = metadata
+            .remove(CONFIG_METADATA_KEY)
+            .ok_or_else(|| bad_weights(path, format!("no {CONFIG_METADATA_KEY} entry in the header")))?;
+        let config: MlpConfig =
+            serde_json::from_str(&config_text).map_err(|e| bad_weights(path, format!("{CONFIG_METADATA_KEY}: {e}")))?;
+        config.check()?;
+        let layout = Layout::new(&config);
+        let tensors = SafeTensors::deserialize(&file).map_err(|e| bad_weights(path, e))?;
+        let mut params = vec![0.0f32; layout.len];
+        for (name, shape, range) in layout.tensors() {
+            let view = tensors.tensor(&name).map_err(|e| bad_weights(path, format!("{name}: {e}")))?;
+            if view.dtype() != Dtype::F32 || view.shape() != shape.as_slice() {
+                return Err(bad_weights(
+                    path,
+                    format!("{name} is {:?} {:?}, expected F32 {shape:?}", view.dtype(), view.shape()),
+                ));
+            }
+            for (value, bytes) in params[range].iter_mut().zip(view.data().chunks_exact(4)) {
+                *value = f32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]);
+            }
+        }
+        Ok((Mlp { config, layout, params }, metadata))
+    }
+}
+
+fn bad_weights(path: &Path, reason: impl std::fmt::Display) -> Error {
+    Error::BadCheckpoint {
+        path: path.to_path_buf(),
+        reason: reason.to_string(),
+    }
+}
+
+pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = match path.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => dir,
+        _ => Path::new("."),
+    };
+    let mut temp = tempfile::Builder::new()
+        .prefix(".tmp-")
+        .tempfile_in(dir)
+        .map_err(|source| Error::io(dir, source))?;
+    std::io::Write::write_all(&mut temp, bytes).map_err(|source| Error::io(path, source))?;
+    temp.as_file().sync_all().map_err(|source| Error::io(path, source))?;
+    temp.persist(path).map_err(|error| Error::io(path, error.error))?;
+    Ok(())
+}
+
+/// A `rows × cols` matrix with orthonormal rows (rows ≤ cols) or columns,
+/// like `torch.nn.init.orthogonal_`: QR of a Gaussian matrix with the signs
+/// fixed so R's diagonal is positive — which is what Gram–Schmidt yields.
+fn orthogonal(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
+    // Orthonormalise the `short` vectors of length `long` of the tall orientation.
+    let (short, long) = if rows <= cols { (rows, cols) } else { (cols, rows) };
+    let mut vectors: Vec<f64> = (0..short * long).map(|_| gaussian(rng)).collect();
+    for i in 0..short {
+        let (done, rest) = vectors.split_at_mut(i * long);
+        let v = &mut rest[..long];
+        for q in done.chunks_exact(long) {
+            let dot: f64 = q.iter().zip(v.iter()).map(|(a, b)| a * b).sum();
+            v.iter_mut().zip(q).for_each(|(x, q)| *x -= dot * q);
+        }
+        let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        v.iter_mut().for_each(|x| *x /= norm);
+    }
+    if rows <= cols {
+        vectors.iter().map(|&x| x as f32).collect()
+    } else {
+        // The vectors are the columns: transpose into row-major `rows × cols`.
+        let mut out = vec![0.0; rows * cols];
+        for (c, column) in vectors.chunks_exact(long).enumerate() {
+            for (r, &x) in column.iter().enumerate() {
+                out[r * cols + c] = x as f32;
+            }
+        }
+        out
+    }
+}
+
+/// A standard normal sample (Box–Muller).
+fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = 1.0 - rng.random::<f64>(); // (0, 1]: ln is finite
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}
+
+/// `dst[m×n] (+)= op(a)[m×k] · op(b)[k×n]`, every buffer row-major; `a_t`
+/// means `a` is stored `k×m` (use its transpose), `b_t` that `b` is `n×k`.
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    accumulate: bool,
+    a: &[f32],
+    a_t: bool,
+    b: &[f32],
+    b_t: bool,
+    parallelism: Parallelism,
+) {
+    assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n, "matmul buffer sizes");
+    let (a_rs, a_cs) = if a_t { (1, m as isize) } else { (k as isize, 1) };
+    let (b_rs, b_cs) = if b_t { (1, k as isize) } else { (n as isize, 1) };
+    // SAFETY: the strides describe row-major buffers whose lengths were checked above.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.as_ptr(),
+            a_cs,
+            a_rs,
+            b.as_ptr(),
+            b_cs,
+            b_rs,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+    }
+}
+
+/// What the forward pass keeps for the backward pass.
+#[derive(Debug, Default)]
+struct Activations {
+    rows: usize,
+    /// 1/σ of each input row.
+    rstd: Vec<f32>,
+    /// Normalised inputs x̂ and the LayerNorm output u = γ⊙x̂ + β.
+    xhat: Vec<f32>,
+    normed: Vec<f32>,
+    /// The output of each linear layer after its activation.
+    layers: Vec<Vec<f32>>,
+}
+
+impl Activations {
+    fn output(&self) -> &[f32] {
+        self.layers.last().map(Vec::as_slice).unwrap_or(&[])
+    }
+}
+
+fn forward(
+    layout: &Layout,
+    config: &MlpConfig,
+    params: &[f32],
+    inputs: &[f32],
+    rows: usize,
+    acts: &mut Activations,
+    parallelism: Parallelism,
+) {
+    let d = layout.input_dim;
+    acts.rows = rows;
+    acts.rstd.resize(rows, 0.0);
+    acts.xhat.resize(rows * d, 0.0);
+    acts.normed.resize(rows * d, 0.0);
+    acts.layers.resize_with(layout.layers.len(), Vec::new);
+    let (gamma, beta) = (&params[..d], &params[d..2 * d]);
+    for r in 0..rows {
+        let x = &inputs[r * d..(r + 1) * d];
+        let mean = x.iter().sum::<f32>() / d as f32;
+        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+        let rstd = 1.0 / (var + LAYER_NORM_EPS).sqrt();
+        acts.rstd[r] = rstd;
+        let xhat = &mut acts.xhat[r * d..(r + 1) * d];
+        let normed = &mut acts.normed[r * d..(r + 1) * d];
+        for j in 0..d {
+            xhat[j] = (x[j] - mean) * rstd;
+            normed[j] = xhat[j] * gamma[j] + beta[j];
+        }
+    }
+    let last = layout.layers.len() - 1;
+    for (l, slot) in layout.layers.iter().enumerate() {
+        let mut out = std::mem::take(&mut acts.layers[l]);
+        out.resize(rows * slot.outputs, 0.0);
+        let bias = &params[slot.bias..slot.bias + slot.outputs];
+        out.chunks_exact_mut(slot.outputs).for_each(|row| row.copy_from_slice(bias));
+        let input: &[f32] = if l == 0 { &acts.normed } else { &acts.layers[l - 1] };
+        let weight = &params[slot.weight..slot.bias];
+        matmul(rows, slot.outputs, slot.inputs, &mut out, true, input, false, weight, true, parallelism);
+        if l < last {
+            out.iter_mut().for_each(|v| *v = v.max(0.0));
+        } else if config.output_activation == OutputActivation::Tanh {
+            out.iter_mut().for_each(|v| *v = v.tanh());
+        }
+        acts.layers[l] = out;
+    }
+}
+
+/// Adam as PyTorch implements it (`torch.optim.Adam`, no weight decay, no
+/// amsgrad), over the flat parameter buffer.
+#[derive(Clone, Debug)]
+pub struct Adam {
+    pub lr: f32,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+    step: i32,
+    m: Vec<f32>,
+    v: Vec<f32>,
+}
+
+impl Adam {
+    /// β = (0.9, 0.999), ε = 1e-8: PyTorch's defaults.
+    pub fn new(lr: f32, parameters: usize) -> Self {
+        Adam {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            step: 0,
+            m: vec![0.0; parameters],
+            v: vec![0.0; parameters],
+        }
+    }
+
+    fn update(&mut self, params: &mut [f32], grads: &[f32], threads: usize) {
+        self.step += 1;
+        let bias1 = 1.0 - self.beta1.powi(self.step);
+        let bias2_sqrt = (1.0 - self.beta2.powi(self.step)).sqrt();
+        let step_size = self.lr / bias1;
+        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
+        let update = |p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| {
+            for i in 0..p.len() {
+                m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+                v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+                p[i] -= step_size * m[i] / (v[i].sqrt() / bias2_sqrt + eps);
+            }
+        };
+        if threads > 1 {
+            // Element-wise: the chunking cannot change a single bit of the result.
+            const CHUNK: usize = 1 << 14;
+            params
+                .par_chunks_mut(CHUNK)
+                .zip(grads.par_chunks(CHUNK))
+                .zip(self.m.par_chunks_mut(CHUNK).zip(self.v.par_chunks_mut(CHUNK)))
+                .for_each(|((p, g), (m, v))| update(p, g, m, v));
+        } else {
+            update(params, grads, &mut self.m, &mut self.v);
+        }
+    }
+}
+
+/// An MLP being trained: the network, Adam's state, and every buffer a step
+/// needs, kept from step to step.
+pub struct Trainer {
+    mlp: Mlp,
+    adam: Adam,
+    threads: usize,
+    acts: Activations,
+    grads: Vec<f32>,
+    /// Gradient w.r.t. the current layer's pre-activation, and scratch for the next.
+    delta: Vec<f32>,
+    scratch: Vec<f32>,
+}
+
+impl Trainer {
+    /// `threads`: how many cores one step may use (1 when several trainers
+    /// run side by side). The result does not depend on it.
+    pub fn new(mlp: Mlp, lr: f32, threads: usize) -> Self {
+        let len = mlp.params.len();
+        Trainer {
+            mlp,
+            adam: Adam::new(lr, len),
+            threads: threads.max(1),
+            acts: Activations::default(),
+            grads: vec![0.0; len],
+            delta: Vec::new(),
+            scratch: Vec::new(),
+        }
+    }
+
+    pub fn mlp(&self) -> &Mlp {
+        &self.mlp
+    }
+
+    pub fn into_mlp(self) -> Mlp {
+        self.mlp
+    }
+
+    fn parallelism(&self) -> Parallelism {
+        if self.threads > 1 {
+            Parallelism::Rayon(self.threads)
+        } else {
+            Parallelism::None
+        }
+    }
+
+    /// One Adam step on the batch (`inputs` rows × input_dim, `targets`
+    /// rows × output_dim); returns the batch's loss before the update.
+    pub fn step(&mut self, inputs: &[f32], targets: &[f32]) -> Result<f32> {
+        let loss = self.gradients(inputs, targets)?;
+        self.adam.update(&mut self.mlp.params, &self.grads, self.threads);
+        Ok(loss)
+    }
+
+    /// The loss of a batch and its gradient w.r.t. every parameter (in
+    /// `self.grads`, laid out as the parameters).
+    fn gradients(&mut self, inputs: &[f32], targets: &[f32]) -> Result<f32> {
+        let rows = self.mlp.rows_of(inputs)?;
+        let outputs = self.mlp.config.output_dim;
+        if rows == 0 || targets.len() != rows * outputs {
+            return Err(Error::InvalidArgument(format!(
+                "training batch of {rows} rows with {} target values (expected {})",
+                targets.len(),
+                rows * outputs
+            )));
+        }
+        let parallelism = self.parallelism();
+        let threads = self.threads;
+        let Trainer {
+            mlp,
+            acts,
+            grads,
+            delta,
+            scratch,
+            ..
+        } = self;
+        let (layout, params) = (&mlp.layout, &mlp.params);
+        forward(layout, &mlp.config, params, inputs, rows, acts, parallelism);
+
+        // Loss and its gradient w.r.t. the last pre-activation.
+        let n = (rows * outputs) as f32;
+        let prediction = acts.output();
+        let mut loss = 0.0f64;
+        delta.resize(rows * outputs, 0.0);
+        for ((d, &y), &t) in delta.iter_mut().zip(prediction).zip(targets) {
+            let error = y - t;
+            loss += f64::from(error * error);
+            *d = 2.0 * error / n;
+            if mlp.config.output_activation == OutputActivation::Tanh {
+                *d *= 1.0 - y * y;
+            }
+        }
+
+        for l in (0..layout.layers.len()).rev() {
+            let slot = layout.layers[l];
+            let (before, rest) = grads.split_at_mut(slot.bias);
+            let (lower, grad_weight) = before.split_at_mut(slot.weight);
+            let grad_bias = &mut rest[..slot.outputs];
+            grad_bias.fill(0.0);
+            for row in delta.chunks_exact(slot.outputs) {
+                grad_bias.iter_mut().zip(row).for_each(|(g, d)| *g += d);
+            }
+            let weight = &params[slot.weight..slot.bias];
+            if l > 0 {
+                let input = &acts.layers[l - 1];
+                matmul(slot.outputs, slot.inputs, rows, grad_weight, false, delta, true, input, false, parallelism);
+                // The previous layer's delta: (δ · W) ⊙ relu'(its output).
+                scratch.resize(rows * slot.inputs, 0.0);
+                matmul(rows, slot.inputs, slot.outputs, scratch, false, delta, false, weight, false, parallelism);
+                scratch.iter_mut().zip(input).for_each(|(s, &a)| {
+                    if a <= 0.0 {
+                        *s = 0.0
+                    }
+                });
+                std::mem::swap(delta, scratch);
+            } else {
+                // G = δᵀ x̂ in dW₁'s place; dW₁, dγ and dβ follow from it.
+                matmul(slot.outputs, slot.inputs, rows, grad_weight, false, delta, true, &acts.xhat, false, parallelism);
+                let d = layout.input_dim;
+                let (gamma, beta) = (&params[..d], &params[d..2 * d]);
+                first_layer_gradients(lower, grad_weight, grad_bias, weight, gamma, beta, threads);
+            }
+        }
+        Ok((loss / f64::from(n)) as f32)
+    }
+}
+
+/// Turns `G = δᵀ x̂` (in `grad_weight`, `[out, D]`) into dW₁ = G⊙γ + s⊗β and
+/// writes dγ = Σ_k W₁[k,·]⊙G[k,·] and dβ = Σ_k s_k W₁[k,·] into `grad_norm`
+/// (`[dγ | dβ]`). Rows are summed in fixed blocks and the blocks in order,
+/// so the bits do not depend on the number of threads.
+fn first_layer_gradients(
+    grad_norm: &mut [f32],
+    grad_weight: &mut [f32],
+    grad_bias: &[f32],
+    weight: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    threads: usize,
+) {
+    const BLOCK_ROWS: usize = 32;
+    let d = gamma.len();
+    let block = |(b, g_rows): (usize, &mut [f32])| -> Vec<f32> {
+        let mut partial = vec![0.0f32; 2 * d];
+        let (dgamma, dbeta) = partial.split_at_mut(d);
+        for (i, g_row) in g_rows.chunks_exact_mut(d).enumerate() {
+            let k = b * BLOCK_ROWS + i;
+            let s = grad_bias[k];
+            let w_row = &weight[k * d..(k + 1) * d];
+            for j in 0..d {
+                let g = g_row[j];
+                dgamma[j] += w_row[j] * g;
+                dbeta[j] += s * w_row[j];
+                g_row[j] = g * gamma[j] + s * beta[j];
+            }
+        }
+        partial
+    };
+    let partials: Vec<Vec<f32>> = if threads > 1 {
+        grad_weight.par_chunks_mut(BLOCK_ROWS * d).enumerate().map(block).collect()
+    } else {
+        grad_weight.chunks_mut(BLOCK_ROWS * d).enumerate().map(block).collect()
+    };
+    grad_norm.fill(0.0);
+    for partial in &partials {
+        grad_norm.iter_mut().zip(partial).for_each(|(g, p)| *g += p);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny(output_activation: OutputActivation) -> Mlp {
+        let config = MlpConfig {
+            input_dim: 5,
+            hidden: vec![7, 6],
+            output_dim: 3,
+            output_activation,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut mlp = Mlp::new(config, &mut rng).unwrap();
+        // Move γ, β and the biases off their initial 1 / 0 so every term of the gradient shows.
+        for p in mlp.params.iter_mut() {
+            *p += 0.3 * gaussian(&mut rng) as f32;
+        }
+        mlp
+    }
+
+    fn batch(rows: usize, mlp: &Mlp, seed: u64) -> (Vec<f32>, Vec<f32>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let x = (0..rows * mlp.config.input_dim).map(|_| gaussian(&mut rng) as f32 * 2.0 + 0.5).collect();
+        let y = (0..rows * mlp.config.output_dim).map(|_| rng.random::<f32>() * 1.6 - 0.8).collect();
+        (x, y)
+    }
+
+    fn loss(mlp: &Mlp, x: &[f32], y: &[f32]) -> f64 {
+        let out = mlp.predict(x).unwrap();
+        out.iter().zip(y).map(|(a, b)| f64::from(a - b).powi(2)).sum::<f64>() / y.len() as f64
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() {
+        for activation in [OutputActivation::Tanh, OutputActivation::Identity] {
+            for threads in [1, 2] {
+                let mlp = tiny(activation);
+                let (x, y) = batch(4, &mlp, 3);
+                let mut trainer = Trainer::new(mlp.clone(), 1e-3, threads);
+                let reported = trainer.gradients(&x, &y).unwrap();
+                assert!((f64::from(reported) - loss(&mlp, &x, &y)).abs() < 1e-5);
+                let analytic = trainer.grads.clone();
+                let h = 1e-3f32;
+                for i in 0..mlp.params.len() {
+                    let mut plus = mlp.clone();
+                    plus.params[i] += h;
+                    let mut minus = mlp.clone();
+                    minus.params[i] -= h;
+                    let numeric = (loss(&plus, &x, &y) - loss(&minus, &x, &y)) / (2.0 * f64::from(h));
+                    let a = f64::from(analytic[i]);
+                    assert!(
+                        (numeric - a).abs() <= 2e-4 + 1e-2 * a.abs(),
+                        "{activation:?}, {threads} thread(s), parameter {i}: analytic {a}, numeric {numeric}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn orthogonal_init_has_orthonormal_rows_or_columns() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        for (rows, cols) in [(4, 9), (9, 4), (6, 6)] {
+            let w = orthogonal(rows, cols, &mut rng);
+            let (short, long, at): (usize, usize, Box<dyn Fn(usize, usize) -> f32>) = if rows <= cols {
+                (rows, cols, Box::new(|v, i| w[v * cols + i]))
+            } else {
+                (cols, rows, Box::new(|v, i| w[i * cols + v]))
+            };
+            for a in 0..short {
+                for b in 0..short {
+                    let dot: f32 = (0..long).map(|i| at(a, i) * at(b, i)).sum();
+                    let expected = if a == b { 1.0 } else { 0.0 };
+                    assert!((dot - expected).abs() < 1e-5, "{rows}x{cols}: <{a},{b}> = {dot}");
+                }
+            }
+        }
+        let mlp = Mlp::seeded(MlpConfig::paper_policy(10, 4), 0).unwrap();
+        let d = 10;
+        assert!(mlp.params[..d].iter().all(|&g| g == 1.0) && mlp.params[d..2 * d].iter().all(|&b| b == 0.0));
+        for slot in &mlp.layout.layers {
+            assert!(mlp.params[slot.bias..slot.bias + slot.outputs].iter().all(|&b| b == 0.0));
+        }
+    }
+
+    #[test]
+    fn thread_count_does_not_change_a_bit() {
+        let config = MlpConfig::paper_policy(300, 4);
+        let run = |threads| {
+            let mut trainer = Trainer::new(Mlp::seeded(config.clone(), 5).unwrap(), 1e-3, threads);
+            let (x, y) = batch(128, trainer.mlp(), 9);
+            for _ in 0..3 {
+                trainer.step(&x, &y).unwrap();
+            }
+            trainer.into_mlp().params
+        };
+        assert_eq!(run(1), run(2));
+    }
+
+    #[test]
+    fn weights_round_trip_through_safetensors() {
+        let mlp = tiny(OutputActivation::Tanh);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("w.safetensors");
+        let metadata = HashMap::from([("seed".to_string(), "3".to_string())]);
+        mlp.save(&path, &metadata).unwrap();
+        let (loaded, read) = Mlp::load(&path).unwrap();
+        assert_eq!(loaded.params, mlp.params);
+        assert_eq!(loaded.config, mlp.config);
+        assert_eq!(read.get("seed").map(String::as_str), Some("3"));
+        let (x, _) = batch(3, &mlp, 1);
+        assert_eq!(loaded.predict(&x).unwrap(), mlp.predict(&x).unwrap());
+    }
+
+    #[test]
+    fn adam_matches_the_pytorch_update() {
+        // Step 1 moves every parameter by exactly lr against its gradient's sign (m̂/√v̂ = ±1).
+        let mut adam = Adam::new(0.1, 2);
+        let mut p = vec![1.0f32, -2.0];
+        adam.update(&mut p, &[0.5, -0.25], 1);
+        assert!((p[0] - 0.9).abs() < 1e-6 && (p[1] + 1.9).abs() < 1e-6, "{p:?}");
+        adam.update(&mut p, &[0.1, 0.3], 1);
+        // Step 2 by hand: m = 0.9 m + 0.1 g, v = 0.999 v + 0.001 g², p -= lr m̂ / (√v̂ + ε).
+        let by_hand = |g1: f64, g2: f64, p0: f64| {
+            let m = 0.9 * (0.1 * g1) + 0.1 * g2;
+            let v = 0.999 * (0.001 * g1 * g1) + 0.001 * g2 * g2;
+            let (mh, vh) = (m / (1.0 - 0.81), v / (1.0 - 0.999f64.powi(2)));
+            p0 - 0.1 * g1.signum() - 0.1 * mh / (vh.sqrt() + 1e-8)
+        };
+        assert!((f64::from(p[0]) - by_hand(0.5, 0.1, 1.0)).abs() < 1e-6);
+        assert!((f64::from(p[1]) - by_hand(-0.25, 0.3, -2.0)).abs() < 1e-6);
+    }
+}
