@@ -12,51 +12,15 @@ use std::time::Instant;
 
 use arrow::array::{Array, FixedSizeListArray, Float32Array};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use pvrkit::cache::{Cache, CacheKey, EpisodeRows, Source};
-use rand::{Rng, SeedableRng};
+use pvrkit::cache::Cache;
+
+#[path = "synthetic/mod.rs"]
+mod synthetic;
 
 const TASKS: usize = 10;
 const EPISODES: usize = 25;
 const FRAMES: usize = 175;
 const DIM: usize = 2048;
-
-fn make_cache(dir: &Path) -> anyhow::Result<()> {
-    let key = CacheKey {
-        pvr: "synthetic-2048".into(),
-        weights_sha256: None,
-        preprocessing: serde_json::json!({"synthetic": "random walk"}),
-        camera: "corner".into(),
-        image_size: (224, 224),
-        render_quality: "default".into(),
-    };
-    let cache = Cache::open_or_create(dir, &key, DIM, Path::new("synthetic"))?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    for task in 0..TASKS {
-        for seed in 0..EPISODES as u64 {
-            let mut z: Vec<f32> = (0..DIM).map(|_| rng.random::<f32>()).collect();
-            let mut features = Vec::with_capacity(FRAMES * DIM);
-            for _ in 0..FRAMES {
-                for value in z.iter_mut() {
-                    *value = (*value + 0.05 * (rng.random::<f32>() - 0.5)).max(0.0);
-                }
-                features.extend_from_slice(&z);
-            }
-            let rows = EpisodeRows {
-                episode_id: format!("task{task}/train/{seed}"),
-                task: format!("task{task}"),
-                split: "train".into(),
-                seed,
-                proprio: vec![[0.0; 4]; FRAMES],
-                action: vec![[0.0; 4]; FRAMES],
-                success: (0..FRAMES).map(|n| n + 1 == FRAMES).collect(),
-                features,
-                dim: DIM,
-            };
-            cache.write_episode(&rows, &Source { sha256: String::new(), truncated: false })?;
-        }
-    }
-    Ok(())
-}
 
 /// Reads every file one after the other and sums the feature column.
 fn read_and_sum(cache: &Cache) -> anyhow::Result<(f64, usize)> {
@@ -89,7 +53,7 @@ fn main() -> anyhow::Result<()> {
         .unwrap_or_else(|| PathBuf::from("target/bench/metrics-cache"));
     if !dir.join("_cache.json").exists() {
         eprintln!("making the synthetic cache in {} ...", dir.display());
-        make_cache(&dir)?;
+        synthetic::make_cache(&dir, TASKS, EPISODES, FRAMES, DIM)?;
     }
     let cache = Cache::open(&dir)?;
     let gigabytes = (TASKS * EPISODES * FRAMES * DIM * 4) as f64 / 1e9;

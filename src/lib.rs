@@ -13,6 +13,7 @@ pub mod encoders;
 pub mod error;
 pub mod image;
 pub mod metrics;
+pub mod policy;
 pub mod proto;
 pub mod python;
 pub mod stats;

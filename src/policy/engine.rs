@@ -267,12 +267,25 @@ mod tests {
     fn the_loss_goes_down_on_a_tiny_problem() {
         let (x, y) = problem(512);
         let data = Dataset::new(&x, 6, &y, 2).unwrap();
+        let mse = |mlp: &Mlp| {
+            let out = mlp.predict(&x).unwrap();
+            out.iter().zip(&y).map(|(a, b)| (a - b) * (a - b)).sum::<f32>() / y.len() as f32
+        };
         for sampling in [Sampling::Uniform, Sampling::Shuffled] {
-            let trained = train_regressor(&data, &config(0, sampling), 1, &|_, _, _| {}).unwrap();
-            let first = trained.curve.first().unwrap().loss;
-            let last = trained.curve.last().unwrap().loss;
+            let config = config(0, sampling);
+            let architecture = MlpConfig {
+                input_dim: 6,
+                hidden: config.hidden.clone(),
+                output_dim: 2,
+                output_activation: config.output_activation,
+            };
+            let untrained = mse(&Mlp::seeded(architecture, config.seed).unwrap());
+            let trained = train_regressor(&data, &config, 1, &|_, _, _| {}).unwrap();
             assert_eq!(trained.curve.len(), 6);
-            assert!(last < 0.3 * first, "{sampling:?}: loss {first} → {last}");
+            let (first, last) = (trained.curve[0].loss, trained.curve[5].loss);
+            assert!(last < first, "{sampling:?}: curve {first} → {last}");
+            let after = mse(&trained.mlp);
+            assert!(after < 0.2 * untrained, "{sampling:?}: MSE {untrained} → {after}");
         }
     }
 

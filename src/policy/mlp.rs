@@ -97,12 +97,6 @@ struct Slot {
     bias: usize,
 }
 
-impl Slot {
-    fn weight_len(&self) -> usize {
-        self.inputs * self.outputs
-    }
-}
-
 /// Offsets of every parameter: γ at `0..D`, β at `D..2D`, then per layer
 /// its weight `[out, in]` and bias `[out]`.
 #[derive(Clone, Debug)]

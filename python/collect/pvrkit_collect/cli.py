@@ -17,12 +17,8 @@ import tempfile
 from pathlib import Path
 
 from . import __version__
-from .errors import RecordingError, UsageError
+from .errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, RecordingError, UsageError
 from .rendering import QUALITIES, use_headless_gl
-
-EXIT_FAILED = 1
-EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130
 
 
 class _Parser(argparse.ArgumentParser):
@@ -115,6 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     except RecordingError as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_FAILED
+    except KeyboardInterrupt:  # before or after the recording itself (which handles its own)
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 def check_output_dir(out: Path) -> None:

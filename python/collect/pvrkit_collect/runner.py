@@ -8,13 +8,11 @@ import sys
 from pathlib import Path
 
 from .archive import remove_stale_partials
+from .errors import EXIT_INTERRUPTED, EXIT_OK
 from .planner import Planner
 from .pool import WorkerPool, worker_environment
 from .progress import ProgressBar, RunTotals
 from .recording import EpisodeJob, EpisodeResult, worker_record, worker_setup
-
-EXIT_OK = 0
-EXIT_INTERRUPTED = 130
 
 
 def archive_bytes(archive: Path) -> int:
