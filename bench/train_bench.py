@@ -98,11 +98,9 @@ def torch_parallel(inputs_path, targets_path, steps, seeds):
         "print(json.dumps(b.torch_run(%r, %r, %d, 1, int(sys.argv[1]))))"
         % (os.path.dirname(os.path.abspath(__file__)), inputs_path, targets_path, steps)
     )
-    start = time.perf_counter()
     procs = [subprocess.Popen([sys.executable, "-c", code, str(s)], stdout=subprocess.PIPE) for s in range(seeds)]
     rates = [json.loads(p.communicate()[0])[0] for p in procs]
     # Each process timed its own steps after its warm-up; their sum is the aggregate rate.
-    del start
     return sum(rates)
 
 

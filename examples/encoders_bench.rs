@@ -50,16 +50,25 @@ fn main() -> anyhow::Result<()> {
 struct Bench(Box<dyn Fn(&Tensor) -> pvrkit::Result<Tensor>>);
 
 impl Bench {
-    fn new(entry: &encoders::registry::Entry, w: &std::collections::BTreeMap<String, Tensor>) -> anyhow::Result<Self> {
+    fn new(
+        entry: &encoders::registry::Entry,
+        w: &std::collections::BTreeMap<String, Tensor>,
+    ) -> anyhow::Result<Self> {
         use encoders::registry::Arch;
         Ok(match &entry.arch {
             Arch::Resnet(c) => {
                 let m = encoders::resnet::ResNet::new(c, w, &Device::Cpu)?;
-                Bench(Box::new(move |x| Ok(m.forward(x).map_err(|e| pvrkit::Error::InvalidArgument(e.to_string()))?)))
+                Bench(Box::new(move |x| {
+                    Ok(m.forward(x)
+                        .map_err(|e| pvrkit::Error::InvalidArgument(e.to_string()))?)
+                }))
             }
             Arch::Vit(c) => {
                 let m = c.build(w, &Device::Cpu)?;
-                Bench(Box::new(move |x| Ok(m.forward(x).map_err(|e| pvrkit::Error::InvalidArgument(e.to_string()))?)))
+                Bench(Box::new(move |x| {
+                    Ok(m.forward(x)
+                        .map_err(|e| pvrkit::Error::InvalidArgument(e.to_string()))?)
+                }))
             }
             _ => anyhow::bail!("not benchmarked"),
         })

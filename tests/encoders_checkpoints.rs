@@ -44,7 +44,11 @@ fn tiny_vit(layer_scale: bool, pos_grid: usize) -> VitConfig {
         layer_scale,
         eps: 1e-6,
         pos_grid,
-        pos_resize: if pos_grid == 4 { PosResize::None } else { PosResize::Dinov2Hub },
+        pos_resize: if pos_grid == 4 {
+            PosResize::None
+        } else {
+            PosResize::Dinov2Hub
+        },
     }
 }
 
@@ -65,7 +69,11 @@ fn tiny_entry(id: &str) -> Entry {
     let entry = registry::entry(id).unwrap();
     let arch = match &entry.arch {
         Arch::Resnet(c) => Arch::Resnet(tiny_resnet(c.fc.map(|_| 32))),
-        Arch::Vit(c) => Arch::Vit(if c.layer_scale { tiny_vit(true, 7) } else { tiny_vit(false, 4) }),
+        Arch::Vit(c) => Arch::Vit(if c.layer_scale {
+            tiny_vit(true, 7)
+        } else {
+            tiny_vit(false, 4)
+        }),
         Arch::Clip(_) => Arch::Clip(tiny_clip()),
         Arch::Pixels => Arch::Pixels,
     };
@@ -79,10 +87,15 @@ fn values(t: &Tensor) -> Vec<f32> {
 /// Loads `file` as `id` and checks each tensor holds its canonical name's closed form.
 fn check_layout(id: &str, name: &str) -> BTreeMap<String, Tensor> {
     let entry = tiny_entry(id);
-    let tensors = encoders::read_weights(&entry, &file(name)).unwrap_or_else(|e| panic!("{id} from {name}: {e}"));
+    let tensors = encoders::read_weights(&entry, &file(name))
+        .unwrap_or_else(|e| panic!("{id} from {name}: {e}"));
     assert_eq!(tensors.len(), entry.arch.expected().len(), "{id}");
     for (key, t) in &tensors {
-        assert_eq!(values(t), closed_form::values(key, t.dims()), "{id}: tensor under {key} is not {key}'s");
+        assert_eq!(
+            values(t),
+            closed_form::values(key, t.dims()),
+            "{id}: tensor under {key} is not {key}'s"
+        );
     }
     // The reduced model builds and runs on its normalised weights.
     let encoder = encoders::build(&entry, &tensors, &Device::Cpu).unwrap();
@@ -95,7 +108,11 @@ fn check_layout(id: &str, name: &str) -> BTreeMap<String, Tensor> {
         let out = encoder.encode(&[frame.clone(), frame]).unwrap();
         assert_eq!(out.len(), 2 * encoder.feature_dim());
         assert!(out.iter().all(|v| v.is_finite()));
-        assert_eq!(out[..encoder.feature_dim()], out[encoder.feature_dim()..], "batch members are independent");
+        assert_eq!(
+            out[..encoder.feature_dim()],
+            out[encoder.feature_dim()..],
+            "batch members are independent"
+        );
     }
     tensors
 }
@@ -159,7 +176,9 @@ fn dinov2_keeps_layer_scale_and_resizes_its_pos_embed() {
     let entry = tiny_entry("dinov2-vitb14");
     let t = check_layout("dinov2-vitb14", "dinov2-vitb14.pth");
     assert_eq!(t["pos_embed"].dims(), &[1, 50, 16]);
-    let Arch::Vit(config) = &entry.arch else { unreachable!() };
+    let Arch::Vit(config) = &entry.arch else {
+        unreachable!()
+    };
     // 7x7 → 4x4 at build time; the model runs on 16-px inputs.
     let model = config.build(&t, &Device::Cpu).unwrap();
     let x = Tensor::zeros((1, 3, 16, 16), candle_core::DType::F32, &Device::Cpu).unwrap();
@@ -183,9 +202,15 @@ fn clip_maps_hf_names_concatenating_qkv_and_transposing_proj() {
     let hf = |n: &str, s: &[usize]| closed_form::values(n, s);
     let mut qkv = Vec::new();
     for p in ["q_proj", "k_proj", "v_proj"] {
-        qkv.extend(hf(&format!("vision_model.encoder.layers.0.self_attn.{p}.weight"), &[16, 16]));
+        qkv.extend(hf(
+            &format!("vision_model.encoder.layers.0.self_attn.{p}.weight"),
+            &[16, 16],
+        ));
     }
-    assert_eq!(values(&t["transformer.resblocks.0.attn.in_proj_weight"]), qkv);
+    assert_eq!(
+        values(&t["transformer.resblocks.0.attn.in_proj_weight"]),
+        qkv
+    );
     let proj = hf("visual_projection.weight", &[8, 16]);
     let got = values(&t["proj"]);
     for i in 0..16 {
@@ -193,8 +218,14 @@ fn clip_maps_hf_names_concatenating_qkv_and_transposing_proj() {
             assert_eq!(got[i * 8 + j], proj[j * 16 + i]);
         }
     }
-    assert_eq!(values(&t["ln_pre.weight"]), hf("vision_model.pre_layrnorm.weight", &[16]));
-    assert_eq!(values(&t["transformer.resblocks.0.mlp.c_fc.bias"]), hf("vision_model.encoder.layers.0.mlp.fc1.bias", &[64]));
+    assert_eq!(
+        values(&t["ln_pre.weight"]),
+        hf("vision_model.pre_layrnorm.weight", &[16])
+    );
+    assert_eq!(
+        values(&t["transformer.resblocks.0.mlp.c_fc.bias"]),
+        hf("vision_model.encoder.layers.0.mlp.fc1.bias", &[64])
+    );
 }
 
 fn error_text(result: pvrkit::Result<impl Sized>) -> String {
@@ -206,7 +237,10 @@ fn error_text(result: pvrkit::Result<impl Sized>) -> String {
 
 #[test]
 fn a_missing_key_is_named_with_its_expected_shape() {
-    let msg = error_text(encoders::read_weights(&tiny_entry("densecl-resnet50"), &file("missing-key-resnet50.pth")));
+    let msg = error_text(encoders::read_weights(
+        &tiny_entry("densecl-resnet50"),
+        &file("missing-key-resnet50.pth"),
+    ));
     assert!(msg.contains("1 missing"), "{msg}");
     assert!(msg.contains("layer2.0.bn2.running_var [4]"), "{msg}");
     assert!(msg.contains("densecl-resnet50"), "{msg}");
@@ -214,40 +248,71 @@ fn a_missing_key_is_named_with_its_expected_shape() {
 
 #[test]
 fn a_misshapen_key_names_expected_and_found_shapes() {
-    let msg = error_text(encoders::read_weights(&tiny_entry("densecl-resnet50"), &file("misshapen-key-resnet50.pth")));
-    assert!(msg.contains("layer3.0.conv2.weight: expected [8, 8, 3, 3], found [8, 8, 1, 3]"), "{msg}");
+    let msg = error_text(encoders::read_weights(
+        &tiny_entry("densecl-resnet50"),
+        &file("misshapen-key-resnet50.pth"),
+    ));
+    assert!(
+        msg.contains("layer3.0.conv2.weight: expected [8, 8, 3, 3], found [8, 8, 1, 3]"),
+        "{msg}"
+    );
 }
 
 #[test]
 fn weights_of_another_layout_are_refused_with_what_was_found() {
     // A VIP file read as R3M: no 'r3m' dict.
-    let msg = error_text(encoders::read_weights(&tiny_entry("r3m-resnet50"), &file("vip-resnet50.pth")));
+    let msg = error_text(encoders::read_weights(
+        &tiny_entry("r3m-resnet50"),
+        &file("vip-resnet50.pth"),
+    ));
     assert!(msg.contains("no state dict at \"r3m\""), "{msg}");
     assert!(msg.contains("vip ("), "{msg}");
     // A ViT file read as a ResNet: every key unexpected, every expected one missing.
-    let msg = error_text(encoders::read_weights(&tiny_entry("vicregl-resnet50"), &file("dino-vitb16.pth")));
-    assert!(msg.contains("missing") && msg.contains("unexpected") && msg.contains("blocks.0.attn.qkv.weight"), "{msg}");
+    let msg = error_text(encoders::read_weights(
+        &tiny_entry("vicregl-resnet50"),
+        &file("dino-vitb16.pth"),
+    ));
+    assert!(
+        msg.contains("missing")
+            && msg.contains("unexpected")
+            && msg.contains("blocks.0.attn.qkv.weight"),
+        "{msg}"
+    );
 }
 
 #[test]
 fn legacy_and_torchscript_files_point_to_the_converter() {
     let msg = error_text(Checkpoint::open(&file("legacy-format.pth.tar")));
-    assert!(msg.contains("legacy") && msg.contains("pvrkit pvr convert"), "{msg}");
+    assert!(
+        msg.contains("legacy") && msg.contains("pvrkit pvr convert"),
+        "{msg}"
+    );
     let msg = error_text(Checkpoint::open(&file("torchscript.pt")));
-    assert!(msg.contains("TorchScript") && msg.contains("pvrkit pvr convert"), "{msg}");
+    assert!(
+        msg.contains("TorchScript") && msg.contains("pvrkit pvr convert"),
+        "{msg}"
+    );
 }
 
 #[test]
 fn nestings_are_listed() {
     let c = Checkpoint::open(&file("mocov2-resnet50.pth")).unwrap();
     let nestings = c.nestings();
-    assert!(nestings.iter().any(|(n, k)| n == "state_dict" && *k > 50), "{nestings:?}");
+    assert!(
+        nestings.iter().any(|(n, k)| n == "state_dict" && *k > 50),
+        "{nestings:?}"
+    );
 }
 
 #[test]
 fn unknown_ids_list_the_valid_ones() {
     let msg = error_text(encoders::load("resnet-9000", None, &Device::Cpu));
-    assert!(msg.contains("resnet-9000") && msg.contains("mocov2-resnet50") && msg.contains("clip-vitb16"), "{msg}");
+    assert!(
+        msg.contains("resnet-9000")
+            && msg.contains("mocov2-resnet50")
+            && msg.contains("clip-vitb16"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -260,14 +325,20 @@ fn missing_weights_say_where_we_looked_and_where_authors_publish() {
     assert_eq!(candidates.len(), 3);
     assert!(encoders::find_weights("mae-vitb16", Some(dir.path())).is_none());
     std::fs::copy(file("mae-vitb16.pth"), dir.path().join("mae-vitb16.pth")).unwrap();
-    assert_eq!(encoders::find_weights("mae-vitb16", Some(dir.path())), Some(dir.path().join("mae-vitb16.pth")));
+    assert_eq!(
+        encoders::find_weights("mae-vitb16", Some(dir.path())),
+        Some(dir.path().join("mae-vitb16.pth"))
+    );
 }
 
 #[test]
 fn a_full_size_pvr_refuses_tiny_weights_naming_shapes() {
     let entry = registry::entry("mae-vitb16").unwrap();
     let msg = error_text(encoders::read_weights(&entry, &file("mae-vitb16.pth")));
-    assert!(msg.contains("cls_token: expected [1, 1, 768], found [1, 1, 16]"), "{msg}");
+    assert!(
+        msg.contains("cls_token: expected [1, 1, 768], found [1, 1, 16]"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -276,7 +347,9 @@ fn baselines_need_no_files_and_are_deterministic() {
         .map(|k| RgbImage {
             width: 64,
             height: 48,
-            data: (0..64 * 48 * 3).map(|i| ((i * (k + 3)) % 256) as u8).collect(),
+            data: (0..64 * 48 * 3)
+                .map(|i| ((i * (k + 3)) % 256) as u8)
+                .collect(),
         })
         .collect();
     for (id, dim) in [("pixels", 3072), ("random-resnet18", 512)] {
@@ -288,14 +361,26 @@ fn baselines_need_no_files_and_are_deterministic() {
         assert_eq!(x.len(), 3 * dim);
         assert!(x.iter().all(|v| v.is_finite()));
         let b = encoders::load(id, None, &Device::Cpu).unwrap();
-        assert_eq!(x, b.encoder.encode(&frames).unwrap(), "{id} is deterministic");
+        assert_eq!(
+            x,
+            b.encoder.encode(&frames).unwrap(),
+            "{id} is deterministic"
+        );
         // One frame alone encodes as it does in a batch.
         let single = a.encoder.encode(&frames[1..2]).unwrap();
         let (lo, hi) = (dim, 2 * dim);
-        let err = single.iter().zip(&x[lo..hi]).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max);
+        let err = single
+            .iter()
+            .zip(&x[lo..hi])
+            .map(|(p, q)| (p - q).abs())
+            .fold(0f32, f32::max);
         assert!(err < 1e-4, "{id}: batch vs single {err}");
     }
-    let msg = error_text(encoders::load("pixels", Some(Path::new("w.pth")), &Device::Cpu));
+    let msg = error_text(encoders::load(
+        "pixels",
+        Some(Path::new("w.pth")),
+        &Device::Cpu,
+    ));
     assert!(msg.contains("takes no weights"), "{msg}");
 }
 
@@ -307,10 +392,17 @@ fn every_table_entry_says_where_its_weights_are_published() {
         match entry.weights {
             registry::Weights::File { published } => {
                 assert!(!published.is_empty());
-                assert!(entry.layout.is_some() && entry.preprocess.is_some(), "{}", entry.id);
+                assert!(
+                    entry.layout.is_some() && entry.preprocess.is_some(),
+                    "{}",
+                    entry.id
+                );
             }
             _ => assert!(["pixels", "random-resnet18"].contains(&entry.id)),
         }
     }
-    assert!(matches!(encoders::entry("nope"), Err(Error::UnknownPvr { .. })));
+    assert!(matches!(
+        encoders::entry("nope"),
+        Err(Error::UnknownPvr { .. })
+    ));
 }

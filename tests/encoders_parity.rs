@@ -18,7 +18,9 @@ use pvrkit::encoders::vit::{self, VitConfig};
 use pvrkit::image::RgbImage;
 
 fn fixture_path(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoders").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/encoders")
+        .join(name)
 }
 
 struct Fixture {
@@ -30,14 +32,18 @@ impl Fixture {
     fn open(name: &str) -> Fixture {
         let path = fixture_path(name);
         let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).expect("safetensors header");
+        let (_, meta) =
+            safetensors::SafeTensors::read_metadata(&bytes).expect("safetensors header");
         let metadata = meta.metadata().clone().unwrap_or_default();
-        let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).expect("fixture tensors");
+        let tensors =
+            candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).expect("fixture tensors");
         Fixture { tensors, metadata }
     }
 
     fn tensor(&self, name: &str) -> &Tensor {
-        self.tensors.get(name).unwrap_or_else(|| panic!("fixture has no tensor {name}"))
+        self.tensors
+            .get(name)
+            .unwrap_or_else(|| panic!("fixture has no tensor {name}"))
     }
 
     /// The reference state dict's names and shapes, as the script recorded them.
@@ -66,7 +72,11 @@ fn model_input(n: usize, size: usize) -> Tensor {
         for c in 0..3i64 {
             for y in 0..size as i64 {
                 for x in 0..size as i64 {
-                    let v = tri((3 + 4 * b) * x + (5 - 2 * b) * y + 40 * c + 17 * b + (x * y) / (16 + 16 * b));
+                    let v = tri((3 + 4 * b) * x
+                        + (5 - 2 * b) * y
+                        + 40 * c
+                        + 17 * b
+                        + (x * y) / (16 + 16 * b));
                     data.push(((v as f64 / 255.0 - 0.45) / 0.25) as f32);
                 }
             }
@@ -80,15 +90,25 @@ fn errors(got: &Tensor, want: &Tensor) -> (f32, f32) {
     assert_eq!(got.dims(), want.dims(), "shape");
     let g: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();
     let w: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
-    let err = g.iter().zip(&w).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let err = g
+        .iter()
+        .zip(&w)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
     let scale = w.iter().map(|b| b.abs()).fold(0f32, f32::max);
     (err, scale)
 }
 
 fn assert_close(what: &str, got: &Tensor, want: &Tensor, rel: f32) {
     let (err, scale) = errors(got, want);
-    println!("{what}: max abs error {err:.3e}, output scale {scale:.3}, relative {:.3e}", err / scale);
-    assert!(err <= rel * scale, "{what}: max abs error {err} > {rel} x scale {scale}");
+    println!(
+        "{what}: max abs error {err:.3e}, output scale {scale:.3}, relative {:.3e}",
+        err / scale
+    );
+    assert!(
+        err <= rel * scale,
+        "{what}: max abs error {err} > {rel} x scale {scale}"
+    );
 }
 
 fn check_names(id: &str, expected: &[(String, Vec<usize>)], w: &BTreeMap<String, Tensor>) {
@@ -99,16 +119,27 @@ fn resnet_parity(fixture: &str, config: ResNetConfig) {
     let f = Fixture::open(fixture);
     let w = f.weights();
     // The reference's state dict (minus fc, and minus integer buffers) is exactly what the model expects.
-    let w: BTreeMap<String, Tensor> = w.into_iter().filter(|(k, _)| !k.starts_with("fc.")).collect();
+    let w: BTreeMap<String, Tensor> = w
+        .into_iter()
+        .filter(|(k, _)| !k.starts_with("fc."))
+        .collect();
     check_names(fixture, &config.expected(), &w);
     let model = ResNet::new(&config, &w, &Device::Cpu).unwrap();
     let x = model_input(2, 224);
     let stages = model.stage_means(&x).unwrap();
-    for (name, got) in ["maxpool", "layer1", "layer2", "layer3", "layer4"].iter().zip(&stages) {
+    for (name, got) in ["maxpool", "layer1", "layer2", "layer3", "layer4"]
+        .iter()
+        .zip(&stages)
+    {
         let (err, scale) = errors(got, f.tensor(&format!("{name}.channel_mean")));
         println!("  {fixture} {name} channel means: max abs error {err:.3e} (scale {scale:.3})");
     }
-    assert_close(fixture, &model.forward(&x).unwrap(), f.tensor("output"), 1e-4);
+    assert_close(
+        fixture,
+        &model.forward(&x).unwrap(),
+        f.tensor("output"),
+        1e-4,
+    );
 }
 
 #[test]
@@ -129,8 +160,18 @@ fn vit_b16_matches_timm() {
     check_names("vit_b16", &config.expected(), &w);
     let model = config.build(&w, &Device::Cpu).unwrap();
     let x = model_input(2, 224);
-    assert_close("vit_b16 (CPU fast path)", &model.forward(&x).unwrap(), f.tensor("output"), 1e-4);
-    assert_close("vit_b16 (candle ops)", &model.forward_candle(&x).unwrap(), f.tensor("output"), 1e-4);
+    assert_close(
+        "vit_b16 (CPU fast path)",
+        &model.forward(&x).unwrap(),
+        f.tensor("output"),
+        1e-4,
+    );
+    assert_close(
+        "vit_b16 (candle ops)",
+        &model.forward_candle(&x).unwrap(),
+        f.tensor("output"),
+        1e-4,
+    );
 }
 
 #[test]
@@ -141,13 +182,34 @@ fn dinov2_b14_matches_timm_with_resized_pos_embed() {
     check_names("dinov2", &config.expected(), &w);
     // The position embedding resized from 37x37 to 16x16, both ways.
     let published = &w["pos_embed"];
-    let hub = vit::resize_pos_embed_dinov2(published, 16).unwrap().narrow(2, 0, 16).unwrap();
-    assert_close("pos_embed dinov2 hub resize", &hub, f.tensor("pos_embed.dinov2_hub.channels0to15"), 1e-5);
-    let timm = vit::resize_pos_embed_timm(published, 16).unwrap().narrow(2, 0, 16).unwrap();
-    assert_close("pos_embed timm resize", &timm, f.tensor("pos_embed.timm.channels0to15"), 1e-5);
+    let hub = vit::resize_pos_embed_dinov2(published, 16)
+        .unwrap()
+        .narrow(2, 0, 16)
+        .unwrap();
+    assert_close(
+        "pos_embed dinov2 hub resize",
+        &hub,
+        f.tensor("pos_embed.dinov2_hub.channels0to15"),
+        1e-5,
+    );
+    let timm = vit::resize_pos_embed_timm(published, 16)
+        .unwrap()
+        .narrow(2, 0, 16)
+        .unwrap();
+    assert_close(
+        "pos_embed timm resize",
+        &timm,
+        f.tensor("pos_embed.timm.channels0to15"),
+        1e-5,
+    );
     let model = config.build(&w, &Device::Cpu).unwrap();
     let x = model_input(2, 224);
-    assert_close("dinov2_b14", &model.forward(&x).unwrap(), f.tensor("output"), 1e-4);
+    assert_close(
+        "dinov2_b14",
+        &model.forward(&x).unwrap(),
+        f.tensor("output"),
+        1e-4,
+    );
 }
 
 #[test]
@@ -161,8 +223,18 @@ fn clip_b16_matches_transformers() {
     check_names("clip_b16", &config.expected(), &w);
     let model = config.build(&w, &Device::Cpu).unwrap();
     let x = model_input(2, 224);
-    assert_close("clip_b16 (CPU fast path)", &model.forward(&x).unwrap(), f.tensor("output"), 1e-4);
-    assert_close("clip_b16 (candle ops)", &model.forward_candle(&x).unwrap(), f.tensor("output"), 1e-4);
+    assert_close(
+        "clip_b16 (CPU fast path)",
+        &model.forward(&x).unwrap(),
+        f.tensor("output"),
+        1e-4,
+    );
+    assert_close(
+        "clip_b16 (candle ops)",
+        &model.forward_candle(&x).unwrap(),
+        f.tensor("output"),
+        1e-4,
+    );
 }
 
 fn to_image(t: &Tensor) -> RgbImage {
@@ -195,10 +267,22 @@ fn resize_and_crop_match_torchvision_on_pil_byte_for_byte() {
             other => panic!("unknown interpolation {other}"),
         };
         let p = Preprocess::resize_crop(case.resize, filter, case.crop, [0.0; 3], [1.0; 3]);
-        let got = p.geometry(&to_image(f.tensor(&format!("source.{}", case.source)))).unwrap();
+        let got = p
+            .geometry(&to_image(f.tensor(&format!("source.{}", case.source))))
+            .unwrap();
         let want = to_image(f.tensor(&case.case));
-        assert_eq!((got.width, got.height), (want.width, want.height), "{}", case.case);
-        let diffs = got.data.iter().zip(&want.data).filter(|(a, b)| a != b).count();
+        assert_eq!(
+            (got.width, got.height),
+            (want.width, want.height),
+            "{}",
+            case.case
+        );
+        let diffs = got
+            .data
+            .iter()
+            .zip(&want.data)
+            .filter(|(a, b)| a != b)
+            .count();
         let max = got
             .data
             .iter()
@@ -206,8 +290,16 @@ fn resize_and_crop_match_torchvision_on_pil_byte_for_byte() {
             .map(|(a, b)| (i16::from(*a) - i16::from(*b)).abs())
             .max()
             .unwrap_or(0);
-        println!("{}: {diffs} of {} bytes differ (max {max})", case.case, got.data.len());
-        assert_eq!(diffs, 0, "{}: {diffs} bytes differ, max difference {max}", case.case);
+        println!(
+            "{}: {diffs} of {} bytes differ (max {max})",
+            case.case,
+            got.data.len()
+        );
+        assert_eq!(
+            diffs, 0,
+            "{}: {diffs} bytes differ, max difference {max}",
+            case.case
+        );
     }
 }
 
@@ -216,12 +308,37 @@ fn normalisation_matches_to_tensor_and_normalize() {
     let f = Fixture::open("preprocess.safetensors");
     let crop = to_image(f.tensor(&f.metadata["normalized_from"].trim_matches('"').to_string()));
     let cases = [
-        ("imagenet", preprocess::IMAGENET_MEAN, preprocess::IMAGENET_STD, InputRange::Unit),
-        ("swav", preprocess::IMAGENET_MEAN, preprocess::SWAV_STD, InputRange::Unit),
-        ("clip", preprocess::CLIP_MEAN, preprocess::CLIP_STD, InputRange::Unit),
+        (
+            "imagenet",
+            preprocess::IMAGENET_MEAN,
+            preprocess::IMAGENET_STD,
+            InputRange::Unit,
+        ),
+        (
+            "swav",
+            preprocess::IMAGENET_MEAN,
+            preprocess::SWAV_STD,
+            InputRange::Unit,
+        ),
+        (
+            "clip",
+            preprocess::CLIP_MEAN,
+            preprocess::CLIP_STD,
+            InputRange::Unit,
+        ),
         ("half", preprocess::HALF, preprocess::HALF, InputRange::Unit),
-        ("imagenet_x255_div255", preprocess::IMAGENET_MEAN, preprocess::IMAGENET_STD, InputRange::Times255Div255),
-        ("imagenet_x255_div255", preprocess::IMAGENET_MEAN, preprocess::IMAGENET_STD, InputRange::Times255Div255IfMaxAbove2),
+        (
+            "imagenet_x255_div255",
+            preprocess::IMAGENET_MEAN,
+            preprocess::IMAGENET_STD,
+            InputRange::Times255Div255,
+        ),
+        (
+            "imagenet_x255_div255",
+            preprocess::IMAGENET_MEAN,
+            preprocess::IMAGENET_STD,
+            InputRange::Times255Div255IfMaxAbove2,
+        ),
     ];
     for (key, mean, std, range) in cases {
         let p = Preprocess {
@@ -233,8 +350,17 @@ fn normalisation_matches_to_tensor_and_normalize() {
         };
         let mut got = Vec::new();
         p.apply_into(&crop, &mut got).unwrap();
-        let want: Vec<f32> = f.tensor(&format!("normalized.{key}")).flatten_all().unwrap().to_vec1().unwrap();
-        let err = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let want: Vec<f32> = f
+            .tensor(&format!("normalized.{key}"))
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let err = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
         println!("normalized.{key} ({range:?}): max abs error {err:.3e}");
         assert!(err <= 1e-6, "normalized.{key}: {err}");
     }

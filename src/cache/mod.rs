@@ -592,6 +592,29 @@ mod tests {
     }
 
     #[test]
+    fn rows_stored_out_of_order_load_in_step_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let cache = Cache::open_or_create(dir.path(), &key(), 4, Path::new("a")).unwrap();
+        let episode = rows("t", "train", 3, 6, 4);
+        cache.write_episode(&episode, &source()).unwrap();
+        // Rewrite the file with its rows reversed, as another tool might.
+        let path = cache.episode_path("t", "train", 3);
+        let batch = episode.to_record_batch().unwrap();
+        let reversed = arrow::array::UInt32Array::from_iter_values((0..6).rev());
+        let columns = batch
+            .columns()
+            .iter()
+            .map(|c| arrow::compute::take(c, &reversed, None).unwrap())
+            .collect();
+        let shuffled = arrow::array::RecordBatch::try_new(batch.schema(), columns).unwrap();
+        let file = File::create(&path).unwrap();
+        let mut writer = ArrowWriter::try_new(file, shuffled.schema(), None).unwrap();
+        writer.write(&shuffled).unwrap();
+        writer.close().unwrap();
+        assert_eq!(read_episode_file(&path).unwrap(), episode);
+    }
+
+    #[test]
     fn a_cache_of_another_key_is_refused() {
         let dir = tempfile::tempdir().unwrap();
         Cache::open_or_create(dir.path(), &key(), 5, Path::new("a")).unwrap();

@@ -106,28 +106,65 @@ fn list(dir: Option<&Path>, json: bool) -> anyhow::Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(ExitCode::SUCCESS);
     }
-    let looked = match dir.map(Path::to_path_buf).or_else(|| std::env::var_os(encoders::WEIGHTS_ENV).map(PathBuf::from)) {
+    let looked = match dir
+        .map(Path::to_path_buf)
+        .or_else(|| std::env::var_os(encoders::WEIGHTS_ENV).map(PathBuf::from))
+    {
         Some(d) => format!("weights looked up in {}", d.display()),
-        None => format!("no weights directory (--weights DIR or ${})", encoders::WEIGHTS_ENV),
+        None => format!(
+            "no weights directory (--weights DIR or ${})",
+            encoders::WEIGHTS_ENV
+        ),
     };
     println!("{looked}");
-    println!("{:<18} {:>5}  {:<26} {:<48} weights", "id", "dim", "architecture", "method");
+    println!(
+        "{:<18} {:>5}  {:<26} {:<48} weights",
+        "id", "dim", "architecture", "method"
+    );
     for (e, status, _) in &rows {
-        println!("{:<18} {:>5}  {:<26} {:<48} {status}", e.id, e.arch.feature_dim(), e.arch.describe(), e.method);
+        println!(
+            "{:<18} {:>5}  {:<26} {:<48} {status}",
+            e.id,
+            e.arch.feature_dim(),
+            e.arch.describe(),
+            e.method
+        );
     }
     Ok(ExitCode::SUCCESS)
 }
 
 fn inspect(file: &Path, only: Option<&str>, max_keys: usize) -> anyhow::Result<ExitCode> {
     let checkpoint = Checkpoint::open(file)?;
-    println!("{}: {:?}, {} tensors", file.display(), checkpoint.format, checkpoint.entries.len());
+    println!(
+        "{}: {:?}, {} tensors",
+        file.display(),
+        checkpoint.format,
+        checkpoint.entries.len()
+    );
     for (nesting, count) in checkpoint.nestings() {
-        let shown = if nesting.is_empty() { "<root>" } else { nesting.as_str() };
+        let shown = if nesting.is_empty() {
+            "<root>"
+        } else {
+            nesting.as_str()
+        };
         println!("\nstate dict at {shown}: {count} tensors");
-        let entries: Vec<_> = checkpoint.entries.iter().filter(|e| e.nesting_path() == nesting).collect();
-        let limit = if max_keys == 0 { entries.len() } else { max_keys.min(entries.len()) };
+        let entries: Vec<_> = checkpoint
+            .entries
+            .iter()
+            .filter(|e| e.nesting_path() == nesting)
+            .collect();
+        let limit = if max_keys == 0 {
+            entries.len()
+        } else {
+            max_keys.min(entries.len())
+        };
         for e in &entries[..limit] {
-            println!("  {:<60} {:<18} {}", e.name, format!("{:?}", e.shape), e.dtype);
+            println!(
+                "  {:<60} {:<18} {}",
+                e.name,
+                format!("{:?}", e.shape),
+                e.dtype
+            );
         }
         if limit < entries.len() {
             println!("  … {} more (--keys 0 lists all)", entries.len() - limit);
@@ -135,7 +172,10 @@ fn inspect(file: &Path, only: Option<&str>, max_keys: usize) -> anyhow::Result<E
     }
     let candidates: Vec<registry::Entry> = match only {
         Some(id) => vec![encoders::entry(id)?],
-        None => registry::entries().into_iter().filter(|e| e.layout.is_some()).collect(),
+        None => registry::entries()
+            .into_iter()
+            .filter(|e| e.layout.is_some())
+            .collect(),
     };
     println!("\nlayouts:");
     let mut fits = Vec::new();
@@ -152,7 +192,11 @@ fn inspect(file: &Path, only: Option<&str>, max_keys: usize) -> anyhow::Result<E
     if fits.is_empty() && only.is_none() {
         println!("  no PVR layout fits (use --pvr ID to see why one does not)");
     }
-    Ok(if fits.is_empty() { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+    Ok(if fits.is_empty() {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    })
 }
 
 fn convert(file: &Path, id: &str, out: &Path, python: Option<String>) -> anyhow::Result<ExitCode> {
@@ -168,15 +212,23 @@ fn convert(file: &Path, id: &str, out: &Path, python: Option<String>) -> anyhow:
             let script = workdir.path().join("convert_checkpoint.py");
             std::fs::write(&script, CONVERTER).context("writing the converter script")?;
             let resaved = workdir.path().join("resaved.pth");
-            eprintln!("{}: {reason}\nrunning {python} scripts/convert_checkpoint.py", file.display());
+            eprintln!(
+                "{}: {reason}\nrunning {python} scripts/convert_checkpoint.py",
+                file.display()
+            );
             let status = std::process::Command::new(&python)
                 .arg(&script)
                 .arg(file)
                 .arg(&resaved)
                 .status()
-                .with_context(|| format!("running {python} (set --python to a Python with torch)"))?;
+                .with_context(|| {
+                    format!("running {python} (set --python to a Python with torch)")
+                })?;
             if !status.success() {
-                bail!("{python} scripts/convert_checkpoint.py failed ({status}) on {}", file.display());
+                bail!(
+                    "{python} scripts/convert_checkpoint.py failed ({status}) on {}",
+                    file.display()
+                );
             }
             resaved
         }
@@ -185,9 +237,15 @@ fn convert(file: &Path, id: &str, out: &Path, python: Option<String>) -> anyhow:
     let tensors = encoders::read_weights(&entry, &readable)?;
     let tmp = out.with_extension("safetensors.tmp");
     let map: std::collections::HashMap<String, candle_core::Tensor> = tensors.into_iter().collect();
-    candle_core::safetensors::save(&map, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, out).with_context(|| format!("renaming {} to {}", tmp.display(), out.display()))?;
-    println!("{}: {} tensors in {id}'s canonical layout", out.display(), map.len());
+    candle_core::safetensors::save(&map, &tmp)
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, out)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), out.display()))?;
+    println!(
+        "{}: {} tensors in {id}'s canonical layout",
+        out.display(),
+        map.len()
+    );
     Ok(ExitCode::SUCCESS)
 }
 
@@ -200,8 +258,14 @@ fn synth(id: &str, out: &Path) -> anyhow::Result<ExitCode> {
     let tensors: BTreeMap<String, candle_core::Tensor> = closed_form::state_dict(&expected)?;
     let map: std::collections::HashMap<String, candle_core::Tensor> = tensors.into_iter().collect();
     let tmp = out.with_extension("safetensors.tmp");
-    candle_core::safetensors::save(&map, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, out).with_context(|| format!("renaming {} to {}", tmp.display(), out.display()))?;
-    println!("{}: closed-form weights for {id} ({} tensors)", out.display(), map.len());
+    candle_core::safetensors::save(&map, &tmp)
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, out)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), out.display()))?;
+    println!(
+        "{}: closed-form weights for {id} ({} tensors)",
+        out.display(),
+        map.len()
+    );
     Ok(ExitCode::SUCCESS)
 }

@@ -60,7 +60,8 @@ fn bad(path: &Path, reason: impl Into<String>) -> Error {
     }
 }
 
-const CONVERT_HINT: &str = "convert it to safetensors with `pvrkit pvr convert FILE --pvr ID` (needs Python with torch)";
+const CONVERT_HINT: &str =
+    "convert it to safetensors with `pvrkit pvr convert FILE --pvr ID` (needs Python with torch)";
 
 impl Checkpoint {
     /// Opens `path`, listing its tensors. The format is told by content, not extension.
@@ -81,7 +82,10 @@ impl Checkpoint {
         if n == 9 && magic[8] == b'{' {
             return open_safetensors(path);
         }
-        Err(bad(path, "neither safetensors nor a zip-format torch.save file"))
+        Err(bad(
+            path,
+            "neither safetensors nor a zip-format torch.save file",
+        ))
     }
 
     /// The nestings (dotted key paths) that hold tensors, with how many each.
@@ -103,18 +107,30 @@ impl Checkpoint {
             .ok_or_else(|| {
                 let found: Vec<String> = nestings
                     .iter()
-                    .map(|(n, k)| format!("{} ({k} tensors)", if n.is_empty() { "<root>" } else { n }))
+                    .map(|(n, k)| {
+                        format!("{} ({k} tensors)", if n.is_empty() { "<root>" } else { n })
+                    })
                     .collect();
                 let wanted: Vec<String> = candidates
                     .iter()
-                    .map(|c| if c.is_empty() { "<root>".to_string() } else { format!("{c:?}") })
+                    .map(|c| {
+                        if c.is_empty() {
+                            "<root>".to_string()
+                        } else {
+                            format!("{c:?}")
+                        }
+                    })
                     .collect();
                 bad(
                     &self.path,
                     format!(
                         "no state dict at {}; the file holds tensors at: {}",
                         wanted.join(" or "),
-                        if found.is_empty() { "nowhere".to_string() } else { found.join(", ") }
+                        if found.is_empty() {
+                            "nowhere".to_string()
+                        } else {
+                            found.join(", ")
+                        }
                     ),
                 )
             })?;
@@ -163,7 +179,8 @@ fn to_f32(path: &Path, name: &str, t: Tensor) -> Result<Option<Tensor>> {
 
 fn open_safetensors(path: &Path) -> Result<Checkpoint> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(path, format!("safetensors: {e}")))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| bad(path, format!("safetensors: {e}")))?;
     let mut entries: Vec<Entry> = st
         .tensors()
         .into_iter()
@@ -185,14 +202,23 @@ fn open_safetensors(path: &Path) -> Result<Checkpoint> {
 
 fn open_torch_zip(path: &Path) -> Result<Checkpoint> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file)).map_err(|e| bad(path, format!("zip: {e}")))?;
+    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
+        .map_err(|e| bad(path, format!("zip: {e}")))?;
     let names: Vec<String> = zip
         .file_names()
         .map(|n| n.map(|c| c.into_owned()))
         .collect::<std::result::Result<_, _>>()
         .map_err(|e| bad(path, format!("zip: {e}")))?;
-    if names.iter().any(|n| n.ends_with("constants.pkl") || n.contains("/code/")) {
-        return Err(bad(path, format!("a TorchScript archive (e.g. OpenAI's CLIP .pt), not a state dict; {CONVERT_HINT}")));
+    if names
+        .iter()
+        .any(|n| n.ends_with("constants.pkl") || n.contains("/code/"))
+    {
+        return Err(bad(
+            path,
+            format!(
+                "a TorchScript archive (e.g. OpenAI's CLIP .pt), not a state dict; {CONVERT_HINT}"
+            ),
+        ));
     }
     let pkl = names
         .iter()
@@ -200,12 +226,20 @@ fn open_torch_zip(path: &Path) -> Result<Checkpoint> {
         .ok_or_else(|| bad(path, "zip archive without data.pkl: not a torch.save file"))?
         .clone();
     let dir = PathBuf::from(pkl.trim_end_matches(".pkl"));
-    let mut reader = std::io::BufReader::new(zip.by_name(&pkl).map_err(|e| bad(path, e.to_string()))?);
+    let mut reader =
+        std::io::BufReader::new(zip.by_name(&pkl).map_err(|e| bad(path, e.to_string()))?);
     let mut stack = Stack::empty();
-    stack.read_loop(&mut reader).map_err(|e| bad(path, format!("unpickling {pkl}: {e}")))?;
-    let root = stack.finalize().map_err(|e| bad(path, format!("unpickling {pkl}: {e}")))?;
+    stack
+        .read_loop(&mut reader)
+        .map_err(|e| bad(path, format!("unpickling {pkl}: {e}")))?;
+    let root = stack
+        .finalize()
+        .map_err(|e| bad(path, format!("unpickling {pkl}: {e}")))?;
     if !matches!(root, Object::Dict(_)) {
-        return Err(bad(path, format!("the pickled object is not a dict (a whole pickled model?); {CONVERT_HINT}")));
+        return Err(bad(
+            path,
+            format!("the pickled object is not a dict (a whole pickled model?); {CONVERT_HINT}"),
+        ));
     }
     let mut found = Vec::new();
     walk(root, &mut Vec::new(), &dir, &mut found);
@@ -230,7 +264,12 @@ fn open_torch_zip(path: &Path) -> Result<Checkpoint> {
 }
 
 /// Collects every tensor of nested dicts, with the keys leading to it.
-fn walk(obj: Object, nesting: &mut Vec<String>, dir: &Path, out: &mut Vec<(Vec<String>, TensorInfo)>) {
+fn walk(
+    obj: Object,
+    nesting: &mut Vec<String>,
+    dir: &Path,
+    out: &mut Vec<(Vec<String>, TensorInfo)>,
+) {
     let Object::Dict(items) = obj else { return };
     for (key, value) in items {
         let key = match key {
@@ -271,22 +310,29 @@ fn read_torch_tensor<R: std::io::Read + std::io::Seek>(
         let start = layout.start_offset() * size;
         storage
             .get(start..start + count * size)
-            .ok_or_else(|| bad(path, format!("{}: storage shorter than its shape {dims:?}", info.name)))?
+            .ok_or_else(|| {
+                bad(
+                    path,
+                    format!("{}: storage shorter than its shape {dims:?}", info.name),
+                )
+            })?
             .to_vec()
     } else {
         // A strided view (e.g. a saved transpose): gather element by element.
         let mut out = Vec::with_capacity(count * size);
         for index in strided_offsets(layout.dims(), layout.stride(), layout.start_offset()) {
             let at = index * size;
-            out.extend_from_slice(
-                storage
-                    .get(at..at + size)
-                    .ok_or_else(|| bad(path, format!("{}: strided view outside its storage", info.name)))?,
-            );
+            out.extend_from_slice(storage.get(at..at + size).ok_or_else(|| {
+                bad(
+                    path,
+                    format!("{}: strided view outside its storage", info.name),
+                )
+            })?);
         }
         out
     };
-    Tensor::from_raw_buffer(&bytes, info.dtype, &dims, &Device::Cpu).map_err(|e| bad(path, format!("{}: {e}", info.name)))
+    Tensor::from_raw_buffer(&bytes, info.dtype, &dims, &Device::Cpu)
+        .map_err(|e| bad(path, format!("{}: {e}", info.name)))
 }
 
 /// Element offsets of a strided view, in row-major order of its shape.
@@ -345,7 +391,11 @@ pub struct Normalised {
 
 impl Layout {
     /// Applies the rules to a loaded state dict.
-    pub fn normalise(&self, nesting: String, tensors: BTreeMap<String, Tensor>) -> Result<(BTreeMap<String, Tensor>, Normalised)> {
+    pub fn normalise(
+        &self,
+        nesting: String,
+        tensors: BTreeMap<String, Tensor>,
+    ) -> Result<(BTreeMap<String, Tensor>, Normalised)> {
         let mut report = Normalised {
             nesting,
             ..Default::default()
@@ -380,8 +430,12 @@ impl Layout {
         report.selected_prefix = selected.map(|s| s.to_string());
         let out = match self.rename {
             Rename::None => out,
-            Rename::MmactionResnet => out.into_iter().map(|(k, t)| (mmaction_to_torchvision(&k), t)).collect(),
-            Rename::HfClip => hf_clip_to_openai(out, &mut report.dropped).map_err(|e| Error::InvalidArgument(e.to_string()))?,
+            Rename::MmactionResnet => out
+                .into_iter()
+                .map(|(k, t)| (mmaction_to_torchvision(&k), t))
+                .collect(),
+            Rename::HfClip => hf_clip_to_openai(out, &mut report.dropped)
+                .map_err(|e| Error::InvalidArgument(e.to_string()))?,
         };
         Ok((out, report))
     }
@@ -395,9 +449,13 @@ pub fn mmaction_to_torchvision(name: &str) -> String {
     match parts.as_slice() {
         ["conv1", "conv", tail] => format!("conv1.{tail}"),
         ["conv1", "bn", tail] => format!("bn1.{tail}"),
-        [layer, block, "downsample", "conv", tail] => format!("{layer}.{block}.downsample.0.{tail}"),
+        [layer, block, "downsample", "conv", tail] => {
+            format!("{layer}.{block}.downsample.0.{tail}")
+        }
         [layer, block, "downsample", "bn", tail] => format!("{layer}.{block}.downsample.1.{tail}"),
-        [layer, block, conv, "conv", tail] if conv.starts_with("conv") => format!("{layer}.{block}.{conv}.{tail}"),
+        [layer, block, conv, "conv", tail] if conv.starts_with("conv") => {
+            format!("{layer}.{block}.{conv}.{tail}")
+        }
         [layer, block, conv, "bn", tail] if conv.starts_with("conv") => {
             format!("{layer}.{block}.bn{}.{tail}", &conv[4..])
         }
@@ -445,9 +503,13 @@ fn hf_clip_to_openai(
                         "v_proj" => Some(2),
                         _ => None,
                     };
-                    if let Some((proj, kind)) = tail.strip_prefix("self_attn.").and_then(|s| s.split_once('.')) {
+                    if let Some((proj, kind)) = tail
+                        .strip_prefix("self_attn.")
+                        .and_then(|s| s.split_once('.'))
+                    {
                         if let Some(slot) = qkv_slot(proj) {
-                            let kind: &'static str = if kind == "weight" { "weight" } else { "bias" };
+                            let kind: &'static str =
+                                if kind == "weight" { "weight" } else { "bias" };
                             qkv.entry((i, kind)).or_default()[slot] = Some(t);
                             continue;
                         }
@@ -476,7 +538,10 @@ fn hf_clip_to_openai(
             parts => {
                 for (p, t) in ["q_proj", "k_proj", "v_proj"].iter().zip(parts) {
                     if let Some(t) = t {
-                        out.insert(format!("vision_model.encoder.layers.{i}.self_attn.{p}.{kind}"), t);
+                        out.insert(
+                            format!("vision_model.encoder.layers.{i}.self_attn.{p}.{kind}"),
+                            t,
+                        );
                     }
                 }
             }
@@ -487,8 +552,14 @@ fn hf_clip_to_openai(
 
 /// Checks a normalised state dict against the architecture's expected names and
 /// shapes; any missing, unexpected or misshapen key is an error naming them.
-pub fn check(id: &str, path: &Path, expected: &[(String, Vec<usize>)], found: &BTreeMap<String, Tensor>) -> Result<()> {
-    let expected_map: BTreeMap<&str, &Vec<usize>> = expected.iter().map(|(n, s)| (n.as_str(), s)).collect();
+pub fn check(
+    id: &str,
+    path: &Path,
+    expected: &[(String, Vec<usize>)],
+    found: &BTreeMap<String, Tensor>,
+) -> Result<()> {
+    let expected_map: BTreeMap<&str, &Vec<usize>> =
+        expected.iter().map(|(n, s)| (n.as_str(), s)).collect();
     let missing: Vec<String> = expected
         .iter()
         .filter(|(n, _)| !found.contains_key(n))
@@ -504,7 +575,8 @@ pub fn check(id: &str, path: &Path, expected: &[(String, Vec<usize>)], found: &B
         .iter()
         .filter_map(|(n, want)| {
             let t = found.get(n)?;
-            (t.dims() != want.as_slice()).then(|| format!("{n}: expected {want:?}, found {:?}", t.dims()))
+            (t.dims() != want.as_slice())
+                .then(|| format!("{n}: expected {want:?}, found {:?}", t.dims()))
         })
         .collect();
     if missing.is_empty() && unexpected.is_empty() && misshapen.is_empty() {
@@ -515,7 +587,11 @@ pub fn check(id: &str, path: &Path, expected: &[(String, Vec<usize>)], found: &B
             return None;
         }
         const SHOWN: usize = 12;
-        let mut s = format!("{} {what}: {}", items.len(), items[..items.len().min(SHOWN)].join(", "));
+        let mut s = format!(
+            "{} {what}: {}",
+            items.len(),
+            items[..items.len().min(SHOWN)].join(", ")
+        );
         if items.len() > SHOWN {
             s.push_str(&format!(", … ({} more)", items.len() - SHOWN));
         }
@@ -548,10 +624,25 @@ mod tests {
     #[test]
     fn mmaction_names_map_to_torchvision() {
         assert_eq!(mmaction_to_torchvision("conv1.conv.weight"), "conv1.weight");
-        assert_eq!(mmaction_to_torchvision("conv1.bn.running_var"), "bn1.running_var");
-        assert_eq!(mmaction_to_torchvision("layer2.0.conv3.bn.bias"), "layer2.0.bn3.bias");
-        assert_eq!(mmaction_to_torchvision("layer2.0.conv3.conv.weight"), "layer2.0.conv3.weight");
-        assert_eq!(mmaction_to_torchvision("layer4.0.downsample.bn.weight"), "layer4.0.downsample.1.weight");
-        assert_eq!(mmaction_to_torchvision("layer1.0.conv1.weight"), "layer1.0.conv1.weight");
+        assert_eq!(
+            mmaction_to_torchvision("conv1.bn.running_var"),
+            "bn1.running_var"
+        );
+        assert_eq!(
+            mmaction_to_torchvision("layer2.0.conv3.bn.bias"),
+            "layer2.0.bn3.bias"
+        );
+        assert_eq!(
+            mmaction_to_torchvision("layer2.0.conv3.conv.weight"),
+            "layer2.0.conv3.weight"
+        );
+        assert_eq!(
+            mmaction_to_torchvision("layer4.0.downsample.bn.weight"),
+            "layer4.0.downsample.1.weight"
+        );
+        assert_eq!(
+            mmaction_to_torchvision("layer1.0.conv1.weight"),
+            "layer1.0.conv1.weight"
+        );
     }
 }

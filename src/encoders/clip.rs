@@ -76,15 +76,27 @@ impl ClipConfig {
         v
     }
 
-    pub fn build(&self, w: &BTreeMap<String, Tensor>, device: &Device) -> candle_core::Result<VisionTransformer> {
+    pub fn build(
+        &self,
+        w: &BTreeMap<String, Tensor>,
+        device: &Device,
+    ) -> candle_core::Result<VisionTransformer> {
         let get = |n: &str| get(w, n);
         let mut blocks = Vec::with_capacity(self.depth);
         for i in 0..self.depth {
             let b = |n: &str| get(&format!("transformer.resblocks.{i}.{n}"));
             blocks.push(Block {
                 norm1: LayerNorm::new(b("ln_1.weight")?, b("ln_1.bias")?, EPS, device)?,
-                qkv: Linear::new(b("attn.in_proj_weight")?, Some(b("attn.in_proj_bias")?), device)?,
-                proj: Linear::new(b("attn.out_proj.weight")?, Some(b("attn.out_proj.bias")?), device)?,
+                qkv: Linear::new(
+                    b("attn.in_proj_weight")?,
+                    Some(b("attn.in_proj_bias")?),
+                    device,
+                )?,
+                proj: Linear::new(
+                    b("attn.out_proj.weight")?,
+                    Some(b("attn.out_proj.bias")?),
+                    device,
+                )?,
                 ls1: None,
                 norm2: LayerNorm::new(b("ln_2.weight")?, b("ln_2.bias")?, EPS, device)?,
                 fc1: Linear::new(b("mlp.c_fc.weight")?, Some(b("mlp.c_fc.bias")?), device)?,
@@ -101,7 +113,12 @@ impl ClipConfig {
                 patch_bias: None,
                 cls: get("class_embedding")?,
                 pos: get("positional_embedding")?,
-                pre_norm: Some(LayerNorm::new(get("ln_pre.weight")?, get("ln_pre.bias")?, EPS, device)?),
+                pre_norm: Some(LayerNorm::new(
+                    get("ln_pre.weight")?,
+                    get("ln_pre.bias")?,
+                    EPS,
+                    device,
+                )?),
                 blocks,
                 norm: LayerNorm::new(get("ln_post.weight")?, get("ln_post.bias")?, EPS, device)?,
                 proj: Some(get("proj")?),

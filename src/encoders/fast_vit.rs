@@ -103,23 +103,35 @@ fn matmul_bias(a: &[f32], m: usize, layer: &Dense, dst: &mut [f32]) {
 }
 
 fn layer_norm(x: &[f32], dim: usize, norm: &Norm, out: &mut [f32]) {
-    out.par_chunks_mut(dim).zip(x.par_chunks(dim)).for_each(|(o, row)| {
-        let n = dim as f32;
-        let mean = row.iter().sum::<f32>() / n;
-        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
-        let inv = 1.0 / (var + norm.eps).sqrt();
-        for ((o, v), (w, b)) in o.iter_mut().zip(row).zip(norm.weight.iter().zip(&norm.bias)) {
-            *o = (v - mean) * inv * w + b;
-        }
-    });
+    out.par_chunks_mut(dim)
+        .zip(x.par_chunks(dim))
+        .for_each(|(o, row)| {
+            let n = dim as f32;
+            let mean = row.iter().sum::<f32>() / n;
+            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+            let inv = 1.0 / (var + norm.eps).sqrt();
+            for ((o, v), (w, b)) in o
+                .iter_mut()
+                .zip(row)
+                .zip(norm.weight.iter().zip(&norm.bias))
+            {
+                *o = (v - mean) * inv * w + b;
+            }
+        });
 }
 
 /// `x += gamma * y` (gamma per channel, or 1).
 fn residual(x: &mut [f32], y: &[f32], dim: usize, gamma: Option<&[f32]>) {
-    x.par_chunks_mut(dim).zip(y.par_chunks(dim)).for_each(|(x, y)| match gamma {
-        Some(g) => x.iter_mut().zip(y).zip(g).for_each(|((x, y), g)| *x += g * y),
-        None => x.iter_mut().zip(y).for_each(|(x, y)| *x += y),
-    });
+    x.par_chunks_mut(dim)
+        .zip(y.par_chunks(dim))
+        .for_each(|(x, y)| match gamma {
+            Some(g) => x
+                .iter_mut()
+                .zip(y)
+                .zip(g)
+                .for_each(|((x, y), g)| *x += g * y),
+            None => x.iter_mut().zip(y).for_each(|(x, y)| *x += y),
+        });
 }
 
 /// A raw pointer that rayon tasks writing disjoint parts may share.
@@ -139,16 +151,20 @@ impl FastVit {
         // Patches as rows of (c, y, x), the conv weight's order.
         let pp = 3 * p * p;
         let mut patches = vec![0f32; n * l * pp];
-        patches.par_chunks_mut(pp).enumerate().for_each(|(row, out)| {
-            let (b, cell) = (row / l, row % l);
-            let (gy, gx) = (cell / g, cell % g);
-            for c in 0..3 {
-                for yy in 0..p {
-                    let src = ((b * 3 + c) * self.image + gy * p + yy) * self.image + gx * p;
-                    out[(c * p + yy) * p..(c * p + yy + 1) * p].copy_from_slice(&x[src..src + p]);
+        patches
+            .par_chunks_mut(pp)
+            .enumerate()
+            .for_each(|(row, out)| {
+                let (b, cell) = (row / l, row % l);
+                let (gy, gx) = (cell / g, cell % g);
+                for c in 0..3 {
+                    for yy in 0..p {
+                        let src = ((b * 3 + c) * self.image + gy * p + yy) * self.image + gx * p;
+                        out[(c * p + yy) * p..(c * p + yy + 1) * p]
+                            .copy_from_slice(&x[src..src + p]);
+                    }
                 }
-            }
-        });
+            });
         let mut emb = vec![0f32; n * l * d];
         matmul_bias(&patches, n * l, &self.patch_embed, &mut emb);
         drop(patches);
@@ -158,7 +174,9 @@ impl FastVit {
             for (i, tok) in img[d..].chunks_mut(d).enumerate() {
                 let e = &emb[(b * l + i) * d..(b * l + i + 1) * d];
                 let pos = &self.pos[i * d..(i + 1) * d];
-                tok.iter_mut().zip(e.iter().zip(pos)).for_each(|(o, (e, p))| *o = e + p);
+                tok.iter_mut()
+                    .zip(e.iter().zip(pos))
+                    .for_each(|(o, (e, p))| *o = e + p);
             }
         });
         drop(emb);
@@ -183,14 +201,26 @@ impl FastVit {
             for start in (0..m).step_by(MLP_ROWS) {
                 let rows = MLP_ROWS.min(m - start);
                 let hid = &mut hidden[..rows * mlp];
-                matmul_bias(&normed[start * d..(start + rows) * d], rows, &block.fc1, hid);
+                matmul_bias(
+                    &normed[start * d..(start + rows) * d],
+                    rows,
+                    &block.fc1,
+                    hid,
+                );
                 self.activation(hid);
-                matmul_bias(hid, rows, &block.fc2, &mut projected[start * d..(start + rows) * d]);
+                matmul_bias(
+                    hid,
+                    rows,
+                    &block.fc2,
+                    &mut projected[start * d..(start + rows) * d],
+                );
             }
             residual(&mut h, &projected, d, block.ls2.as_deref());
         }
         // The class tokens, normed, then projected (CLIP).
-        let cls: Vec<f32> = (0..n).flat_map(|b| h[b * t * d..b * t * d + d].to_vec()).collect();
+        let cls: Vec<f32> = (0..n)
+            .flat_map(|b| h[b * t * d..b * t * d + d].to_vec())
+            .collect();
         let mut out = vec![0f32; n * d];
         layer_norm(&cls, d, &self.norm, &mut out);
         match &self.proj {
@@ -210,7 +240,9 @@ impl FastVit {
                 *v = if quick {
                     *v / (1.0 + (-1.702 * *v).exp())
                 } else {
-                    (candle_core::cpu::erf::erf_f32(*v * std::f32::consts::FRAC_1_SQRT_2) + 1.0) * 0.5 * *v
+                    (candle_core::cpu::erf::erf_f32(*v * std::f32::consts::FRAC_1_SQRT_2) + 1.0)
+                        * 0.5
+                        * *v
                 };
             }
         });
@@ -234,12 +266,24 @@ impl FastVit {
                 unsafe {
                     // scores[i, j] = scale * q_i · k_j
                     gemm::gemm(
-                        t, t, hd,
-                        scores.as_mut_ptr(), 1, t as isize, false,
-                        qkv.as_ptr().add(q), 1, row,
-                        qkv.as_ptr().add(k), row, 1,
-                        0.0, scale,
-                        false, false, false,
+                        t,
+                        t,
+                        hd,
+                        scores.as_mut_ptr(),
+                        1,
+                        t as isize,
+                        false,
+                        qkv.as_ptr().add(q),
+                        1,
+                        row,
+                        qkv.as_ptr().add(k),
+                        row,
+                        1,
+                        0.0,
+                        scale,
+                        false,
+                        false,
+                        false,
                         Parallelism::None,
                     );
                 }
@@ -256,12 +300,24 @@ impl FastVit {
                 let dst = dst;
                 unsafe {
                     gemm::gemm(
-                        t, hd, t,
-                        dst.0.add(b * t * d + head * hd), 1, d as isize, false,
-                        scores.as_ptr(), 1, t as isize,
-                        qkv.as_ptr().add(v), 1, row,
-                        0.0, 1.0,
-                        false, false, false,
+                        t,
+                        hd,
+                        t,
+                        dst.0.add(b * t * d + head * hd),
+                        1,
+                        d as isize,
+                        false,
+                        scores.as_ptr(),
+                        1,
+                        t as isize,
+                        qkv.as_ptr().add(v),
+                        1,
+                        row,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
                         Parallelism::None,
                     );
                 }

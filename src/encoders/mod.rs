@@ -64,9 +64,14 @@ const WEIGHT_EXTENSIONS: [&str; 3] = ["safetensors", "pth", "pt"];
 
 /// Candidate weight files for `id` in `dir` (or `$PVRKIT_WEIGHTS`), in search order.
 pub fn weight_candidates(id: &str, dir: Option<&Path>) -> Vec<PathBuf> {
-    let dir = dir.map(Path::to_path_buf).or_else(|| std::env::var_os(WEIGHTS_ENV).map(PathBuf::from));
+    let dir = dir
+        .map(Path::to_path_buf)
+        .or_else(|| std::env::var_os(WEIGHTS_ENV).map(PathBuf::from));
     match dir {
-        Some(d) => WEIGHT_EXTENSIONS.iter().map(|e| d.join(format!("{id}.{e}"))).collect(),
+        Some(d) => WEIGHT_EXTENSIONS
+            .iter()
+            .map(|e| d.join(format!("{id}.{e}")))
+            .collect(),
         None => vec![],
     }
 }
@@ -143,20 +148,35 @@ pub fn read_weights(entry: &Entry, path: &Path) -> Result<BTreeMap<String, Tenso
         // A file already in canonical names at the root (from `pvr convert` or
         // `pvr synth-weights`) fits too; otherwise the published layout's error says most.
         Err(error) => match checkpoint.load(&[""]) {
-            Ok((_, root)) if checkpoint::check(entry.id, path, &expected, &root).is_ok() => Ok(root),
+            Ok((_, root)) if checkpoint::check(entry.id, path, &expected, &root).is_ok() => {
+                Ok(root)
+            }
             _ => Err(error),
         },
     }
 }
 
 /// Builds `entry`'s encoder from canonical, checked tensors.
-pub fn build(entry: &Entry, tensors: &BTreeMap<String, Tensor>, device: &Device) -> Result<Box<dyn Encoder>> {
+pub fn build(
+    entry: &Entry,
+    tensors: &BTreeMap<String, Tensor>,
+    device: &Device,
+) -> Result<Box<dyn Encoder>> {
     let id = entry.id;
     let net = match &entry.arch {
         Arch::Pixels => return Ok(Box::new(pixels::Pixels)),
-        Arch::Resnet(c) => Net::Resnet(resnet::ResNet::new(c, tensors, device).map_err(|e| model_error(id, "building ResNet", e))?),
-        Arch::Vit(c) => Net::Vit(c.build(tensors, device).map_err(|e| model_error(id, "building ViT", e))?),
-        Arch::Clip(c) => Net::Vit(c.build(tensors, device).map_err(|e| model_error(id, "building CLIP", e))?),
+        Arch::Resnet(c) => Net::Resnet(
+            resnet::ResNet::new(c, tensors, device)
+                .map_err(|e| model_error(id, "building ResNet", e))?,
+        ),
+        Arch::Vit(c) => Net::Vit(
+            c.build(tensors, device)
+                .map_err(|e| model_error(id, "building ViT", e))?,
+        ),
+        Arch::Clip(c) => Net::Vit(
+            c.build(tensors, device)
+                .map_err(|e| model_error(id, "building CLIP", e))?,
+        ),
     };
     let preprocess = entry
         .preprocess
@@ -241,7 +261,11 @@ impl Encoder for Network {
         }
         let (data, w, h) = self.preprocess.apply_batch(frames)?;
         let run = || -> candle_core::Result<Vec<f32>> {
-            let x = Tensor::from_vec(data, (frames.len(), 3, h as usize, w as usize), &self.device)?;
+            let x = Tensor::from_vec(
+                data,
+                (frames.len(), 3, h as usize, w as usize),
+                &self.device,
+            )?;
             let y = self.forward(&x)?;
             y.to_dtype(DType::F32)?.flatten_all()?.to_vec1()
         };

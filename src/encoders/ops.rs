@@ -13,18 +13,31 @@ pub struct Conv2d {
 }
 
 impl Conv2d {
-    pub fn new(weight: Tensor, bias: Option<Tensor>, stride: usize, padding: usize, device: &Device) -> candle_core::Result<Self> {
+    pub fn new(
+        weight: Tensor,
+        bias: Option<Tensor>,
+        stride: usize,
+        padding: usize,
+        device: &Device,
+    ) -> candle_core::Result<Self> {
         let out = weight.dim(0)?;
         Ok(Conv2d {
             weight: weight.to_device(device)?,
-            bias: bias.map(|b| b.reshape((1, out, 1, 1))?.to_device(device)).transpose()?,
+            bias: bias
+                .map(|b| b.reshape((1, out, 1, 1))?.to_device(device))
+                .transpose()?,
             stride,
             padding,
         })
     }
 
     /// `relu(conv(x) + bias + residual)` (each part optional), NCHW.
-    pub fn forward(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> candle_core::Result<Tensor> {
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> candle_core::Result<Tensor> {
         let mut y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
         if let Some(b) = &self.bias {
             y = y.broadcast_add(b)?;
@@ -42,7 +55,9 @@ impl Conv2d {
 /// `MaxPool2d(3, stride 2, padding 1)` on non-negative input (after a ReLU),
 /// where zero padding gives the same result as torch's -inf padding.
 pub fn max_pool_3x3_s2_p1(x: &Tensor) -> candle_core::Result<Tensor> {
-    x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?.max_pool2d_with_stride(3, 2)
+    x.pad_with_zeros(2, 1, 1)?
+        .pad_with_zeros(3, 1, 1)?
+        .max_pool2d_with_stride(3, 2)
 }
 
 /// `AdaptiveAvgPool2d(1)` + flatten: [N, C, H, W] → [N, C].

@@ -88,7 +88,13 @@ mod tests {
                 data[(y * 128 + x) * 3] = (y * 4 + x) as u8;
             }
         }
-        let f = Pixels.encode(&[RgbImage { width: 128, height: 128, data }]).unwrap();
+        let f = Pixels
+            .encode(&[RgbImage {
+                width: 128,
+                height: 128,
+                data,
+            }])
+            .unwrap();
         assert_eq!(f.len(), 3072);
         assert!((f[0] - 7.5 / 255.0).abs() < 1e-7);
         assert_eq!(f[1], 0.0);

@@ -157,7 +157,9 @@ pub fn pil_resize(image: &RgbImage, width: u32, height: u32, filter: Interpolati
             for x in 0..cur_w * 3 {
                 let mut acc: i32 = 1 << (PRECISION_BITS - 1);
                 for (i, &w) in k.iter().enumerate() {
-                    acc = acc.wrapping_add(i32::from(current[(start + i) * cur_w * 3 + x]).wrapping_mul(w));
+                    acc = acc.wrapping_add(
+                        i32::from(current[(start + i) * cur_w * 3 + x]).wrapping_mul(w),
+                    );
                 }
                 out[y * cur_w * 3 + x] = clip8(acc);
             }
@@ -177,7 +179,11 @@ pub fn resize_shorter(image: &RgbImage, size: u32, filter: Interpolation) -> Rgb
     let (w, h) = (u64::from(image.width), u64::from(image.height));
     let (short, long) = if w <= h { (w, h) } else { (h, w) };
     let new_long = ((u64::from(size) * long) as f64 / short as f64) as u32;
-    let (new_w, new_h) = if w <= h { (size, new_long) } else { (new_long, size) };
+    let (new_w, new_h) = if w <= h {
+        (size, new_long)
+    } else {
+        (new_long, size)
+    };
     pil_resize(image, new_w, new_h, filter)
 }
 
@@ -250,7 +256,13 @@ pub const HALF: [f32; 3] = [0.5, 0.5, 0.5];
 
 impl Preprocess {
     /// `Resize(resize, filter)` + `CenterCrop(crop)` + `ToTensor` + `Normalize(mean, std)`.
-    pub const fn resize_crop(resize: u32, filter: Interpolation, crop: u32, mean: [f32; 3], std: [f32; 3]) -> Self {
+    pub const fn resize_crop(
+        resize: u32,
+        filter: Interpolation,
+        crop: u32,
+        mean: [f32; 3],
+        std: [f32; 3],
+    ) -> Self {
         Preprocess {
             resize: Some((resize, filter)),
             crop: Some(crop),
@@ -283,7 +295,10 @@ impl Preprocess {
         let image = self.geometry(image)?;
         let plane = image.width as usize * image.height as usize;
         let divide = match self.range {
-            InputRange::Times255Div255IfMaxAbove2 => image.data.iter().any(|&v| (f32::from(v) / 255.0) * 255.0 > 2.0),
+            InputRange::Times255Div255IfMaxAbove2 => image
+                .data
+                .iter()
+                .any(|&v| (f32::from(v) / 255.0) * 255.0 > 2.0),
             _ => true,
         };
         let start = out.len();

@@ -7,7 +7,10 @@ use serde::Serialize;
 
 use super::checkpoint::{Layout, Rename};
 use super::clip::ClipConfig;
-use super::preprocess::{InputRange, Interpolation, Preprocess, CLIP_MEAN, CLIP_STD, HALF, IMAGENET_MEAN, IMAGENET_STD, SWAV_STD};
+use super::preprocess::{
+    InputRange, Interpolation, Preprocess, CLIP_MEAN, CLIP_STD, HALF, IMAGENET_MEAN, IMAGENET_STD,
+    SWAV_STD,
+};
 use super::resnet::ResNetConfig;
 use super::vit::VitConfig;
 
@@ -91,11 +94,23 @@ pub struct Entry {
 }
 
 const fn imagenet_bilinear() -> Preprocess {
-    Preprocess::resize_crop(256, Interpolation::Bilinear, 224, IMAGENET_MEAN, IMAGENET_STD)
+    Preprocess::resize_crop(
+        256,
+        Interpolation::Bilinear,
+        224,
+        IMAGENET_MEAN,
+        IMAGENET_STD,
+    )
 }
 
 const fn imagenet_bicubic() -> Preprocess {
-    Preprocess::resize_crop(256, Interpolation::Bicubic, 224, IMAGENET_MEAN, IMAGENET_STD)
+    Preprocess::resize_crop(
+        256,
+        Interpolation::Bicubic,
+        224,
+        IMAGENET_MEAN,
+        IMAGENET_STD,
+    )
 }
 
 const fn resnet50_with_fc(fc: usize) -> ResNetConfig {

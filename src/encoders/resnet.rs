@@ -82,12 +82,52 @@ impl ResNetConfig {
                 let cin = if b == 0 { inplanes } else { out };
                 if self.bottleneck {
                     // torchvision v1.5: the stride sits on the 3x3 convolution.
-                    v.push(ConvSpec::new(&format!("{p}.conv1"), &format!("{p}.bn1"), planes, cin, 1, 1, 0));
-                    v.push(ConvSpec::new(&format!("{p}.conv2"), &format!("{p}.bn2"), planes, planes, 3, stride, 1));
-                    v.push(ConvSpec::new(&format!("{p}.conv3"), &format!("{p}.bn3"), out, planes, 1, 1, 0));
+                    v.push(ConvSpec::new(
+                        &format!("{p}.conv1"),
+                        &format!("{p}.bn1"),
+                        planes,
+                        cin,
+                        1,
+                        1,
+                        0,
+                    ));
+                    v.push(ConvSpec::new(
+                        &format!("{p}.conv2"),
+                        &format!("{p}.bn2"),
+                        planes,
+                        planes,
+                        3,
+                        stride,
+                        1,
+                    ));
+                    v.push(ConvSpec::new(
+                        &format!("{p}.conv3"),
+                        &format!("{p}.bn3"),
+                        out,
+                        planes,
+                        1,
+                        1,
+                        0,
+                    ));
                 } else {
-                    v.push(ConvSpec::new(&format!("{p}.conv1"), &format!("{p}.bn1"), planes, cin, 3, stride, 1));
-                    v.push(ConvSpec::new(&format!("{p}.conv2"), &format!("{p}.bn2"), planes, planes, 3, 1, 1));
+                    v.push(ConvSpec::new(
+                        &format!("{p}.conv1"),
+                        &format!("{p}.bn1"),
+                        planes,
+                        cin,
+                        3,
+                        stride,
+                        1,
+                    ));
+                    v.push(ConvSpec::new(
+                        &format!("{p}.conv2"),
+                        &format!("{p}.bn2"),
+                        planes,
+                        planes,
+                        3,
+                        1,
+                        1,
+                    ));
                 }
                 if b == 0 && (stride != 1 || cin != out) {
                     v.push(ConvSpec::new(
@@ -135,7 +175,15 @@ struct ConvSpec {
 }
 
 impl ConvSpec {
-    fn new(conv: &str, bn: &str, out: usize, cin: usize, k: usize, stride: usize, padding: usize) -> Self {
+    fn new(
+        conv: &str,
+        bn: &str,
+        out: usize,
+        cin: usize,
+        k: usize,
+        stride: usize,
+        padding: usize,
+    ) -> Self {
         ConvSpec {
             conv: conv.into(),
             bn: bn.into(),
@@ -154,7 +202,11 @@ struct ConvBn {
 }
 
 impl ConvBn {
-    fn load(spec: &ConvSpec, w: &BTreeMap<String, Tensor>, device: &Device) -> candle_core::Result<Self> {
+    fn load(
+        spec: &ConvSpec,
+        w: &BTreeMap<String, Tensor>,
+        device: &Device,
+    ) -> candle_core::Result<Self> {
         let get = |name: String| {
             w.get(&name)
                 .cloned()
@@ -237,11 +289,16 @@ pub struct ResNet {
 
 impl ResNet {
     /// Builds the model from canonical-named tensors (already checked against `expected`).
-    pub fn new(config: &ResNetConfig, w: &BTreeMap<String, Tensor>, device: &Device) -> candle_core::Result<Self> {
+    pub fn new(
+        config: &ResNetConfig,
+        w: &BTreeMap<String, Tensor>,
+        device: &Device,
+    ) -> candle_core::Result<Self> {
         let specs = config.convs();
         let find = |name: &str| specs.iter().find(|s| s.conv == name);
         let load = |name: &str| -> candle_core::Result<ConvBn> {
-            let spec = find(name).ok_or_else(|| candle_core::Error::Msg(format!("no convolution {name}")))?;
+            let spec = find(name)
+                .ok_or_else(|| candle_core::Error::Msg(format!("no convolution {name}")))?;
             ConvBn::load(spec, w, device)
         };
         let stem = load("conv1")?;
@@ -274,7 +331,10 @@ impl ResNet {
                         .ok_or_else(|| candle_core::Error::Msg(format!("missing tensor {n}")))?
                         .to_device(device)
                 };
-                Some(candle_nn::Linear::new(get("fc.weight")?, Some(get("fc.bias")?)))
+                Some(candle_nn::Linear::new(
+                    get("fc.weight")?,
+                    Some(get("fc.bias")?),
+                ))
             }
             None => None,
         };
@@ -325,7 +385,10 @@ impl ResNet {
 /// torchvision-style random init, seeded from the project's own RNG (candle's
 /// CPU RNG can't be seeded): convolutions Kaiming-normal (fan_out, ReLU gain),
 /// BatchNorm weight 1, bias 0, running mean 0, variance 1.
-pub fn seeded_init(config: &ResNetConfig, seed: u64) -> candle_core::Result<BTreeMap<String, Tensor>> {
+pub fn seeded_init(
+    config: &ResNetConfig,
+    seed: u64,
+) -> candle_core::Result<BTreeMap<String, Tensor>> {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut normal = move || {
@@ -337,15 +400,16 @@ pub fn seeded_init(config: &ResNetConfig, seed: u64) -> candle_core::Result<BTre
     let mut w = BTreeMap::new();
     for (name, shape) in config.expected() {
         let n: usize = shape.iter().product();
-        let values: Vec<f32> = if name.ends_with("running_var") || (shape.len() == 1 && name.ends_with(".weight")) {
-            vec![1.0; n]
-        } else if shape.len() == 1 {
-            vec![0.0; n]
-        } else {
-            let fan_out = shape[0] * shape[2..].iter().product::<usize>();
-            let std = (2.0 / fan_out as f64).sqrt();
-            (0..n).map(|_| (normal() * std) as f32).collect()
-        };
+        let values: Vec<f32> =
+            if name.ends_with("running_var") || (shape.len() == 1 && name.ends_with(".weight")) {
+                vec![1.0; n]
+            } else if shape.len() == 1 {
+                vec![0.0; n]
+            } else {
+                let fan_out = shape[0] * shape[2..].iter().product::<usize>();
+                let std = (2.0 / fan_out as f64).sqrt();
+                (0..n).map(|_| (normal() * std) as f32).collect()
+            };
         w.insert(name, Tensor::from_vec(values, shape, &Device::Cpu)?);
     }
     Ok(w)

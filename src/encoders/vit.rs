@@ -75,7 +75,10 @@ impl VitConfig {
         let (d, m, p) = (self.dim, self.mlp, self.patch);
         let mut v = vec![
             ("cls_token".to_string(), vec![1, 1, d]),
-            ("pos_embed".to_string(), vec![1, self.pos_grid * self.pos_grid + 1, d]),
+            (
+                "pos_embed".to_string(),
+                vec![1, self.pos_grid * self.pos_grid + 1, d],
+            ),
             ("patch_embed.proj.weight".to_string(), vec![d, 3, p, p]),
             ("patch_embed.proj.bias".to_string(), vec![d]),
         ];
@@ -105,7 +108,11 @@ impl VitConfig {
     }
 
     /// Builds the model from canonical (timm) tensors.
-    pub fn build(&self, w: &BTreeMap<String, Tensor>, device: &Device) -> candle_core::Result<VisionTransformer> {
+    pub fn build(
+        &self,
+        w: &BTreeMap<String, Tensor>,
+        device: &Device,
+    ) -> candle_core::Result<VisionTransformer> {
         let get = |n: &str| get(w, n);
         let grid = self.grid();
         let pos = get("pos_embed")?;
@@ -129,11 +136,19 @@ impl VitConfig {
                 norm1: LayerNorm::new(b("norm1.weight")?, b("norm1.bias")?, self.eps, device)?,
                 qkv: Linear::new(b("attn.qkv.weight")?, Some(b("attn.qkv.bias")?), device)?,
                 proj: Linear::new(b("attn.proj.weight")?, Some(b("attn.proj.bias")?), device)?,
-                ls1: if self.layer_scale { Some(b("ls1.gamma")?.to_device(device)?) } else { None },
+                ls1: if self.layer_scale {
+                    Some(b("ls1.gamma")?.to_device(device)?)
+                } else {
+                    None
+                },
                 norm2: LayerNorm::new(b("norm2.weight")?, b("norm2.bias")?, self.eps, device)?,
                 fc1: Linear::new(b("mlp.fc1.weight")?, Some(b("mlp.fc1.bias")?), device)?,
                 fc2: Linear::new(b("mlp.fc2.weight")?, Some(b("mlp.fc2.bias")?), device)?,
-                ls2: if self.layer_scale { Some(b("ls2.gamma")?.to_device(device)?) } else { None },
+                ls2: if self.layer_scale {
+                    Some(b("ls2.gamma")?.to_device(device)?)
+                } else {
+                    None
+                },
             });
         }
         VisionTransformer::new(
@@ -267,7 +282,9 @@ impl Linear {
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let dims = x.dims().to_vec();
         let rows: usize = dims[..dims.len() - 1].iter().product();
-        let y = x.reshape((rows, dims[dims.len() - 1]))?.matmul(&self.weight_t)?;
+        let y = x
+            .reshape((rows, dims[dims.len() - 1]))?
+            .matmul(&self.weight_t)?;
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
             None => y,
@@ -286,7 +303,12 @@ pub(crate) struct LayerNorm {
 }
 
 impl LayerNorm {
-    pub fn new(weight: Tensor, bias: Tensor, eps: f64, device: &Device) -> candle_core::Result<Self> {
+    pub fn new(
+        weight: Tensor,
+        bias: Tensor,
+        eps: f64,
+        device: &Device,
+    ) -> candle_core::Result<Self> {
         Ok(LayerNorm {
             weight: weight.to_device(device)?,
             bias: bias.to_device(device)?,
@@ -425,11 +447,18 @@ impl VisionTransformer {
     pub(crate) fn new(p: Parts, device: &Device) -> candle_core::Result<Self> {
         let dim = p.patch_weight.dim(0)?;
         // The patch convolution is a matmul over flattened (c, y, x) patches.
-        let patch_embed = Linear::new(p.patch_weight.reshape((dim, 3 * p.patch * p.patch))?, p.patch_bias, device)?;
+        let patch_embed = Linear::new(
+            p.patch_weight.reshape((dim, 3 * p.patch * p.patch))?,
+            p.patch_bias,
+            device,
+        )?;
         let pos = p.pos.to_device(device)?;
         // The class token's position embedding is a constant: add it once.
         let cls_pos = (p.cls.to_device(device)? + pos.i(0)?)?.reshape((1, 1, dim))?;
-        let patch_pos = pos.narrow(0, 1, pos.dim(0)? - 1)?.unsqueeze(0)?.contiguous()?;
+        let patch_pos = pos
+            .narrow(0, 1, pos.dim(0)? - 1)?
+            .unsqueeze(0)?
+            .contiguous()?;
         let mut vit = VisionTransformer {
             patch: p.patch,
             image: p.image,
@@ -462,7 +491,11 @@ impl VisionTransformer {
     pub fn tokens(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let (n, c, h, w) = x.dims4()?;
         if c != 3 || h != self.image || w != self.image {
-            candle_core::bail!("expected [N, 3, {0}, {0}] input, got {1:?}", self.image, x.dims());
+            candle_core::bail!(
+                "expected [N, 3, {0}, {0}] input, got {1:?}",
+                self.image,
+                x.dims()
+            );
         }
         let p = self.patch;
         let g = self.image / p;
@@ -471,7 +504,10 @@ impl VisionTransformer {
             .permute((0, 2, 4, 1, 3, 5))?
             .contiguous()?
             .reshape((n, g * g, 3 * p * p))?;
-        let t = self.patch_embed.forward(&patches)?.broadcast_add(&self.pos)?;
+        let t = self
+            .patch_embed
+            .forward(&patches)?
+            .broadcast_add(&self.pos)?;
         let cls = self.cls_pos.broadcast_as((n, 1, self.dim))?;
         let mut t = Tensor::cat(&[&cls, &t], 1)?;
         if let Some(norm) = &self.pre_norm {
@@ -490,7 +526,11 @@ impl VisionTransformer {
         };
         let (n, c, h, w) = x.dims4()?;
         if c != 3 || h != self.image || w != self.image {
-            candle_core::bail!("expected [N, 3, {0}, {0}] input, got {1:?}", self.image, x.dims());
+            candle_core::bail!(
+                "expected [N, 3, {0}, {0}] input, got {1:?}",
+                self.image,
+                x.dims()
+            );
         }
         let out = fast.forward(&host(x)?, n);
         Tensor::from_vec(out, (n, self.output_dim()?), x.device())

@@ -1,0 +1,89 @@
+//! `pvrkit metrics` on a cache of the tiny recorded archive.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use common::{pvrkit, run_ok, scratch, tiny_archive};
+
+fn pixels_cache() -> &'static Path {
+    static CACHE: OnceLock<PathBuf> = OnceLock::new();
+    CACHE.get_or_init(|| {
+        let dir = scratch("metrics-pixels").join("cache");
+        run_ok(pvrkit().args([
+            "encode", "--archive", &tiny_archive().display().to_string(), "--pvr", "pixels",
+            "--cache", &dir.display().to_string(),
+        ]));
+        dir
+    })
+}
+
+fn metrics(extra: &[&str]) -> (String, serde_json::Value) {
+    let json = scratch(&format!("metrics-json-{}", extra.join("-"))).join("m.json");
+    let cache = pixels_cache().display().to_string();
+    let json_arg = json.display().to_string();
+    let mut args = vec!["metrics", "--cache", &cache, "--json", &json_arg];
+    args.extend_from_slice(extra);
+    let output = run_ok(pvrkit().args(&args));
+    let report = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    (String::from_utf8_lossy(&output.stdout).into_owned(), report)
+}
+
+#[test]
+fn the_table_and_the_json_hold_the_same_numbers() {
+    let (table, report) = metrics(&[]);
+    assert_eq!(report["pvr"], "pixels");
+    assert_eq!(report["split"], "train");
+    assert_eq!(report["augment"], "none");
+    assert_eq!(report["episodes"], 4);
+    let tasks = report["tasks"].as_array().unwrap();
+    assert_eq!(tasks.len(), 2);
+    for task in tasks {
+        let short = task["short_range"].as_f64().unwrap();
+        let long = task["long_range"].as_f64().unwrap();
+        assert!((-1.0..=1.0).contains(&short) && (0.0..=1.0).contains(&long));
+        // Pixels of one scene are far more alike over an episode than their changes are.
+        assert!(long > 0.9, "{long}");
+        let name = task["task"].as_str().unwrap();
+        let line = table.lines().find(|l| l.contains(name)).unwrap();
+        assert!(line.contains(&format!("{long:.4}")), "{line}");
+    }
+    let overall = report["long_range"].as_f64().unwrap();
+    let mean = tasks.iter().map(|t| t["long_range"].as_f64().unwrap()).sum::<f64>() / 2.0;
+    assert!((overall - mean).abs() < 1e-12, "the overall value averages the tasks");
+}
+
+#[test]
+fn augmentations_come_out_of_the_same_command() {
+    let (_, plain) = metrics(&[]);
+    let (_, te) = metrics(&["--augment", "te"]);
+    let (_, te_alone) = metrics(&["--augment", "te", "--only-augmentation"]);
+    let (_, flare) = metrics(&["--augment", "flare"]);
+    assert_eq!(te["dim"], 3072 + 64);
+    assert_eq!(te_alone["dim"], 64);
+    assert_eq!(flare["dim"], 3 * 3072);
+    assert_ne!(plain["short_range"], te["short_range"]);
+    // The TE vector alone does not depend on the PVR: only on episode lengths.
+    let long = te_alone["long_range"].as_f64().unwrap();
+    assert!(long < plain["long_range"].as_f64().unwrap());
+}
+
+#[test]
+fn bad_selections_are_clear_errors() {
+    let cache = pixels_cache().display().to_string();
+    let failing = |args: &[&str]| {
+        let output = pvrkit().args(["metrics", "--cache", &cache]).args(args).output().unwrap();
+        assert!(!output.status.success(), "{args:?} should fail");
+        String::from_utf8_lossy(&output.stderr).into_owned()
+    };
+    let stderr = failing(&["--split", "failed"]);
+    assert!(stderr.contains("'failed'") && stderr.contains("no episode"), "{stderr}");
+    let stderr = failing(&["--tasks", "assembly"]);
+    assert!(stderr.contains("assembly") && stderr.contains("drawer-open"), "{stderr}");
+    // The test split has one episode per task.
+    let stderr = failing(&["--split", "test"]);
+    assert!(stderr.contains("at least 2"), "{stderr}");
+    let output = pvrkit().args(["metrics", "--cache", "/nonexistent"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&output.stderr).contains("not a pvrkit feature cache"));
+}
