@@ -27,7 +27,8 @@ fn read_and_sum(cache: &Cache) -> anyhow::Result<(f64, usize)> {
     let mut sum = 0f64;
     let mut values = 0;
     for stored in cache.stored()? {
-        let reader = ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&stored.path)?)?.build()?;
+        let reader = ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&stored.path)?)?
+            .build()?;
         for batch in reader {
             let batch = batch?;
             let list = batch
@@ -81,6 +82,9 @@ fn main() -> anyhow::Result<()> {
         report.push(baseline / metrics);
     }
     report.sort_by(f64::total_cmp);
-    println!("median ratio metrics / read-and-sum: {:.2} (target >= 0.5); {gigabytes:.2} GB of features", report[1]);
+    println!(
+        "median ratio metrics / read-and-sum: {:.2} (target >= 0.5); {gigabytes:.2} GB of features",
+        report[1]
+    );
     Ok(())
 }

@@ -17,7 +17,9 @@ pub const TE_DIM: usize = 64;
 /// The TE scale parameter s.
 pub const TE_SCALE: f64 = 100.0;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Augmentation {
     /// The PVR features alone.
@@ -56,7 +58,8 @@ pub fn timestep_encoding(n: u32) -> [f32; TE_DIM] {
 pub fn timestep_encoding_paper_eq(n: u32) -> [f32; TE_DIM] {
     let mut out = [0.0; TE_DIM];
     for k in 0..TE_DIM / 2 {
-        let angle = 2f64.powi(k as i32) * std::f64::consts::PI * f64::from(n) / TE_SCALE.powi(k as i32);
+        let angle =
+            2f64.powi(k as i32) * std::f64::consts::PI * f64::from(n) / TE_SCALE.powi(k as i32);
         out[2 * k] = angle.sin() as f32;
         out[2 * k + 1] = angle.cos() as f32;
     }
@@ -80,7 +83,14 @@ impl Augmentation {
 
     /// Appends the augmentation vector of step `n` to `out`, given the
     /// features of steps n, n−1, n−2 (padded with the first frame).
-    fn push_extra(self, n: u32, current: &[f32], previous: &[f32], before: &[f32], out: &mut Vec<f32>) {
+    fn push_extra(
+        self,
+        n: u32,
+        current: &[f32],
+        previous: &[f32],
+        before: &[f32],
+        out: &mut Vec<f32>,
+    ) {
         match self {
             Augmentation::None => {}
             Augmentation::Te => out.extend_from_slice(&timestep_encoding(n)),
@@ -97,14 +107,24 @@ impl Augmentation {
     /// augmentation vectors alone (`rows × extra_dim(dim)`).
     pub fn apply_episode(self, features: &[f32], dim: usize, only_extra: bool) -> Vec<f32> {
         let rows = if dim == 0 { 0 } else { features.len() / dim };
-        let width = if only_extra { self.extra_dim(dim) } else { self.output_dim(dim) };
+        let width = if only_extra {
+            self.extra_dim(dim)
+        } else {
+            self.output_dim(dim)
+        };
         let mut out = Vec::with_capacity(rows * width);
         let row = |n: usize| &features[n * dim..(n + 1) * dim];
         for n in 0..rows {
             if !only_extra {
                 out.extend_from_slice(row(n));
             }
-            self.push_extra(n as u32, row(n), row(n.saturating_sub(1)), row(n.saturating_sub(2)), &mut out);
+            self.push_extra(
+                n as u32,
+                row(n),
+                row(n.saturating_sub(1)),
+                row(n.saturating_sub(2)),
+                &mut out,
+            );
         }
         out
     }
@@ -140,7 +160,8 @@ impl OnlineAugmenter {
         let before = self.before.clone().unwrap_or_else(|| previous.clone());
         let mut out = Vec::with_capacity(self.kind.output_dim(current.len()));
         out.extend_from_slice(current);
-        self.kind.push_extra(n, current, &previous, &before, &mut out);
+        self.kind
+            .push_extra(n, current, &previous, &before, &mut out);
         self.before = Some(previous);
         self.previous = Some(current.to_vec());
         out
@@ -200,7 +221,12 @@ mod tests {
     #[test]
     fn online_augmentation_equals_the_whole_episode_version() {
         let features: Vec<f32> = (0..5 * 3).map(|i| (i as f32 * 0.7).sin()).collect();
-        for kind in [Augmentation::None, Augmentation::Te, Augmentation::TePaperEq, Augmentation::Flare] {
+        for kind in [
+            Augmentation::None,
+            Augmentation::Te,
+            Augmentation::TePaperEq,
+            Augmentation::Flare,
+        ] {
             let whole = kind.apply_episode(&features, 3, false);
             let mut online = OnlineAugmenter::new(kind);
             for round in 0..2 {

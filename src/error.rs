@@ -99,7 +99,9 @@ pub enum Error {
         y_len: usize,
     },
 
-    #[error("{test}: {sample} is constant (every value is {value}), so the correlation is undefined")]
+    #[error(
+        "{test}: {sample} is constant (every value is {value}), so the correlation is undefined"
+    )]
     ConstantInput {
         test: &'static str,
         sample: &'static str,
@@ -167,6 +169,28 @@ pub enum Error {
         #[source]
         source: candle_core::Error,
     },
+
+    #[error("{path}: no {split} episodes of task {task:?}; tasks with {split} episodes in this cache: {valid}")]
+    UnknownTask {
+        path: PathBuf,
+        task: String,
+        split: String,
+        valid: String,
+    },
+
+    #[error("{run}: this policy was trained on features of {run_key}, but {cache} holds features of {cache_key}; use a cache of the same PVR and key")]
+    RunCacheMismatch {
+        run: PathBuf,
+        cache: PathBuf,
+        run_key: String,
+        cache_key: String,
+    },
+
+    #[error("{path}: {reason}")]
+    BadRun { path: PathBuf, reason: String },
+
+    #[error("{path}: holds a finished run with other settings ({reason}); pass --overwrite to retrain it, or choose another --out")]
+    RunConflict { path: PathBuf, reason: String },
 }
 
 impl Error {

@@ -14,6 +14,7 @@ pub mod error;
 pub mod image;
 pub mod metrics;
 pub mod policy;
+pub mod probe;
 pub mod proto;
 pub mod python;
 pub mod stats;

@@ -33,6 +33,12 @@ enum Command {
     Pvr(commands::pvr::PvrCommand),
     /// Short- and long-range temporal entanglement of a cache's features.
     Metrics(commands::metrics::MetricsArgs),
+    /// The task-progression probe: how well a shallow MLP on the features
+    /// predicts progress on held-out episodes.
+    Probe(commands::probe::ProbeArgs),
+    /// Train the paper's behaviour-cloning MLP policy on a cache's features,
+    /// one run directory per seed (finished seeds are skipped).
+    Train(commands::train::TrainArgs),
     /// The protobuf schemas pvrkit writes and reads.
     #[command(subcommand)]
     Schema(commands::schema::SchemaCommand),
@@ -50,6 +56,8 @@ fn main() -> std::process::ExitCode {
         Command::Cache(command) => commands::cache::run(command),
         Command::Pvr(command) => commands::pvr::run(command),
         Command::Metrics(args) => commands::metrics::run(args),
+        Command::Probe(args) => commands::probe::run(args),
+        Command::Train(args) => commands::train::run(args),
         Command::Schema(command) => commands::schema::run(command),
         Command::Stats(args) => commands::stats::run(args),
     };

@@ -16,17 +16,26 @@ fn tiny_archive_has_the_recorded_episodes_with_their_metadata() {
         let test: Vec<_> = archive.select(&task, "test").collect();
         assert_eq!(train.len(), 2, "{task}: train episodes");
         assert_eq!(test.len(), 1, "{task}: test episodes");
-        assert!(test[0].seed >= 1_000_000, "test seeds come from their own range");
+        assert!(
+            test[0].seed >= 1_000_000,
+            "test seeds come from their own range"
+        );
         assert!(train.iter().all(|file| file.seed < 1_000_000));
     }
     for file in &archive.episodes {
         let episode = Episode::read(&file.path).expect("episode reads");
         let meta = &episode.meta;
-        assert_eq!((meta.task.as_str(), meta.split.as_str()), (file.task.as_str(), file.split.as_str()));
+        assert_eq!(
+            (meta.task.as_str(), meta.split.as_str()),
+            (file.task.as_str(), file.split.as_str())
+        );
         assert_eq!(meta.seed, file.seed);
         assert_eq!(meta.env_name, format!("{}-v3", file.task));
         assert_eq!(meta.cameras, vec!["corner".to_string()]);
-        assert_eq!((meta.image_width, meta.image_height), (TINY_SIZE, TINY_SIZE));
+        assert_eq!(
+            (meta.image_width, meta.image_height),
+            (TINY_SIZE, TINY_SIZE)
+        );
         assert_eq!(meta.max_steps, 175);
         assert!(episode.truncation.is_none());
         assert!(episode.anomalies.is_empty(), "{:?}", episode.anomalies);
@@ -51,7 +60,10 @@ fn tiny_archive_has_the_recorded_episodes_with_their_metadata() {
             assert_eq!(frame.data.len(), (TINY_SIZE * TINY_SIZE * 3) as usize);
         }
         // Successive frames differ: the robot moves.
-        assert_ne!(episode.steps[0].frames[0], episode.steps.last().unwrap().frames[0]);
+        assert_ne!(
+            episode.steps[0].frames[0],
+            episode.steps.last().unwrap().frames[0]
+        );
         assert!(validate::check_episode(file, &episode).is_empty());
     }
 }
@@ -68,7 +80,10 @@ fn mean_squared_difference(a: &RgbImage, b: &[u8]) -> f64 {
 #[test]
 fn recorded_frames_are_upright() {
     let archive = Archive::open(tiny_archive()).expect("archive opens");
-    let file = archive.select("drawer-open", "train").next().expect("an episode");
+    let file = archive
+        .select("drawer-open", "train")
+        .next()
+        .expect("an episode");
     let episode = Episode::read(&file.path).expect("episode reads");
     let frame = &episode.steps[0].frames[0];
 
@@ -173,7 +188,10 @@ fn a_file_cut_mid_chunk_is_recovered_up_to_its_last_complete_chunk() {
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(!output.status.success(), "validate fails on a truncated file");
+    assert!(
+        !output.status.success(),
+        "validate fails on a truncated file"
+    );
     assert!(stdout.contains(&damaged.display().to_string()), "{stdout}");
     assert!(stdout.contains("truncated at byte"), "{stdout}");
 }
@@ -187,7 +205,9 @@ fn a_corrupted_chunk_is_an_error_naming_file_and_offset() {
     bytes[first + 200] ^= 0x5a;
     let path = scratch("corrupt").join("7.mcap");
     std::fs::write(&path, &bytes).unwrap();
-    let error = Episode::read(&path).expect_err("corruption is an error").to_string();
+    let error = Episode::read(&path)
+        .expect_err("corruption is an error")
+        .to_string();
     assert!(error.contains(&path.display().to_string()), "{error}");
     assert!(error.contains(&format!("offset {first}")), "{error}");
 }
@@ -218,14 +238,21 @@ fn archive_info_tabulates_tasks_and_splits() {
 
 #[test]
 fn archive_validate_passes_a_sound_archive() {
-    let output = run_ok(pvrkit().args(["archive", "validate", &tiny_archive().display().to_string()]));
+    let output =
+        run_ok(pvrkit().args(["archive", "validate", &tiny_archive().display().to_string()]));
     assert!(String::from_utf8_lossy(&output.stdout).contains("no problems"));
 }
 
 #[test]
 fn archive_commands_name_a_missing_directory() {
-    let output = pvrkit().args(["archive", "info", "/nonexistent/archive"]).output().unwrap();
+    let output = pvrkit()
+        .args(["archive", "info", "/nonexistent/archive"])
+        .output()
+        .unwrap();
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("/nonexistent/archive") && stderr.contains("no such directory"), "{stderr}");
+    assert!(
+        stderr.contains("/nonexistent/archive") && stderr.contains("no such directory"),
+        "{stderr}"
+    );
 }

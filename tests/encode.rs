@@ -15,7 +15,15 @@ use pvrkit::cache::{read_episode_file, Cache, Selection};
 fn encode(cache: &Path, pvr: &str, extra: &[&str]) -> String {
     let archive = tiny_archive().display().to_string();
     let cache = cache.display().to_string();
-    let mut args = vec!["encode", "--archive", &archive, "--pvr", pvr, "--cache", &cache];
+    let mut args = vec![
+        "encode",
+        "--archive",
+        &archive,
+        "--pvr",
+        pvr,
+        "--cache",
+        &cache,
+    ];
     args.extend_from_slice(extra);
     let output = run_ok(pvrkit().args(&args));
     String::from_utf8_lossy(&output.stdout).into_owned()
@@ -40,7 +48,11 @@ fn resnet_reference() -> &'static Path {
     static CACHE: OnceLock<PathBuf> = OnceLock::new();
     CACHE.get_or_init(|| {
         let dir = scratch("encode-resnet-reference").join("cache");
-        encode(&dir, "random-resnet18", &["--splits", "test", "--batch", "16"]);
+        encode(
+            &dir,
+            "random-resnet18",
+            &["--splits", "test", "--batch", "16"],
+        );
         dir
     })
 }
@@ -55,7 +67,10 @@ fn pixels_cache_holds_every_frame_and_a_rerun_is_a_no_op() {
     let archive = pvrkit::archive::Archive::open(tiny_archive()).unwrap();
     let mut frames = 0;
     for file in &archive.episodes {
-        frames += pvrkit::archive::Episode::read(&file.path).unwrap().steps.len();
+        frames += pvrkit::archive::Episode::read(&file.path)
+            .unwrap()
+            .steps
+            .len();
     }
     assert_eq!(features.rows(), frames);
     assert_eq!(features.episodes.len(), 6);
@@ -64,12 +79,20 @@ fn pixels_cache_holds_every_frame_and_a_rerun_is_a_no_op() {
     let modified = |dir: &Path| -> Vec<_> {
         contents(dir)
             .into_iter()
-            .map(|(path, _)| std::fs::metadata(dir.join(&path)).unwrap().modified().unwrap())
+            .map(|(path, _)| {
+                std::fs::metadata(dir.join(&path))
+                    .unwrap()
+                    .modified()
+                    .unwrap()
+            })
             .collect()
     };
     let before = modified(&dir);
     let second = encode(&dir, "pixels", &[]);
-    assert!(second.contains("nothing to encode: 6 episode(s) unchanged"), "{second}");
+    assert!(
+        second.contains("nothing to encode: 6 episode(s) unchanged"),
+        "{second}"
+    );
     assert_eq!(modified(&dir), before, "no file was rewritten");
 }
 
@@ -85,8 +108,13 @@ fn a_changed_episode_is_encoded_again() {
     let dir = archive_copy.parent().unwrap().join("cache");
     let run = |dir: &Path| {
         let output = run_ok(pvrkit().args([
-            "encode", "--archive", &archive_copy.display().to_string(), "--pvr", "pixels",
-            "--cache", &dir.display().to_string(),
+            "encode",
+            "--archive",
+            &archive_copy.display().to_string(),
+            "--pvr",
+            "pixels",
+            "--cache",
+            &dir.display().to_string(),
         ]));
         String::from_utf8_lossy(&output.stdout).into_owned()
     };
@@ -96,7 +124,10 @@ fn a_changed_episode_is_encoded_again() {
     let b = archive_copy.join("drawer-open/train/1.mcap");
     std::fs::copy(&b, &a).unwrap();
     let again = run(&dir);
-    assert!(again.contains("encoded 1 episode(s) (5 unchanged"), "{again}");
+    assert!(
+        again.contains("encoded 1 episode(s) (5 unchanged"),
+        "{again}"
+    );
 }
 
 #[test]
@@ -106,7 +137,10 @@ fn two_shards_make_the_same_dataset_as_one_run() {
     let sharded = scratch("encode-shards-split").join("cache");
     let one = encode(&sharded, "pixels", &["--shard", "1/2"]);
     let two = encode(&sharded, "pixels", &["--shard", "2/2"]);
-    assert!(!one.contains("encoded 6") && !two.contains("encoded 6"), "{one}{two}");
+    assert!(
+        !one.contains("encoded 6") && !two.contains("encoded 6"),
+        "{one}{two}"
+    );
     assert_eq!(contents(&whole), contents(&sharded));
 }
 
@@ -128,8 +162,17 @@ fn a_killed_encode_resumes_to_the_same_content() {
     let archive = tiny_archive().display().to_string();
     let mut child = Command::new(env!("CARGO_BIN_EXE_pvrkit"))
         .args([
-            "encode", "--archive", &archive, "--pvr", "random-resnet18", "--splits", "test",
-            "--batch", "16", "--cache", &dir.display().to_string(),
+            "encode",
+            "--archive",
+            &archive,
+            "--pvr",
+            "random-resnet18",
+            "--splits",
+            "test",
+            "--batch",
+            "16",
+            "--cache",
+            &dir.display().to_string(),
         ])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
@@ -144,16 +187,29 @@ fn a_killed_encode_resumes_to_the_same_content() {
     let finished_early = child.try_wait().unwrap().is_some();
     child.kill().unwrap();
     child.wait().unwrap();
-    assert!(!finished_early, "the encode finished before it could be killed");
-    assert!(dir.join("_cache.lock").exists(), "a killed writer leaves its lock behind");
+    assert!(
+        !finished_early,
+        "the encode finished before it could be killed"
+    );
+    assert!(
+        dir.join("_cache.lock").exists(),
+        "a killed writer leaves its lock behind"
+    );
 
-    let resumed = encode(&dir, "random-resnet18", &["--splits", "test", "--batch", "16"]);
+    let resumed = encode(
+        &dir,
+        "random-resnet18",
+        &["--splits", "test", "--batch", "16"],
+    );
     assert!(resumed.contains("encoded"), "{resumed}");
     assert_eq!(contents(&dir), contents(resnet_reference()));
-    let leftovers: Vec<_> = walk(&dir).into_iter().filter(|p| {
-        let name = p.file_name().unwrap().to_string_lossy().to_string();
-        name.starts_with(".tmp-") || name == "_cache.lock"
-    }).collect();
+    let leftovers: Vec<_> = walk(&dir)
+        .into_iter()
+        .filter(|p| {
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            name.starts_with(".tmp-") || name == "_cache.lock"
+        })
+        .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
 
@@ -176,28 +232,46 @@ fn a_cache_of_another_pvr_is_refused() {
     encode(&dir, "pixels", &["--splits", "test"]);
     let output = pvrkit()
         .args([
-            "encode", "--archive", &tiny_archive().display().to_string(), "--pvr",
-            "random-resnet18", "--cache", &dir.display().to_string(),
+            "encode",
+            "--archive",
+            &tiny_archive().display().to_string(),
+            "--pvr",
+            "random-resnet18",
+            "--cache",
+            &dir.display().to_string(),
         ])
         .output()
         .unwrap();
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("another key") && stderr.contains("pixels"), "{stderr}");
+    assert!(
+        stderr.contains("another key") && stderr.contains("pixels"),
+        "{stderr}"
+    );
 }
 
 #[test]
 fn an_unknown_pvr_lists_the_valid_ids() {
     let output = pvrkit()
         .args([
-            "encode", "--archive", &tiny_archive().display().to_string(), "--pvr", "resnet-9000",
-            "--cache", &scratch("encode-unknown").join("c").display().to_string(),
+            "encode",
+            "--archive",
+            &tiny_archive().display().to_string(),
+            "--pvr",
+            "resnet-9000",
+            "--cache",
+            &scratch("encode-unknown").join("c").display().to_string(),
         ])
         .output()
         .unwrap();
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("resnet-9000") && stderr.contains("mocov2-resnet50") && stderr.contains("random-resnet18"), "{stderr}");
+    assert!(
+        stderr.contains("resnet-9000")
+            && stderr.contains("mocov2-resnet50")
+            && stderr.contains("random-resnet18"),
+        "{stderr}"
+    );
 }
 
 #[test]
@@ -225,8 +299,14 @@ print(json.dumps({"schema": schema, "rows": table.num_rows, "pandas_rows": len(f
     assert_eq!(schema["seed"], "uint64");
     assert_eq!(schema["step"], "uint32");
     assert_eq!(schema["progress"], "float");
-    assert_eq!(schema["proprio"], "fixed_size_list<item: float not null>[4]");
-    assert_eq!(schema["feature"], "fixed_size_list<item: float not null>[3072]");
+    assert_eq!(
+        schema["proprio"],
+        "fixed_size_list<item: float not null>[4]"
+    );
+    assert_eq!(
+        schema["feature"],
+        "fixed_size_list<item: float not null>[3072]"
+    );
     let rows = report["rows"].as_u64().unwrap();
     assert_eq!(report["pandas_rows"].as_u64(), Some(rows));
     assert_eq!(report["feature_len"], 3072);

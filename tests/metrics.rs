@@ -12,8 +12,13 @@ fn pixels_cache() -> &'static Path {
     CACHE.get_or_init(|| {
         let dir = scratch("metrics-pixels").join("cache");
         run_ok(pvrkit().args([
-            "encode", "--archive", &tiny_archive().display().to_string(), "--pvr", "pixels",
-            "--cache", &dir.display().to_string(),
+            "encode",
+            "--archive",
+            &tiny_archive().display().to_string(),
+            "--pvr",
+            "pixels",
+            "--cache",
+            &dir.display().to_string(),
         ]));
         dir
     })
@@ -50,8 +55,15 @@ fn the_table_and_the_json_hold_the_same_numbers() {
         assert!(line.contains(&format!("{long:.4}")), "{line}");
     }
     let overall = report["long_range"].as_f64().unwrap();
-    let mean = tasks.iter().map(|t| t["long_range"].as_f64().unwrap()).sum::<f64>() / 2.0;
-    assert!((overall - mean).abs() < 1e-12, "the overall value averages the tasks");
+    let mean = tasks
+        .iter()
+        .map(|t| t["long_range"].as_f64().unwrap())
+        .sum::<f64>()
+        / 2.0;
+    assert!(
+        (overall - mean).abs() < 1e-12,
+        "the overall value averages the tasks"
+    );
 }
 
 #[test]
@@ -73,17 +85,30 @@ fn augmentations_come_out_of_the_same_command() {
 fn bad_selections_are_clear_errors() {
     let cache = pixels_cache().display().to_string();
     let failing = |args: &[&str]| {
-        let output = pvrkit().args(["metrics", "--cache", &cache]).args(args).output().unwrap();
+        let output = pvrkit()
+            .args(["metrics", "--cache", &cache])
+            .args(args)
+            .output()
+            .unwrap();
         assert!(!output.status.success(), "{args:?} should fail");
         String::from_utf8_lossy(&output.stderr).into_owned()
     };
     let stderr = failing(&["--split", "failed"]);
-    assert!(stderr.contains("'failed'") && stderr.contains("no episode"), "{stderr}");
+    assert!(
+        stderr.contains("'failed'") && stderr.contains("no episode"),
+        "{stderr}"
+    );
     let stderr = failing(&["--tasks", "assembly"]);
-    assert!(stderr.contains("assembly") && stderr.contains("drawer-open"), "{stderr}");
+    assert!(
+        stderr.contains("assembly") && stderr.contains("drawer-open"),
+        "{stderr}"
+    );
     // The test split has one episode per task.
     let stderr = failing(&["--split", "test"]);
     assert!(stderr.contains("at least 2"), "{stderr}");
-    let output = pvrkit().args(["metrics", "--cache", "/nonexistent"]).output().unwrap();
+    let output = pvrkit()
+        .args(["metrics", "--cache", "/nonexistent"])
+        .output()
+        .unwrap();
     assert!(String::from_utf8_lossy(&output.stderr).contains("not a pvrkit feature cache"));
 }

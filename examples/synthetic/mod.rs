@@ -42,7 +42,13 @@ pub fn key(dim: usize) -> CacheKey {
 }
 
 /// Writes `tasks × episodes` synthetic episodes into a cache at `dir`.
-pub fn make_cache(dir: &Path, tasks: usize, episodes: usize, frames: usize, dim: usize) -> anyhow::Result<()> {
+pub fn make_cache(
+    dir: &Path,
+    tasks: usize,
+    episodes: usize,
+    frames: usize,
+    dim: usize,
+) -> anyhow::Result<()> {
     let cache = Cache::open_or_create(dir, &key(dim), dim, Path::new("synthetic"))?;
     for task in 0..tasks {
         for seed in 0..episodes as u64 {

@@ -217,21 +217,23 @@ impl Episode {
         for (channel_id, header, data) in messages {
             match channels.get(&channel_id) {
                 Some(ChannelRole::Step) => {
-                    let step = Step::decode(data.as_slice()).map_err(|error| Error::BadMessage {
-                        path: path.to_path_buf(),
-                        topic: STEP_TOPIC.into(),
-                        schema: STEP_SCHEMA.into(),
-                        log_time_ns: header.log_time,
-                        reason: error.to_string(),
-                    })?;
+                    let step =
+                        Step::decode(data.as_slice()).map_err(|error| Error::BadMessage {
+                            path: path.to_path_buf(),
+                            topic: STEP_TOPIC.into(),
+                            schema: STEP_SCHEMA.into(),
+                            log_time_ns: header.log_time,
+                            reason: error.to_string(),
+                        })?;
                     if collected
                         .steps
                         .insert(step.index, (header.log_time, step))
                         .is_some()
                     {
-                        collected
-                            .anomalies
-                            .push(format!("step {} appears twice on {STEP_TOPIC}", header.sequence));
+                        collected.anomalies.push(format!(
+                            "step {} appears twice on {STEP_TOPIC}",
+                            header.sequence
+                        ));
                     }
                 }
                 Some(ChannelRole::Camera(camera)) => {

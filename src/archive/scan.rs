@@ -132,7 +132,9 @@ fn decompress_chunk<'a>(
         other => {
             return Err(Corruption {
                 offset,
-                reason: format!("chunk compression '{other}' is not supported (pvrkit writes zstd)"),
+                reason: format!(
+                    "chunk compression '{other}' is not supported (pvrkit writes zstd)"
+                ),
             })
         }
     };

@@ -102,7 +102,10 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let first = WriterLock::acquire(dir.path()).unwrap();
         let error = WriterLock::acquire(dir.path()).unwrap_err().to_string();
-        assert!(error.contains(&format!("pid={}", std::process::id())), "{error}");
+        assert!(
+            error.contains(&format!("pid={}", std::process::id())),
+            "{error}"
+        );
         drop(first);
         WriterLock::acquire(dir.path()).expect("free again after the first ends");
     }

@@ -248,7 +248,10 @@ impl Cache {
     }
 
     pub fn episode_path(&self, task: &str, split: &str, seed: u64) -> PathBuf {
-        self.dir.join(task).join(split).join(format!("{seed}.parquet"))
+        self.dir
+            .join(task)
+            .join(split)
+            .join(format!("{seed}.parquet"))
     }
 
     /// The episode files present, sorted by task, split, seed (footers only).
@@ -256,10 +259,12 @@ impl Cache {
         let mut found = Vec::new();
         for task_dir in sorted_dirs(&self.dir)? {
             for split_dir in sorted_dirs(&task_dir)? {
-                let entries =
-                    std::fs::read_dir(&split_dir).map_err(|source| Error::io(&split_dir, source))?;
+                let entries = std::fs::read_dir(&split_dir)
+                    .map_err(|source| Error::io(&split_dir, source))?;
                 for entry in entries {
-                    let path = entry.map_err(|source| Error::io(&split_dir, source))?.path();
+                    let path = entry
+                        .map_err(|source| Error::io(&split_dir, source))?
+                        .path();
                     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
                     let Some(seed) = name
                         .strip_suffix(".parquet")
@@ -277,8 +282,8 @@ impl Cache {
             .map(|(task, split, seed, path)| {
                 let file = File::open(&path).map_err(|source| Error::io(&path, source))?;
                 let bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
-                let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-                    .map_err(parquet_error(&path))?;
+                let builder =
+                    ParquetRecordBatchReaderBuilder::try_new(file).map_err(parquet_error(&path))?;
                 let metadata = builder.metadata().file_metadata();
                 let value = |key: &str| {
                     metadata.key_value_metadata().and_then(|pairs| {
@@ -327,11 +332,16 @@ impl Cache {
             KeyValue::new(meta_keys::KEY.into(), key_json),
             KeyValue::new(meta_keys::SOURCE_EPISODE.into(), rows.episode_id.clone()),
             KeyValue::new(meta_keys::SOURCE_SHA256.into(), source.sha256.clone()),
-            KeyValue::new(meta_keys::SOURCE_TRUNCATED.into(), source.truncated.to_string()),
+            KeyValue::new(
+                meta_keys::SOURCE_TRUNCATED.into(),
+                source.truncated.to_string(),
+            ),
         ];
         let feature_values = ColumnPath::new(vec!["feature".into(), "list".into(), "item".into()]);
         let properties = WriterProperties::builder()
-            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).map_err(parquet_error(&path))?))
+            .set_compression(Compression::ZSTD(
+                ZstdLevel::try_new(3).map_err(parquet_error(&path))?,
+            ))
             // Float features compress far better split by byte than dictionary-encoded.
             .set_column_dictionary_enabled(feature_values.clone(), false)
             .set_column_encoding(feature_values, Encoding::BYTE_STREAM_SPLIT)
@@ -421,8 +431,13 @@ pub fn read_episode_file(path: &Path) -> Result<EpisodeRows> {
         .build()
         .map_err(parquet_error(path))?;
     let bad = |reason: String| bad_cache(path, reason);
-    let mut rows: Vec<(u32, [f32; PROPRIO_DIM], [f32; ACTION_DIM], bool, Range<usize>)> =
-        Vec::new();
+    let mut rows: Vec<(
+        u32,
+        [f32; PROPRIO_DIM],
+        [f32; ACTION_DIM],
+        bool,
+        Range<usize>,
+    )> = Vec::new();
     let mut values = Vec::new();
     let mut identity: Option<(String, String, String, u64, u32)> = None;
     let mut dim = 0;
@@ -431,7 +446,8 @@ pub fn read_episode_file(path: &Path) -> Result<EpisodeRows> {
             path: path.to_path_buf(),
             source,
         })?;
-        let text = |name: &str| -> Result<&StringArray> { table::column(&batch, name).map_err(&bad) };
+        let text =
+            |name: &str| -> Result<&StringArray> { table::column(&batch, name).map_err(&bad) };
         let (ids, tasks, splits) = (text("episode_id")?, text("task")?, text("split")?);
         let seeds: &UInt64Array = table::column(&batch, "seed").map_err(&bad)?;
         let steps: &UInt32Array = table::column(&batch, "step").map_err(&bad)?;
@@ -469,7 +485,13 @@ pub fn read_episode_file(path: &Path) -> Result<EpisodeRows> {
             p.copy_from_slice(&proprio[row * PROPRIO_DIM..(row + 1) * PROPRIO_DIM]);
             let mut a = [0.0; ACTION_DIM];
             a.copy_from_slice(&action[row * ACTION_DIM..(row + 1) * ACTION_DIM]);
-            rows.push((steps.value(row), p, a, success.value(row), start..start + width));
+            rows.push((
+                steps.value(row),
+                p,
+                a,
+                success.value(row),
+                start..start + width,
+            ));
         }
         values.extend_from_slice(&feature[..batch.num_rows() * width]);
     }
@@ -490,7 +512,9 @@ pub fn read_episode_file(path: &Path) -> Result<EpisodeRows> {
     let features = if in_order {
         values
     } else {
-        rows.iter().flat_map(|row| values[row.4.clone()].iter().copied()).collect()
+        rows.iter()
+            .flat_map(|row| values[row.4.clone()].iter().copied())
+            .collect()
     };
     if let Some(position) = features.iter().position(|value| !value.is_finite()) {
         return Err(Error::NonFiniteFeature {
@@ -539,14 +563,22 @@ pub fn stored_by_id(stored: &[StoredEpisode]) -> HashMap<String, &StoredEpisode>
 mod tests {
     use super::*;
 
-    pub(crate) fn rows(task: &str, split: &str, seed: u64, length: usize, dim: usize) -> EpisodeRows {
+    pub(crate) fn rows(
+        task: &str,
+        split: &str,
+        seed: u64,
+        length: usize,
+        dim: usize,
+    ) -> EpisodeRows {
         EpisodeRows {
             episode_id: format!("{task}/{split}/{seed}"),
             task: task.into(),
             split: split.into(),
             seed,
             proprio: (0..length).map(|n| [n as f32, 1.0, 2.0, 3.0]).collect(),
-            action: (0..length).map(|n| [0.1, -0.1, n as f32 / 100.0, 0.0]).collect(),
+            action: (0..length)
+                .map(|n| [0.1, -0.1, n as f32 / 100.0, 0.0])
+                .collect(),
             success: (0..length).map(|n| n + 1 == length).collect(),
             features: (0..length * dim).map(|i| (i as f32 * 0.37).sin()).collect(),
             dim,
@@ -575,14 +607,21 @@ mod tests {
     fn episodes_round_trip_and_load_in_order() {
         let dir = tempfile::tempdir().unwrap();
         let cache = Cache::open_or_create(dir.path(), &key(), 5, Path::new("archive")).unwrap();
-        let written = [rows("b", "train", 2, 7, 5), rows("a", "test", 9, 3, 5), rows("a", "train", 1, 4, 5)];
+        let written = [
+            rows("b", "train", 2, 7, 5),
+            rows("a", "test", 9, 3, 5),
+            rows("a", "train", 1, 4, 5),
+        ];
         for episode in &written {
             cache.write_episode(episode, &source()).unwrap();
         }
         let back = read_episode_file(&cache.episode_path("b", "train", 2)).unwrap();
         assert_eq!(back, written[0]);
 
-        let features = Cache::open(dir.path()).unwrap().load(&Selection::split("train")).unwrap();
+        let features = Cache::open(dir.path())
+            .unwrap()
+            .load(&Selection::split("train"))
+            .unwrap();
         let ids: Vec<_> = features.episodes.iter().map(|e| e.id.as_str()).collect();
         assert_eq!(ids, ["a/train/1", "b/train/2"]);
         assert_eq!(features.rows(), 11);
@@ -632,6 +671,9 @@ mod tests {
         episode.features[2 * 3 + 1] = f32::NAN;
         cache.write_episode(&episode, &source()).unwrap();
         let error = cache.load(&Selection::default()).unwrap_err().to_string();
-        assert!(error.contains("t/train/0") && error.contains("step 2"), "{error}");
+        assert!(
+            error.contains("t/train/0") && error.contains("step 2"),
+            "{error}"
+        );
     }
 }

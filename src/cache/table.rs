@@ -111,7 +111,12 @@ pub(crate) fn column<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> Resu
         .ok_or_else(|| format!("no column '{name}'"))?
         .as_any()
         .downcast_ref::<T>()
-        .ok_or_else(|| format!("column '{name}' has type {:?}", batch.column_by_name(name).map(|c| c.data_type().clone())))
+        .ok_or_else(|| {
+            format!(
+                "column '{name}' has type {:?}",
+                batch.column_by_name(name).map(|c| c.data_type().clone())
+            )
+        })
 }
 
 /// The flat values and width of a FixedSizeList<Float32> column.

@@ -99,8 +99,7 @@ fn info(root: &std::path::Path, json: Option<PathBuf>) -> anyhow::Result<ExitCod
     print!("{}", render_info(&archive, &rows));
     if let Some(path) = json {
         let text = serde_json::to_string_pretty(&rows)?;
-        std::fs::write(&path, text + "\n")
-            .map_err(|source| pvrkit::Error::io(&path, source))?;
+        std::fs::write(&path, text + "\n").map_err(|source| pvrkit::Error::io(&path, source))?;
     }
     Ok(ExitCode::SUCCESS)
 }

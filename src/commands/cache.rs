@@ -34,10 +34,15 @@ fn info(dir: &std::path::Path) -> anyhow::Result<ExitCode> {
     println!("  pvr            {}", key.pvr);
     println!(
         "  weights        {}",
-        key.weights_sha256.as_deref().map_or("none (built in)".into(), |s| format!("sha256 {s}"))
+        key.weights_sha256
+            .as_deref()
+            .map_or("none (built in)".into(), |s| format!("sha256 {s}"))
     );
     println!("  preprocessing  {}", key.preprocessing);
-    println!("  camera         {} ({}x{}, {} render)", key.camera, key.image_size.0, key.image_size.1, key.render_quality);
+    println!(
+        "  camera         {} ({}x{}, {} render)",
+        key.camera, key.image_size.0, key.image_size.1, key.render_quality
+    );
     println!("  feature dim    {}", manifest.feature_dim);
     println!("  source archive {}", manifest.source_archive.display());
     println!("  written by     pvrkit {}", manifest.pvrkit_version);
@@ -69,6 +74,9 @@ fn info(dir: &std::path::Path) -> anyhow::Result<ExitCode> {
         sum(|r| r.1).to_string(),
         format!("{:.2}", sum(|r| r.2) as f64 / 1e6),
     ]);
-    print!("{}", markdown_table(&["task", "split", "episodes", "frames", "MB"], &table));
+    print!(
+        "{}",
+        markdown_table(&["task", "split", "episodes", "frames", "MB"], &table)
+    );
     Ok(ExitCode::SUCCESS)
 }

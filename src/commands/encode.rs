@@ -55,8 +55,14 @@ fn parse_shard(text: &str) -> Result<(u64, u64), String> {
     let (k, n) = text
         .split_once('/')
         .ok_or_else(|| format!("'{text}' is not K/N"))?;
-    let k: u64 = k.trim().parse().map_err(|_| format!("'{k}' is not a number"))?;
-    let n: u64 = n.trim().parse().map_err(|_| format!("'{n}' is not a number"))?;
+    let k: u64 = k
+        .trim()
+        .parse()
+        .map_err(|_| format!("'{k}' is not a number"))?;
+    let n: u64 = n
+        .trim()
+        .parse()
+        .map_err(|_| format!("'{n}' is not a number"))?;
     if n == 0 || k == 0 || k > n {
         return Err(format!("shard {k}/{n}: need 1 <= K <= N"));
     }
@@ -93,9 +99,7 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
     let archive = Archive::open(&args.archive)?;
     let mut planned = Vec::new();
     for file in &archive.episodes {
-        let in_shard = args
-            .shard
-            .is_none_or(|(k, n)| shard_of(&file.id(), n) == k);
+        let in_shard = args.shard.is_none_or(|(k, n)| shard_of(&file.id(), n) == k);
         if args.splits.contains(&file.split) && in_shard {
             let summary = EpisodeSummary::read(&file.path)?;
             planned.push(Planned {
@@ -118,7 +122,10 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
         .camera
         .clone()
         .unwrap_or_else(|| first.summary.meta.cameras[0].clone());
-    let image_size = (first.summary.meta.image_width, first.summary.meta.image_height);
+    let image_size = (
+        first.summary.meta.image_width,
+        first.summary.meta.image_height,
+    );
     let render_quality = first.summary.meta.render_quality.clone();
     for episode in &planned {
         let meta = &episode.summary.meta;
@@ -129,7 +136,9 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
                 meta.cameras.join(", ")
             );
         }
-        if (meta.image_width, meta.image_height) != image_size || meta.render_quality != render_quality {
+        if (meta.image_width, meta.image_height) != image_size
+            || meta.render_quality != render_quality
+        {
             bail!(
                 "{}: {}x{} {} frames, but {} has {}x{} {}; one cache holds one image size and quality",
                 episode.file.path.display(),
@@ -161,7 +170,12 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
 
     let total_frames: u64 = planned
         .iter()
-        .map(|p| p.summary.outcome.as_ref().map_or(0, |o| u64::from(o.length)))
+        .map(|p| {
+            p.summary
+                .outcome
+                .as_ref()
+                .map_or(0, |o| u64::from(o.length))
+        })
         .sum();
     let bar = progress::bar(total_frames, "frames");
     bar.set_prefix(format!("encode {}", pvr.id));
@@ -175,7 +189,13 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
             .is_some_and(|s| s.source_sha256.as_deref() == Some(sha256.as_str()))
         {
             unchanged += 1;
-            bar.inc(episode.summary.outcome.as_ref().map_or(0, |o| u64::from(o.length)));
+            bar.inc(
+                episode
+                    .summary
+                    .outcome
+                    .as_ref()
+                    .map_or(0, |o| u64::from(o.length)),
+            );
             continue;
         }
         let read = Episode::read(&episode.file.path)?;
@@ -197,7 +217,10 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
             ));
         }
         if read.steps.is_empty() {
-            bar.println(format!("warning: {}: no complete step; skipped", episode.file.path.display()));
+            bar.println(format!(
+                "warning: {}: no complete step; skipped",
+                episode.file.path.display()
+            ));
             skipped += 1;
             continue;
         }
@@ -230,7 +253,12 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
         eprintln!(
             "warning: {} cached episode(s) no longer in the archive, kept: {}",
             leftover.len(),
-            leftover.iter().take(5).map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
+            leftover
+                .iter()
+                .take(5)
+                .map(|s| s.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
         );
     }
     if encoded == 0 {
@@ -254,8 +282,7 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
 /// Whether a stored id belongs to the splits and shard of this run.
 fn in_selection(id: &str, args: &EncodeArgs) -> bool {
     let split = id.split('/').nth(1).unwrap_or("");
-    args.splits.iter().any(|s| s == split)
-        && args.shard.is_none_or(|(k, n)| shard_of(id, n) == k)
+    args.splits.iter().any(|s| s == split) && args.shard.is_none_or(|(k, n)| shard_of(id, n) == k)
 }
 
 /// Runs every frame of one camera through the encoder, in batches.
@@ -276,7 +303,10 @@ pub fn encode_episode(
     let dim = pvr.encoder.feature_dim();
     let mut features = Vec::with_capacity(episode.steps.len() * dim);
     for chunk in episode.steps.chunks(batch) {
-        let frames: Vec<_> = chunk.iter().map(|r| r.frames[camera_index].clone()).collect();
+        let frames: Vec<_> = chunk
+            .iter()
+            .map(|r| r.frames[camera_index].clone())
+            .collect();
         let output = pvr.encoder.encode(&frames)?;
         if output.len() != frames.len() * dim {
             bail!(
@@ -324,4 +354,3 @@ pub fn encode_episode(
         dim,
     })
 }
-

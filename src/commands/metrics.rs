@@ -68,7 +68,11 @@ pub fn run(args: MetricsArgs) -> anyhow::Result<ExitCode> {
         );
     }
     if features.episodes.is_empty() {
-        anyhow::bail!("{}: split '{}' holds no episode", cache.dir.display(), args.split);
+        anyhow::bail!(
+            "{}: split '{}' holds no episode",
+            cache.dir.display(),
+            args.split
+        );
     }
     let measured = Measured {
         augmentation: args.augment,
@@ -110,7 +114,10 @@ pub fn run(args: MetricsArgs) -> anyhow::Result<ExitCode> {
     ]);
     print!(
         "{}",
-        markdown_table(&["task", "episodes", "frames", "short-range", "long-range"], &rows)
+        markdown_table(
+            &["task", "episodes", "frames", "short-range", "long-range"],
+            &rows
+        )
     );
     if let Some(path) = &args.json {
         let report = Report {

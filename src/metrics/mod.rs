@@ -100,7 +100,8 @@ pub fn entanglement(features: &Features, measured: Measured) -> Result<Entanglem
     }
     if measured.only_augmentation && measured.augmentation == Augmentation::None {
         return Err(Error::InvalidArgument(
-            "measuring the augmentation alone needs an augmentation (te, te-paper-eq or flare)".into(),
+            "measuring the augmentation alone needs an augmentation (te, te-paper-eq or flare)"
+                .into(),
         ));
     }
     let dim = if measured.only_augmentation {
@@ -110,7 +111,11 @@ pub fn entanglement(features: &Features, measured: Measured) -> Result<Entanglem
     };
     let mut tasks = Vec::new();
     for task in features.tasks() {
-        let episodes: Vec<_> = features.episodes.iter().filter(|e| e.task == task).collect();
+        let episodes: Vec<_> = features
+            .episodes
+            .iter()
+            .filter(|e| e.task == task)
+            .collect();
         if episodes.len() < 2 {
             return Err(Error::InvalidArgument(format!(
                 "task {task} has {} episode in this split; entanglement needs at least 2 \
@@ -169,7 +174,12 @@ pub fn entanglement(features: &Features, measured: Measured) -> Result<Entanglem
 
 /// (short-range, long-range) of one episode's `rows × dim` vectors, from
 /// per-row dot products only (no centred copies): (a−μ)·(b−μ) = a·b − a·μ − b·μ + μ·μ.
-fn episode_entanglement(id: &str, vectors: &[f32], dim: usize, task_mean: &[f64]) -> Result<(f64, f64)> {
+fn episode_entanglement(
+    id: &str,
+    vectors: &[f32],
+    dim: usize,
+    task_mean: &[f64],
+) -> Result<(f64, f64)> {
     let rows: Vec<&[f32]> = vectors.chunks_exact(dim).collect();
     let mean_squared: f64 = task_mean.iter().map(|m| m * m).sum();
     let squared: Vec<f64> = rows.iter().map(|row| dot(row, row)).collect();
@@ -181,9 +191,14 @@ fn episode_entanglement(id: &str, vectors: &[f32], dim: usize, task_mean: &[f64]
     for n in 0..rows.len() - 1 {
         let (a, b) = (centred_squared(n), centred_squared(n + 1));
         if a <= tiny(n) || b <= tiny(n + 1) {
-            return Err(zero_norm(id, if a <= tiny(n) { n } else { n + 1 }, "task-centred"));
+            return Err(zero_norm(
+                id,
+                if a <= tiny(n) { n } else { n + 1 },
+                "task-centred",
+            ));
         }
-        let centred_dot = dot(rows[n], rows[n + 1]) - with_mean[n] - with_mean[n + 1] + mean_squared;
+        let centred_dot =
+            dot(rows[n], rows[n + 1]) - with_mean[n] - with_mean[n + 1] + mean_squared;
         short += centred_dot / (a * b).sqrt();
     }
     let mut unit_sum = vec![0f64; dim];
@@ -244,21 +259,35 @@ mod tests {
     fn brute_force(features: &Features) -> (f64, f64) {
         let cos = |a: &[f64], b: &[f64]| {
             let d: f64 = a.iter().zip(b).map(|(x, y)| x * y).sum();
-            d / (a.iter().map(|x| x * x).sum::<f64>().sqrt() * b.iter().map(|x| x * x).sum::<f64>().sqrt())
+            d / (a.iter().map(|x| x * x).sum::<f64>().sqrt()
+                * b.iter().map(|x| x * x).sum::<f64>().sqrt())
         };
         let (mut shorts, mut longs) = (Vec::new(), Vec::new());
         for task in features.tasks() {
-            let episodes: Vec<_> = features.episodes.iter().filter(|e| e.task == task).collect();
+            let episodes: Vec<_> = features
+                .episodes
+                .iter()
+                .filter(|e| e.task == task)
+                .collect();
             let rows = |e: &EpisodeSpan| -> Vec<Vec<f64>> {
-                e.rows.clone().map(|r| features.row(r).iter().map(|&v| v as f64).collect()).collect()
+                e.rows
+                    .clone()
+                    .map(|r| features.row(r).iter().map(|&v| v as f64).collect())
+                    .collect()
             };
             let all: Vec<Vec<f64>> = episodes.iter().flat_map(|e| rows(e)).collect();
-            let mean: Vec<f64> = (0..features.dim).map(|k| all.iter().map(|r| r[k]).sum::<f64>() / all.len() as f64).collect();
+            let mean: Vec<f64> = (0..features.dim)
+                .map(|k| all.iter().map(|r| r[k]).sum::<f64>() / all.len() as f64)
+                .collect();
             let (mut s, mut l) = (0.0, 0.0);
             for e in &episodes {
                 let r = rows(e);
-                let c: Vec<Vec<f64>> = r.iter().map(|row| row.iter().zip(&mean).map(|(a, b)| a - b).collect()).collect();
-                s += (0..r.len() - 1).map(|n| cos(&c[n], &c[n + 1])).sum::<f64>() / (r.len() - 1) as f64;
+                let c: Vec<Vec<f64>> = r
+                    .iter()
+                    .map(|row| row.iter().zip(&mean).map(|(a, b)| a - b).collect())
+                    .collect();
+                s += (0..r.len() - 1).map(|n| cos(&c[n], &c[n + 1])).sum::<f64>()
+                    / (r.len() - 1) as f64;
                 let mut pairs = 0.0;
                 for n in 0..r.len() {
                     for m in 0..r.len() {
@@ -272,14 +301,20 @@ mod tests {
             shorts.push(s / episodes.len() as f64);
             longs.push(l / episodes.len() as f64);
         }
-        (shorts.iter().sum::<f64>() / shorts.len() as f64, longs.iter().sum::<f64>() / longs.len() as f64)
+        (
+            shorts.iter().sum::<f64>() / shorts.len() as f64,
+            longs.iter().sum::<f64>() / longs.len() as f64,
+        )
     }
 
     #[test]
     fn constant_features_are_fully_entangled() {
         // Each episode constant, the two episodes different: centred features
         // are constant within an episode too.
-        let f = features(&[("a", vec![vec![1.0, 2.0, 3.0]; 5]), ("a", vec![vec![3.0, 1.0, 0.0]; 4])]);
+        let f = features(&[
+            ("a", vec![vec![1.0, 2.0, 3.0]; 5]),
+            ("a", vec![vec![3.0, 1.0, 0.0]; 4]),
+        ]);
         let result = entanglement(&f, PLAIN).unwrap();
         assert!((result.long_range - 1.0).abs() < 1e-12);
         assert!((result.short_range - 1.0).abs() < 1e-12);
@@ -287,8 +322,15 @@ mod tests {
 
     #[test]
     fn orthogonal_frames_have_zero_long_range_similarity() {
-        let basis = |k: usize| (0..4).map(|i| if i == k { 1.0 } else { 0.0 }).collect::<Vec<f32>>();
-        let f = features(&[("a", (0..4).map(basis).collect()), ("a", (0..4).rev().map(basis).collect())]);
+        let basis = |k: usize| {
+            (0..4)
+                .map(|i| if i == k { 1.0 } else { 0.0 })
+                .collect::<Vec<f32>>()
+        };
+        let f = features(&[
+            ("a", (0..4).map(basis).collect()),
+            ("a", (0..4).rev().map(basis).collect()),
+        ]);
         let result = entanglement(&f, PLAIN).unwrap();
         assert!(result.long_range.abs() < 1e-12, "{}", result.long_range);
     }
@@ -304,7 +346,11 @@ mod tests {
         // Consecutive centred pairs are orthogonal in both episodes.
         assert!(result.short_range.abs() < 1e-12);
         // Raw: cos((2,1),(1,2)) = 4/5; cos((0,1),(1,0)) = 0; mean over episodes = 0.4.
-        assert!((result.long_range - 0.4).abs() < 1e-12, "{}", result.long_range);
+        assert!(
+            (result.long_range - 0.4).abs() < 1e-12,
+            "{}",
+            result.long_range
+        );
     }
 
     #[test]
@@ -312,53 +358,106 @@ mod tests {
         // Each episode drifts along +x from its own offset. Centred per
         // episode, consecutive frames point opposite ways around the middle;
         // centred per task (episodes far apart), they stay aligned.
-        let drift = |offset: f32| (0..4).map(|n| vec![offset + n as f32 * 0.1, 1.0]).collect::<Vec<_>>();
+        let drift = |offset: f32| {
+            (0..4)
+                .map(|n| vec![offset + n as f32 * 0.1, 1.0])
+                .collect::<Vec<_>>()
+        };
         let f = features(&[("a", drift(0.0)), ("a", drift(10.0))]);
         let result = entanglement(&f, PLAIN).unwrap();
-        assert!(result.short_range > 0.9, "per-task centring keeps episodes apart: {}", result.short_range);
+        assert!(
+            result.short_range > 0.9,
+            "per-task centring keeps episodes apart: {}",
+            result.short_range
+        );
         let (short, long) = brute_force(&f);
-        assert!((result.short_range - short).abs() < 1e-6 && (result.long_range - long).abs() < 1e-6);
+        assert!(
+            (result.short_range - short).abs() < 1e-6 && (result.long_range - long).abs() < 1e-6
+        );
     }
 
     #[test]
     fn the_fast_sums_match_brute_force_on_random_data() {
         let mut state = 7u64;
         let mut next = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((state >> 33) as f32 / (1u64 << 31) as f32) - 0.5
         };
         let mut episodes = Vec::new();
         for (task, length) in [("a", 5), ("a", 9), ("b", 3), ("b", 7), ("b", 4)] {
-            episodes.push((task, (0..length).map(|_| (0..6).map(|_| next()).collect()).collect()));
+            episodes.push((
+                task,
+                (0..length)
+                    .map(|_| (0..6).map(|_| next()).collect())
+                    .collect(),
+            ));
         }
         let f = features(&episodes);
         let result = entanglement(&f, PLAIN).unwrap();
         let (short, long) = brute_force(&f);
-        assert!((result.short_range - short).abs() < 1e-6, "{} vs {short}", result.short_range);
-        assert!((result.long_range - long).abs() < 1e-6, "{} vs {long}", result.long_range);
+        assert!(
+            (result.short_range - short).abs() < 1e-6,
+            "{} vs {short}",
+            result.short_range
+        );
+        assert!(
+            (result.long_range - long).abs() < 1e-6,
+            "{} vs {long}",
+            result.long_range
+        );
     }
 
     #[test]
     fn a_task_with_one_episode_and_one_frame_episodes_are_errors() {
         let f = features(&[("a", vec![vec![1.0, 0.0], vec![0.0, 1.0]])]);
         let error = entanglement(&f, PLAIN).unwrap_err().to_string();
-        assert!(error.contains("task a") && error.contains("at least 2"), "{error}");
-        let f = features(&[("a", vec![vec![1.0, 0.0]]), ("a", vec![vec![0.0, 1.0], vec![1.0, 1.0]])]);
+        assert!(
+            error.contains("task a") && error.contains("at least 2"),
+            "{error}"
+        );
+        let f = features(&[
+            ("a", vec![vec![1.0, 0.0]]),
+            ("a", vec![vec![0.0, 1.0], vec![1.0, 1.0]]),
+        ]);
         let error = entanglement(&f, PLAIN).unwrap_err().to_string();
-        assert!(error.contains("a/train/0") && error.contains("1 frame"), "{error}");
+        assert!(
+            error.contains("a/train/0") && error.contains("1 frame"),
+            "{error}"
+        );
     }
 
     #[test]
     fn te_alone_is_the_same_for_every_pvr() {
-        let f = features(&[("a", vec![vec![1.0, 0.0]; 6]), ("a", vec![vec![0.0, 1.0]; 6])]);
-        let g = features(&[("a", vec![vec![5.0, 2.0, 1.0]; 6]), ("a", vec![vec![0.0, 1.0, 9.0]; 6])]);
-        let only = Measured { augmentation: Augmentation::Te, only_augmentation: true };
+        let f = features(&[
+            ("a", vec![vec![1.0, 0.0]; 6]),
+            ("a", vec![vec![0.0, 1.0]; 6]),
+        ]);
+        let g = features(&[
+            ("a", vec![vec![5.0, 2.0, 1.0]; 6]),
+            ("a", vec![vec![0.0, 1.0, 9.0]; 6]),
+        ]);
+        let only = Measured {
+            augmentation: Augmentation::Te,
+            only_augmentation: true,
+        };
         let a = entanglement(&f, only).unwrap();
         let b = entanglement(&g, only).unwrap();
         assert_eq!(a.dim, 64);
-        assert!((a.short_range - b.short_range).abs() < 1e-12 && (a.long_range - b.long_range).abs() < 1e-12);
+        assert!(
+            (a.short_range - b.short_range).abs() < 1e-12
+                && (a.long_range - b.long_range).abs() < 1e-12
+        );
         // TE makes consecutive steps of constant features distinguishable.
-        let with_te = entanglement(&f, Measured { augmentation: Augmentation::Te, only_augmentation: false }).unwrap();
+        let with_te = entanglement(
+            &f,
+            Measured {
+                augmentation: Augmentation::Te,
+                only_augmentation: false,
+            },
+        )
+        .unwrap();
         assert!(with_te.long_range < 1.0);
     }
 }

@@ -26,7 +26,12 @@ pub struct Dataset<'a> {
 }
 
 impl<'a> Dataset<'a> {
-    pub fn new(inputs: &'a [f32], input_dim: usize, targets: &'a [f32], output_dim: usize) -> Result<Self> {
+    pub fn new(
+        inputs: &'a [f32],
+        input_dim: usize,
+        targets: &'a [f32],
+        output_dim: usize,
+    ) -> Result<Self> {
         let whole = |len: usize, dim: usize| dim > 0 && len % dim == 0;
         if !whole(inputs.len(), input_dim) || !whole(targets.len(), output_dim) {
             return Err(Error::InvalidArgument(format!(
@@ -49,7 +54,9 @@ impl<'a> Dataset<'a> {
             )));
         }
         if data.rows() == 0 {
-            return Err(Error::InvalidArgument("dataset has no rows to train on".into()));
+            return Err(Error::InvalidArgument(
+                "dataset has no rows to train on".into(),
+            ));
         }
         Ok(data)
     }
@@ -93,7 +100,10 @@ impl TrainConfig {
             )));
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
-            return Err(Error::InvalidArgument(format!("learning rate {} is not a positive number", self.lr)));
+            return Err(Error::InvalidArgument(format!(
+                "learning rate {} is not a positive number",
+                self.lr
+            )));
         }
         Ok(())
     }
@@ -119,7 +129,12 @@ pub struct Trained {
 pub type Observer<'a> = &'a (dyn Fn(usize, usize, f32) + Sync);
 
 /// Trains one network, using up to `threads` cores for each step.
-pub fn train_regressor(data: &Dataset, config: &TrainConfig, threads: usize, observer: Observer) -> Result<Trained> {
+pub fn train_regressor(
+    data: &Dataset,
+    config: &TrainConfig,
+    threads: usize,
+    observer: Observer,
+) -> Result<Trained> {
     train_one(data, config, threads, 0, observer)
 }
 
@@ -127,7 +142,11 @@ pub fn train_regressor(data: &Dataset, config: &TrainConfig, threads: usize, obs
 /// many configs as cores, the networks train side by side, one core each
 /// (small matmuls scale poorly across cores); otherwise one after the other
 /// with every core. The results are the same either way.
-pub fn train_many(data: &Dataset, configs: &[TrainConfig], observer: Observer) -> Result<Vec<Trained>> {
+pub fn train_many(
+    data: &Dataset,
+    configs: &[TrainConfig],
+    observer: Observer,
+) -> Result<Vec<Trained>> {
     let cores = rayon::current_num_threads();
     if configs.len() >= 2 && configs.len() >= cores {
         configs
@@ -145,7 +164,13 @@ pub fn train_many(data: &Dataset, configs: &[TrainConfig], observer: Observer) -
     }
 }
 
-fn train_one(data: &Dataset, config: &TrainConfig, threads: usize, index: usize, observer: Observer) -> Result<Trained> {
+fn train_one(
+    data: &Dataset,
+    config: &TrainConfig,
+    threads: usize,
+    index: usize,
+    observer: Observer,
+) -> Result<Trained> {
     config.check()?;
     let started = Instant::now();
     let architecture = MlpConfig {
@@ -175,7 +200,10 @@ fn train_one(data: &Dataset, config: &TrainConfig, threads: usize, index: usize,
         if !loss.is_finite() {
             return Err(Error::NumericalFailure {
                 function: "train",
-                reason: format!("the training loss became {loss} at step {step} (seed {})", config.seed),
+                reason: format!(
+                    "the training loss became {loss} at step {step} (seed {})",
+                    config.seed
+                ),
             });
         }
         sum += f64::from(loss);
@@ -242,7 +270,9 @@ mod tests {
     /// y = tanh-able smooth function of x, learnable by a small MLP.
     fn problem(rows: usize) -> (Vec<f32>, Vec<f32>) {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
-        let x: Vec<f32> = (0..rows * 6).map(|_| rng.random::<f32>() * 2.0 - 1.0).collect();
+        let x: Vec<f32> = (0..rows * 6)
+            .map(|_| rng.random::<f32>() * 2.0 - 1.0)
+            .collect();
         let y: Vec<f32> = x
             .chunks_exact(6)
             .flat_map(|r| [(r[0] * r[1] + r[2]).sin() * 0.8, (r[3] - r[4] * r[5]) * 0.5])
@@ -269,7 +299,11 @@ mod tests {
         let data = Dataset::new(&x, 6, &y, 2).unwrap();
         let mse = |mlp: &Mlp| {
             let out = mlp.predict(&x).unwrap();
-            out.iter().zip(&y).map(|(a, b)| (a - b) * (a - b)).sum::<f32>() / y.len() as f32
+            out.iter()
+                .zip(&y)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f32>()
+                / y.len() as f32
         };
         for sampling in [Sampling::Uniform, Sampling::Shuffled] {
             let config = config(0, sampling);
@@ -285,7 +319,10 @@ mod tests {
             let (first, last) = (trained.curve[0].loss, trained.curve[5].loss);
             assert!(last < first, "{sampling:?}: curve {first} → {last}");
             let after = mse(&trained.mlp);
-            assert!(after < 0.2 * untrained, "{sampling:?}: MSE {untrained} → {after}");
+            assert!(
+                after < 0.2 * untrained,
+                "{sampling:?}: MSE {untrained} → {after}"
+            );
         }
     }
 
@@ -293,12 +330,22 @@ mod tests {
     fn a_seed_fixes_the_weights_bit_for_bit() {
         let (x, y) = problem(256);
         let data = Dataset::new(&x, 6, &y, 2).unwrap();
-        let configs = [config(3, Sampling::Uniform), config(4, Sampling::Uniform), config(3, Sampling::Uniform)];
+        let configs = [
+            config(3, Sampling::Uniform),
+            config(4, Sampling::Uniform),
+            config(3, Sampling::Uniform),
+        ];
         let side_by_side = train_many(&data, &configs, &|_, _, _| {}).unwrap();
         let alone = train_regressor(&data, &configs[0], 2, &|_, _, _| {}).unwrap();
-        assert_eq!(side_by_side[0].mlp.parameters(), side_by_side[2].mlp.parameters());
+        assert_eq!(
+            side_by_side[0].mlp.parameters(),
+            side_by_side[2].mlp.parameters()
+        );
         assert_eq!(side_by_side[0].mlp.parameters(), alone.mlp.parameters());
-        assert_ne!(side_by_side[0].mlp.parameters(), side_by_side[1].mlp.parameters());
+        assert_ne!(
+            side_by_side[0].mlp.parameters(),
+            side_by_side[1].mlp.parameters()
+        );
         assert_eq!(side_by_side[0].curve, alone.curve);
     }
 

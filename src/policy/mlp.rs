@@ -143,7 +143,11 @@ impl Layout {
                 vec![slot.outputs, slot.inputs],
                 slot.weight..slot.bias,
             ));
-            out.push((format!("layers.{i}.bias"), vec![slot.outputs], slot.bias..slot.bias + slot.outputs));
+            out.push((
+                format!("layers.{i}.bias"),
+                vec![slot.outputs],
+                slot.bias..slot.bias + slot.outputs,
+            ));
         }
         out
     }
@@ -169,7 +173,11 @@ impl Mlp {
             let weight = orthogonal(slot.outputs, slot.inputs, rng);
             params[slot.weight..slot.bias].copy_from_slice(&weight);
         }
-        Ok(Mlp { config, layout, params })
+        Ok(Mlp {
+            config,
+            layout,
+            params,
+        })
     }
 
     /// [`Mlp::new`] from a seed.
@@ -191,7 +199,15 @@ impl Mlp {
     pub fn predict(&self, inputs: &[f32]) -> Result<Vec<f32>> {
         let rows = self.rows_of(inputs)?;
         let mut acts = Activations::default();
-        forward(&self.layout, &self.config, &self.params, inputs, rows, &mut acts, Parallelism::None);
+        forward(
+            &self.layout,
+            &self.config,
+            &self.params,
+            inputs,
+            rows,
+            &mut acts,
+            Parallelism::None,
+        );
         Ok(acts.output().to_vec())
     }
 
@@ -210,7 +226,8 @@ impl Mlp {
     /// architecture and `metadata` in the header, atomically.
     pub fn save(&self, path: &Path, metadata: &HashMap<String, String>) -> Result<()> {
         let mut info = metadata.clone();
-        let config = serde_json::to_string(&self.config).map_err(|e| Error::InvalidArgument(e.to_string()))?;
+        let config = serde_json::to_string(&self.config)
+            .map_err(|e| Error::InvalidArgument(e.to_string()))?;
         info.insert(CONFIG_METADATA_KEY.to_string(), config);
         let bytes: Vec<u8> = self.params.iter().flat_map(|v| v.to_le_bytes()).collect();
         let tensors = self.layout.tensors();
@@ -231,28 +248,44 @@ impl Mlp {
         let file = std::fs::read(path).map_err(|source| Error::io(path, source))?;
         let (_, header) = SafeTensors::read_metadata(&file).map_err(|e| bad_weights(path, e))?;
         let mut metadata = header.metadata().clone().unwrap_or_default();
-        let config_text = metadata
-            .remove(CONFIG_METADATA_KEY)
-            .ok_or_else(|| bad_weights(path, format!("no {CONFIG_METADATA_KEY} entry in the header")))?;
-        let config: MlpConfig =
-            serde_json::from_str(&config_text).map_err(|e| bad_weights(path, format!("{CONFIG_METADATA_KEY}: {e}")))?;
+        let config_text = metadata.remove(CONFIG_METADATA_KEY).ok_or_else(|| {
+            bad_weights(
+                path,
+                format!("no {CONFIG_METADATA_KEY} entry in the header"),
+            )
+        })?;
+        let config: MlpConfig = serde_json::from_str(&config_text)
+            .map_err(|e| bad_weights(path, format!("{CONFIG_METADATA_KEY}: {e}")))?;
         config.check()?;
         let layout = Layout::new(&config);
         let tensors = SafeTensors::deserialize(&file).map_err(|e| bad_weights(path, e))?;
         let mut params = vec![0.0f32; layout.len];
         for (name, shape, range) in layout.tensors() {
-            let view = tensors.tensor(&name).map_err(|e| bad_weights(path, format!("{name}: {e}")))?;
+            let view = tensors
+                .tensor(&name)
+                .map_err(|e| bad_weights(path, format!("{name}: {e}")))?;
             if view.dtype() != Dtype::F32 || view.shape() != shape.as_slice() {
                 return Err(bad_weights(
                     path,
-                    format!("{name} is {:?} {:?}, expected F32 {shape:?}", view.dtype(), view.shape()),
+                    format!(
+                        "{name} is {:?} {:?}, expected F32 {shape:?}",
+                        view.dtype(),
+                        view.shape()
+                    ),
                 ));
             }
             for (value, bytes) in params[range].iter_mut().zip(view.data().chunks_exact(4)) {
                 *value = f32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]);
             }
         }
-        Ok((Mlp { config, layout, params }, metadata))
+        Ok((
+            Mlp {
+                config,
+                layout,
+                params,
+            },
+            metadata,
+        ))
     }
 }
 
@@ -273,8 +306,11 @@ pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
         .tempfile_in(dir)
         .map_err(|source| Error::io(dir, source))?;
     std::io::Write::write_all(&mut temp, bytes).map_err(|source| Error::io(path, source))?;
-    temp.as_file().sync_all().map_err(|source| Error::io(path, source))?;
-    temp.persist(path).map_err(|error| Error::io(path, error.error))?;
+    temp.as_file()
+        .sync_all()
+        .map_err(|source| Error::io(path, source))?;
+    temp.persist(path)
+        .map_err(|error| Error::io(path, error.error))?;
     Ok(())
 }
 
@@ -283,7 +319,11 @@ pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
 /// fixed so R's diagonal is positive — which is what Gram–Schmidt yields.
 fn orthogonal(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
     // Orthonormalise the `short` vectors of length `long` of the tall orientation.
-    let (short, long) = if rows <= cols { (rows, cols) } else { (cols, rows) };
+    let (short, long) = if rows <= cols {
+        (rows, cols)
+    } else {
+        (cols, rows)
+    };
     let mut vectors: Vec<f64> = (0..short * long).map(|_| gaussian(rng)).collect();
     for i in 0..short {
         let (done, rest) = vectors.split_at_mut(i * long);
@@ -331,9 +371,20 @@ fn matmul(
     b_t: bool,
     parallelism: Parallelism,
 ) {
-    assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n, "matmul buffer sizes");
-    let (a_rs, a_cs) = if a_t { (1, m as isize) } else { (k as isize, 1) };
-    let (b_rs, b_cs) = if b_t { (1, k as isize) } else { (n as isize, 1) };
+    assert!(
+        dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n,
+        "matmul buffer sizes"
+    );
+    let (a_rs, a_cs) = if a_t {
+        (1, m as isize)
+    } else {
+        (k as isize, 1)
+    };
+    let (b_rs, b_cs) = if b_t {
+        (1, k as isize)
+    } else {
+        (n as isize, 1)
+    };
     // SAFETY: the strides describe row-major buffers whose lengths were checked above.
     unsafe {
         gemm::gemm(
@@ -413,10 +464,26 @@ fn forward(
         let mut out = std::mem::take(&mut acts.layers[l]);
         out.resize(rows * slot.outputs, 0.0);
         let bias = &params[slot.bias..slot.bias + slot.outputs];
-        out.chunks_exact_mut(slot.outputs).for_each(|row| row.copy_from_slice(bias));
-        let input: &[f32] = if l == 0 { &acts.normed } else { &acts.layers[l - 1] };
+        out.chunks_exact_mut(slot.outputs)
+            .for_each(|row| row.copy_from_slice(bias));
+        let input: &[f32] = if l == 0 {
+            &acts.normed
+        } else {
+            &acts.layers[l - 1]
+        };
         let weight = &params[slot.weight..slot.bias];
-        matmul(rows, slot.outputs, slot.inputs, &mut out, true, input, false, weight, true, parallelism);
+        matmul(
+            rows,
+            slot.outputs,
+            slot.inputs,
+            &mut out,
+            true,
+            input,
+            false,
+            weight,
+            true,
+            parallelism,
+        );
         if l < last {
             out.iter_mut().for_each(|v| *v = v.max(0.0));
         } else if config.output_activation == OutputActivation::Tanh {
@@ -472,7 +539,11 @@ impl Adam {
             params
                 .par_chunks_mut(CHUNK)
                 .zip(grads.par_chunks(CHUNK))
-                .zip(self.m.par_chunks_mut(CHUNK).zip(self.v.par_chunks_mut(CHUNK)))
+                .zip(
+                    self.m
+                        .par_chunks_mut(CHUNK)
+                        .zip(self.v.par_chunks_mut(CHUNK)),
+                )
                 .for_each(|((p, g), (m, v))| update(p, g, m, v));
         } else {
             update(params, grads, &mut self.m, &mut self.v);
@@ -529,7 +600,8 @@ impl Trainer {
     /// rows × output_dim); returns the batch's loss before the update.
     pub fn step(&mut self, inputs: &[f32], targets: &[f32]) -> Result<f32> {
         let loss = self.gradients(inputs, targets)?;
-        self.adam.update(&mut self.mlp.params, &self.grads, self.threads);
+        self.adam
+            .update(&mut self.mlp.params, &self.grads, self.threads);
         Ok(loss)
     }
 
@@ -584,10 +656,32 @@ impl Trainer {
             let weight = &params[slot.weight..slot.bias];
             if l > 0 {
                 let input = &acts.layers[l - 1];
-                matmul(slot.outputs, slot.inputs, rows, grad_weight, false, delta, true, input, false, parallelism);
+                matmul(
+                    slot.outputs,
+                    slot.inputs,
+                    rows,
+                    grad_weight,
+                    false,
+                    delta,
+                    true,
+                    input,
+                    false,
+                    parallelism,
+                );
                 // The previous layer's delta: (δ · W) ⊙ relu'(its output).
                 scratch.resize(rows * slot.inputs, 0.0);
-                matmul(rows, slot.inputs, slot.outputs, scratch, false, delta, false, weight, false, parallelism);
+                matmul(
+                    rows,
+                    slot.inputs,
+                    slot.outputs,
+                    scratch,
+                    false,
+                    delta,
+                    false,
+                    weight,
+                    false,
+                    parallelism,
+                );
                 scratch.iter_mut().zip(input).for_each(|(s, &a)| {
                     if a <= 0.0 {
                         *s = 0.0
@@ -596,7 +690,18 @@ impl Trainer {
                 std::mem::swap(delta, scratch);
             } else {
                 // G = δᵀ x̂ in dW₁'s place; dW₁, dγ and dβ follow from it.
-                matmul(slot.outputs, slot.inputs, rows, grad_weight, false, delta, true, &acts.xhat, false, parallelism);
+                matmul(
+                    slot.outputs,
+                    slot.inputs,
+                    rows,
+                    grad_weight,
+                    false,
+                    delta,
+                    true,
+                    &acts.xhat,
+                    false,
+                    parallelism,
+                );
                 let d = layout.input_dim;
                 let (gamma, beta) = (&params[..d], &params[d..2 * d]);
                 first_layer_gradients(lower, grad_weight, grad_bias, weight, gamma, beta, threads);
@@ -638,9 +743,17 @@ fn first_layer_gradients(
         partial
     };
     let partials: Vec<Vec<f32>> = if threads > 1 {
-        grad_weight.par_chunks_mut(BLOCK_ROWS * d).enumerate().map(block).collect()
+        grad_weight
+            .par_chunks_mut(BLOCK_ROWS * d)
+            .enumerate()
+            .map(block)
+            .collect()
     } else {
-        grad_weight.chunks_mut(BLOCK_ROWS * d).enumerate().map(block).collect()
+        grad_weight
+            .chunks_mut(BLOCK_ROWS * d)
+            .enumerate()
+            .map(block)
+            .collect()
     };
     grad_norm.fill(0.0);
     for partial in &partials {
@@ -670,14 +783,22 @@ mod tests {
 
     fn batch(rows: usize, mlp: &Mlp, seed: u64) -> (Vec<f32>, Vec<f32>) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let x = (0..rows * mlp.config.input_dim).map(|_| gaussian(&mut rng) as f32 * 2.0 + 0.5).collect();
-        let y = (0..rows * mlp.config.output_dim).map(|_| rng.random::<f32>() * 1.6 - 0.8).collect();
+        let x = (0..rows * mlp.config.input_dim)
+            .map(|_| gaussian(&mut rng) as f32 * 2.0 + 0.5)
+            .collect();
+        let y = (0..rows * mlp.config.output_dim)
+            .map(|_| rng.random::<f32>() * 1.6 - 0.8)
+            .collect();
         (x, y)
     }
 
     fn loss(mlp: &Mlp, x: &[f32], y: &[f32]) -> f64 {
         let out = mlp.predict(x).unwrap();
-        out.iter().zip(y).map(|(a, b)| f64::from(a - b).powi(2)).sum::<f64>() / y.len() as f64
+        out.iter()
+            .zip(y)
+            .map(|(a, b)| f64::from(a - b).powi(2))
+            .sum::<f64>()
+            / y.len() as f64
     }
 
     #[test]
@@ -696,7 +817,8 @@ mod tests {
                     plus.params[i] += h;
                     let mut minus = mlp.clone();
                     minus.params[i] -= h;
-                    let numeric = (loss(&plus, &x, &y) - loss(&minus, &x, &y)) / (2.0 * f64::from(h));
+                    let numeric =
+                        (loss(&plus, &x, &y) - loss(&minus, &x, &y)) / (2.0 * f64::from(h));
                     let a = f64::from(analytic[i]);
                     assert!(
                         (numeric - a).abs() <= 2e-4 + 1e-2 * a.abs(),
@@ -712,24 +834,33 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         for (rows, cols) in [(4, 9), (9, 4), (6, 6)] {
             let w = orthogonal(rows, cols, &mut rng);
-            let (short, long, at): (usize, usize, Box<dyn Fn(usize, usize) -> f32>) = if rows <= cols {
-                (rows, cols, Box::new(|v, i| w[v * cols + i]))
-            } else {
-                (cols, rows, Box::new(|v, i| w[i * cols + v]))
-            };
+            let (short, long, at): (usize, usize, Box<dyn Fn(usize, usize) -> f32>) =
+                if rows <= cols {
+                    (rows, cols, Box::new(|v, i| w[v * cols + i]))
+                } else {
+                    (cols, rows, Box::new(|v, i| w[i * cols + v]))
+                };
             for a in 0..short {
                 for b in 0..short {
                     let dot: f32 = (0..long).map(|i| at(a, i) * at(b, i)).sum();
                     let expected = if a == b { 1.0 } else { 0.0 };
-                    assert!((dot - expected).abs() < 1e-5, "{rows}x{cols}: <{a},{b}> = {dot}");
+                    assert!(
+                        (dot - expected).abs() < 1e-5,
+                        "{rows}x{cols}: <{a},{b}> = {dot}"
+                    );
                 }
             }
         }
         let mlp = Mlp::seeded(MlpConfig::paper_policy(10, 4), 0).unwrap();
         let d = 10;
-        assert!(mlp.params[..d].iter().all(|&g| g == 1.0) && mlp.params[d..2 * d].iter().all(|&b| b == 0.0));
+        assert!(
+            mlp.params[..d].iter().all(|&g| g == 1.0)
+                && mlp.params[d..2 * d].iter().all(|&b| b == 0.0)
+        );
         for slot in &mlp.layout.layers {
-            assert!(mlp.params[slot.bias..slot.bias + slot.outputs].iter().all(|&b| b == 0.0));
+            assert!(mlp.params[slot.bias..slot.bias + slot.outputs]
+                .iter()
+                .all(|&b| b == 0.0));
         }
     }
 
@@ -768,7 +899,10 @@ mod tests {
         let mut adam = Adam::new(0.1, 2);
         let mut p = vec![1.0f32, -2.0];
         adam.update(&mut p, &[0.5, -0.25], 1);
-        assert!((p[0] - 0.9).abs() < 1e-6 && (p[1] + 1.9).abs() < 1e-6, "{p:?}");
+        assert!(
+            (p[0] - 0.9).abs() < 1e-6 && (p[1] + 1.9).abs() < 1e-6,
+            "{p:?}"
+        );
         adam.update(&mut p, &[0.1, 0.3], 1);
         // Step 2 by hand: m = 0.9 m + 0.1 g, v = 0.999 v + 0.001 g², p -= lr m̂ / (√v̂ + ε).
         let by_hand = |g1: f64, g2: f64, p0: f64| {

@@ -10,7 +10,10 @@ use std::sync::OnceLock;
 /// The `pvrkit` binary under test.
 pub fn pvrkit() -> Command {
     let mut command = Command::new(env!("CARGO_BIN_EXE_pvrkit"));
-    command.env("MUJOCO_GL", std::env::var("MUJOCO_GL").unwrap_or("egl".into()));
+    command.env(
+        "MUJOCO_GL",
+        std::env::var("MUJOCO_GL").unwrap_or("egl".into()),
+    );
     command
 }
 

@@ -158,8 +158,8 @@ def record(args: argparse.Namespace) -> int:
         render=args.render,
     )
     archive = args.out
+    existing = scan(archive, tasks, settings.metadata())  # may still refuse: settings differ
     remove_stale_partials(archive, tasks)
-    existing = scan(archive, tasks, settings.metadata())
     planner = Planner(archive, tasks, args.train_episodes, args.test_episodes, args.keep_failed, settings, existing)
 
     # SIGTERM stops the run like Ctrl-C does.

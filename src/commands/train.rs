@@ -1,0 +1,172 @@
+//! `pvrkit train`: behaviour cloning of the paper's MLP policy from a
+//! feature cache, one run directory per seed (see `pvrkit::policy::train`).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Mutex;
+
+use clap::Args;
+use pvrkit::augment::Augmentation;
+use pvrkit::cache::Cache;
+use pvrkit::policy::train::{self, BcRequest, Hyperparameters, SeedOutcome};
+
+use super::progress;
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// The feature cache to train from (`pvrkit encode --cache`).
+    #[arg(long)]
+    pub cache: PathBuf,
+    /// The task whose train-split episodes to clone.
+    #[arg(long)]
+    pub task: String,
+    /// Temporal augmentation of the features.
+    #[arg(long, value_enum, default_value_t = Augmentation::None)]
+    pub augment: Augmentation,
+    /// Seeds: a range `0..5` (end excluded), `0..=4`, a list `0,3,4`, or one number.
+    #[arg(long, default_value = "0..5", value_parser = parse_seeds)]
+    pub seeds: Seeds,
+    /// Adam steps per seed.
+    #[arg(long, default_value_t = 80_000)]
+    pub steps: usize,
+    /// Frames per batch, drawn uniformly (with replacement) from the train split.
+    #[arg(long, default_value_t = 128)]
+    pub batch: usize,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f32,
+    /// A loss-curve point (mean training loss) every this many steps.
+    #[arg(long, default_value_t = 200)]
+    pub log_every: usize,
+    /// Retrain seeds whose run directory holds a finished run with other settings.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Runs directory: each seed goes to OUT/<pvr>/<task>/<augment>/seed<k>/.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// A set of seeds, in the order given, without repeats.
+#[derive(Clone, Debug)]
+pub struct Seeds(pub Vec<u64>);
+
+fn parse_seeds(text: &str) -> Result<Seeds, String> {
+    let number = |s: &str| {
+        s.trim()
+            .parse::<u64>()
+            .map_err(|_| format!("'{}' is not a seed (a non-negative integer)", s.trim()))
+    };
+    let seeds: Vec<u64> = if let Some((start, end)) = text.split_once("..=") {
+        (number(start)?..=number(end)?).collect()
+    } else if let Some((start, end)) = text.split_once("..") {
+        (number(start)?..number(end)?).collect()
+    } else {
+        text.split(',').map(number).collect::<Result<_, _>>()?
+    };
+    let mut unique = Vec::new();
+    for seed in seeds {
+        if !unique.contains(&seed) {
+            unique.push(seed);
+        }
+    }
+    if unique.is_empty() {
+        return Err(format!(
+            "'{text}' holds no seed (a range's end is excluded: 0..5 is 0 to 4)"
+        ));
+    }
+    Ok(Seeds(unique))
+}
+
+pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
+    let cache = Cache::open(&args.cache)?;
+    let hyperparameters = Hyperparameters {
+        steps: args.steps,
+        batch: args.batch,
+        lr: args.lr,
+        log_every: args.log_every,
+        ..Hyperparameters::paper()
+    };
+    if args.steps == 0 || args.batch == 0 || args.log_every == 0 {
+        anyhow::bail!("--steps, --batch and --log-every must be at least 1");
+    }
+    if !(args.lr.is_finite() && args.lr > 0.0) {
+        anyhow::bail!("--lr {} is not a positive number", args.lr);
+    }
+    let request = BcRequest {
+        task: args.task.clone(),
+        augmentation: args.augment,
+        seeds: args.seeds.0.clone(),
+        hyperparameters,
+        out: args.out.clone(),
+        overwrite: args.overwrite,
+    };
+    let plan = train::plan(&cache, &request)?;
+    let pending: Vec<u64> = plan.pending.iter().map(|(_, info)| info.seed).collect();
+    eprintln!(
+        "{} / {} / {}: {} train frames from {} episode(s), input {}-d; {} seed(s) to train, {} already done",
+        cache.manifest.key.pvr,
+        args.task,
+        args.augment,
+        plan.data.rows(),
+        plan.data.episodes.len(),
+        plan.data.layout.input_dim,
+        pending.len(),
+        plan.finished.len()
+    );
+
+    let bar = progress::bar((args.steps * pending.len()) as u64, "steps");
+    bar.set_prefix(format!("train {} {}", args.task, args.augment));
+    // Per pending seed: steps done and the latest loss.
+    let state = Mutex::new(vec![(0usize, f32::NAN); pending.len()]);
+    let observer = |index: usize, step: usize, loss: f32| {
+        if let Ok(mut state) = state.lock() {
+            state[index] = (step, loss);
+            bar.set_position(state.iter().map(|(s, _)| *s as u64).sum());
+            let losses: Vec<String> = state
+                .iter()
+                .zip(&pending)
+                .map(|((_, l), seed)| format!("s{seed} {l:.4}"))
+                .collect();
+            bar.set_message(format!("loss {}", losses.join(" ")));
+        }
+    };
+    let outcomes = train::execute(plan, &observer)?;
+    bar.finish_and_clear();
+
+    for outcome in &outcomes {
+        match outcome {
+            SeedOutcome::Trained { dir, info } => println!(
+                "seed {}: trained {} steps in {:.1} s, final loss {:.5} → {}",
+                info.seed,
+                info.hyperparameters.steps,
+                info.wall_seconds,
+                info.loss_curve.last().map_or(f32::NAN, |p| p.loss),
+                dir.display()
+            ),
+            SeedOutcome::Skipped { dir, info } => println!(
+                "seed {}: already trained (final loss {:.5}), skipped → {}",
+                info.seed,
+                info.loss_curve.last().map_or(f32::NAN, |p| p.loss),
+                dir.display()
+            ),
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_seeds;
+
+    #[test]
+    fn seeds_parse_as_ranges_lists_and_numbers() {
+        assert_eq!(parse_seeds("0..5").unwrap().0, vec![0, 1, 2, 3, 4]);
+        assert_eq!(parse_seeds("2..=4").unwrap().0, vec![2, 3, 4]);
+        assert_eq!(parse_seeds("0,3,4").unwrap().0, vec![0, 3, 4]);
+        assert_eq!(parse_seeds("3, 3 ,1").unwrap().0, vec![3, 1]);
+        assert_eq!(parse_seeds("7").unwrap().0, vec![7]);
+        assert!(parse_seeds("5..5").is_err());
+        assert!(parse_seeds("a..3").is_err());
+        assert!(parse_seeds("-1").is_err());
+    }
+}

@@ -1,0 +1,527 @@
+//! Behaviour cloning from the feature cache (paper §III, §V): the policy
+//! MLP trained per (PVR, task, augmentation, seed), one run directory each.
+//!
+//! A run directory holds `weights.safetensors` and `run.json`; `run.json` is
+//! written last, so its presence marks a finished run. Both are written
+//! atomically (temp file + rename), so a killed run leaves nothing half-made.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use super::engine::{self, Dataset, LossPoint, Observer, Sampling, TrainConfig};
+use super::mlp::{self, Mlp, OutputActivation};
+use crate::augment::{Augmentation, OnlineAugmenter};
+use crate::cache::{Cache, CacheKey, Selection, ACTION_DIM, PROPRIO_DIM};
+use crate::{Error, Result};
+
+pub const WEIGHTS_FILE: &str = "weights.safetensors";
+pub const RUN_FILE: &str = "run.json";
+
+/// The split a policy trains on.
+pub const TRAIN_SPLIT: &str = "train";
+
+/// The paper's recipe, and whatever a user changes of it.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Hyperparameters {
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f32,
+    pub hidden: Vec<usize>,
+    pub output_activation: OutputActivation,
+    pub sampling: Sampling,
+    /// Fixed; recorded so a reader of run.json needs no source code.
+    pub optimizer: String,
+    pub adam_betas: (f32, f32),
+    pub adam_eps: f32,
+    pub weight_decay: f32,
+    pub loss: String,
+    pub init: String,
+    pub log_every: usize,
+}
+
+impl Hyperparameters {
+    /// The paper's: LayerNorm → 512 → 256 → 128 → tanh, Adam 1e-4, batch 128, 80K steps.
+    pub fn paper() -> Self {
+        Hyperparameters {
+            steps: 80_000,
+            batch: 128,
+            lr: 1e-4,
+            hidden: vec![512, 256, 128],
+            output_activation: OutputActivation::Tanh,
+            sampling: Sampling::Uniform,
+            optimizer: "adam".into(),
+            adam_betas: (0.9, 0.999),
+            adam_eps: 1e-8,
+            weight_decay: 0.0,
+            loss: "mse (fixed-std Gaussian, sigma 0.1: the NLL is the MSE up to constants)".into(),
+            init: "orthogonal weights, zero biases, LayerNorm 1/0 (PVM-Robotics)".into(),
+            log_every: 200,
+        }
+    }
+
+    fn engine_config(&self, seed: u64) -> TrainConfig {
+        TrainConfig {
+            hidden: self.hidden.clone(),
+            output_activation: self.output_activation,
+            steps: self.steps,
+            batch: self.batch,
+            lr: self.lr,
+            seed,
+            sampling: self.sampling,
+            log_every: self.log_every.min(self.steps).max(1),
+        }
+    }
+}
+
+/// What the policy's input is made of, in order: `[features, proprio, extra]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct InputLayout {
+    pub feature_dim: usize,
+    pub proprio_dim: usize,
+    /// The augmentation vector (TE 64, FLARE 2 × feature_dim, none 0).
+    pub extra_dim: usize,
+    pub input_dim: usize,
+}
+
+impl InputLayout {
+    pub fn new(feature_dim: usize, augmentation: Augmentation) -> Self {
+        let extra_dim = augmentation.extra_dim(feature_dim);
+        InputLayout {
+            feature_dim,
+            proprio_dim: PROPRIO_DIM,
+            extra_dim,
+            input_dim: feature_dim + PROPRIO_DIM + extra_dim,
+        }
+    }
+}
+
+/// The cache a run was trained on.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CacheRef {
+    pub dir: PathBuf,
+    pub key: CacheKey,
+    pub key_hash: String,
+}
+
+/// `run.json`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RunInfo {
+    pub pvrkit_version: String,
+    pub pvr: String,
+    pub cache: CacheRef,
+    pub task: String,
+    pub augmentation: Augmentation,
+    pub seed: u64,
+    pub hyperparameters: Hyperparameters,
+    pub input: InputLayout,
+    /// Train-split episode ids the samples were drawn from, and their frames.
+    pub train_episodes: Vec<String>,
+    pub train_frames: usize,
+    pub loss_curve: Vec<LossPoint>,
+    pub wall_seconds: f64,
+    pub weights: String,
+}
+
+impl RunInfo {
+    /// Whether `other` is the same training (everything but results and timing).
+    fn same_training(&self, other: &RunInfo) -> bool {
+        self.cache.key_hash == other.cache.key_hash
+            && self.task == other.task
+            && self.augmentation == other.augmentation
+            && self.seed == other.seed
+            && self.hyperparameters == other.hyperparameters
+            && self.input == other.input
+            && self.train_episodes == other.train_episodes
+    }
+}
+
+/// `<out>/<pvr>/<task>/<augmentation>/seed<k>`.
+pub fn run_dir(
+    out: &Path,
+    pvr: &str,
+    task: &str,
+    augmentation: Augmentation,
+    seed: u64,
+) -> PathBuf {
+    out.join(pvr)
+        .join(task)
+        .join(augmentation.to_string())
+        .join(format!("seed{seed}"))
+}
+
+/// Appends one policy input row: `[features, proprio, extra]`. The trainer
+/// and the acting policy both build their inputs here.
+pub fn push_input(
+    features: &[f32],
+    proprio: &[f32; PROPRIO_DIM],
+    extra: &[f32],
+    out: &mut Vec<f32>,
+) {
+    out.extend_from_slice(features);
+    out.extend_from_slice(proprio);
+    out.extend_from_slice(extra);
+}
+
+/// The training set of one task: inputs and expert actions of every frame
+/// of its train-split episodes, augmented per episode.
+#[derive(Clone, Debug)]
+pub struct BcData {
+    pub layout: InputLayout,
+    pub inputs: Vec<f32>,
+    pub targets: Vec<f32>,
+    pub episodes: Vec<String>,
+}
+
+impl BcData {
+    pub fn rows(&self) -> usize {
+        self.targets.len() / ACTION_DIM
+    }
+
+    pub fn dataset(&self) -> Result<Dataset<'_>> {
+        Dataset::new(
+            &self.inputs,
+            self.layout.input_dim,
+            &self.targets,
+            ACTION_DIM,
+        )
+    }
+}
+
+/// The tasks that have episodes in `split`, sorted.
+pub fn tasks_in(cache: &Cache, split: &str) -> Result<Vec<String>> {
+    let mut tasks: Vec<String> = cache
+        .stored()?
+        .into_iter()
+        .filter(|stored| stored.split == split)
+        .map(|stored| stored.task)
+        .collect();
+    tasks.sort();
+    tasks.dedup();
+    Ok(tasks)
+}
+
+/// Loads `task`'s train split and builds the policy inputs.
+pub fn load_bc_data(cache: &Cache, task: &str, augmentation: Augmentation) -> Result<BcData> {
+    let selection = Selection {
+        splits: Some(vec![TRAIN_SPLIT.to_string()]),
+        tasks: Some(vec![task.to_string()]),
+    };
+    let features = cache.load(&selection)?;
+    if features.rows() == 0 {
+        let valid = tasks_in(cache, TRAIN_SPLIT)?;
+        return Err(Error::UnknownTask {
+            path: cache.dir.clone(),
+            task: task.to_string(),
+            split: TRAIN_SPLIT.to_string(),
+            valid: if valid.is_empty() {
+                "none".into()
+            } else {
+                valid.join(", ")
+            },
+        });
+    }
+    let layout = InputLayout::new(features.dim, augmentation);
+    let mut inputs = Vec::with_capacity(features.rows() * layout.input_dim);
+    let mut targets = Vec::with_capacity(features.rows() * ACTION_DIM);
+    for episode in &features.episodes {
+        let rows = episode.rows.clone();
+        let values = &features.values[rows.start * features.dim..rows.end * features.dim];
+        // FLARE's history and TE's step index both live within the episode.
+        let extra = augmentation.apply_episode(values, features.dim, true);
+        for (n, row) in rows.enumerate() {
+            let e = layout.extra_dim;
+            push_input(
+                features.row(row),
+                &features.proprio[row],
+                &extra[n * e..(n + 1) * e],
+                &mut inputs,
+            );
+            targets.extend_from_slice(&features.action[row]);
+        }
+    }
+    if let Some(bad) = inputs.iter().position(|v| !v.is_finite()) {
+        let row = bad / layout.input_dim;
+        let episode = features.episodes.iter().find(|e| e.rows.contains(&row));
+        return Err(Error::BadCache {
+            path: cache.dir.clone(),
+            reason: format!(
+                "episode {}: a policy input at row {row} is not finite",
+                episode.map(|e| e.id.as_str()).unwrap_or("?")
+            ),
+        });
+    }
+    Ok(BcData {
+        layout,
+        inputs,
+        targets,
+        episodes: features.episodes.iter().map(|e| e.id.clone()).collect(),
+    })
+}
+
+/// Refuses to use a run with a cache of another key (another PVR, weights,
+/// preprocessing, camera or image size): its features mean something else.
+pub fn check_cache(run: &RunInfo, run_dir: &Path, cache: &Cache) -> Result<()> {
+    if cache.manifest.key_hash != run.cache.key_hash || cache.manifest.key.pvr != run.pvr {
+        return Err(Error::RunCacheMismatch {
+            run: run_dir.to_path_buf(),
+            cache: cache.dir.clone(),
+            run_key: format!("{} {}", run.pvr, run.cache.key_hash),
+            cache_key: format!("{} {}", cache.manifest.key.pvr, cache.manifest.key_hash),
+        });
+    }
+    Ok(())
+}
+
+/// Reads a run directory's `run.json`.
+pub fn read_run(dir: &Path) -> Result<RunInfo> {
+    let path = dir.join(RUN_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|source| Error::io(&path, source))?;
+    serde_json::from_str(&text).map_err(|error| Error::BadRun {
+        path,
+        reason: format!("does not parse: {error}"),
+    })
+}
+
+/// A finished run: its description and network.
+#[derive(Clone, Debug)]
+pub struct Run {
+    pub dir: PathBuf,
+    pub info: RunInfo,
+    pub mlp: Mlp,
+}
+
+impl Run {
+    pub fn load(dir: &Path) -> Result<Self> {
+        let info = read_run(dir)?;
+        let (mlp, _) = Mlp::load(&dir.join(&info.weights))?;
+        if mlp.config().input_dim != info.input.input_dim || mlp.config().output_dim != ACTION_DIM {
+            return Err(Error::BadRun {
+                path: dir.to_path_buf(),
+                reason: format!(
+                    "the weights take {} inputs and give {} outputs; run.json says {} and {ACTION_DIM}",
+                    mlp.config().input_dim,
+                    mlp.config().output_dim,
+                    info.input.input_dim
+                ),
+            });
+        }
+        Ok(Run {
+            dir: dir.to_path_buf(),
+            info,
+            mlp,
+        })
+    }
+}
+
+/// A trained policy acting step by step from PVR features: the augmentation
+/// (keeping FLARE's history) and the MLP. The encoder is the caller's.
+#[derive(Clone, Debug)]
+pub struct FeaturePolicy {
+    pub run: Run,
+    augmenter: OnlineAugmenter,
+    input: Vec<f32>,
+}
+
+impl FeaturePolicy {
+    pub fn new(run: Run) -> Self {
+        FeaturePolicy {
+            augmenter: OnlineAugmenter::new(run.info.augmentation),
+            input: Vec::with_capacity(run.info.input.input_dim),
+            run,
+        }
+    }
+
+    /// Forgets the episode's history: call before every episode.
+    pub fn reset(&mut self) {
+        self.augmenter.reset();
+    }
+
+    /// The action at step `step` of an episode, given the frame's features.
+    pub fn act(
+        &mut self,
+        step: u32,
+        features: &[f32],
+        proprio: &[f32; PROPRIO_DIM],
+    ) -> Result<[f32; ACTION_DIM]> {
+        let layout = self.run.info.input;
+        if features.len() != layout.feature_dim {
+            return Err(Error::InvalidArgument(format!(
+                "{}: the policy takes {}-d features, got {}",
+                self.run.dir.display(),
+                layout.feature_dim,
+                features.len()
+            )));
+        }
+        let augmented = self.augmenter.push(step, features);
+        self.input.clear();
+        push_input(
+            features,
+            proprio,
+            &augmented[layout.feature_dim..],
+            &mut self.input,
+        );
+        let out = self.run.mlp.predict(&self.input)?;
+        let mut action = [0.0; ACTION_DIM];
+        action.copy_from_slice(&out);
+        Ok(action)
+    }
+}
+
+/// What became of one seed.
+#[derive(Clone, Debug)]
+pub enum SeedOutcome {
+    /// Trained now.
+    Trained { dir: PathBuf, info: RunInfo },
+    /// A finished run with the same settings was already there.
+    Skipped { dir: PathBuf, info: RunInfo },
+}
+
+/// What to train.
+#[derive(Clone, Debug)]
+pub struct BcRequest {
+    pub task: String,
+    pub augmentation: Augmentation,
+    pub seeds: Vec<u64>,
+    pub hyperparameters: Hyperparameters,
+    pub out: PathBuf,
+    /// Retrain seeds whose run directory holds a finished run with other settings.
+    pub overwrite: bool,
+}
+
+/// The seeds of a request that still need training, with their run
+/// directories and descriptions (loss curve and time empty).
+pub struct Plan {
+    pub data: BcData,
+    pub pending: Vec<(PathBuf, RunInfo)>,
+    pub finished: Vec<SeedOutcome>,
+}
+
+/// Loads the data and decides, per seed, whether to train or skip.
+pub fn plan(cache: &Cache, request: &BcRequest) -> Result<Plan> {
+    let data = load_bc_data(cache, &request.task, request.augmentation)?;
+    let mut pending = Vec::new();
+    let mut finished = Vec::new();
+    for &seed in &request.seeds {
+        let pvr = &cache.manifest.key.pvr;
+        let dir = run_dir(&request.out, pvr, &request.task, request.augmentation, seed);
+        let info = RunInfo {
+            pvrkit_version: crate::VERSION.to_string(),
+            pvr: pvr.clone(),
+            cache: CacheRef {
+                dir: cache
+                    .dir
+                    .canonicalize()
+                    .unwrap_or_else(|_| cache.dir.clone()),
+                key: cache.manifest.key.clone(),
+                key_hash: cache.manifest.key_hash.clone(),
+            },
+            task: request.task.clone(),
+            augmentation: request.augmentation,
+            seed,
+            hyperparameters: request.hyperparameters.clone(),
+            input: data.layout,
+            train_episodes: data.episodes.clone(),
+            train_frames: data.rows(),
+            loss_curve: Vec::new(),
+            wall_seconds: 0.0,
+            weights: WEIGHTS_FILE.to_string(),
+        };
+        if dir.join(RUN_FILE).exists() {
+            let existing = read_run(&dir)?;
+            if existing.same_training(&info) && dir.join(WEIGHTS_FILE).exists() {
+                finished.push(SeedOutcome::Skipped {
+                    dir,
+                    info: existing,
+                });
+                continue;
+            }
+            if !request.overwrite {
+                return Err(Error::RunConflict {
+                    path: dir,
+                    reason: describe_difference(&existing, &info),
+                });
+            }
+        }
+        pending.push((dir, info));
+    }
+    Ok(Plan {
+        data,
+        pending,
+        finished,
+    })
+}
+
+fn describe_difference(existing: &RunInfo, wanted: &RunInfo) -> String {
+    let mut parts = Vec::new();
+    if existing.cache.key_hash != wanted.cache.key_hash {
+        parts.push(format!(
+            "cache key {} vs {}",
+            existing.cache.key_hash, wanted.cache.key_hash
+        ));
+    }
+    if existing.hyperparameters != wanted.hyperparameters {
+        parts.push("hyperparameters".to_string());
+    }
+    if existing.train_episodes != wanted.train_episodes {
+        parts.push(format!(
+            "train episodes ({} then, {} now)",
+            existing.train_episodes.len(),
+            wanted.train_episodes.len()
+        ));
+    }
+    if existing.input != wanted.input {
+        parts.push("input layout".to_string());
+    }
+    if parts.is_empty() {
+        parts.push("the weights file is missing".to_string());
+    }
+    parts.join(", ")
+}
+
+/// Trains the plan's pending seeds (side by side where there are enough
+/// cores) and writes each run directory.
+pub fn execute(plan: Plan, observer: Observer) -> Result<Vec<SeedOutcome>> {
+    let Plan {
+        data,
+        pending,
+        mut finished,
+    } = plan;
+    if pending.is_empty() {
+        return Ok(finished);
+    }
+    let dataset = data.dataset()?;
+    let configs: Vec<TrainConfig> = pending
+        .iter()
+        .map(|(_, info)| info.hyperparameters.engine_config(info.seed))
+        .collect();
+    let trained = engine::train_many(&dataset, &configs, observer)?;
+    for ((dir, mut info), result) in pending.into_iter().zip(trained) {
+        info.loss_curve = result.curve;
+        info.wall_seconds = result.seconds;
+        write_run(&dir, &info, &result.mlp)?;
+        finished.push(SeedOutcome::Trained { dir, info });
+    }
+    Ok(finished)
+}
+
+fn write_run(dir: &Path, info: &RunInfo, mlp: &Mlp) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|source| Error::io(dir, source))?;
+    let metadata = HashMap::from([
+        ("pvrkit.pvr".to_string(), info.pvr.clone()),
+        ("pvrkit.cache_key".to_string(), info.cache.key_hash.clone()),
+        ("pvrkit.task".to_string(), info.task.clone()),
+        (
+            "pvrkit.augmentation".to_string(),
+            info.augmentation.to_string(),
+        ),
+        ("pvrkit.seed".to_string(), info.seed.to_string()),
+        ("pvrkit.version".to_string(), info.pvrkit_version.clone()),
+    ]);
+    mlp.save(&dir.join(WEIGHTS_FILE), &metadata)?;
+    let text = serde_json::to_string_pretty(info).map_err(|error| Error::BadRun {
+        path: dir.join(RUN_FILE),
+        reason: error.to_string(),
+    })?;
+    // Last: run.json marks the run finished.
+    mlp::write_atomically(&dir.join(RUN_FILE), (text + "\n").as_bytes())
+}

@@ -1,0 +1,183 @@
+//! `pvrkit train` end to end with the real binary, on caches encoded from the
+//! tiny recorded archive: the loss goes down, a seed fixes the weights, the
+//! checkpoint round-trips, finished seeds are skipped, bad input is refused.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use common::{pvrkit, run_ok, scratch, tiny_archive};
+use pvrkit::augment::Augmentation;
+use pvrkit::cache::Cache;
+use pvrkit::policy::train::{self, FeaturePolicy, Run};
+use pvrkit::policy::Mlp;
+
+const TASK: &str = "drawer-open";
+
+/// The tiny archive through `pixels`, encoded once per test binary.
+fn pixels_cache() -> &'static Path {
+    static CACHE: OnceLock<PathBuf> = OnceLock::new();
+    CACHE.get_or_init(|| {
+        let dir = scratch("train-pixels").join("cache");
+        encode(&dir, "pixels", &[]);
+        dir
+    })
+}
+
+fn encode(cache: &Path, pvr: &str, extra: &[&str]) {
+    let archive = tiny_archive().display().to_string();
+    let cache = cache.display().to_string();
+    let mut args = vec!["encode", "--archive", &archive, "--pvr", pvr, "--cache", &cache];
+    args.extend_from_slice(extra);
+    run_ok(pvrkit().args(&args));
+}
+
+/// `pvrkit train` on the pixels cache; returns stdout.
+fn train(out: &Path, extra: &[&str]) -> String {
+    let cache = pixels_cache().display().to_string();
+    let out = out.display().to_string();
+    let mut args = vec!["train", "--cache", &cache, "--task", TASK, "--out", &out, "--log-every", "50"];
+    args.extend_from_slice(extra);
+    String::from_utf8_lossy(&run_ok(pvrkit().args(&args)).stdout).into_owned()
+}
+
+fn seed_dir(out: &Path, augmentation: Augmentation, seed: u64) -> PathBuf {
+    train::run_dir(out, "pixels", TASK, augmentation, seed)
+}
+
+#[test]
+fn training_lowers_the_loss_and_a_seed_fixes_the_weights() {
+    let first = scratch("train-determinism-a");
+    let second = scratch("train-determinism-b");
+    train(&first, &["--seeds", "0..2", "--steps", "300", "--augment", "te"]);
+    // Alone this time, so it trains on all cores instead of side by side.
+    train(&second, &["--seeds", "0", "--steps", "300", "--augment", "te"]);
+
+    let run = |dir: PathBuf| Run::load(&dir).expect("run loads");
+    let (a0, a1, b0) = (
+        run(seed_dir(&first, Augmentation::Te, 0)),
+        run(seed_dir(&first, Augmentation::Te, 1)),
+        run(seed_dir(&second, Augmentation::Te, 0)),
+    );
+    for r in [&a0, &a1] {
+        let curve = &r.info.loss_curve;
+        assert_eq!(curve.len(), 6, "a point every 50 steps");
+        assert!(curve[5].loss < 0.5 * curve[0].loss, "seed {}: {curve:?}", r.info.seed);
+    }
+    assert_eq!(a0.mlp.parameters(), b0.mlp.parameters(), "same seed, same weights");
+    assert_eq!(a0.info.loss_curve, b0.info.loss_curve);
+    assert_ne!(a0.mlp.parameters(), a1.mlp.parameters(), "another seed, other weights");
+
+    let info = &a0.info;
+    assert_eq!((info.pvr.as_str(), info.task.as_str(), info.seed), ("pixels", TASK, 0));
+    assert_eq!(info.cache.key_hash, Cache::open(pixels_cache()).unwrap().manifest.key_hash);
+    assert_eq!(info.input.input_dim, info.input.feature_dim + 4 + 64);
+    assert_eq!((info.hyperparameters.batch, info.hyperparameters.lr), (128, 1e-4));
+    assert_eq!(info.train_episodes, vec!["drawer-open/train/0", "drawer-open/train/1"]);
+}
+
+#[test]
+fn the_checkpoint_round_trips_and_acts_as_it_was_trained() {
+    let out = scratch("train-round-trip");
+    train(&out, &["--seeds", "3", "--steps", "200", "--augment", "flare"]);
+    let dir = seed_dir(&out, Augmentation::Flare, 3);
+    let run = Run::load(&dir).unwrap();
+
+    // Saved again and loaded again: the same parameters, the same outputs.
+    let copy = out.join("copy.safetensors");
+    run.mlp.save(&copy, &Default::default()).unwrap();
+    let (reloaded, _) = Mlp::load(&copy).unwrap();
+    assert_eq!(reloaded.parameters(), run.mlp.parameters());
+
+    // The trained weights fit the training data better than the first batches did.
+    let cache = Cache::open(pixels_cache()).unwrap();
+    let data = train::load_bc_data(&cache, TASK, Augmentation::Flare).unwrap();
+    let predicted = reloaded.predict(&data.inputs).unwrap();
+    let mse = predicted.iter().zip(&data.targets).map(|(p, t)| (p - t) * (p - t)).sum::<f32>()
+        / data.targets.len() as f32;
+    assert!(mse < run.info.loss_curve[0].loss, "MSE {mse} vs first points {:?}", run.info.loss_curve);
+
+    // Acting frame by frame (FLARE's history kept online) gives the same outputs.
+    let features = cache.load(&pvrkit::cache::Selection::split("train")).unwrap();
+    let mut policy = FeaturePolicy::new(run);
+    let mut row = 0;
+    for episode in features.episodes.iter().filter(|e| e.task == TASK) {
+        policy.reset();
+        for (n, r) in episode.rows.clone().enumerate() {
+            let action = policy.act(n as u32, features.row(r), &features.proprio[r]).unwrap();
+            // One row or many: the matmul may sum in another order, so not bit for bit.
+            for (a, p) in action.iter().zip(&predicted[row * 4..row * 4 + 4]) {
+                assert!((a - p).abs() < 1e-5, "{} step {n}: {action:?} vs {p}", episode.id);
+            }
+            row += 1;
+        }
+    }
+    assert_eq!(row, data.rows());
+}
+
+#[test]
+fn a_finished_seed_is_skipped_and_other_settings_are_refused() {
+    let out = scratch("train-skip");
+    let first = train(&out, &["--seeds", "0", "--steps", "100"]);
+    assert!(first.contains("seed 0: trained 100 steps"), "{first}");
+    let run_json = seed_dir(&out, Augmentation::None, 0).join("run.json");
+    let written = std::fs::metadata(&run_json).unwrap().modified().unwrap();
+
+    let again = train(&out, &["--seeds", "0,1", "--steps", "100"]);
+    assert!(again.contains("seed 0: already trained"), "{again}");
+    assert!(again.contains("seed 1: trained 100 steps"), "{again}");
+    assert_eq!(std::fs::metadata(&run_json).unwrap().modified().unwrap(), written);
+
+    let cache = pixels_cache().display().to_string();
+    let out_arg = out.display().to_string();
+    let base = ["train", "--cache", &cache, "--task", TASK, "--out", &out_arg, "--seeds", "0"];
+    let refused = pvrkit().args(base).args(["--steps", "120"]).output().unwrap();
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("other settings") && stderr.contains("--overwrite"), "{stderr}");
+
+    let retrained = run_ok(pvrkit().args(base).args(["--steps", "120", "--overwrite", "--log-every", "60"]));
+    assert!(String::from_utf8_lossy(&retrained.stdout).contains("seed 0: trained 120 steps"));
+    assert_eq!(train::read_run(run_json.parent().unwrap()).unwrap().hyperparameters.steps, 120);
+}
+
+#[test]
+fn a_bad_task_lists_the_valid_tasks() {
+    let cache = pixels_cache().display().to_string();
+    let out = scratch("train-bad-task").display().to_string();
+    let output = pvrkit()
+        .args(["train", "--cache", &cache, "--task", "drawer-close", "--out", &out, "--steps", "10"])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("drawer-close") && stderr.contains("drawer-open") && stderr.contains("button-press-wall"),
+        "{stderr}"
+    );
+    for bad in [["--seeds", "4..4"], ["--steps", "0"], ["--lr", "0"]] {
+        let output = pvrkit()
+            .args(["train", "--cache", &cache, "--task", TASK, "--out", &out])
+            .args(bad)
+            .output()
+            .unwrap();
+        assert!(!output.status.success(), "{bad:?} accepted");
+    }
+}
+
+#[test]
+fn a_run_refuses_a_cache_of_another_pvr() {
+    let out = scratch("train-other-pvr");
+    train(&out, &["--seeds", "0", "--steps", "20"]);
+    let dir = seed_dir(&out, Augmentation::None, 0);
+    let run = Run::load(&dir).unwrap();
+    let own = Cache::open(pixels_cache()).unwrap();
+    train::check_cache(&run.info, &dir, &own).expect("its own cache is fine");
+
+    let other_dir = scratch("train-other-pvr-cache").join("cache");
+    encode(&other_dir, "random-resnet18", &["--splits", "test", "--batch", "16"]);
+    let other = Cache::open(&other_dir).unwrap();
+    let error = train::check_cache(&run.info, &dir, &other).unwrap_err().to_string();
+    assert!(error.contains("random-resnet18") && error.contains("pixels"), "{error}");
+}
