@@ -29,6 +29,7 @@ import argparse
 import json
 import os
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -47,6 +48,18 @@ def load() -> str:
     return f"{one:.2f} {five:.2f} {fifteen:.2f}"
 
 
+def timed(command: list[str], env: dict[str, str]) -> tuple[subprocess.CompletedProcess, float, float]:
+    """Runs a command; returns it with its wall time and the CPU time (user +
+    system) of it and every process it waited for (the recorder's workers)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    started = time.perf_counter()
+    result = subprocess.run(command, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - started
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return result, wall, cpu
+
+
 def descriptor_set(directory: Path) -> Path:
     binary = Path(os.environ.get("PVRKIT_BIN", REPO / "target" / "release" / "pvrkit"))
     path = directory / "pvrkit.fds"
@@ -63,16 +76,14 @@ def run_recorder(args, quality: str, out: Path, fds: Path, extra_env: dict[str, 
         "--workers", str(args.workers),
     ]  # fmt: skip
     env = {**os.environ, "MUJOCO_GL": "egl", **extra_env}
-    started = time.perf_counter()
-    result = subprocess.run(command, capture_output=True, text=True, env=env)
-    wall = time.perf_counter() - started
+    result, wall, cpu = timed(command, env)
     if result.returncode != 0:
         sys.exit(f"recorder failed:\n{result.stderr}")
     match = SUMMARY.search(result.stderr)
     if not match:
         sys.exit(f"no summary line in:\n{result.stderr}")
     summary = {key: float(value) for key, value in match.groupdict().items()}
-    return {"wall": wall, **summary, "bytes_per_frame": summary["bytes"] / summary["frames"]}
+    return {"wall": wall, "cpu": cpu, **summary, "bytes_per_frame": summary["bytes"] / summary["frames"]}
 
 
 def recorded_episodes(archive: Path) -> list[tuple[str, int]]:
@@ -85,12 +96,10 @@ def run_naive(episodes: list[tuple[str, int]], size: int) -> dict:
     env = {key: value for key, value in os.environ.items() if key != "LP_NUM_THREADS"}
     env["MUJOCO_GL"] = "egl"
     command = [sys.executable, __file__, "naive", "--size", str(size), "--episodes", json.dumps(episodes)]
-    started = time.perf_counter()
-    result = subprocess.run(command, capture_output=True, text=True, env=env)
-    wall = time.perf_counter() - started
+    result, wall, cpu = timed(command, env)
     if result.returncode != 0:
         sys.exit(f"naive loop failed:\n{result.stderr}")
-    return {"wall": wall, **json.loads(result.stdout.strip().splitlines()[-1])}
+    return {"wall": wall, "cpu": cpu, **json.loads(result.stdout.strip().splitlines()[-1])}
 
 
 def naive_loop(episodes: list[tuple[str, int]], size: int) -> dict:
@@ -164,6 +173,26 @@ def profile_episode(quality: str, size: int, fds: str) -> dict:
     return {"frames": result.frames, "ms_per_frame": per_frame, "zstd": levels}
 
 
+def report(round_: int, runs: dict, episodes: int, args) -> None:
+    naive = runs["naive"]
+    naive_fps = naive["frames"] / naive["wall"]
+    print(f"\nround {round_ + 1}: {episodes} episodes, {int(naive['frames'])} frames at {args.size}x{args.size}")
+    print("| run | wall s | frames/s | speed-up vs naive | CPU s per frame | bytes per frame |")
+    print("|---|---|---|---|---|---|")
+    print(
+        f"| naive loop (1 process, default quality) | {naive['wall']:.1f} | {naive_fps:.1f} | 1.00x | "
+        f"{naive['cpu'] / naive['frames']:.3f} | - |"
+    )
+    for quality in ("default", "fast"):
+        run = runs[quality]
+        fps = run["frames"] / run["wall"]
+        print(
+            f"| recorder --render {quality}, {args.workers} workers | {run['wall']:.1f} | {fps:.1f} | "
+            f"{fps / naive_fps:.2f}x | {run['cpu'] / run['frames']:.3f} | {run['bytes_per_frame']:.0f} |"
+        )
+    print(f"naive loop, env.render() alone: {naive['render_ms']:.1f} ms per frame\n", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="mode")
@@ -195,28 +224,20 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
         fds = descriptor_set(scratch)
+        episodes = None
         for round_ in range(args.rounds):
             runs = {}
-            for quality in ("default", "fast"):
-                runs[quality] = run_recorder(args, quality, scratch / f"{round_}-{quality}", fds, extra_env)
-                print(f"recorder {quality}: {json.dumps(runs[quality])}  load {load()}", flush=True)
-            episodes = recorded_episodes(scratch / f"{round_}-default")
-            runs["naive"] = run_naive(episodes, args.size)
-            print(f"naive: {json.dumps(runs['naive'])}  load {load()}", flush=True)
-            naive_wall = runs["naive"]["wall"]
-            print(f"\nround {round_ + 1}: {len(episodes)} episodes, {int(runs['default']['frames'])} frames at {args.size}x{args.size}")
-            print("| run | wall s | frames/s (wall) | speed-up vs naive | bytes/frame |")
-            print("|---|---|---|---|---|")
-            frames = runs["naive"]["frames"]
-            print(f"| naive loop (1 process, default quality) | {naive_wall:.1f} | {frames / naive_wall:.1f} | 1.00x | - |")
-            for quality in ("default", "fast"):
-                run = runs[quality]
-                print(
-                    f"| recorder --render {quality}, {args.workers} workers | {run['wall']:.1f} | "
-                    f"{run['frames'] / run['wall']:.1f} (summary line: {run['fps']:.1f}) | "
-                    f"{naive_wall / frames * run['frames'] / run['wall']:.2f}x | {run['bytes_per_frame']:.0f} |"
-                )
-            print(f"naive loop, env.render() alone: {runs['naive']['render_ms']:.1f} ms/frame\n", flush=True)
+            # Later rounds run in the reverse order, so a drifting load favours no one.
+            order = ["default", "fast", "naive"] if round_ % 2 == 0 else ["naive", "fast", "default"]
+            for name in order:
+                if name == "naive":
+                    runs[name] = run_naive(episodes, args.size)
+                else:
+                    out = scratch / f"{round_}-{name}"
+                    runs[name] = run_recorder(args, name, out, fds, extra_env)
+                    episodes = episodes or recorded_episodes(out)
+                print(f"{name}: {json.dumps(runs[name])}  load {load()}", flush=True)
+            report(round_, runs, len(episodes), args)
         if args.profile:
             for quality in ("default", "fast"):
                 threads = args.lp_threads or "1"

@@ -11,9 +11,17 @@ pvrkit=.venv/bin/pvrkit
   --train-episodes 3 --test-episodes 2 --image-size 128 --render fast
 "$pvrkit" archive validate "$out/archive"
 "$pvrkit" archive info "$out/archive"
+for pvr in pixels random-resnet18; do
+  "$pvrkit" encode --archive "$out/archive" --pvr "$pvr" --cache "$out/cache/$pvr"
+  "$pvrkit" metrics --cache "$out/cache/$pvr" --json "$out/metrics-$pvr.json"
+  "$pvrkit" probe --cache "$out/cache/$pvr" --json "$out/probe-$pvr.json"
+done
 cat <<MSG
 
 The archive is in $out/archive (one MCAP file per episode; open one in Foxglove, or
 rerun with: rerun $out/archive/drawer-open/train/0.mcap).
-Next: the paper's archive is  $pvrkit record --out archive  (10 tasks, 25 demos, 224x224).
+Feature caches: $out/cache/<pvr>/ (Parquet; pandas.read_parquet reads each as one table).
+Metrics and probe results: $out/metrics-<pvr>.json, $out/probe-<pvr>.json.
+Next, the paper's setting: $pvrkit record --out archive  (10 tasks, 25 demos, 224x224),
+then pvrkit encode --pvr <id> --weights <file> for each PVR of  pvrkit pvr list.
 MSG

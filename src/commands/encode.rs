@@ -40,6 +40,9 @@ pub struct EncodeArgs {
     /// Comma-separated splits to encode.
     #[arg(long, value_delimiter = ',', default_value = "train,test")]
     pub splits: Vec<String>,
+    /// Comma-separated tasks to encode [default: every task of the archive].
+    #[arg(long, value_delimiter = ',')]
+    pub tasks: Vec<String>,
     /// Skip cut-off archive files instead of encoding the frames they still hold.
     #[arg(long)]
     pub skip_damaged: bool,
@@ -97,10 +100,18 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
         bail!("--batch must be at least 1");
     }
     let archive = Archive::open(&args.archive)?;
+    if let Some(unknown) = args.tasks.iter().find(|t| !archive.tasks().contains(t)) {
+        bail!(
+            "{}: no task '{unknown}' in this archive (it has {})",
+            archive.root.display(),
+            archive.tasks().join(", ")
+        );
+    }
     let mut planned = Vec::new();
     for file in &archive.episodes {
         let in_shard = args.shard.is_none_or(|(k, n)| shard_of(&file.id(), n) == k);
-        if args.splits.contains(&file.split) && in_shard {
+        let in_tasks = args.tasks.is_empty() || args.tasks.contains(&file.task);
+        if args.splits.contains(&file.split) && in_tasks && in_shard {
             let summary = EpisodeSummary::read(&file.path)?;
             planned.push(Planned {
                 file: file.clone(),
@@ -279,10 +290,12 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// Whether a stored id belongs to the splits and shard of this run.
+/// Whether a stored id belongs to the tasks, splits and shard of this run.
 fn in_selection(id: &str, args: &EncodeArgs) -> bool {
-    let split = id.split('/').nth(1).unwrap_or("");
-    args.splits.iter().any(|s| s == split) && args.shard.is_none_or(|(k, n)| shard_of(id, n) == k)
+    let mut parts = id.split('/');
+    let (task, split) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
+    args.splits.iter().any(|s| s == split)
+        && (args.tasks.is_empty() || args.tasks.iter().any(|t| t == task)) && args.shard.is_none_or(|(k, n)| shard_of(id, n) == k)
 }
 
 /// Runs every frame of one camera through the encoder, in batches.

@@ -8,6 +8,7 @@
 pub mod checkpoint;
 pub mod clip;
 pub mod closed_form;
+mod fast_resnet;
 mod fast_vit;
 mod ops;
 pub mod pixels;

@@ -1,12 +1,15 @@
 //! ResNet-18/34/50 in torchvision's layout (`conv1`, `bn1`, `layerL.B.convK`,
 //! `bnK`, `downsample.0/1`, optional `fc`), output = global average pool (or
 //! `fc` of it, for VIP). BatchNorm is folded into the convolutions at load.
+//! On the CPU the forward pass runs on plain channels-last buffers
+//! (fast_resnet.rs); `forward_candle` is the same network in candle ops.
 
 use std::collections::BTreeMap;
 
 use candle_core::{DType, Device, Module, Tensor};
 use serde::Serialize;
 
+use super::fast_resnet::{FastBlock, FastConv, FastResNet};
 use super::ops;
 
 /// torchvision's BatchNorm epsilon.
@@ -199,6 +202,8 @@ impl ConvSpec {
 /// A convolution with its BatchNorm folded in: `w * g / sqrt(v + eps)`, `b - m * g / sqrt(v + eps)`.
 struct ConvBn {
     conv: ops::Conv2d,
+    /// The same folded weights for the CPU fast path.
+    fast: Option<FastConv>,
 }
 
 impl ConvBn {
@@ -221,14 +226,21 @@ impl ConvBn {
         let scale = (gamma / (var + BN_EPS)?.sqrt()?)?;
         let weight = weight.broadcast_mul(&scale.reshape((spec.out, 1, 1, 1))?)?;
         let bias = (beta - (mean * &scale)?)?;
-        let conv = ops::Conv2d::new(
-            weight.to_dtype(DType::F32)?,
-            Some(bias.to_dtype(DType::F32)?),
-            spec.stride,
-            spec.padding,
-            device,
-        )?;
-        Ok(ConvBn { conv })
+        let (weight, bias) = (weight.to_dtype(DType::F32)?, bias.to_dtype(DType::F32)?);
+        let fast = if device.is_cpu() {
+            Some(FastConv::new(
+                &weight.flatten_all()?.to_vec1::<f32>()?,
+                bias.to_vec1::<f32>()?,
+                spec.cin,
+                spec.k,
+                spec.stride,
+                spec.padding,
+            ))
+        } else {
+            None
+        };
+        let conv = ops::Conv2d::new(weight, Some(bias), spec.stride, spec.padding, device)?;
+        Ok(ConvBn { conv, fast })
     }
 }
 
@@ -285,6 +297,8 @@ pub struct ResNet {
     stem: ConvBn,
     blocks: Vec<Block>,
     fc: Option<candle_nn::Linear>,
+    /// The same network on plain buffers, used on the CPU (fast_resnet.rs).
+    fast: Option<FastResNet>,
 }
 
 impl ResNet {
@@ -338,20 +352,76 @@ impl ResNet {
             }
             None => None,
         };
-        Ok(ResNet {
+        let mut resnet = ResNet {
             config: config.clone(),
             stem,
             blocks,
             fc,
-        })
+            fast: None,
+        };
+        if device.is_cpu() {
+            resnet.fast = Some(resnet.fast_copy());
+        }
+        Ok(resnet)
+    }
+
+    /// Moves the fast-path weights of every convolution into one `FastResNet`.
+    fn fast_copy(&mut self) -> FastResNet {
+        let take = |c: &mut ConvBn| c.fast.take().expect("CPU convolution has fast weights");
+        let blocks = self
+            .blocks
+            .iter_mut()
+            .map(|b| match b {
+                Block::Basic {
+                    conv1,
+                    conv2,
+                    downsample,
+                } => FastBlock {
+                    conv1: take(conv1),
+                    conv2: take(conv2),
+                    conv3: None,
+                    downsample: downsample.as_mut().map(take),
+                },
+                Block::Bottleneck {
+                    conv1,
+                    conv2,
+                    conv3,
+                    downsample,
+                } => FastBlock {
+                    conv1: take(conv1),
+                    conv2: take(conv2),
+                    conv3: Some(take(conv3)),
+                    downsample: downsample.as_mut().map(take),
+                },
+            })
+            .collect();
+        FastResNet::new(take(&mut self.stem), blocks)
     }
 
     pub fn config(&self) -> &ResNetConfig {
         &self.config
     }
 
-    /// `x`: [N, 3, H, W] normalised images → [N, feature_dim].
+    /// `x`: [N, 3, H, W] normalised images → [N, feature_dim]; on the CPU through fast_resnet.rs.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let Some(fast) = &self.fast else {
+            return self.forward_candle(x);
+        };
+        let (n, c, h, w) = x.dims4()?;
+        if c != 3 {
+            candle_core::bail!("expected [N, 3, H, W] input, got {:?}", x.dims());
+        }
+        let x = x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let pooled = fast.forward(&x, n, h, w);
+        let pooled = Tensor::from_vec(pooled, (n, self.config.pooled_dim()), &Device::Cpu)?;
+        match &self.fc {
+            Some(fc) => fc.forward(&pooled),
+            None => Ok(pooled),
+        }
+    }
+
+    /// The same forward pass in candle ops (any device).
+    pub fn forward_candle(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let h = self.stem.conv.forward(x, None, true)?;
         // Max pooling after a ReLU: zero padding equals torch's -inf padding.
         let mut h = ops::max_pool_3x3_s2_p1(&h)?;
@@ -365,7 +435,7 @@ impl ResNet {
         }
     }
 
-    /// Per-stage outputs' channel means, for debugging parity ([N, C] each).
+    /// Per-stage outputs' channel means, for debugging parity ([N, C] each), in candle ops.
     pub fn stage_means(&self, x: &Tensor) -> candle_core::Result<Vec<Tensor>> {
         let h = self.stem.conv.forward(x, None, true)?;
         let mut h = ops::max_pool_3x3_s2_p1(&h)?;
@@ -413,4 +483,49 @@ pub fn seeded_init(
         w.insert(name, Tensor::from_vec(values, shape, &Device::Cpu)?);
     }
     Ok(w)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The CPU fast path against the candle-op path, on odd image sizes (so that
+    /// every convolution and the pooling hit their padded borders).
+    fn fast_matches_candle(config: ResNetConfig) {
+        let w = seeded_init(&config, 7).unwrap();
+        let model = ResNet::new(&config, &w, &Device::Cpu).unwrap();
+        let x = Tensor::randn(0f32, 1f32, (2, 3, 67, 61), &Device::Cpu).unwrap();
+        let got: Vec<f32> = model
+            .forward(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let want: Vec<f32> = model
+            .forward_candle(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let err = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        let scale = want.iter().map(|b| b.abs()).fold(0f32, f32::max);
+        assert!(scale > 0.0);
+        assert!(err <= 1e-5 * scale, "max abs error {err}, scale {scale}");
+    }
+
+    #[test]
+    fn fast_path_matches_candle_resnet18() {
+        fast_matches_candle(ResNetConfig::resnet18());
+    }
+
+    #[test]
+    fn fast_path_matches_candle_resnet50() {
+        fast_matches_candle(ResNetConfig::resnet50());
+    }
 }

@@ -414,9 +414,6 @@ fn matmul(
 /// What the forward pass keeps for the backward pass.
 #[derive(Debug, Default)]
 struct Activations {
-    rows: usize,
-    /// 1/σ of each input row.
-    rstd: Vec<f32>,
     /// Normalised inputs x̂ and the LayerNorm output u = γ⊙x̂ + β.
     xhat: Vec<f32>,
     normed: Vec<f32>,
@@ -440,25 +437,25 @@ fn forward(
     parallelism: Parallelism,
 ) {
     let d = layout.input_dim;
-    acts.rows = rows;
-    acts.rstd.resize(rows, 0.0);
     acts.xhat.resize(rows * d, 0.0);
     acts.normed.resize(rows * d, 0.0);
     acts.layers.resize_with(layout.layers.len(), Vec::new);
     let (gamma, beta) = (&params[..d], &params[d..2 * d]);
-    for r in 0..rows {
-        let x = &inputs[r * d..(r + 1) * d];
-        let mean = x.iter().sum::<f32>() / d as f32;
-        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
-        let rstd = 1.0 / (var + LAYER_NORM_EPS).sqrt();
-        acts.rstd[r] = rstd;
-        let xhat = &mut acts.xhat[r * d..(r + 1) * d];
-        let normed = &mut acts.normed[r * d..(r + 1) * d];
-        for j in 0..d {
-            xhat[j] = (x[j] - mean) * rstd;
-            normed[j] = xhat[j] * gamma[j] + beta[j];
+    let (xhat_all, normed_all) = (&mut acts.xhat, &mut acts.normed);
+    simd(|| {
+        for r in 0..rows {
+            let x = &inputs[r * d..(r + 1) * d];
+            let mean = lane_sum(x.iter().copied()) / d as f32;
+            let var = lane_sum(x.iter().map(|v| (v - mean) * (v - mean))) / d as f32;
+            let rstd = 1.0 / (var + LAYER_NORM_EPS).sqrt();
+            let xhat = &mut xhat_all[r * d..(r + 1) * d];
+            let normed = &mut normed_all[r * d..(r + 1) * d];
+            for ((((xh, n), &x), &g), &b) in xhat.iter_mut().zip(normed.iter_mut()).zip(x).zip(gamma).zip(beta) {
+                *xh = (x - mean) * rstd;
+                *n = *xh * g + b;
+            }
         }
-    }
+    });
     let last = layout.layers.len() - 1;
     for (l, slot) in layout.layers.iter().enumerate() {
         let mut out = std::mem::take(&mut acts.layers[l]);
@@ -485,7 +482,7 @@ fn forward(
             parallelism,
         );
         if l < last {
-            out.iter_mut().for_each(|v| *v = v.max(0.0));
+            simd(|| out.iter_mut().for_each(|v| *v = v.max(0.0)));
         } else if config.output_activation == OutputActivation::Tanh {
             out.iter_mut().for_each(|v| *v = v.tanh());
         }
@@ -526,11 +523,12 @@ impl Adam {
         let bias2_sqrt = (1.0 - self.beta2.powi(self.step)).sqrt();
         let step_size = self.lr / bias1;
         let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
+        // Zipped iterators (no bounds checks) so the loop vectorises.
         let update = |p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| {
-            for i in 0..p.len() {
-                m[i] = b1 * m[i] + (1.0 - b1) * g[i];
-                v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-                p[i] -= step_size * m[i] / (v[i].sqrt() / bias2_sqrt + eps);
+            for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *p -= step_size * *m / (v.sqrt() / bias2_sqrt + eps);
             }
         };
         if threads > 1 {
@@ -544,9 +542,9 @@ impl Adam {
                         .par_chunks_mut(CHUNK)
                         .zip(self.v.par_chunks_mut(CHUNK)),
                 )
-                .for_each(|((p, g), (m, v))| update(p, g, m, v));
+                .for_each(|((p, g), (m, v))| simd(|| update(p, g, m, v)));
         } else {
-            update(params, grads, &mut self.m, &mut self.v);
+            simd(|| update(params, grads, &mut self.m, &mut self.v));
         }
     }
 }
@@ -650,9 +648,11 @@ impl Trainer {
             let (lower, grad_weight) = before.split_at_mut(slot.weight);
             let grad_bias = &mut rest[..slot.outputs];
             grad_bias.fill(0.0);
-            for row in delta.chunks_exact(slot.outputs) {
-                grad_bias.iter_mut().zip(row).for_each(|(g, d)| *g += d);
-            }
+            simd(|| {
+                for row in delta.chunks_exact(slot.outputs) {
+                    grad_bias.iter_mut().zip(row).for_each(|(g, d)| *g += d);
+                }
+            });
             let weight = &params[slot.weight..slot.bias];
             if l > 0 {
                 let input = &acts.layers[l - 1];
@@ -682,11 +682,7 @@ impl Trainer {
                     false,
                     parallelism,
                 );
-                scratch.iter_mut().zip(input).for_each(|(s, &a)| {
-                    if a <= 0.0 {
-                        *s = 0.0
-                    }
-                });
+                simd(|| scratch.iter_mut().zip(input).for_each(|(s, &a)| *s = if a > 0.0 { *s } else { 0.0 }));
                 std::mem::swap(delta, scratch);
             } else {
                 // G = δᵀ x̂ in dW₁'s place; dW₁, dγ and dβ follow from it.
@@ -727,20 +723,7 @@ fn first_layer_gradients(
     const BLOCK_ROWS: usize = 32;
     let d = gamma.len();
     let block = |(b, g_rows): (usize, &mut [f32])| -> Vec<f32> {
-        let mut partial = vec![0.0f32; 2 * d];
-        let (dgamma, dbeta) = partial.split_at_mut(d);
-        for (i, g_row) in g_rows.chunks_exact_mut(d).enumerate() {
-            let k = b * BLOCK_ROWS + i;
-            let s = grad_bias[k];
-            let w_row = &weight[k * d..(k + 1) * d];
-            for j in 0..d {
-                let g = g_row[j];
-                dgamma[j] += w_row[j] * g;
-                dbeta[j] += s * w_row[j];
-                g_row[j] = g * gamma[j] + s * beta[j];
-            }
-        }
-        partial
+        simd(|| first_layer_block(b * BLOCK_ROWS, g_rows, grad_bias, weight, gamma, beta))
     };
     let partials: Vec<Vec<f32>> = if threads > 1 {
         grad_weight
@@ -759,6 +742,66 @@ fn first_layer_gradients(
     for partial in &partials {
         grad_norm.iter_mut().zip(partial).for_each(|(g, p)| *g += p);
     }
+}
+
+/// [`first_layer_gradients`] over the rows `first..` held in `g_rows`;
+/// returns this block's `[dγ | dβ]`.
+#[inline(always)]
+fn first_layer_block(
+    first: usize,
+    g_rows: &mut [f32],
+    grad_bias: &[f32],
+    weight: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+) -> Vec<f32> {
+    let d = gamma.len();
+    let mut partial = vec![0.0f32; 2 * d];
+    let (dgamma, dbeta) = partial.split_at_mut(d);
+    for (i, g_row) in g_rows.chunks_exact_mut(d).enumerate() {
+        let k = first + i;
+        let s = grad_bias[k];
+        let w_row = &weight[k * d..(k + 1) * d];
+        let terms = dgamma.iter_mut().zip(dbeta.iter_mut()).zip(g_row.iter_mut().zip(w_row));
+        for (((dgamma, dbeta), (g, &w)), (&gamma, &beta)) in terms.zip(gamma.iter().zip(beta)) {
+            *dgamma += w * *g;
+            *dbeta += s * w;
+            *g = *g * gamma + s * beta;
+        }
+    }
+    partial
+}
+
+/// Runs `kernel` compiled for AVX-512 when the CPU has it. The crate is
+/// built for baseline x86-64, where the element-wise loops would vectorise
+/// with 4-wide SSE only; the matmuls (gemm) dispatch on their own. Only
+/// element-wise code and fixed-order sums run here (no contraction into FMA,
+/// no reassociation), so the bits are the same on every CPU.
+#[inline(always)]
+fn simd<R>(kernel: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,avx512vl,avx2")]
+        unsafe fn avx512<R>(kernel: impl FnOnce() -> R) -> R {
+            kernel()
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl") {
+            // SAFETY: the CPU has the features the function is compiled for.
+            return unsafe { avx512(kernel) };
+        }
+    }
+    kernel()
+}
+
+/// A sum in 16 interleaved lanes, then the lanes in order: a fixed order
+/// (deterministic) that vectorises, unlike a plain left-to-right sum.
+#[inline(always)]
+fn lane_sum(values: impl Iterator<Item = f32>) -> f32 {
+    let mut lanes = [0.0f32; 16];
+    for (i, v) in values.enumerate() {
+        lanes[i % 16] += v;
+    }
+    lanes.iter().sum()
 }
 
 #[cfg(test)]

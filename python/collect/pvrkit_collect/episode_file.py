@@ -28,9 +28,12 @@ OUTCOME_METADATA = "pvrkit.outcome"
 STEP_TOPIC = "/robot/step"
 PARTIAL_SUFFIX = ".partial"
 
-#: Uncompressed bytes per chunk. 4 MiB holds ~27 frames at 224x224: large
-#: enough that chunk overhead and zstd's start-up cost are negligible, small
-#: enough that a reader decompresses little to reach any one step.
+#: Uncompressed bytes per chunk: 4 MiB holds ~27 frames at 224x224. Each chunk
+#: is compressed on its own, and consecutive frames are much alike, so longer
+#: chunks compress better: measured on a 224x224 episode (zstd level 3, the mcap
+#: library's), 16.0 kB per frame with 1 MiB chunks, 12.5 kB with 4 MiB, 11.4 kB
+#: with 16 MiB, at the same speed. 4 MiB keeps most of the gain while a reader
+#: decompresses little to reach any one step.
 CHUNK_SIZE = 4 * 1024 * 1024
 
 
