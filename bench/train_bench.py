@@ -71,13 +71,15 @@ def torch_run(inputs_path, targets_path, steps, threads, seed):
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        return loss.detach()
 
     for _ in range(WARMUP):
         step()
-    start = time.perf_counter()
-    for _ in range(steps):
-        step()
+    start, cpu_start = time.perf_counter(), time.thread_time()
+    losses = [step() for _ in range(steps)]
     steps_per_s = steps / (time.perf_counter() - start)
+    # With one thread torch computes on this thread: its CPU time is the work done.
+    cpu_ms_per_step = (time.thread_time() - cpu_start) * 1e3 / steps if threads == 1 else None
 
     one = x_all[:1]
     with torch.no_grad():
@@ -88,7 +90,9 @@ def torch_run(inputs_path, targets_path, steps, threads, seed):
         for _ in range(calls):
             model(one)
         forward_ms = (time.perf_counter() - start) * 1e3 / calls
-    return steps_per_s, forward_ms
+    # Mean training loss of the last WARMUP steps, as pvrkit's last loss-curve point.
+    final_loss = float(torch.stack(losses[-WARMUP:]).mean())
+    return steps_per_s, forward_ms, cpu_ms_per_step, final_loss
 
 
 def torch_parallel(inputs_path, targets_path, steps, seeds):
@@ -104,8 +108,9 @@ def torch_parallel(inputs_path, targets_path, steps, seeds):
     return sum(rates)
 
 
-def rust_run(binary, inputs_path, targets_path, steps, seeds):
-    out = subprocess.check_output([binary, inputs_path, targets_path, str(INPUT_DIM), str(steps), str(seeds)])
+def rust_run(binary, inputs_path, targets_path, steps, seeds, threads=None):
+    env = dict(os.environ, RAYON_NUM_THREADS=str(threads)) if threads else None
+    out = subprocess.check_output([binary, inputs_path, targets_path, str(INPUT_DIM), str(steps), str(seeds)], env=env)
     return json.loads(out.decode())
 
 
@@ -121,21 +126,27 @@ def main():
 
     cores = os.cpu_count() or 1
     print(f"uptime before: {subprocess.check_output(['uptime']).decode().strip()}", flush=True)
-    results = {k: [] for k in ["torch", "rust", "torch_fwd", "rust_fwd", "torch_par", "rust_par"]}
+    keys = ["torch", "rust", "torch_fwd", "rust_fwd", "torch_par", "rust_par", "torch_cpu", "rust_cpu", "torch_loss", "rust_loss"]
+    results = {k: [] for k in keys}
     with tempfile.TemporaryDirectory() as directory:
         inputs_path, targets_path = make_data(directory)
         for round in range(args.rounds):
-            rate, fwd = torch_run(inputs_path, targets_path, args.steps, cores, 0)
+            rate, fwd, _, loss = torch_run(inputs_path, targets_path, args.steps, cores, 0)
             results["torch"].append(rate)
             results["torch_fwd"].append(fwd)
+            results["torch_loss"].append(loss)
             ours = rust_run(args.binary, inputs_path, targets_path, args.steps, 1)
             results["rust"].append(ours["seed_steps_per_s"])
             results["rust_fwd"].append(ours["forward_ms"])
+            results["rust_loss"].append(ours["final_loss"])
             if args.seeds > 1:
                 results["torch_par"].append(torch_parallel(inputs_path, targets_path, args.steps, args.seeds))
                 results["rust_par"].append(
                     rust_run(args.binary, inputs_path, targets_path, args.steps, args.seeds)["seed_steps_per_s"]
                 )
+            # Work per step on one thread, measured as the thread's CPU time: what load hides least.
+            results["torch_cpu"].append(torch_run(inputs_path, targets_path, args.steps, 1, 0)[2])
+            results["rust_cpu"].append(rust_run(args.binary, inputs_path, targets_path, args.steps, 1, 1)["cpu_ms_per_step"])
             print(f"round {round + 1}: " + ", ".join(f"{k} {v[-1]:.2f}" for k, v in results.items() if v), flush=True)
     print(f"uptime after: {subprocess.check_output(['uptime']).decode().strip()}")
     med = {k: statistics.median(v) for k, v in results.items() if v}
@@ -152,6 +163,11 @@ def main():
             f"| pvrkit {args.seeds} seeds side by side vs PyTorch 1 seed on {cores} threads | {med['torch']:.1f} | "
             f"{med['rust_par']:.1f} | {med['rust_par'] / med['torch']:.2f}x |"
         )
+    print(
+        f"| 1 seed, 1 thread: CPU ms per step | {med['torch_cpu']:.2f} | {med['rust_cpu']:.2f} | "
+        f"{med['torch_cpu'] / med['rust_cpu']:.2f}x |"
+    )
+    print(f"| training loss after {args.steps} steps (same data, seed 0; a sanity check) | {med['torch_loss']:.4f} | {med['rust_loss']:.4f} | |")
     print(f"| forward, 1 observation: ms | {med['torch_fwd']:.3f} | {med['rust_fwd']:.3f} | |")
 
 

@@ -17,9 +17,20 @@ use pvrkit::policy::{train_many, Dataset, Mlp, OutputActivation, Sampling, Train
 /// Steps before the clock starts (buffers allocated, caches warm).
 const WARMUP: usize = 20;
 
+/// CPU time of the calling thread in seconds (Linux), to measure work per
+/// step independently of other processes competing for the cores.
+fn thread_cpu_seconds() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = text.split_whitespace().next()?.parse().ok()?;
+    Some(ns * 1e-9)
+}
+
 fn read_f32(path: &str) -> anyhow::Result<Vec<f32>> {
     let bytes = std::fs::read(path).with_context(|| path.to_string())?;
-    Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+    Ok(bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect())
 }
 
 fn main() -> anyhow::Result<()> {
@@ -48,15 +59,25 @@ fn main() -> anyhow::Result<()> {
         .collect();
     // The clock of each seed starts at its first loss point (after WARMUP steps).
     let started: Mutex<Vec<Option<Instant>>> = Mutex::new(vec![None; seeds as usize]);
+    let cpu_started: Mutex<Option<f64>> = Mutex::new(None);
     let observer = |index: usize, step: usize, _loss: f32| {
         if step == WARMUP {
             if let Ok(mut started) = started.lock() {
                 started[index] = Some(Instant::now());
             }
+            if let Ok(mut cpu) = cpu_started.lock() {
+                *cpu = thread_cpu_seconds();
+            }
         }
     };
     let trained = train_many(&data, &configs, &observer)?;
     let end = Instant::now();
+    // With one seed on one thread, every step ran on this thread: its CPU time is the work done.
+    let single = seeds == 1 && rayon::current_num_threads() == 1;
+    let cpu_ms_per_step = match (single, cpu_started.into_inner().ok().flatten(), thread_cpu_seconds()) {
+        (true, Some(start), Some(stop)) => Some((stop - start) * 1e3 / steps as f64),
+        _ => None,
+    };
     let first = started
         .into_inner()
         .map_err(|_| anyhow::anyhow!("poisoned"))?
@@ -89,6 +110,7 @@ fn main() -> anyhow::Result<()> {
             "steps_per_s_per_seed": seed_steps_per_s / seeds as f64,
             "final_loss": final_loss,
             "forward_ms": forward_ms,
+            "cpu_ms_per_step": cpu_ms_per_step,
         })
     );
     Ok(())

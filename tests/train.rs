@@ -28,7 +28,15 @@ fn pixels_cache() -> &'static Path {
 fn encode(cache: &Path, pvr: &str, extra: &[&str]) {
     let archive = tiny_archive().display().to_string();
     let cache = cache.display().to_string();
-    let mut args = vec!["encode", "--archive", &archive, "--pvr", pvr, "--cache", &cache];
+    let mut args = vec![
+        "encode",
+        "--archive",
+        &archive,
+        "--pvr",
+        pvr,
+        "--cache",
+        &cache,
+    ];
     args.extend_from_slice(extra);
     run_ok(pvrkit().args(&args));
 }
@@ -37,7 +45,17 @@ fn encode(cache: &Path, pvr: &str, extra: &[&str]) {
 fn train(out: &Path, extra: &[&str]) -> String {
     let cache = pixels_cache().display().to_string();
     let out = out.display().to_string();
-    let mut args = vec!["train", "--cache", &cache, "--task", TASK, "--out", &out, "--log-every", "50"];
+    let mut args = vec![
+        "train",
+        "--cache",
+        &cache,
+        "--task",
+        TASK,
+        "--out",
+        &out,
+        "--log-every",
+        "50",
+    ];
     args.extend_from_slice(extra);
     String::from_utf8_lossy(&run_ok(pvrkit().args(&args)).stdout).into_owned()
 }
@@ -50,9 +68,15 @@ fn seed_dir(out: &Path, augmentation: Augmentation, seed: u64) -> PathBuf {
 fn training_lowers_the_loss_and_a_seed_fixes_the_weights() {
     let first = scratch("train-determinism-a");
     let second = scratch("train-determinism-b");
-    train(&first, &["--seeds", "0..2", "--steps", "300", "--augment", "te"]);
+    train(
+        &first,
+        &["--seeds", "0..2", "--steps", "300", "--augment", "te"],
+    );
     // Alone this time, so it trains on all cores instead of side by side.
-    train(&second, &["--seeds", "0", "--steps", "300", "--augment", "te"]);
+    train(
+        &second,
+        &["--seeds", "0", "--steps", "300", "--augment", "te"],
+    );
 
     let run = |dir: PathBuf| Run::load(&dir).expect("run loads");
     let (a0, a1, b0) = (
@@ -63,24 +87,51 @@ fn training_lowers_the_loss_and_a_seed_fixes_the_weights() {
     for r in [&a0, &a1] {
         let curve = &r.info.loss_curve;
         assert_eq!(curve.len(), 6, "a point every 50 steps");
-        assert!(curve[5].loss < 0.5 * curve[0].loss, "seed {}: {curve:?}", r.info.seed);
+        assert!(
+            curve[5].loss < 0.5 * curve[0].loss,
+            "seed {}: {curve:?}",
+            r.info.seed
+        );
     }
-    assert_eq!(a0.mlp.parameters(), b0.mlp.parameters(), "same seed, same weights");
+    assert_eq!(
+        a0.mlp.parameters(),
+        b0.mlp.parameters(),
+        "same seed, same weights"
+    );
     assert_eq!(a0.info.loss_curve, b0.info.loss_curve);
-    assert_ne!(a0.mlp.parameters(), a1.mlp.parameters(), "another seed, other weights");
+    assert_ne!(
+        a0.mlp.parameters(),
+        a1.mlp.parameters(),
+        "another seed, other weights"
+    );
 
     let info = &a0.info;
-    assert_eq!((info.pvr.as_str(), info.task.as_str(), info.seed), ("pixels", TASK, 0));
-    assert_eq!(info.cache.key_hash, Cache::open(pixels_cache()).unwrap().manifest.key_hash);
+    assert_eq!(
+        (info.pvr.as_str(), info.task.as_str(), info.seed),
+        ("pixels", TASK, 0)
+    );
+    assert_eq!(
+        info.cache.key_hash,
+        Cache::open(pixels_cache()).unwrap().manifest.key_hash
+    );
     assert_eq!(info.input.input_dim, info.input.feature_dim + 4 + 64);
-    assert_eq!((info.hyperparameters.batch, info.hyperparameters.lr), (128, 1e-4));
-    assert_eq!(info.train_episodes, vec!["drawer-open/train/0", "drawer-open/train/1"]);
+    assert_eq!(
+        (info.hyperparameters.batch, info.hyperparameters.lr),
+        (128, 1e-4)
+    );
+    assert_eq!(
+        info.train_episodes,
+        vec!["drawer-open/train/0", "drawer-open/train/1"]
+    );
 }
 
 #[test]
 fn the_checkpoint_round_trips_and_acts_as_it_was_trained() {
     let out = scratch("train-round-trip");
-    train(&out, &["--seeds", "3", "--steps", "200", "--augment", "flare"]);
+    train(
+        &out,
+        &["--seeds", "3", "--steps", "200", "--augment", "flare"],
+    );
     let dir = seed_dir(&out, Augmentation::Flare, 3);
     let run = Run::load(&dir).unwrap();
 
@@ -94,21 +145,37 @@ fn the_checkpoint_round_trips_and_acts_as_it_was_trained() {
     let cache = Cache::open(pixels_cache()).unwrap();
     let data = train::load_bc_data(&cache, TASK, Augmentation::Flare).unwrap();
     let predicted = reloaded.predict(&data.inputs).unwrap();
-    let mse = predicted.iter().zip(&data.targets).map(|(p, t)| (p - t) * (p - t)).sum::<f32>()
+    let mse = predicted
+        .iter()
+        .zip(&data.targets)
+        .map(|(p, t)| (p - t) * (p - t))
+        .sum::<f32>()
         / data.targets.len() as f32;
-    assert!(mse < run.info.loss_curve[0].loss, "MSE {mse} vs first points {:?}", run.info.loss_curve);
+    assert!(
+        mse < run.info.loss_curve[0].loss,
+        "MSE {mse} vs first points {:?}",
+        run.info.loss_curve
+    );
 
     // Acting frame by frame (FLARE's history kept online) gives the same outputs.
-    let features = cache.load(&pvrkit::cache::Selection::split("train")).unwrap();
+    let features = cache
+        .load(&pvrkit::cache::Selection::split("train"))
+        .unwrap();
     let mut policy = FeaturePolicy::new(run);
     let mut row = 0;
     for episode in features.episodes.iter().filter(|e| e.task == TASK) {
         policy.reset();
         for (n, r) in episode.rows.clone().enumerate() {
-            let action = policy.act(n as u32, features.row(r), &features.proprio[r]).unwrap();
+            let action = policy
+                .act(n as u32, features.row(r), &features.proprio[r])
+                .unwrap();
             // One row or many: the matmul may sum in another order, so not bit for bit.
             for (a, p) in action.iter().zip(&predicted[row * 4..row * 4 + 4]) {
-                assert!((a - p).abs() < 1e-5, "{} step {n}: {action:?} vs {p}", episode.id);
+                assert!(
+                    (a - p).abs() < 1e-5,
+                    "{} step {n}: {action:?} vs {p}",
+                    episode.id
+                );
             }
             row += 1;
         }
@@ -127,19 +194,42 @@ fn a_finished_seed_is_skipped_and_other_settings_are_refused() {
     let again = train(&out, &["--seeds", "0,1", "--steps", "100"]);
     assert!(again.contains("seed 0: already trained"), "{again}");
     assert!(again.contains("seed 1: trained 100 steps"), "{again}");
-    assert_eq!(std::fs::metadata(&run_json).unwrap().modified().unwrap(), written);
+    assert_eq!(
+        std::fs::metadata(&run_json).unwrap().modified().unwrap(),
+        written
+    );
 
     let cache = pixels_cache().display().to_string();
     let out_arg = out.display().to_string();
-    let base = ["train", "--cache", &cache, "--task", TASK, "--out", &out_arg, "--seeds", "0"];
-    let refused = pvrkit().args(base).args(["--steps", "120"]).output().unwrap();
+    let base = [
+        "train", "--cache", &cache, "--task", TASK, "--out", &out_arg, "--seeds", "0",
+    ];
+    let refused = pvrkit()
+        .args(base)
+        .args(["--steps", "120"])
+        .output()
+        .unwrap();
     assert!(!refused.status.success());
     let stderr = String::from_utf8_lossy(&refused.stderr);
-    assert!(stderr.contains("other settings") && stderr.contains("--overwrite"), "{stderr}");
+    assert!(
+        stderr.contains("other settings") && stderr.contains("--overwrite"),
+        "{stderr}"
+    );
 
-    let retrained = run_ok(pvrkit().args(base).args(["--steps", "120", "--overwrite", "--log-every", "60"]));
+    let retrained =
+        run_ok(
+            pvrkit()
+                .args(base)
+                .args(["--steps", "120", "--overwrite", "--log-every", "60"]),
+        );
     assert!(String::from_utf8_lossy(&retrained.stdout).contains("seed 0: trained 120 steps"));
-    assert_eq!(train::read_run(run_json.parent().unwrap()).unwrap().hyperparameters.steps, 120);
+    assert_eq!(
+        train::read_run(run_json.parent().unwrap())
+            .unwrap()
+            .hyperparameters
+            .steps,
+        120
+    );
 }
 
 #[test]
@@ -147,13 +237,25 @@ fn a_bad_task_lists_the_valid_tasks() {
     let cache = pixels_cache().display().to_string();
     let out = scratch("train-bad-task").display().to_string();
     let output = pvrkit()
-        .args(["train", "--cache", &cache, "--task", "drawer-close", "--out", &out, "--steps", "10"])
+        .args([
+            "train",
+            "--cache",
+            &cache,
+            "--task",
+            "drawer-close",
+            "--out",
+            &out,
+            "--steps",
+            "10",
+        ])
         .output()
         .unwrap();
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(
-        stderr.contains("drawer-close") && stderr.contains("drawer-open") && stderr.contains("button-press-wall"),
+        stderr.contains("drawer-close")
+            && stderr.contains("drawer-open")
+            && stderr.contains("button-press-wall"),
         "{stderr}"
     );
     for bad in [["--seeds", "4..4"], ["--steps", "0"], ["--lr", "0"]] {
@@ -176,8 +278,17 @@ fn a_run_refuses_a_cache_of_another_pvr() {
     train::check_cache(&run.info, &dir, &own).expect("its own cache is fine");
 
     let other_dir = scratch("train-other-pvr-cache").join("cache");
-    encode(&other_dir, "random-resnet18", &["--splits", "test", "--batch", "16"]);
+    encode(
+        &other_dir,
+        "random-resnet18",
+        &["--splits", "test", "--batch", "16"],
+    );
     let other = Cache::open(&other_dir).unwrap();
-    let error = train::check_cache(&run.info, &dir, &other).unwrap_err().to_string();
-    assert!(error.contains("random-resnet18") && error.contains("pixels"), "{error}");
+    let error = train::check_cache(&run.info, &dir, &other)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("random-resnet18") && error.contains("pixels"),
+        "{error}"
+    );
 }

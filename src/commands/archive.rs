@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use clap::Subcommand;
 use pvrkit::archive::{validate, Archive, Episode, EpisodeSummary};
 
-use super::progress;
+use super::{markdown_table, progress, write_json};
 
 #[derive(Subcommand)]
 pub enum ArchiveCommand {
@@ -98,8 +98,7 @@ fn info(root: &std::path::Path, json: Option<PathBuf>) -> anyhow::Result<ExitCod
     let rows: Vec<SplitRow> = rows.into_values().collect();
     print!("{}", render_info(&archive, &rows));
     if let Some(path) = json {
-        let text = serde_json::to_string_pretty(&rows)?;
-        std::fs::write(&path, text + "\n").map_err(|source| pvrkit::Error::io(&path, source))?;
+        write_json(&path, &rows)?;
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -158,30 +157,6 @@ fn render_info(archive: &Archive, rows: &[SplitRow]) -> String {
             archive.ignored.len(),
             archive.ignored[0].display()
         ));
-    }
-    out
-}
-
-/// A Markdown table with columns padded to line up in a terminal.
-pub fn markdown_table(header: &[&str], rows: &[Vec<String>]) -> String {
-    let mut widths: Vec<usize> = header.iter().map(|h| h.len()).collect();
-    for row in rows {
-        for (width, cell) in widths.iter_mut().zip(row) {
-            *width = (*width).max(cell.chars().count());
-        }
-    }
-    let line = |cells: Vec<String>| {
-        let padded: Vec<String> = cells
-            .iter()
-            .zip(&widths)
-            .map(|(cell, width)| format!("{cell:<width$}"))
-            .collect();
-        format!("| {} |\n", padded.join(" | "))
-    };
-    let mut out = line(header.iter().map(|h| h.to_string()).collect());
-    out.push_str(&line(widths.iter().map(|w| "-".repeat(*w)).collect()));
-    for row in rows {
-        out.push_str(&line(row.clone()));
     }
     out
 }

@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use clap::Subcommand;
 use pvrkit::cache::Cache;
 
-use super::archive::markdown_table;
+use super::markdown_table;
 
 #[derive(Subcommand)]
 pub enum CacheCommand {

@@ -295,7 +295,8 @@ fn in_selection(id: &str, args: &EncodeArgs) -> bool {
     let mut parts = id.split('/');
     let (task, split) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
     args.splits.iter().any(|s| s == split)
-        && (args.tasks.is_empty() || args.tasks.iter().any(|t| t == task)) && args.shard.is_none_or(|(k, n)| shard_of(id, n) == k)
+        && (args.tasks.is_empty() || args.tasks.iter().any(|t| t == task))
+        && args.shard.is_none_or(|(k, n)| shard_of(id, n) == k)
 }
 
 /// Runs every frame of one camera through the encoder, in batches.

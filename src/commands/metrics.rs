@@ -9,7 +9,7 @@ use pvrkit::augment::Augmentation;
 use pvrkit::cache::{Cache, Selection};
 use pvrkit::metrics::{self, Entanglement, Measured};
 
-use super::archive::markdown_table;
+use super::{markdown_table, write_json, CacheProvenance};
 
 #[derive(Args)]
 pub struct MetricsArgs {
@@ -38,13 +38,11 @@ pub struct MetricsArgs {
 /// What `--json` writes.
 #[derive(serde::Serialize)]
 struct Report<'a> {
-    cache: &'a std::path::Path,
-    key_hash: &'a str,
-    pvr: &'a str,
+    #[serde(flatten)]
+    provenance: CacheProvenance<'a>,
     split: &'a str,
     augment: Augmentation,
     only_augmentation: bool,
-    pvrkit_version: &'a str,
     #[serde(flatten)]
     entanglement: &'a Entanglement,
 }
@@ -121,17 +119,13 @@ pub fn run(args: MetricsArgs) -> anyhow::Result<ExitCode> {
     );
     if let Some(path) = &args.json {
         let report = Report {
-            cache: &cache.dir,
-            key_hash: &cache.manifest.key_hash,
-            pvr: &cache.manifest.key.pvr,
+            provenance: CacheProvenance::of(&cache),
             split: &args.split,
             augment: args.augment,
             only_augmentation: args.only_augmentation,
-            pvrkit_version: pvrkit::VERSION,
             entanglement: &result,
         };
-        let text = serde_json::to_string_pretty(&report)?;
-        std::fs::write(path, text + "\n").map_err(|source| pvrkit::Error::io(path, source))?;
+        write_json(path, &report)?;
     }
     Ok(ExitCode::SUCCESS)
 }

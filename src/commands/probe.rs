@@ -8,7 +8,7 @@ use clap::Args;
 use pvrkit::cache::{Cache, Selection};
 use pvrkit::probe::{self, ProbeConfig, ProbeResult};
 
-use super::{archive::markdown_table, progress};
+use super::{markdown_table, progress, write_json, CacheProvenance};
 
 #[derive(Args)]
 pub struct ProbeArgs {
@@ -44,13 +44,11 @@ pub struct ProbeArgs {
 
 #[derive(serde::Serialize)]
 struct Report<'a> {
-    cache: &'a std::path::Path,
-    key_hash: &'a str,
-    pvr: &'a str,
+    #[serde(flatten)]
+    provenance: CacheProvenance<'a>,
     train_split: &'a str,
     test_split: &'a str,
     config: &'a ProbeConfig,
-    pvrkit_version: &'a str,
     #[serde(flatten)]
     result: &'a ProbeResult,
 }
@@ -138,17 +136,13 @@ pub fn run(args: ProbeArgs) -> anyhow::Result<ExitCode> {
     );
     if let Some(path) = &args.json {
         let report = Report {
-            cache: &cache.dir,
-            key_hash: &cache.manifest.key_hash,
-            pvr: &cache.manifest.key.pvr,
+            provenance: CacheProvenance::of(&cache),
             train_split: &args.train_split,
             test_split: &args.test_split,
             config: &config,
-            pvrkit_version: pvrkit::VERSION,
             result: &result,
         };
-        let text = serde_json::to_string_pretty(&report)?;
-        std::fs::write(path, text + "\n").map_err(|source| pvrkit::Error::io(path, source))?;
+        write_json(path, &report)?;
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -4,11 +4,14 @@
 //! - attention runs per (image, head) in parallel, reading q/k/v in place from
 //!   the qkv buffer with strides and writing each head's output straight into
 //!   its columns (no permute/contiguous copies),
-//! - GELU, LayerNorm, softmax and the residual adds run on all cores.
+//! - GELU, LayerNorm, softmax and the residual adds run on all cores, with
+//!   vectorised kernels (vecmath.rs).
 
 use rayon::prelude::*;
 
 use gemm::Parallelism;
+
+use super::vecmath;
 
 /// `[rows, cols]` row-major.
 pub(crate) struct Dense {
@@ -105,19 +108,7 @@ fn matmul_bias(a: &[f32], m: usize, layer: &Dense, dst: &mut [f32]) {
 fn layer_norm(x: &[f32], dim: usize, norm: &Norm, out: &mut [f32]) {
     out.par_chunks_mut(dim)
         .zip(x.par_chunks(dim))
-        .for_each(|(o, row)| {
-            let n = dim as f32;
-            let mean = row.iter().sum::<f32>() / n;
-            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
-            let inv = 1.0 / (var + norm.eps).sqrt();
-            for ((o, v), (w, b)) in o
-                .iter_mut()
-                .zip(row)
-                .zip(norm.weight.iter().zip(&norm.bias))
-            {
-                *o = (v - mean) * inv * w + b;
-            }
-        });
+        .for_each(|(o, row)| vecmath::layer_norm_row(row, &norm.weight, &norm.bias, norm.eps, o));
 }
 
 /// `x += gamma * y` (gamma per channel, or 1).
@@ -234,16 +225,11 @@ impl FastVit {
     }
 
     fn activation(&self, hidden: &mut [f32]) {
-        let quick = self.quick_gelu;
         hidden.par_chunks_mut(4096).for_each(|c| {
-            for v in c {
-                *v = if quick {
-                    *v / (1.0 + (-1.702 * *v).exp())
-                } else {
-                    (candle_core::cpu::erf::erf_f32(*v * std::f32::consts::FRAC_1_SQRT_2) + 1.0)
-                        * 0.5
-                        * *v
-                };
+            if self.quick_gelu {
+                vecmath::quick_gelu(c)
+            } else {
+                vecmath::gelu_erf(c)
             }
         });
     }
@@ -287,16 +273,7 @@ impl FastVit {
                         Parallelism::None,
                     );
                 }
-                for r in scores.chunks_mut(t) {
-                    let max = r.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    let mut sum = 0.0;
-                    for v in r.iter_mut() {
-                        *v = (*v - max).exp();
-                        sum += *v;
-                    }
-                    let inv = 1.0 / sum;
-                    r.iter_mut().for_each(|v| *v *= inv);
-                }
+                vecmath::softmax_rows(scores, t);
                 let dst = dst;
                 unsafe {
                     gemm::gemm(

@@ -15,6 +15,7 @@ pub mod pixels;
 pub mod preprocess;
 pub mod registry;
 pub mod resnet;
+mod vecmath;
 pub mod vit;
 
 use std::collections::BTreeMap;

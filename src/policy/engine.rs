@@ -147,19 +147,33 @@ pub fn train_many(
     configs: &[TrainConfig],
     observer: Observer,
 ) -> Result<Vec<Trained>> {
+    train_each(data, configs, observer, &|_, trained| Ok(trained))
+}
+
+/// [`train_many`], handing each network to `finish` (with its config's
+/// index) as soon as it is trained — e.g. to save it before the others end.
+pub fn train_each<T: Send>(
+    data: &Dataset,
+    configs: &[TrainConfig],
+    observer: Observer,
+    finish: &(dyn Fn(usize, Trained) -> Result<T> + Sync),
+) -> Result<Vec<T>> {
     let cores = rayon::current_num_threads();
+    let one = |index: usize, config: &TrainConfig, threads: usize| {
+        finish(index, train_one(data, config, threads, index, observer)?)
+    };
     if configs.len() >= 2 && configs.len() >= cores {
         configs
             .par_iter()
             .enumerate()
             .with_max_len(1)
-            .map(|(index, config)| train_one(data, config, 1, index, observer))
+            .map(|(index, config)| one(index, config, 1))
             .collect()
     } else {
         configs
             .iter()
             .enumerate()
-            .map(|(index, config)| train_one(data, config, cores, index, observer))
+            .map(|(index, config)| one(index, config, cores))
             .collect()
     }
 }

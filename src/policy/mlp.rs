@@ -442,20 +442,29 @@ fn forward(
     acts.layers.resize_with(layout.layers.len(), Vec::new);
     let (gamma, beta) = (&params[..d], &params[d..2 * d]);
     let (xhat_all, normed_all) = (&mut acts.xhat, &mut acts.normed);
-    simd(|| {
-        for r in 0..rows {
-            let x = &inputs[r * d..(r + 1) * d];
-            let mean = lane_sum(x.iter().copied()) / d as f32;
-            let var = lane_sum(x.iter().map(|v| (v - mean) * (v - mean))) / d as f32;
-            let rstd = 1.0 / (var + LAYER_NORM_EPS).sqrt();
-            let xhat = &mut xhat_all[r * d..(r + 1) * d];
-            let normed = &mut normed_all[r * d..(r + 1) * d];
-            for ((((xh, n), &x), &g), &b) in xhat.iter_mut().zip(normed.iter_mut()).zip(x).zip(gamma).zip(beta) {
-                *xh = (x - mean) * rstd;
-                *n = *xh * g + b;
+    simd(
+        #[inline(always)]
+        || {
+            for r in 0..rows {
+                let x = &inputs[r * d..(r + 1) * d];
+                let mean = lane_sum(x.iter().copied()) / d as f32;
+                let var = lane_sum(x.iter().map(|v| (v - mean) * (v - mean))) / d as f32;
+                let rstd = 1.0 / (var + LAYER_NORM_EPS).sqrt();
+                let xhat = &mut xhat_all[r * d..(r + 1) * d];
+                let normed = &mut normed_all[r * d..(r + 1) * d];
+                for ((((xh, n), &x), &g), &b) in xhat
+                    .iter_mut()
+                    .zip(normed.iter_mut())
+                    .zip(x)
+                    .zip(gamma)
+                    .zip(beta)
+                {
+                    *xh = (x - mean) * rstd;
+                    *n = *xh * g + b;
+                }
             }
-        }
-    });
+        },
+    );
     let last = layout.layers.len() - 1;
     for (l, slot) in layout.layers.iter().enumerate() {
         let mut out = std::mem::take(&mut acts.layers[l]);
@@ -482,7 +491,10 @@ fn forward(
             parallelism,
         );
         if l < last {
-            simd(|| out.iter_mut().for_each(|v| *v = v.max(0.0)));
+            simd(
+                #[inline(always)]
+                || out.iter_mut().for_each(|v| *v = v.max(0.0)),
+            );
         } else if config.output_activation == OutputActivation::Tanh {
             out.iter_mut().for_each(|v| *v = v.tanh());
         }
@@ -542,9 +554,17 @@ impl Adam {
                         .par_chunks_mut(CHUNK)
                         .zip(self.v.par_chunks_mut(CHUNK)),
                 )
-                .for_each(|((p, g), (m, v))| simd(|| update(p, g, m, v)));
+                .for_each(|((p, g), (m, v))| {
+                    simd(
+                        #[inline(always)]
+                        || update(p, g, m, v),
+                    )
+                });
         } else {
-            simd(|| update(params, grads, &mut self.m, &mut self.v));
+            simd(
+                #[inline(always)]
+                || update(params, grads, &mut self.m, &mut self.v),
+            );
         }
     }
 }
@@ -648,11 +668,14 @@ impl Trainer {
             let (lower, grad_weight) = before.split_at_mut(slot.weight);
             let grad_bias = &mut rest[..slot.outputs];
             grad_bias.fill(0.0);
-            simd(|| {
-                for row in delta.chunks_exact(slot.outputs) {
-                    grad_bias.iter_mut().zip(row).for_each(|(g, d)| *g += d);
-                }
-            });
+            simd(
+                #[inline(always)]
+                || {
+                    for row in delta.chunks_exact(slot.outputs) {
+                        grad_bias.iter_mut().zip(row).for_each(|(g, d)| *g += d);
+                    }
+                },
+            );
             let weight = &params[slot.weight..slot.bias];
             if l > 0 {
                 let input = &acts.layers[l - 1];
@@ -682,7 +705,15 @@ impl Trainer {
                     false,
                     parallelism,
                 );
-                simd(|| scratch.iter_mut().zip(input).for_each(|(s, &a)| *s = if a > 0.0 { *s } else { 0.0 }));
+                simd(
+                    #[inline(always)]
+                    || {
+                        scratch
+                            .iter_mut()
+                            .zip(input)
+                            .for_each(|(s, &a)| *s = if a > 0.0 { *s } else { 0.0 })
+                    },
+                );
                 std::mem::swap(delta, scratch);
             } else {
                 // G = δᵀ x̂ in dW₁'s place; dW₁, dγ and dβ follow from it.
@@ -723,7 +754,10 @@ fn first_layer_gradients(
     const BLOCK_ROWS: usize = 32;
     let d = gamma.len();
     let block = |(b, g_rows): (usize, &mut [f32])| -> Vec<f32> {
-        simd(|| first_layer_block(b * BLOCK_ROWS, g_rows, grad_bias, weight, gamma, beta))
+        simd(
+            #[inline(always)]
+            || first_layer_block(b * BLOCK_ROWS, g_rows, grad_bias, weight, gamma, beta),
+        )
     };
     let partials: Vec<Vec<f32>> = if threads > 1 {
         grad_weight
@@ -762,7 +796,10 @@ fn first_layer_block(
         let k = first + i;
         let s = grad_bias[k];
         let w_row = &weight[k * d..(k + 1) * d];
-        let terms = dgamma.iter_mut().zip(dbeta.iter_mut()).zip(g_row.iter_mut().zip(w_row));
+        let terms = dgamma
+            .iter_mut()
+            .zip(dbeta.iter_mut())
+            .zip(g_row.iter_mut().zip(w_row));
         for (((dgamma, dbeta), (g, &w)), (&gamma, &beta)) in terms.zip(gamma.iter().zip(beta)) {
             *dgamma += w * *g;
             *dbeta += s * w;
@@ -785,7 +822,9 @@ fn simd<R>(kernel: impl FnOnce() -> R) -> R {
         unsafe fn avx512<R>(kernel: impl FnOnce() -> R) -> R {
             kernel()
         }
-        if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl") {
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+        {
             // SAFETY: the CPU has the features the function is compiled for.
             return unsafe { avx512(kernel) };
         }

@@ -494,13 +494,15 @@ pub fn execute(plan: Plan, observer: Observer) -> Result<Vec<SeedOutcome>> {
         .iter()
         .map(|(_, info)| info.hyperparameters.engine_config(info.seed))
         .collect();
-    let trained = engine::train_many(&dataset, &configs, observer)?;
-    for ((dir, mut info), result) in pending.into_iter().zip(trained) {
+    // Each seed is written as soon as it is trained: a crash later loses only the seeds still running.
+    let write = |index: usize, result: engine::Trained| -> Result<SeedOutcome> {
+        let (dir, mut info) = pending[index].clone();
         info.loss_curve = result.curve;
         info.wall_seconds = result.seconds;
         write_run(&dir, &info, &result.mlp)?;
-        finished.push(SeedOutcome::Trained { dir, info });
-    }
+        Ok(SeedOutcome::Trained { dir, info })
+    };
+    finished.extend(engine::train_each(&dataset, &configs, observer, &write)?);
     Ok(finished)
 }
 

@@ -1,12 +1,14 @@
 """The same seed gives the same episode: actions, states and frames.
 
-The seed is recorded a second time in a fresh process with one worker (the
-first recording ran two workers alongside another episode), and every
-message must come out byte for byte the same.
+The small archive was recorded by two workers, one episode each. Here the
+same two episodes are recorded again by a single worker, one after the other
+in one process, and every message must come out byte for byte the same: the
+outcome depends on the seed alone, not on the process or what ran before.
 """
 
 from __future__ import annotations
 
+import pytest
 from conftest import TASK, record
 from mcap.reader import make_reader
 
@@ -17,13 +19,20 @@ def raw_messages(path):
         return [(channel.topic, message.log_time, message.sequence, message.data) for _, channel, message in reader.iter_messages()]
 
 
-def test_same_seed_same_episode(small_archive, descriptor_set, tmp_path):
+@pytest.fixture(scope="module")
+def again(small_archive, descriptor_set, tmp_path_factory):
+    out = tmp_path_factory.mktemp("again")
     record(
-        tmp_path, descriptor_set, train_episodes=1, test_episodes=0,
+        out, descriptor_set, train_episodes=1, test_episodes=1,
         cameras="corner,behindGripper", post_success_steps=2, workers=1,
     )  # fmt: skip
-    first = raw_messages(small_archive / TASK / "train" / "0.mcap")
-    second = raw_messages(tmp_path / TASK / "train" / "0.mcap")
+    return out
+
+
+@pytest.mark.parametrize("episode", ["train/0.mcap", "test/1000000.mcap"])
+def test_same_seed_same_episode(small_archive, again, episode):
+    first = raw_messages(small_archive / TASK / episode)
+    second = raw_messages(again / TASK / episode)
     assert len(first) == len(second) and len(first) > 0
     for a, b in zip(first, second):
         assert a == b, f"{a[0]} step {a[2]} differs"

@@ -16,6 +16,7 @@ import time
 
 from conftest import TASK, collect, record, record_args, recorder_env
 from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 
 # Test episodes are always kept, and 30 steps are enough here.
 SHORT = dict(train_episodes=0, max_steps=30)
@@ -26,11 +27,15 @@ def complete_files(archive):
 
 
 def assert_complete(path):
+    """A complete episode file, with a real picture in it (several episodes ran
+    in each worker here: GL state must not leak from one to the next)."""
     with open(path, "rb") as stream:
-        reader = make_reader(stream)
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
         assert reader.get_summary() is not None, path
         names = [record.name for record in reader.iter_metadata()]
+        *_, (_, _, _, last) = reader.iter_decoded_messages(topics=["/camera/corner/image"])
     assert names == ["pvrkit.episode", "pvrkit.outcome"], path
+    assert len(set(last.data)) > 10, f"{path}: blank last frame"
 
 
 def test_rerun_skips_complete_and_redoes_partial(tmp_path, descriptor_set):

@@ -26,7 +26,7 @@ import numpy as np
 from . import RECORDER, SCHEMA_VERSION
 from .archive import episode_path
 from .episode_file import EpisodeWriter, StepEncoder, time_ns
-from .rendering import CameraRig, apply_quality, render_settings_json, use_headless_gl
+from .rendering import CameraRig, apply_quality, close_env, render_settings_json, use_headless_gl
 from .schemas import Schemas
 from .tasks import env_name, make_env, make_expert, quiet_library_warnings
 
@@ -161,7 +161,7 @@ def record_episode(job: EpisodeJob, schemas: Schemas) -> EpisodeResult:
             "env_dt": repr(float(env.unwrapped.dt)),
         }
     finally:
-        env.close()
+        close_env(env)
 
     succeeded = first_success is not None
     split = job.split if succeeded else job.failed_split

@@ -118,6 +118,23 @@ class CameraRig:
         return frames
 
 
+def close_env(env) -> None:
+    """Closes an env after freeing its GL resources inside its own GL context.
+
+    gymnasium's close() releases the env's EGL context but leaves MuJoCo's
+    MjrContext (textures, framebuffers, the shadow map) to the garbage
+    collector, which frees it in whatever context is current then: should that
+    be the next episode's, the next episode's framebuffers are deleted and it
+    renders black frames (seen when an old env outlived the making of a new
+    one). Freeing first, while the env's own context is current, rules it out.
+    """
+    viewer = getattr(env.unwrapped.mujoco_renderer, "viewer", None)
+    if viewer is not None:
+        viewer.make_context_current()
+        viewer.con.free()
+    env.close()
+
+
 def free_camera_matching(model, data, cam: int):
     """A MuJoCo free camera at the named camera's position and viewing direction.
 
@@ -167,4 +184,4 @@ def upright_reference(task: str, seed: int, camera: str, size: int, quality: str
             renderer.update_scene(data, camera=free)
             return renderer.render().copy()
     finally:
-        env.close()
+        close_env(env)

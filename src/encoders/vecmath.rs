@@ -1,0 +1,202 @@
+//! Vectorisable element-wise kernels for the CPU fast paths: GELU (erf and
+//! quick), softmax rows and LayerNorm rows.
+//!
+//! libm's `erff`/`expf` are scalar calls and float sums are sequential, so
+//! these loops don't vectorise as written in the obvious way; here `exp` and
+//! `erf` are branch-free polynomials and sums use 16 independent accumulators.
+//! The crate is built for baseline x86-64 (SSE2), so each kernel is also
+//! compiled for AVX-512 and AVX2+FMA and picked at run time.
+//!
+//! Accuracy: `exp` is Cephes' `expf` polynomial (≈ 2 ulp); `erf` is Abramowitz
+//! & Stegun 7.1.26 (absolute error ≤ 1.5e-7, well inside the 1e-4 parity bound).
+
+/// Defines `fn $name` whose body is compiled three times (AVX-512, AVX2+FMA,
+/// baseline) and chosen by the CPU's features.
+macro_rules! dispatch {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident: $t:ty),*) $(-> $r:ty)? $body:block) => {
+        $(#[$m])*
+        $vis fn $name($($a: $t),*) $(-> $r)? {
+            #[inline(always)]
+            fn body($($a: $t),*) $(-> $r)? $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                unsafe fn v4($($a: $t),*) $(-> $r)? { body($($a),*) }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn v3($($a: $t),*) $(-> $r)? { body($($a),*) }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the features v4 is compiled for.
+                    return unsafe { v4($($a),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: as above, for v3.
+                    return unsafe { v3($($a),*) };
+                }
+            }
+            body($($a),*)
+        }
+    };
+}
+
+/// `e^x` for x in [-87.3, 88.3] (clamped outside: softmax and sigmoid only
+/// need it to saturate).
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.3, 88.3);
+    // x = n ln2 + r, |r| <= ln2 / 2; ln2 in two parts so that n ln2 is exact enough.
+    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let y = 1.0 + r + r * r * p;
+    y * f32::from_bits(((n as i32 + 127) << 23) as u32)
+}
+
+#[inline(always)]
+fn erf(x: f32) -> f32 {
+    let a = x.abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * a);
+    let poly = ((((1.061_405_4 * t - 1.453_152) * t + 1.421_413_8) * t - 0.284_496_74) * t
+        + 0.254_829_6)
+        * t;
+    (1.0 - poly * exp(-a * a)).copysign(x)
+}
+
+/// A sum whose 16 partial sums the compiler keeps in vector lanes.
+#[inline(always)]
+fn sum(v: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let chunks = v.chunks_exact(16);
+    let rest = chunks.remainder().iter().sum::<f32>();
+    for c in chunks {
+        for (a, x) in acc.iter_mut().zip(c) {
+            *a += x;
+        }
+    }
+    acc.iter().sum::<f32>() + rest
+}
+
+#[inline(always)]
+fn max(v: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; 16];
+    let chunks = v.chunks_exact(16);
+    let rest = chunks
+        .remainder()
+        .iter()
+        .copied()
+        .fold(f32::NEG_INFINITY, f32::max);
+    for c in chunks {
+        for (a, x) in acc.iter_mut().zip(c) {
+            *a = a.max(*x);
+        }
+    }
+    acc.iter().copied().fold(rest, f32::max)
+}
+
+dispatch! {
+    /// `v = v * Φ(v)`, GELU with the exact (erf) form, as torch's default.
+    pub(crate) fn gelu_erf(v: &mut [f32]) {
+        for x in v {
+            *x = 0.5 * *x * (1.0 + erf(*x * std::f32::consts::FRAC_1_SQRT_2));
+        }
+    }
+}
+
+dispatch! {
+    /// `v = v * sigmoid(1.702 v)` (CLIP's QuickGELU).
+    pub(crate) fn quick_gelu(v: &mut [f32]) {
+        for x in v {
+            *x /= 1.0 + exp(-1.702 * *x);
+        }
+    }
+}
+
+dispatch! {
+    /// Softmax of each `t`-long row of `scores`, in place.
+    pub(crate) fn softmax_rows(scores: &mut [f32], t: usize) {
+        for r in scores.chunks_exact_mut(t) {
+            let m = max(r);
+            for v in r.iter_mut() {
+                *v = exp(*v - m);
+            }
+            let inv = 1.0 / sum(r);
+            for v in r.iter_mut() {
+                *v *= inv;
+            }
+        }
+    }
+}
+
+dispatch! {
+    /// `out = (row - mean) / sqrt(var + eps) * weight + bias` (biased variance, as torch).
+    pub(crate) fn layer_norm_row(row: &[f32], weight: &[f32], bias: &[f32], eps: f32, out: &mut [f32]) {
+        let n = row.len() as f32;
+        let mean = sum(row) / n;
+        for (o, v) in out.iter_mut().zip(row) {
+            *o = (v - mean) * (v - mean);
+        }
+        let inv = 1.0 / (sum(out) / n + eps).sqrt();
+        for ((o, v), (w, b)) in out.iter_mut().zip(row).zip(weight.iter().zip(bias)) {
+            *o = (v - mean) * inv * w + b;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kernels_match_libm() {
+        let xs: Vec<f32> = (-4000..=4000).map(|i| i as f32 * 0.0025).collect();
+        let mut g = xs.clone();
+        gelu_erf(&mut g);
+        for (x, g) in xs.iter().zip(&g) {
+            let want = 0.5 * x * (1.0 + libm_erf(x * std::f32::consts::FRAC_1_SQRT_2));
+            assert!(
+                (g - want).abs() <= 2e-6 * x.abs().max(1.0),
+                "gelu({x}) = {g}, want {want}"
+            );
+        }
+        let mut q = xs.clone();
+        quick_gelu(&mut q);
+        for (x, q) in xs.iter().zip(&q) {
+            let want = x / (1.0 + (-1.702 * x).exp());
+            assert!(
+                (q - want).abs() <= 1e-6 * x.abs().max(1.0),
+                "quick_gelu({x})"
+            );
+        }
+        for x in [-87.0f32, -20.0, -1.0, -1e-3, 0.0, 0.3, 1.0, 10.0, 88.0] {
+            let (got, want) = (exp(x), x.exp());
+            assert!(
+                (got - want).abs() <= 1e-6 * want,
+                "exp({x}) = {got}, want {want}"
+            );
+        }
+        let mut s: Vec<f32> = (0..2 * 197)
+            .map(|i| ((i * 37) % 101) as f32 * 0.1 - 5.0)
+            .collect();
+        let want: Vec<f32> = s
+            .chunks(197)
+            .flat_map(|r| {
+                let m = r.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let e: Vec<f32> = r.iter().map(|v| (v - m).exp()).collect();
+                let total: f32 = e.iter().sum();
+                e.into_iter().map(move |v| v / total)
+            })
+            .collect();
+        softmax_rows(&mut s, 197);
+        for (a, b) in s.iter().zip(&want) {
+            assert!((a - b).abs() <= 1e-6, "softmax {a} vs {b}");
+        }
+    }
+
+    fn libm_erf(x: f32) -> f32 {
+        candle_core::cpu::erf::erf_f32(x)
+    }
+}
