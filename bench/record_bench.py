@@ -151,13 +151,14 @@ def profile_episode(quality: str, size: int, fds: str) -> dict:
     import zstandard
     from mcap.reader import make_reader
 
-    from pvrkit_collect.recording import EpisodeJob, RecordSettings, worker_record, worker_setup
+    from pvrkit_collect.recording import EpisodeJob, RecordSettings, worker_record, worker_setup, worker_teardown
 
-    schemas = worker_setup(fds)
+    state = worker_setup(fds)
     settings = RecordSettings(cameras=("corner",), image_size=size, max_steps=175, post_success_steps=0, render=quality)
     with tempfile.TemporaryDirectory() as archive:
         job = EpisodeJob("drawer-open", "train", "failed", 0, Path(archive), settings)
-        result = worker_record(schemas, job)
+        result = worker_record(state, job)
+        worker_teardown(state)
         with open(result.path, "rb") as stream:
             chunk = b"".join(message.data for _, _, message in make_reader(stream).iter_messages())[: 1 << 20]
     per_frame = {key: 1000 * value / result.frames for key, value in result.timings.items()}

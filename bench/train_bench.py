@@ -119,12 +119,20 @@ def main():
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--seeds", type=int, default=os.cpu_count() or 2, help="for the side-by-side figures")
+    parser.add_argument(
+        "--omp-wait-policy",
+        choices=["ACTIVE", "PASSIVE"],
+        help="for torch's OpenMP threads; PASSIVE saves PyTorch from spin-waiting when other processes load the cores",
+    )
     parser.add_argument("--binary", default=os.path.join("target", "release", "examples", "train_bench"))
     args = parser.parse_args()
+    if args.omp_wait_policy:
+        os.environ["OMP_WAIT_POLICY"] = args.omp_wait_policy  # before torch (and OpenMP) loads
     if not os.path.exists(args.binary):
         sys.exit(f"{args.binary} missing: cargo build --release --example train_bench")
 
     cores = os.cpu_count() or 1
+    print(f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(default)')}")
     print(f"uptime before: {subprocess.check_output(['uptime']).decode().strip()}", flush=True)
     keys = ["torch", "rust", "torch_fwd", "rust_fwd", "torch_par", "rust_par", "torch_cpu", "rust_cpu", "torch_loss", "rust_loss"]
     results = {k: [] for k in keys}

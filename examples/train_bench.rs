@@ -74,7 +74,11 @@ fn main() -> anyhow::Result<()> {
     let end = Instant::now();
     // With one seed on one thread, every step ran on this thread: its CPU time is the work done.
     let single = seeds == 1 && rayon::current_num_threads() == 1;
-    let cpu_ms_per_step = match (single, cpu_started.into_inner().ok().flatten(), thread_cpu_seconds()) {
+    let cpu_ms_per_step = match (
+        single,
+        cpu_started.into_inner().ok().flatten(),
+        thread_cpu_seconds(),
+    ) {
         (true, Some(start), Some(stop)) => Some((stop - start) * 1e3 / steps as f64),
         _ => None,
     };

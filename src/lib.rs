@@ -8,6 +8,8 @@
 
 pub mod archive;
 pub mod augment;
+#[cfg(feature = "python")]
+mod bindings;
 pub mod cache;
 pub mod encoders;
 pub mod error;

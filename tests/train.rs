@@ -292,3 +292,61 @@ fn a_run_refuses_a_cache_of_another_pvr() {
         "{error}"
     );
 }
+
+#[test]
+fn acting_from_frames_reproduces_the_cache_and_the_feature_policy() {
+    let out = scratch("train-act-frames");
+    train(
+        &out,
+        &["--seeds", "0", "--steps", "30", "--augment", "flare"],
+    );
+    let dir = seed_dir(&out, Augmentation::Flare, 0);
+    let mut from_frames = pvrkit::policy::act::ImagePolicy::load(&dir, None).unwrap();
+    let mut from_features = FeaturePolicy::new(Run::load(&dir).unwrap());
+
+    let cache = Cache::open(pixels_cache()).unwrap();
+    let features = cache
+        .load(&pvrkit::cache::Selection::split("test"))
+        .unwrap();
+    let archive = pvrkit::archive::Archive::open(tiny_archive()).unwrap();
+    let file = archive
+        .episodes
+        .iter()
+        .find(|e| e.task == TASK && e.split == "test")
+        .unwrap();
+    let episode = pvrkit::archive::Episode::read(&file.path).unwrap();
+    let span = features
+        .episodes
+        .iter()
+        .find(|e| e.id == file.id())
+        .unwrap();
+    assert_eq!(span.rows.len(), episode.steps.len());
+    for round in 0..2 {
+        from_frames.reset();
+        from_features.reset();
+        for (n, (record, row)) in episode.steps.iter().zip(span.rows.clone()).enumerate() {
+            let frame = &record.frames[0];
+            let encoded = from_frames.encode(frame).unwrap();
+            for (a, b) in encoded.iter().zip(features.row(row)) {
+                assert!((a - b).abs() <= 1e-5, "step {n}: feature {a} vs cache {b}");
+            }
+            let proprio = &features.proprio[row];
+            let action = from_frames.act(frame, proprio, n as u32).unwrap();
+            let expected = from_features
+                .act(n as u32, features.row(row), proprio)
+                .unwrap();
+            for (a, b) in action.iter().zip(&expected) {
+                assert!(
+                    (a - b).abs() <= 1e-5,
+                    "round {round}, step {n}: action {action:?} vs {expected:?}"
+                );
+            }
+        }
+    }
+    let wrong_size = pvrkit::image::RgbImage {
+        width: 32,
+        height: 32,
+        data: vec![0; 32 * 32 * 3],
+    };
+    assert!(from_frames.act(&wrong_size, &[0.0; 4], 0).is_err());
+}

@@ -7,8 +7,9 @@
 //! The crate is built for baseline x86-64 (SSE2), so each kernel is also
 //! compiled for AVX-512 and AVX2+FMA and picked at run time.
 //!
-//! Accuracy: `exp` is Cephes' `expf` polynomial (≈ 2 ulp); `erf` is Abramowitz
-//! & Stegun 7.1.26 (absolute error ≤ 1.5e-7, well inside the 1e-4 parity bound).
+//! Accuracy: `exp` is Cephes' `expf` polynomial (≈ 2 ulp); `erf` is Eigen's
+//! rational approximation (absolute error a few 1e-7, checked against libm
+//! below; the parity bound is 1e-4 of the output's scale).
 
 /// Defines `fn $name` whose body is compiled three times (AVX-512, AVX2+FMA,
 /// baseline) and chosen by the CPU's features.
@@ -56,14 +57,26 @@ fn exp(x: f32) -> f32 {
     y * f32::from_bits(((n as i32 + 127) << 23) as u32)
 }
 
+/// Eigen's (and XLA's) rational approximation: odd degree-13 numerator over
+/// an even degree-8 denominator in x, on x clamped to [-4, 4] where erf is
+/// ±1 in f32. No `exp`, one division.
 #[inline(always)]
 fn erf(x: f32) -> f32 {
-    let a = x.abs();
-    let t = 1.0 / (1.0 + 0.327_591_1 * a);
-    let poly = ((((1.061_405_4 * t - 1.453_152) * t + 1.421_413_8) * t - 0.284_496_74) * t
-        + 0.254_829_6)
-        * t;
-    (1.0 - poly * exp(-a * a)).copysign(x)
+    let x = x.clamp(-4.0, 4.0);
+    let x2 = x * x;
+    let p = ((((((-2.726_142_3e-10 * x2 + 2.770_681_4e-8) * x2 - 2.101_024e-6) * x2
+        - 5.692_506_4e-5)
+        * x2
+        - 7.349_906_3e-4)
+        * x2
+        - 2.954_6e-3)
+        * x2
+        - 1.609_603_3e-2)
+        * x;
+    let q = (((-1.456_607_2e-5 * x2 - 2.133_740_6e-4) * x2 - 1.682_827e-3) * x2 - 7.373_329e-3)
+        * x2
+        - 1.426_473_9e-2;
+    p / q
 }
 
 /// A sum whose 16 partial sums the compiler keeps in vector lanes.
@@ -170,6 +183,10 @@ mod tests {
                 (q - want).abs() <= 1e-6 * x.abs().max(1.0),
                 "quick_gelu({x})"
             );
+        }
+        for x in &xs {
+            let (got, want) = (erf(*x), libm_erf(*x));
+            assert!((got - want).abs() <= 5e-7, "erf({x}) = {got}, want {want}");
         }
         for x in [-87.0f32, -20.0, -1.0, -1e-3, 0.0, 0.3, 1.0, 10.0, 88.0] {
             let (got, want) = (exp(x), x.exp());

@@ -30,9 +30,15 @@ impl ImagePolicy {
         if pvr.weights_sha256 != key.weights_sha256 || pvr.preprocessing != key.preprocessing {
             return Err(Error::RunCacheMismatch {
                 run: run_dir.to_path_buf(),
-                cache: pvr.weights_path.clone().unwrap_or_else(|| std::path::PathBuf::from(&pvr.id)),
+                cache: pvr
+                    .weights_path
+                    .clone()
+                    .unwrap_or_else(|| std::path::PathBuf::from(&pvr.id)),
                 run_key: format!("{} weights {:?}", key.pvr, key.weights_sha256),
-                cache_key: format!("{} weights {:?} (the encoder loaded now)", pvr.id, pvr.weights_sha256),
+                cache_key: format!(
+                    "{} weights {:?} (the encoder loaded now)",
+                    pvr.id, pvr.weights_sha256
+                ),
             });
         }
         Ok(ImagePolicy {
@@ -61,7 +67,12 @@ impl ImagePolicy {
 
     /// The action at step `step` of the episode, from its camera frame (as
     /// the archive stores frames: upright, RGB) and proprio.
-    pub fn act(&mut self, image: &RgbImage, proprio: &[f32; PROPRIO_DIM], step: u32) -> Result<[f32; ACTION_DIM]> {
+    pub fn act(
+        &mut self,
+        image: &RgbImage,
+        proprio: &[f32; PROPRIO_DIM],
+        step: u32,
+    ) -> Result<[f32; ACTION_DIM]> {
         let expected = self.policy.run.info.cache.key.image_size;
         if (image.width, image.height) != expected {
             return Err(Error::InvalidArgument(format!(

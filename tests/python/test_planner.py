@@ -1,8 +1,8 @@
 """The choice of train seeds does not depend on the order results come in.
 
-Pure bookkeeping, no simulator: results are delivered in many random orders
-with fixed per-seed outcomes, and the recorded seeds must always be the
-shortest prefix 0..k holding N successes.
+Pure bookkeeping, no simulator: results are delivered in many random orders,
+to workers preferring random tasks, with fixed per-seed outcomes, and the
+recorded seeds must always be the shortest prefix 0..k holding N successes.
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ def run(order_seed: int, workers: int, wanted: int, existing=None, failing=FAILI
     rng = random.Random(order_seed)
     running, recorded = [], []
     while True:
-        while len(running) < workers and (job := planner.next_job()) is not None:
+        # Workers ask for work that suits them (the task they hold): any task may be preferred.
+        while len(running) < workers and (job := planner.next_job(prefer=rng.choice(["a", "b", None]))) is not None:
             running.append(job)
         if not running:
             break

@@ -73,19 +73,19 @@ class Planner:
         self._train = {task: TaskProgress() for task in self._tasks}
         self.skipped: list[ExistingEpisode] = []
         self.running = 0  # jobs handed out and not yet done
-        self._test = deque()
+        self._test = {task: deque() for task in self._tasks}
         for task in self._tasks:
             for seed in range(TEST_SEED_START, TEST_SEED_START + test_episodes):
                 found = existing.get((task, "test", seed))
                 if found:
                     self.skipped.append(found)
                 else:
-                    self._test.append(self._job(task, "test", seed))
+                    self._test[task].append(self._job(task, "test", seed))
 
     def expected_jobs(self) -> int:
         """Jobs not yet handed out, if every expert succeeds from here on (the
         progress bar's total; it grows when experts fail)."""
-        jobs = len(self._test)
+        jobs = sum(len(queue) for queue in self._test.values())
         for task, progress in self._train.items():
             needed = self._wanted - progress.successes - progress.in_flight
             seed, tried = progress.next_seed, progress.tried
@@ -99,13 +99,17 @@ class Planner:
                 seed, tried = seed + 1, tried + 1
         return jobs
 
-    def next_job(self) -> EpisodeJob | None:
+    def next_job(self, prefer: str | None = None) -> EpisodeJob | None:
         """The next episode to record, or None if none is needed until results come in.
 
         Train seeds come first: they may call for further seeds, and finding
-        that out early keeps the workers busy to the end.
+        that out early keeps the workers busy to the end. Among tasks, `prefer`
+        (the task the asking worker recorded last, whose GL context it still
+        holds) comes first. Which task goes first never changes which seeds
+        are recorded: each task's seeds depend on its own results alone.
         """
-        for task in self._tasks:
+        tasks = self._tasks if prefer not in self._train else [prefer, *(t for t in self._tasks if t != prefer)]
+        for task in tasks:
             progress = self._train[task]
             while self._needs_train_seed(progress):
                 seed = progress.next_seed
@@ -119,9 +123,10 @@ class Planner:
                 progress.in_flight += 1
                 self.running += 1
                 return self._job(task, "train", seed)
-        if self._test:
-            self.running += 1
-            return self._test.popleft()
+        for task in tasks:
+            if self._test[task]:
+                self.running += 1
+                return self._test[task].popleft()
         return None
 
     def done(self, job: EpisodeJob, success: bool) -> None:
@@ -133,7 +138,7 @@ class Planner:
 
     def finished(self) -> bool:
         """Nothing in flight and nothing left to hand out (call after next_job() returned None)."""
-        return not self._test and all(
+        return not any(self._test.values()) and all(
             p.in_flight == 0 and not self._needs_train_seed(p) for p in self._train.values()
         )
 

@@ -27,20 +27,17 @@ from typing import Any
 
 from .errors import RecordingError
 
-#: Variables that size the worker's thread pools, and why each is set:
-#: LP_NUM_THREADS: llvmpipe's rasteriser threads (Mesa's default: one per core),
-#: the one that matters; the rest keep numpy/BLAS from starting a thread per
-#: core in every worker for no work.
-THREAD_VARIABLES = ("LP_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
 def worker_environment(workers: int, cores: int | None = None) -> dict[str, str]:
     """Thread settings for each of `workers` processes on `cores` cores.
 
-    Each worker gets an equal share of the cores for llvmpipe (at least one
-    rasteriser thread). Measured on 2 cores with 2 workers (docs/BENCHMARKS.md):
-    one thread each beats two each, which oversubscribes the cores. Variables
-    the user has set are left alone.
+    Each worker gets an equal share of the cores for llvmpipe, at least one
+    rasteriser thread. A frame costs llvmpipe about the same CPU time whatever
+    its thread count (measured here: 122-135 ms of CPU per default-quality
+    224x224 frame with LP_NUM_THREADS 0, 1 or 2), so threads only buy latency;
+    with as many workers as cores, one thread each keeps every core busy
+    without oversubscribing them. The BLAS/OpenMP variables keep numpy from
+    starting a thread per core in every worker for no work. Variables the user
+    has set are left alone (`LP_NUM_THREADS=2 pvrkit record ...` to compare).
     """
     cores = cores or os.cpu_count() or 1
     wanted = {
@@ -57,14 +54,24 @@ def worker_environment(workers: int, cores: int | None = None) -> dict[str, str]
 class _Worker:
     process: Any
     conn: Connection
+    last_job: Any = None
 
 
 class WorkerPool:
     """`workers` processes, each running `handler(state, job)` per job, where
     `state = setup(*setup_args)` is made once per process (on its first job, so
-    a failure there is reported like any other, with the job)."""
+    a failure there is reported like any other, with the job) and handed to
+    `teardown(state)` when the process is told to exit."""
 
-    def __init__(self, workers: int, setup: Callable, setup_args: tuple, handler: Callable, environment: dict[str, str]):
+    def __init__(
+        self,
+        workers: int,
+        setup: Callable,
+        setup_args: tuple,
+        handler: Callable,
+        teardown: Callable,
+        environment: dict[str, str],
+    ):
         context = multiprocessing.get_context("spawn")
         self._workers: list[_Worker] = []
         try:
@@ -72,7 +79,7 @@ class WorkerPool:
                 parent, child = context.Pipe()
                 process = context.Process(
                     target=_serve,
-                    args=(child, environment, setup, setup_args, handler),
+                    args=(child, environment, setup, setup_args, handler, teardown),
                     daemon=True,
                 )
                 process.start()
@@ -91,9 +98,11 @@ class WorkerPool:
         else:
             self.terminate()
 
-    def run(self, next_job: Callable[[], Any], on_result: Callable[[Any, Any], None]) -> None:
-        """Hands out `next_job()` to idle workers until it returns None with no
-        job running; calls `on_result(job, result)` in the parent as each ends.
+    def run(self, next_job: Callable[[Any], Any], on_result: Callable[[Any, Any], None]) -> None:
+        """Hands out `next_job(previous)` to idle workers until it returns None
+        with no job running; calls `on_result(job, result)` in the parent as
+        each ends. `previous` is the last job the idle worker ran (or None), so
+        that the caller can pick work that suits what the worker holds.
 
         `next_job` may return None while jobs run (it is asked again after each
         result). A failed job raises RecordingError with the worker's traceback.
@@ -102,11 +111,13 @@ class WorkerPool:
         busy: dict[Connection, tuple[_Worker, Any]] = {}
         while True:
             while idle:
-                job = next_job()
+                worker = idle[-1]
+                job = next_job(worker.last_job)
                 if job is None:
                     break
-                worker = idle.pop()
+                idle.pop()
                 worker.conn.send(job)
+                worker.last_job = job
                 busy[worker.conn] = (worker, job)
             if not busy:
                 return
@@ -158,22 +169,34 @@ def _describe(job: Any) -> str:
     return repr(job)
 
 
-def _serve(conn: Connection, environment: dict[str, str], setup: Callable, setup_args: tuple, handler: Callable) -> None:
-    """A worker's main loop: jobs in, ("ok", result) or ("error", traceback) out."""
+def _serve(
+    conn: Connection,
+    environment: dict[str, str],
+    setup: Callable,
+    setup_args: tuple,
+    handler: Callable,
+    teardown: Callable,
+) -> None:
+    """A worker's main loop: jobs in, ("ok", result) or ("error", traceback) out,
+    until None (or a closed pipe: the parent is gone)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     os.environ.update(environment)
     state = None
-    while True:
-        try:
-            job = conn.recv()
-        except EOFError:  # the parent is gone
-            return
-        if job is None:
-            return
-        try:
-            if state is None:
-                state = setup(*setup_args)
-            reply = ("ok", handler(state, job))
-        except Exception:
-            reply = ("error", traceback.format_exc())
-        conn.send(reply)
+    try:
+        while True:
+            try:
+                job = conn.recv()
+            except EOFError:
+                return
+            if job is None:
+                return
+            try:
+                if state is None:
+                    state = setup(*setup_args)
+                reply = ("ok", handler(state, job))
+            except Exception:
+                reply = ("error", traceback.format_exc())
+            conn.send(reply)
+    finally:
+        if state is not None:
+            teardown(state)

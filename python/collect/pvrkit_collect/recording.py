@@ -26,7 +26,7 @@ import numpy as np
 from . import RECORDER, SCHEMA_VERSION
 from .archive import episode_path
 from .episode_file import EpisodeWriter, StepEncoder, time_ns
-from .rendering import CameraRig, apply_quality, close_env, render_settings_json, use_headless_gl
+from .rendering import CameraRig, ViewerCache, apply_quality, close_env, render_settings_json, use_headless_gl
 from .schemas import Schemas
 from .tasks import env_name, make_env, make_expert, quiet_library_warnings
 
@@ -73,9 +73,10 @@ class EpisodeResult:
     first_success_step: int | None
     frames: int
     size: int
-    #: Seconds spent per concern, for the benchmark: setup (gym.make, reset, the
-    #: GL context and frame 0), render, physics (expert + env.step), encode
-    #: (protobuf), write (MCAP: chunks, zstd, file), commit (summary, fsync, rename).
+    #: Seconds spent per concern, for the benchmark: setup (gym.make, reset, a
+    #: GL context when the worker has none for the task), render, physics
+    #: (expert + env.step), encode (protobuf), write (MCAP: chunks, zstd, file),
+    #: commit (summary, fsync, rename).
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -88,7 +89,7 @@ def software_versions() -> dict[str, str]:
     }
 
 
-def record_episode(job: EpisodeJob, schemas: Schemas) -> EpisodeResult:
+def record_episode(job: EpisodeJob, schemas: Schemas, viewers: ViewerCache) -> EpisodeResult:
     """Runs the episode and writes it to `<task>/<split>/<seed>.mcap`.
 
     The split (train or failed) is known only once the episode is over, yet the
@@ -105,7 +106,8 @@ def record_episode(job: EpisodeJob, schemas: Schemas) -> EpisodeResult:
     try:
         render_settings = apply_quality(env.unwrapped.model, settings.render)
         obs, _ = env.reset(seed=job.seed)
-        rig = CameraRig(env, list(settings.cameras))
+        viewer = viewers.viewer(env, job.task, settings.image_size, settings.render)
+        rig = CameraRig(env, list(settings.cameras), viewer)
         expert = make_expert(job.task)
         data = env.unwrapped.data
         encoder = StepEncoder(schemas, settings.image_size)
@@ -120,8 +122,7 @@ def record_episode(job: EpisodeJob, schemas: Schemas) -> EpisodeResult:
             sim_time = float(data.time)
             frames = rig.render()
             now = time.perf_counter()
-            # The first render also makes the GL context: count it as set-up.
-            timings["setup" if n == 0 else "render"] += now - clock
+            timings["render"] += now - clock
             clock = now
 
             action = np.clip(expert.get_action(obs), -1.0, 1.0).astype(np.float32)
@@ -203,12 +204,25 @@ def record_episode(job: EpisodeJob, schemas: Schemas) -> EpisodeResult:
     )
 
 
-def worker_setup(descriptor_set: str) -> Schemas:
+@dataclass
+class WorkerState:
+    """What a worker process keeps from one episode to the next."""
+
+    schemas: Schemas
+    viewers: ViewerCache
+
+
+def worker_setup(descriptor_set: str) -> WorkerState:
     """Once per worker process: headless GL, quiet experts, the message classes."""
     use_headless_gl()
     quiet_library_warnings()
-    return Schemas.load(descriptor_set)
+    return WorkerState(Schemas.load(descriptor_set), ViewerCache())
 
 
-def worker_record(schemas: Schemas, job: EpisodeJob) -> EpisodeResult:
-    return record_episode(job, schemas)
+def worker_record(state: WorkerState, job: EpisodeJob) -> EpisodeResult:
+    return record_episode(job, state.schemas, state.viewers)
+
+
+def worker_teardown(state: WorkerState) -> None:
+    """Frees the GL context while EGL is still up (at interpreter exit it is not)."""
+    state.viewers.close()

@@ -1,10 +1,12 @@
 """Rendering: quality settings, upright frames from every camera, and the
 free-camera reference that tests check uprightness against.
 
-Frames come from the env's own renderer (gymnasium's MujocoRenderer, which
-MetaWorld uses), so `--render default` gives exactly MetaWorld's pixels. One
-renderer serves every camera: switching is setting its `camera_id` before each
-render, which reuses the one GL context and its buffers.
+Frames come from gymnasium's offscreen viewer, the class behind MetaWorld's
+own `env.render()`, with the env's model and data, so `--render default` gives
+exactly MetaWorld's pixels. One viewer serves every camera (switching is
+passing another fixed `camera_id` to each render, reusing the one GL context
+and its buffers), and, through `ViewerCache`, every episode of a task that a
+worker records.
 
 Upright. A MuJoCo camera's image-up direction is its frame's y axis, column 1 of
 `data.cam_xmat`. When that axis points down in the world (negative z
@@ -86,6 +88,49 @@ def make_upright(frame: np.ndarray, rotate: bool) -> np.ndarray:
     return frame[::-1, ::-1] if rotate else frame
 
 
+class ViewerCache:
+    """The offscreen viewer of one worker process, kept across the episodes of a task.
+
+    Making a GL context and MuJoCo's MjrContext (meshes, textures, the shadow
+    map and multisample buffers) costs 0.3-1 s, as much as rendering a whole
+    episode at `fast` quality; gymnasium would make a new one for every env,
+    that is every episode. All episodes of a task load the same MuJoCo model
+    file, so the context made for one serves the next: what differs between
+    episodes (object and goal positions, in `data` and in model fields such as
+    `body_pos`) is read from the new env's model and data by every frame's
+    scene update. The frames are bit-identical to a fresh viewer's (checked by
+    tests/python/test_determinism.py, which records the same seeds with and
+    without reuse).
+    """
+
+    def __init__(self):
+        self._key = None
+        self._viewer = None
+
+    def viewer(self, env, task: str, size: int, quality: str):
+        """A viewer bound to `env`'s model and data. Call after apply_quality()."""
+        from gymnasium.envs.mujoco.mujoco_rendering import OffScreenViewer
+
+        model, data = env.unwrapped.model, env.unwrapped.data
+        key = (task, size, quality)
+        if key != self._key:
+            self.close()
+            renderer = env.unwrapped.mujoco_renderer
+            self._viewer = OffScreenViewer(model, data, size, size, max_geom=renderer.max_geom)
+            self._key = key
+        self._viewer.model, self._viewer.data = model, data
+        return self._viewer
+
+    def close(self) -> None:
+        """Frees the GL resources in their own context (see close_env)."""
+        if self._viewer is not None:
+            self._viewer.make_context_current()
+            self._viewer.con.free()
+            self._viewer.free()
+        self._viewer = None
+        self._key = None
+
+
 class CameraRig:
     """Renders the requested cameras of one env, upright, one frame each per call.
 
@@ -93,12 +138,12 @@ class CameraRig:
     poses of that state.
     """
 
-    def __init__(self, env, cameras: list[str]):
-        self._env = env.unwrapped
-        self._renderer = self._env.mujoco_renderer
+    def __init__(self, env, cameras: list[str], viewer):
+        model, data = env.unwrapped.model, env.unwrapped.data
+        self._viewer = viewer
         self.cameras = list(cameras)
-        self._ids = [camera_id(self._env.model, name) for name in self.cameras]
-        self._rotate = [is_upside_down(self._env.data, cam) for cam in self._ids]
+        self._ids = [camera_id(model, name) for name in self.cameras]
+        self._rotate = [is_upside_down(data, cam) for cam in self._ids]
 
     @property
     def image_flip(self) -> list[str]:
@@ -111,22 +156,23 @@ class CameraRig:
         The arrays may be views with negative strides; callers serialise them
         (one copy) rather than copy them here.
         """
-        frames = []
-        for cam, rotate in zip(self._ids, self._rotate):
-            self._renderer.camera_id = cam
-            frames.append(make_upright(self._env.render(), rotate))
-        return frames
+        return [
+            make_upright(self._viewer.render("rgb_array", camera_id=cam), rotate)
+            for cam, rotate in zip(self._ids, self._rotate)
+        ]
 
 
 def close_env(env) -> None:
-    """Closes an env after freeing its GL resources inside its own GL context.
+    """Closes an env after freeing its own GL resources inside its own context.
 
-    gymnasium's close() releases the env's EGL context but leaves MuJoCo's
-    MjrContext (textures, framebuffers, the shadow map) to the garbage
-    collector, which frees it in whatever context is current then: should that
-    be the next episode's, the next episode's framebuffers are deleted and it
-    renders black frames (seen when an old env outlived the making of a new
-    one). Freeing first, while the env's own context is current, rules it out.
+    The recorder renders through a ViewerCache, so the env's renderer normally
+    never made a context; but if it did, gymnasium's close() would release the
+    EGL context and leave MuJoCo's MjrContext (textures, framebuffers, the
+    shadow map) to the garbage collector, which frees it in whatever context is
+    current then: were that another viewer's, its framebuffers would be deleted
+    and it would render black frames (seen when an old env outlived the making
+    of a new one). Freeing first, while the env's own context is current,
+    rules that out.
     """
     viewer = getattr(env.unwrapped.mujoco_renderer, "viewer", None)
     if viewer is not None:

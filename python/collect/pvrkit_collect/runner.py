@@ -12,7 +12,7 @@ from .errors import EXIT_INTERRUPTED, EXIT_OK
 from .planner import Planner
 from .pool import WorkerPool, worker_environment
 from .progress import ProgressBar, RunTotals
-from .recording import EpisodeJob, EpisodeResult, worker_record, worker_setup
+from .recording import EpisodeJob, EpisodeResult, worker_record, worker_setup, worker_teardown
 
 
 def archive_bytes(archive: Path) -> int:
@@ -20,7 +20,7 @@ def archive_bytes(archive: Path) -> int:
 
 
 def run_recording(planner: Planner, archive: Path, tasks: list[str], descriptor_set: str, workers: int) -> int:
-    totals = RunTotals(skipped=len(planner.skipped))
+    totals = RunTotals()
     expected = planner.expected_jobs()
     bar = ProgressBar(totals, expected)
     processes = min(workers, expected)
@@ -31,6 +31,7 @@ def run_recording(planner: Planner, archive: Path, tasks: list[str], descriptor_
                 setup=worker_setup,
                 setup_args=(descriptor_set,),
                 handler=worker_record,
+                teardown=worker_teardown,
                 environment=worker_environment(processes),
             ) as pool:
 
@@ -41,7 +42,10 @@ def run_recording(planner: Planner, archive: Path, tasks: list[str], descriptor_
                     outcome = f"success at step {result.first_success_step}" if result.success else "expert failed"
                     bar.update(f"{job.task}/{result.split}/{job.seed}: {result.length} steps, {outcome}")
 
-                pool.run(planner.next_job, on_result)
+                def next_job(previous: EpisodeJob | None) -> EpisodeJob | None:
+                    return planner.next_job(prefer=previous.task if previous else None)
+
+                pool.run(next_job, on_result)
     except KeyboardInterrupt:
         bar.close()
         # The pool has stopped its workers; what they were writing is partial.
@@ -60,5 +64,6 @@ def run_recording(planner: Planner, archive: Path, tasks: list[str], descriptor_
             "(see failed/ or --keep-failed); check the task, or raise --max-steps",
             file=sys.stderr,
         )
+    totals.skipped = len(planner.skipped)  # known in full only now: train seeds are found as they come
     print(totals.summary(archive_bytes(archive)), file=sys.stderr)
     return EXIT_OK
