@@ -45,17 +45,10 @@ fn encode(cache: &Path, pvr: &str, extra: &[&str]) {
 fn train(out: &Path, extra: &[&str]) -> String {
     let cache = pixels_cache().display().to_string();
     let out = out.display().to_string();
-    let mut args = vec![
-        "train",
-        "--cache",
-        &cache,
-        "--task",
-        TASK,
-        "--out",
-        &out,
-        "--log-every",
-        "50",
-    ];
+    let mut args = vec!["train", "--cache", &cache, "--task", TASK, "--out", &out];
+    if !extra.contains(&"--log-every") {
+        args.extend_from_slice(&["--log-every", "50"]);
+    }
     args.extend_from_slice(extra);
     String::from_utf8_lossy(&run_ok(pvrkit().args(&args)).stdout).into_owned()
 }
@@ -191,7 +184,11 @@ fn a_finished_seed_is_skipped_and_other_settings_are_refused() {
     let run_json = seed_dir(&out, Augmentation::None, 0).join("run.json");
     let written = std::fs::metadata(&run_json).unwrap().modified().unwrap();
 
-    let again = train(&out, &["--seeds", "0,1", "--steps", "100"]);
+    // Another loss-curve interval does not change the weights: still finished.
+    let again = train(
+        &out,
+        &["--seeds", "0,1", "--steps", "100", "--log-every", "25"],
+    );
     assert!(again.contains("seed 0: already trained"), "{again}");
     assert!(again.contains("seed 1: trained 100 steps"), "{again}");
     assert_eq!(

@@ -59,6 +59,14 @@ impl Hyperparameters {
         }
     }
 
+    /// The settings that change the weights (the loss-curve interval does not).
+    fn without_logging(&self) -> Hyperparameters {
+        Hyperparameters {
+            log_every: 0,
+            ..self.clone()
+        }
+    }
+
     fn engine_config(&self, seed: u64) -> TrainConfig {
         TrainConfig {
             hidden: self.hidden.clone(),
@@ -129,7 +137,7 @@ impl RunInfo {
             && self.task == other.task
             && self.augmentation == other.augmentation
             && self.seed == other.seed
-            && self.hyperparameters == other.hyperparameters
+            && self.hyperparameters.without_logging() == other.hyperparameters.without_logging()
             && self.input == other.input
             && self.train_episodes == other.train_episodes
     }
@@ -459,7 +467,7 @@ fn describe_difference(existing: &RunInfo, wanted: &RunInfo) -> String {
             existing.cache.key_hash, wanted.cache.key_hash
         ));
     }
-    if existing.hyperparameters != wanted.hyperparameters {
+    if existing.hyperparameters.without_logging() != wanted.hyperparameters.without_logging() {
         parts.push("hyperparameters".to_string());
     }
     if existing.train_episodes != wanted.train_episodes {

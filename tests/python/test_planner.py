@@ -63,6 +63,8 @@ def test_complete_episodes_are_counted_not_recorded():
         ("a", "failed", 1): ExistingEpisode(Path("a/failed/1.mcap"), "failed", False, 10, 1),
         ("a", "test", 1_000_000): ExistingEpisode(Path("a/test/1000000.mcap"), "test", True, 10, 1),
     }
+    # Known before any work: a run with nothing left to record still reports them.
+    assert len(Planner(Path("/archive"), ["a", "b"], 1, 1, False, SETTINGS, existing).skipped) == 2
     fresh, _ = run(0, workers=2, wanted=5)
     recorded, planner = run(0, workers=2, wanted=5, existing=existing)
     assert sorted(recorded + [("a", "train", 0), ("a", "failed", 1), ("a", "test", 1_000_000)]) == fresh

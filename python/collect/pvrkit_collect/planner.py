@@ -81,6 +81,7 @@ class Planner:
                     self.skipped.append(found)
                 else:
                     self._test[task].append(self._job(task, "test", seed))
+            self._take_existing(task)
 
     def expected_jobs(self) -> int:
         """Jobs not yet handed out, if every expert succeeds from here on (the
@@ -111,15 +112,11 @@ class Planner:
         tasks = self._tasks if prefer not in self._train else [prefer, *(t for t in self._tasks if t != prefer)]
         for task in tasks:
             progress = self._train[task]
-            while self._needs_train_seed(progress):
+            self._take_existing(task)
+            if self._needs_train_seed(progress):
                 seed = progress.next_seed
                 progress.next_seed += 1
                 progress.tried += 1
-                found = self._existing.get((task, "train", seed)) or self._existing.get((task, "failed", seed))
-                if found is not None:  # complete from an earlier run: count it, record nothing
-                    self.skipped.append(found)
-                    progress.successes += found.success
-                    continue
                 progress.in_flight += 1
                 self.running += 1
                 return self._job(task, "train", seed)
@@ -149,6 +146,20 @@ class Planner:
             for task, p in self._train.items()
             if p.successes < self._wanted
         ]
+
+    def _take_existing(self, task: str) -> None:
+        """Counts the task's next train seeds that an earlier run completed (in
+        train/ or failed/), as long as the task still needs seeds."""
+        progress = self._train[task]
+        while self._needs_train_seed(progress):
+            seed = progress.next_seed
+            found = self._existing.get((task, "train", seed)) or self._existing.get((task, "failed", seed))
+            if found is None:
+                return
+            self.skipped.append(found)
+            progress.next_seed += 1
+            progress.tried += 1
+            progress.successes += found.success
 
     def _needs_train_seed(self, progress: TaskProgress) -> bool:
         return progress.successes + progress.in_flight < self._wanted and progress.tried < max_train_tries(self._wanted)

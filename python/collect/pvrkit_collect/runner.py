@@ -64,6 +64,6 @@ def run_recording(planner: Planner, archive: Path, tasks: list[str], descriptor_
             "(see failed/ or --keep-failed); check the task, or raise --max-steps",
             file=sys.stderr,
         )
-    totals.skipped = len(planner.skipped)  # known in full only now: train seeds are found as they come
+    totals.skipped = len(planner.skipped)  # complete only now: a failure can lead to a seed done earlier
     print(totals.summary(archive_bytes(archive)), file=sys.stderr)
     return EXIT_OK
