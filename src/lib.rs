@@ -11,6 +11,7 @@ pub mod augment;
 #[cfg(feature = "python")]
 mod bindings;
 pub mod cache;
+pub mod digest;
 pub mod encoders;
 pub mod error;
 pub mod image;

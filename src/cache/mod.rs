@@ -27,6 +27,7 @@ use parquet::file::properties::WriterProperties;
 use parquet::schema::types::ColumnPath;
 use rayon::prelude::*;
 
+pub use crate::digest::file_sha256;
 pub use key::CacheKey;
 pub use lock::{WriterLock, LOCK_FILE};
 pub use table::{schema, EpisodeRows, ACTION_DIM, PROPRIO_DIM};
@@ -535,15 +536,6 @@ pub fn read_episode_file(path: &Path) -> Result<EpisodeRows> {
         dim,
     };
     Ok(episode)
-}
-
-/// SHA-256 of a file, hex.
-pub fn file_sha256(path: &Path) -> Result<String> {
-    use sha2::{Digest, Sha256};
-    let mut file = File::open(path).map_err(|source| Error::io(path, source))?;
-    let mut hasher = Sha256::new();
-    std::io::copy(&mut file, &mut hasher).map_err(|source| Error::io(path, source))?;
-    Ok(hex::encode(hasher.finalize()))
 }
 
 /// Groups stored episodes by id, for incremental encoding.

@@ -123,7 +123,7 @@ pub fn load(id: &str, weights: Option<&Path>, device: &Device) -> Result<LoadedP
         }
     };
     let encoder = build(&entry, &tensors, device)?;
-    let weights_sha256 = path.as_deref().map(sha256_file).transpose()?;
+    let weights_sha256 = path.as_deref().map(crate::digest::file_sha256).transpose()?;
     Ok(LoadedPvr {
         id: id.to_string(),
         encoder,
@@ -218,15 +218,6 @@ fn model_error(id: &str, context: &str, source: candle_core::Error) -> Error {
         context: context.to_string(),
         source,
     }
-}
-
-/// SHA-256 of a file, hex.
-pub fn sha256_file(path: &Path) -> Result<String> {
-    use sha2::{Digest, Sha256};
-    let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut hasher = Sha256::new();
-    std::io::copy(&mut file, &mut hasher).map_err(|e| Error::io(path, e))?;
-    Ok(hex::encode(hasher.finalize()))
 }
 
 enum Net {
