@@ -107,12 +107,22 @@ fn recorded_frames_are_upright() {
     ]));
     let reference = std::fs::read(&reference_path).expect("reference frame");
     assert_eq!(reference.len(), frame.data.len());
+    let mirrored = RgbImage {
+        data: frame
+            .data
+            .chunks_exact(frame.width as usize * 3)
+            .flat_map(|row| row.chunks_exact(3).rev().flatten().copied().collect::<Vec<u8>>())
+            .collect(),
+        ..frame.clone()
+    };
     let upright = mean_squared_difference(frame, &reference);
     let flipped = mean_squared_difference(&frame.flipped_vertically(), &reference);
+    let mirror = mean_squared_difference(&mirrored, &reference);
     assert!(
-        upright * 2.0 < flipped,
-        "frame 0 is closer to the upside-down reference: MSE {upright:.1} upright vs {flipped:.1} flipped"
+        upright * 2.0 < flipped && upright * 2.0 < mirror,
+        "frame 0 is not the upright view: MSE {upright:.1} as recorded, {flipped:.1} flipped, {mirror:.1} mirrored"
     );
+    assert_eq!(episode.meta.all.get("image_flip").map(String::as_str), Some("rotate180"));
 }
 
 #[test]
