@@ -111,7 +111,13 @@ fn recorded_frames_are_upright() {
         data: frame
             .data
             .chunks_exact(frame.width as usize * 3)
-            .flat_map(|row| row.chunks_exact(3).rev().flatten().copied().collect::<Vec<u8>>())
+            .flat_map(|row| {
+                row.chunks_exact(3)
+                    .rev()
+                    .flatten()
+                    .copied()
+                    .collect::<Vec<u8>>()
+            })
             .collect(),
         ..frame.clone()
     };
@@ -122,7 +128,10 @@ fn recorded_frames_are_upright() {
         upright * 2.0 < flipped && upright * 2.0 < mirror,
         "frame 0 is not the upright view: MSE {upright:.1} as recorded, {flipped:.1} flipped, {mirror:.1} mirrored"
     );
-    assert_eq!(episode.meta.all.get("image_flip").map(String::as_str), Some("rotate180"));
+    assert_eq!(
+        episode.meta.all.get("image_flip").map(String::as_str),
+        Some("rotate180")
+    );
 }
 
 #[test]

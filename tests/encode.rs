@@ -325,17 +325,38 @@ fn fixture_weight_resnet50_and_vitb16_encode_the_archive() {
     let dir = scratch("encode-fixture-weights");
     for (pvr, dim) in [("vicregl-resnet50", 2048), ("mae-vitb16", 768)] {
         let weights = dir.join(format!("{pvr}.safetensors"));
-        run_ok(pvrkit().args(["pvr", "synth-weights", "--pvr", pvr, "--out", &weights.display().to_string()]));
+        run_ok(pvrkit().args([
+            "pvr",
+            "synth-weights",
+            "--pvr",
+            pvr,
+            "--out",
+            &weights.display().to_string(),
+        ]));
         let cache = dir.join(format!("cache-{pvr}"));
         let stdout = encode(
             &cache,
             pvr,
-            &["--weights", &weights.display().to_string(), "--splits", "test", "--tasks", "drawer-open", "--batch", "16"],
+            &[
+                "--weights",
+                &weights.display().to_string(),
+                "--splits",
+                "test",
+                "--tasks",
+                "drawer-open",
+                "--batch",
+                "16",
+            ],
         );
         assert!(stdout.contains("encoded 1 episode(s)"), "{stdout}");
         let opened = Cache::open(&cache).unwrap();
         assert_eq!(opened.manifest.feature_dim, dim);
-        let sha = opened.manifest.key.weights_sha256.clone().expect("weights in the key");
+        let sha = opened
+            .manifest
+            .key
+            .weights_sha256
+            .clone()
+            .expect("weights in the key");
         assert_eq!(sha, pvrkit::cache::file_sha256(&weights).unwrap());
         let features = opened.load(&Selection::default()).unwrap();
         assert_eq!(features.episodes.len(), 1);

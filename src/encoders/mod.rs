@@ -123,7 +123,10 @@ pub fn load(id: &str, weights: Option<&Path>, device: &Device) -> Result<LoadedP
         }
     };
     let encoder = build(&entry, &tensors, device)?;
-    let weights_sha256 = path.as_deref().map(crate::digest::file_sha256).transpose()?;
+    let weights_sha256 = path
+        .as_deref()
+        .map(crate::digest::file_sha256)
+        .transpose()?;
     Ok(LoadedPvr {
         id: id.to_string(),
         encoder,
