@@ -7,7 +7,7 @@
 //! The cache is made once (smooth random walks, so frames are correlated in
 //! time as real features are) and reused by later runs.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use arrow::array::{Array, FixedSizeListArray, Float32Array};

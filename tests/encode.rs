@@ -9,25 +9,8 @@ use std::process::Command;
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use common::{pvrkit, python, run_ok, scratch, tiny_archive};
+use common::{encode, pvrkit, python, run_ok, scratch, tiny_archive};
 use pvrkit::cache::{read_episode_file, Cache, Selection};
-
-fn encode(cache: &Path, pvr: &str, extra: &[&str]) -> String {
-    let archive = tiny_archive().display().to_string();
-    let cache = cache.display().to_string();
-    let mut args = vec![
-        "encode",
-        "--archive",
-        &archive,
-        "--pvr",
-        pvr,
-        "--cache",
-        &cache,
-    ];
-    args.extend_from_slice(extra);
-    let output = run_ok(pvrkit().args(&args));
-    String::from_utf8_lossy(&output.stdout).into_owned()
-}
 
 /// Every cache file's rows, by relative path.
 fn contents(cache: &Path) -> Vec<(PathBuf, pvrkit::cache::EpisodeRows)> {

@@ -2,27 +2,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
-
-use common::{pvrkit, run_ok, scratch, tiny_archive};
-
-fn pixels_cache() -> &'static Path {
-    static CACHE: OnceLock<PathBuf> = OnceLock::new();
-    CACHE.get_or_init(|| {
-        let dir = scratch("metrics-pixels").join("cache");
-        run_ok(pvrkit().args([
-            "encode",
-            "--archive",
-            &tiny_archive().display().to_string(),
-            "--pvr",
-            "pixels",
-            "--cache",
-            &dir.display().to_string(),
-        ]));
-        dir
-    })
-}
+use common::{pixels_cache, pvrkit, run_ok, scratch};
 
 fn metrics(extra: &[&str]) -> (String, serde_json::Value) {
     let json = scratch(&format!("metrics-json-{}", extra.join("-"))).join("m.json");

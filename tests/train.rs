@@ -5,41 +5,14 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
 
-use common::{pvrkit, run_ok, scratch, tiny_archive};
+use common::{encode, pixels_cache, pvrkit, run_ok, scratch, tiny_archive};
 use pvrkit::augment::Augmentation;
 use pvrkit::cache::Cache;
 use pvrkit::policy::train::{self, FeaturePolicy, Run};
 use pvrkit::policy::Mlp;
 
 const TASK: &str = "drawer-open";
-
-/// The tiny archive through `pixels`, encoded once per test binary.
-fn pixels_cache() -> &'static Path {
-    static CACHE: OnceLock<PathBuf> = OnceLock::new();
-    CACHE.get_or_init(|| {
-        let dir = scratch("train-pixels").join("cache");
-        encode(&dir, "pixels", &[]);
-        dir
-    })
-}
-
-fn encode(cache: &Path, pvr: &str, extra: &[&str]) {
-    let archive = tiny_archive().display().to_string();
-    let cache = cache.display().to_string();
-    let mut args = vec![
-        "encode",
-        "--archive",
-        &archive,
-        "--pvr",
-        pvr,
-        "--cache",
-        &cache,
-    ];
-    args.extend_from_slice(extra);
-    run_ok(pvrkit().args(&args));
-}
 
 /// `pvrkit train` on the pixels cache; returns stdout.
 fn train(out: &Path, extra: &[&str]) -> String {

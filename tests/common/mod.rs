@@ -85,3 +85,31 @@ pub fn record_sized(out: &Path, tasks: &str, train: u32, test: u32, size: u32) {
         "fast",
     ]));
 }
+
+/// Runs `pvrkit encode` of the tiny archive into `cache`; returns stdout.
+pub fn encode(cache: &Path, pvr: &str, extra: &[&str]) -> String {
+    let archive = tiny_archive().display().to_string();
+    let cache = cache.display().to_string();
+    let mut args = vec![
+        "encode",
+        "--archive",
+        &archive,
+        "--pvr",
+        pvr,
+        "--cache",
+        &cache,
+    ];
+    args.extend_from_slice(extra);
+    let output = run_ok(pvrkit().args(&args));
+    String::from_utf8_lossy(&output.stdout).into_owned()
+}
+
+/// The tiny archive encoded with `pixels`, once per test binary.
+pub fn pixels_cache() -> &'static Path {
+    static CACHE: OnceLock<PathBuf> = OnceLock::new();
+    CACHE.get_or_init(|| {
+        let dir = scratch("pixels-cache").join("cache");
+        encode(&dir, "pixels", &[]);
+        dir
+    })
+}
