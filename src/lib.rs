@@ -7,6 +7,7 @@
 //! `policy`, with `stats` for the paper's statistics.
 
 pub mod archive;
+pub mod atomic;
 pub mod augment;
 #[cfg(feature = "python")]
 mod bindings;

@@ -32,6 +32,7 @@ pub use key::CacheKey;
 pub use lock::{WriterLock, LOCK_FILE};
 pub use table::{schema, EpisodeRows, ACTION_DIM, PROPRIO_DIM};
 
+use crate::atomic::write_atomically;
 use crate::{Error, Result};
 
 /// The description of a cache directory.
@@ -154,29 +155,6 @@ impl Features {
 pub struct Cache {
     pub dir: PathBuf,
     pub manifest: Manifest,
-}
-
-fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let mut temp = tempfile::Builder::new()
-        .prefix(".tmp-")
-        .tempfile_in(dir)
-        .map_err(|source| Error::io(dir, source))?;
-    std::io::Write::write_all(&mut temp, bytes).map_err(|source| Error::io(path, source))?;
-    // Temp files are private (0600); the cache is for everyone who can read the directory.
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        temp.as_file()
-            .set_permissions(std::fs::Permissions::from_mode(0o644))
-            .map_err(|source| Error::io(path, source))?;
-    }
-    temp.as_file()
-        .sync_all()
-        .map_err(|source| Error::io(path, source))?;
-    temp.persist(path)
-        .map_err(|error| Error::io(path, error.error))?;
-    Ok(())
 }
 
 fn parquet_error(path: &Path) -> impl Fn(parquet::errors::ParquetError) -> Error + '_ {

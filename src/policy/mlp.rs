@@ -240,7 +240,7 @@ impl Mlp {
             .collect::<std::result::Result<Vec<_>, _>>()
             .map_err(|e| bad_weights(path, e))?;
         let file = safetensors::serialize(views, Some(info)).map_err(|e| bad_weights(path, e))?;
-        write_atomically(path, &file)
+        crate::atomic::write_atomically(path, &file)
     }
 
     /// Reads weights written by [`Mlp::save`], with the file's metadata.
@@ -294,24 +294,6 @@ fn bad_weights(path: &Path, reason: impl std::fmt::Display) -> Error {
         path: path.to_path_buf(),
         reason: reason.to_string(),
     }
-}
-
-pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = match path.parent() {
-        Some(dir) if !dir.as_os_str().is_empty() => dir,
-        _ => Path::new("."),
-    };
-    let mut temp = tempfile::Builder::new()
-        .prefix(".tmp-")
-        .tempfile_in(dir)
-        .map_err(|source| Error::io(dir, source))?;
-    std::io::Write::write_all(&mut temp, bytes).map_err(|source| Error::io(path, source))?;
-    temp.as_file()
-        .sync_all()
-        .map_err(|source| Error::io(path, source))?;
-    temp.persist(path)
-        .map_err(|error| Error::io(path, error.error))?;
-    Ok(())
 }
 
 /// A `rows × cols` matrix with orthonormal rows (rows ≤ cols) or columns,

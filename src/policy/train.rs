@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use super::engine::{self, Dataset, LossPoint, Observer, Sampling, TrainConfig};
-use super::mlp::{self, Mlp, OutputActivation};
+use super::mlp::{Mlp, OutputActivation};
 use crate::augment::{Augmentation, OnlineAugmenter};
 use crate::cache::{Cache, CacheKey, Selection, ACTION_DIM, PROPRIO_DIM};
 use crate::{Error, Result};
@@ -533,5 +533,5 @@ fn write_run(dir: &Path, info: &RunInfo, mlp: &Mlp) -> Result<()> {
         reason: error.to_string(),
     })?;
     // Last: run.json marks the run finished.
-    mlp::write_atomically(&dir.join(RUN_FILE), (text + "\n").as_bytes())
+    crate::atomic::write_atomically(&dir.join(RUN_FILE), (text + "\n").as_bytes())
 }

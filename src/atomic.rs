@@ -1,0 +1,34 @@
+//! Writing a file so that readers see either the old content or the new,
+//! never half of it, whatever happens to the writer: a temp file in the same
+//! directory, synced, then renamed over the target.
+
+use std::path::Path;
+
+use crate::{Error, Result};
+
+/// Writes `bytes` to `path` atomically. The file is readable by everyone who
+/// can read the directory (temp files start out private).
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = match path.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => dir,
+        _ => Path::new("."),
+    };
+    let mut temp = tempfile::Builder::new()
+        .prefix(".tmp-")
+        .tempfile_in(dir)
+        .map_err(|source| Error::io(dir, source))?;
+    std::io::Write::write_all(&mut temp, bytes).map_err(|source| Error::io(path, source))?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        temp.as_file()
+            .set_permissions(std::fs::Permissions::from_mode(0o644))
+            .map_err(|source| Error::io(path, source))?;
+    }
+    temp.as_file()
+        .sync_all()
+        .map_err(|source| Error::io(path, source))?;
+    temp.persist(path)
+        .map_err(|error| Error::io(path, error.error))?;
+    Ok(())
+}
