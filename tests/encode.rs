@@ -348,3 +348,50 @@ fn fixture_weight_resnet50_and_vitb16_encode_the_archive() {
         std::fs::remove_file(&weights).unwrap();
     }
 }
+
+/// A cut-off archive file: its complete chunks are encoded with a warning, or
+/// the episode is skipped with `--skip-damaged`.
+#[test]
+fn a_truncated_episode_is_encoded_as_far_as_it_goes_or_skipped() {
+    let dir = scratch("encode-truncated");
+    let archive = dir.join("archive");
+    common::record_sized(&archive, "drawer-open", 1, 0, 224);
+    let file = archive.join("drawer-open/train/0.mcap");
+    let bytes = std::fs::read(&file).unwrap();
+    let complete = pvrkit::archive::Episode::read(&file).unwrap().steps.len();
+    std::fs::write(&file, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let recovered = pvrkit::archive::Episode::read(&file).unwrap().steps.len();
+    assert!(
+        recovered > 0 && recovered < complete,
+        "{recovered} of {complete}"
+    );
+
+    let run = |cache: &Path, extra: &[&str]| {
+        let mut command = pvrkit();
+        command.args([
+            "encode",
+            "--archive",
+            &archive.display().to_string(),
+            "--pvr",
+            "pixels",
+            "--cache",
+            &cache.display().to_string(),
+        ]);
+        run_ok(command.args(extra))
+    };
+    let output = run(&dir.join("cache"), &[]);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("cut off at byte") && stderr.contains(&format!("{recovered} step(s)")),
+        "{stderr}"
+    );
+    let features = Cache::open(&dir.join("cache"))
+        .unwrap()
+        .load(&Selection::default())
+        .unwrap();
+    assert_eq!(features.rows(), recovered);
+
+    let output = run(&dir.join("cache-skipped"), &["--skip-damaged"]);
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(stdout.contains("1 skipped"), "{stdout}");
+}

@@ -212,26 +212,35 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
         let read = Episode::read(&episode.file.path)?;
         if let Some(truncation) = &read.truncation {
             if args.skip_damaged {
-                bar.println(format!(
-                    "warning: {}: cut off at byte {}; skipped (--skip-damaged)",
-                    episode.file.path.display(),
-                    truncation.offset
-                ));
+                progress::warn(
+                    &bar,
+                    format!(
+                        "warning: {}: cut off at byte {}; skipped (--skip-damaged)",
+                        episode.file.path.display(),
+                        truncation.offset
+                    ),
+                );
                 skipped += 1;
                 continue;
             }
-            bar.println(format!(
-                "warning: {}: cut off at byte {}; encoding the {} step(s) it still holds",
-                episode.file.path.display(),
-                truncation.offset,
-                truncation.steps_recovered
-            ));
+            progress::warn(
+                &bar,
+                format!(
+                    "warning: {}: cut off at byte {}; encoding the {} step(s) it still holds",
+                    episode.file.path.display(),
+                    truncation.offset,
+                    truncation.steps_recovered
+                ),
+            );
         }
         if read.steps.is_empty() {
-            bar.println(format!(
-                "warning: {}: no complete step; skipped",
-                episode.file.path.display()
-            ));
+            progress::warn(
+                &bar,
+                format!(
+                    "warning: {}: no complete step; skipped",
+                    episode.file.path.display()
+                ),
+            );
             skipped += 1;
             continue;
         }

@@ -14,3 +14,9 @@ pub fn bar(total: u64, unit: &str) -> ProgressBar {
     );
     bar
 }
+
+/// Prints a warning on stderr above the bar. (`ProgressBar::println` prints
+/// nothing when the bar is hidden, i.e. whenever stderr is not a terminal.)
+pub fn warn(bar: &ProgressBar, message: String) {
+    bar.suspend(|| eprintln!("{message}"));
+}
