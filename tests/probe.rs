@@ -2,21 +2,12 @@
 
 mod common;
 
-use common::{pvrkit, run_ok, scratch, tiny_archive};
+use common::{encode, pixels_cache, pvrkit, run_ok, scratch};
 
 #[test]
 fn the_probe_reports_per_task_losses_against_the_constant_predictor() {
     let dir = scratch("probe-pixels");
-    let cache = dir.join("cache");
-    run_ok(pvrkit().args([
-        "encode",
-        "--archive",
-        &tiny_archive().display().to_string(),
-        "--pvr",
-        "pixels",
-        "--cache",
-        &cache.display().to_string(),
-    ]));
+    let cache = pixels_cache();
     let json = dir.join("probe.json");
     let probe = |json: &std::path::Path| {
         run_ok(pvrkit().args([
@@ -69,17 +60,7 @@ fn the_probe_reports_per_task_losses_against_the_constant_predictor() {
 #[test]
 fn an_empty_test_split_is_a_clear_error() {
     let cache = scratch("probe-empty").join("cache");
-    run_ok(pvrkit().args([
-        "encode",
-        "--archive",
-        &tiny_archive().display().to_string(),
-        "--pvr",
-        "pixels",
-        "--splits",
-        "train",
-        "--cache",
-        &cache.display().to_string(),
-    ]));
+    encode(&cache, "pixels", &["--splits", "train"]);
     let output = pvrkit()
         .args(["probe", "--cache", &cache.display().to_string()])
         .output()
