@@ -37,7 +37,10 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "$want" > "$stamp"
 fi
 
-# 3. Rust: the release build, installed next to the venv's python.
+# 3. Rust: the release build, installed next to the venv's python, and the
+#    `pvrkit` Python module (the policy for closed-loop evaluation) built into
+#    the venv by maturin. Both share target/: only pvrkit itself and pyo3 are
+#    compiled twice.
 if ! command -v cargo >/dev/null 2>&1; then
   echo "error: cargo not found; install Rust (https://rustup.rs) first" >&2
   exit 1
@@ -45,4 +48,7 @@ fi
 log "building pvrkit (release)"
 cargo build --release --locked --quiet
 install -m 755 target/release/pvrkit .venv/bin/pvrkit
+log "building the pvrkit Python module (maturin, release)"
+VIRTUAL_ENV="$PWD/.venv" PATH="$PWD/.venv/bin:$PATH" \
+  .venv/bin/maturin develop --release --locked --quiet >/dev/null
 log "ready: . .venv/bin/activate, then pvrkit --help"

@@ -191,6 +191,12 @@ pub enum Error {
 
     #[error("{path}: holds a finished run with other settings ({reason}); pass --overwrite to retrain it, or choose another --out")]
     RunConflict { path: PathBuf, reason: String },
+
+    #[error("{path}: {reason}")]
+    BadStudy { path: PathBuf, reason: String },
+
+    #[error("{path}: {reason}")]
+    BadEvaluation { path: PathBuf, reason: String },
 }
 
 impl Error {

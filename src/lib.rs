@@ -15,13 +15,17 @@ pub mod cache;
 pub mod digest;
 pub mod encoders;
 pub mod error;
+pub mod evaluation;
 pub mod image;
 pub mod metrics;
+pub mod pca;
 pub mod policy;
 pub mod probe;
 pub mod proto;
 pub mod python;
+pub mod report;
 pub mod stats;
+pub mod study;
 
 pub use error::{Error, Result};
 

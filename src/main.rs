@@ -39,6 +39,19 @@ enum Command {
     /// Train the paper's behaviour-cloning MLP policy on a cache's features,
     /// one run directory per seed (finished seeds are skipped).
     Train(commands::train::TrainArgs),
+    /// Roll trained policies out in MetaWorld on test seeds (closed loop):
+    /// success per episode as Parquet, IQM over seeds per condition.
+    Evaluate(commands::evaluate::EvaluateArgs),
+    /// Run a whole study from a TOML file (record, encode, metrics, probe,
+    /// train, evaluate), resuming where it stopped; or show its status.
+    #[command(subcommand)]
+    Study(commands::study::StudyCommand),
+    /// The paper's tables and figures from a study's results, as Markdown and
+    /// a self-contained HTML page with PNG figures.
+    Report(commands::report::ReportArgs),
+    /// Write a rerun recording (.rrd) of episodes: frames, the PCA trajectory
+    /// of their features per PVR, similarity to the next frame, actions.
+    Inspect(commands::inspect::InspectArgs),
     /// The protobuf schemas pvrkit writes and reads.
     #[command(subcommand)]
     Schema(commands::schema::SchemaCommand),
@@ -58,6 +71,10 @@ fn main() -> std::process::ExitCode {
         Command::Metrics(args) => commands::metrics::run(args),
         Command::Probe(args) => commands::probe::run(args),
         Command::Train(args) => commands::train::run(args),
+        Command::Evaluate(args) => commands::evaluate::run(args),
+        Command::Study(command) => commands::study::run(command),
+        Command::Report(args) => commands::report::run(args),
+        Command::Inspect(args) => commands::inspect::run(args),
         Command::Schema(command) => commands::schema::run(command),
         Command::Stats(args) => commands::stats::run(args),
     };

@@ -22,6 +22,21 @@ pub const EPISODE_EXTENSION: &str = "mcap";
 /// Suffix of an episode still being written.
 pub const PARTIAL_SUFFIX: &str = ".mcap.partial";
 
+/// The recorder's seed ranges (python/collect/pvrkit_collect/archive.py):
+/// train seeds count up from 0, test seeds from 1 000 000, so the two never meet.
+pub const TRAIN_SEED_START: u64 = 0;
+pub const TEST_SEED_START: u64 = 1_000_000;
+
+/// The first `count` seeds of a split's range (`train` or `test`).
+pub fn split_seeds(split: &str, count: u32) -> Option<Vec<u64>> {
+    let start = match split {
+        "train" => TRAIN_SEED_START,
+        "test" => TEST_SEED_START,
+        _ => return None,
+    };
+    Some((start..start + count as u64).collect())
+}
+
 /// One episode file, identified by where it lies in the archive.
 #[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord)]
 pub struct EpisodeFile {

@@ -48,8 +48,13 @@ fn is_stale(holder: &str) -> bool {
 }
 
 impl WriterLock {
+    /// The cache directory's lock.
     pub fn acquire(dir: &Path) -> Result<Self> {
-        let path = dir.join(LOCK_FILE);
+        WriterLock::acquire_file(dir.join(LOCK_FILE))
+    }
+
+    /// A lock file of any name (a study's output directory has one too).
+    pub fn acquire_file(path: PathBuf) -> Result<Self> {
         for _ in 0..2 {
             match std::fs::OpenOptions::new()
                 .write(true)
@@ -85,6 +90,12 @@ impl WriterLock {
             holder: "another writer took the lock again".into(),
         })
     }
+}
+
+/// The holder of the lock file at `path`, if a running process holds it.
+pub fn live_holder(path: &Path) -> Option<String> {
+    let holder = std::fs::read_to_string(path).ok()?;
+    (!is_stale(&holder)).then(|| holder.trim().to_string())
 }
 
 impl Drop for WriterLock {

@@ -29,7 +29,7 @@ use rayon::prelude::*;
 
 pub use crate::digest::file_sha256;
 pub use key::CacheKey;
-pub use lock::{WriterLock, LOCK_FILE};
+pub use lock::{live_holder, WriterLock, LOCK_FILE};
 pub use table::{schema, EpisodeRows, ACTION_DIM, PROPRIO_DIM};
 
 use crate::atomic::write_atomically;

@@ -4,13 +4,17 @@
 pub mod archive;
 pub mod cache;
 pub mod encode;
+pub mod evaluate;
+pub mod inspect;
 pub mod metrics;
 pub mod probe;
 mod progress;
 pub mod pvr;
 pub mod record;
+pub mod report;
 pub mod schema;
 pub mod stats;
+pub mod study;
 pub mod train;
 
 /// Where a report's numbers came from: every JSON report of a cache starts with it.

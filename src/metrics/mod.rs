@@ -51,6 +51,13 @@ pub struct Measured {
     pub only_augmentation: bool,
 }
 
+/// Cosine similarity of two feature vectors, summed in f64; None when either
+/// is zero (its direction is undefined).
+pub fn cosine(a: &[f32], b: &[f32]) -> Option<f64> {
+    let (ab, aa, bb) = (dot(a, b), dot(a, a), dot(b, b));
+    (aa > 0.0 && bb > 0.0).then(|| ab / (aa * bb).sqrt())
+}
+
 /// Dot product summed in f64: products of two f32 are exact in f64, so the
 /// sums below lose nothing to the cancellation in |a − μ|² = |a|² − 2a·μ + |μ|².
 fn dot<T: Copy + Into<f64>>(a: &[f32], b: &[T]) -> f64 {
@@ -221,6 +228,14 @@ fn episode_entanglement(
 mod tests {
     use super::*;
     use crate::cache::EpisodeSpan;
+
+    #[test]
+    fn cosine_of_known_vectors() {
+        assert_eq!(cosine(&[1.0, 0.0], &[0.0, 2.0]), Some(0.0));
+        assert!((cosine(&[1.0, 2.0], &[2.0, 4.0]).unwrap() - 1.0).abs() < 1e-12);
+        assert!((cosine(&[1.0, 0.0], &[-3.0, 0.0]).unwrap() + 1.0).abs() < 1e-12);
+        assert_eq!(cosine(&[0.0, 0.0], &[1.0, 1.0]), None);
+    }
 
     /// Features from episodes given as lists of rows.
     fn features(episodes: &[(&str, Vec<Vec<f32>>)]) -> Features {

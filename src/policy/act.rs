@@ -8,10 +8,30 @@ use std::path::Path;
 use candle_core::Device;
 
 use super::train::{FeaturePolicy, Run};
-use crate::cache::{ACTION_DIM, PROPRIO_DIM};
+use crate::cache::{CacheKey, ACTION_DIM, PROPRIO_DIM};
 use crate::encoders::{self, LoadedPvr};
 use crate::image::RgbImage;
 use crate::{Error, Result};
+
+/// Refuses an encoder other than the one whose features the run in
+/// `run_dir` was trained on (same weights hash and preprocessing).
+pub fn check_encoder(run_dir: &Path, key: &CacheKey, pvr: &LoadedPvr) -> Result<()> {
+    if pvr.weights_sha256 != key.weights_sha256 || pvr.preprocessing != key.preprocessing {
+        return Err(Error::RunCacheMismatch {
+            run: run_dir.to_path_buf(),
+            cache: pvr
+                .weights_path
+                .clone()
+                .unwrap_or_else(|| std::path::PathBuf::from(&pvr.id)),
+            run_key: format!("{} weights {:?}", key.pvr, key.weights_sha256),
+            cache_key: format!(
+                "{} weights {:?} (the encoder loaded now)",
+                pvr.id, pvr.weights_sha256
+            ),
+        });
+    }
+    Ok(())
+}
 
 pub struct ImagePolicy {
     pub pvr: LoadedPvr,
@@ -26,21 +46,7 @@ impl ImagePolicy {
     pub fn load(run_dir: &Path, weights: Option<&Path>) -> Result<Self> {
         let run = Run::load(run_dir)?;
         let pvr = encoders::load(&run.info.pvr, weights, &Device::Cpu)?;
-        let key = &run.info.cache.key;
-        if pvr.weights_sha256 != key.weights_sha256 || pvr.preprocessing != key.preprocessing {
-            return Err(Error::RunCacheMismatch {
-                run: run_dir.to_path_buf(),
-                cache: pvr
-                    .weights_path
-                    .clone()
-                    .unwrap_or_else(|| std::path::PathBuf::from(&pvr.id)),
-                run_key: format!("{} weights {:?}", key.pvr, key.weights_sha256),
-                cache_key: format!(
-                    "{} weights {:?} (the encoder loaded now)",
-                    pvr.id, pvr.weights_sha256
-                ),
-            });
-        }
+        check_encoder(run_dir, &run.info.cache.key, &pvr)?;
         Ok(ImagePolicy {
             pvr,
             policy: FeaturePolicy::new(run),

@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
@@ -92,3 +93,17 @@ def small_archive(tmp_path_factory, descriptor_set) -> Path:
     out = tmp_path_factory.mktemp("archive")
     record(out, descriptor_set, train_episodes=1, test_episodes=1, cameras="corner,behindGripper", post_success_steps=2)
     return out
+
+
+def frames(path: Path, camera: str) -> list[np.ndarray]:
+    """The camera's frames of one episode file, in step order, as uint8 HxWx3
+    (read with the independent `mcap` reader, not pvrkit's)."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    out = {}
+    with path.open("rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        for _, _, message, proto in reader.iter_decoded_messages(topics=[f"/camera/{camera}/image"]):
+            out[message.sequence] = np.frombuffer(proto.data, dtype=np.uint8).reshape(proto.height, proto.width, 3)
+    return [out[n] for n in sorted(out)]

@@ -14,9 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TASK, pvrkit_binary
-from mcap.reader import make_reader
-from mcap_protobuf.decoder import DecoderFactory
+from conftest import TASK, frames, pvrkit_binary
 
 pvrkit = pytest.importorskip("pvrkit", reason="the pvrkit module is not built: maturin develop --release")
 
@@ -24,16 +22,6 @@ pvrkit = pytest.importorskip("pvrkit", reason="the pvrkit module is not built: m
 def run(*args: str) -> None:
     result = subprocess.run([str(pvrkit_binary()), *args], capture_output=True, text=True)
     assert result.returncode == 0, f"pvrkit {' '.join(args)} failed:\n{result.stderr}"
-
-
-def frames(path: Path, camera: str) -> list[np.ndarray]:
-    """The camera's frames of one episode file, in step order, as uint8 HxWx3."""
-    out = {}
-    with path.open("rb") as stream:
-        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-        for _, channel, message, proto in reader.iter_decoded_messages(topics=[f"/camera/{camera}/image"]):
-            out[message.sequence] = np.frombuffer(proto.data, dtype=np.uint8).reshape(proto.height, proto.width, 3)
-    return [out[n] for n in sorted(out)]
 
 
 @pytest.fixture(scope="module")

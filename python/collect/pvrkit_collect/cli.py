@@ -1,4 +1,4 @@
-"""Command line: `python -m pvrkit_collect record ...` and `upright-reference ...`.
+"""Command line: `python -m pvrkit_collect record|upright-reference|evaluate|figures|inspect ...`.
 
 `pvrkit record` (src/commands/record.rs) runs the first with every option
 spelled out. All input is checked before any work starts; a bad value gets one
@@ -95,7 +95,18 @@ def build_parser() -> argparse.ArgumentParser:
     reference.add_argument("--size", required=True, type=_positive)
     reference.add_argument("--out", required=True, type=Path, help="file for the size*size*3 bytes, rows top to bottom")
     reference.add_argument("--render", choices=QUALITIES, default="default", help="render quality")
+
+    # The other front ends each own their options (`add_parser`) and their run (`run`).
+    for module in _front_ends():
+        module.add_parser(commands)
     return parser
+
+
+def _front_ends():
+    """The subcommands beyond recording: closed-loop evaluation, report figures, rerun inspection."""
+    from . import evaluate, figures, inspect_rrd
+
+    return (evaluate, figures, inspect_rrd)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -104,7 +115,9 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         if args.command == "record":
             return record(args)
-        return upright_reference(args)
+        if args.command == "upright-reference":
+            return upright_reference(args)
+        return args.run(args)
     except UsageError as error:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_USAGE

@@ -71,7 +71,9 @@ class WorkerPool:
         handler: Callable,
         teardown: Callable,
         environment: dict[str, str],
+        activity: str = "recording",
     ):
+        self._activity = activity  # what the error messages say a worker was doing
         context = multiprocessing.get_context("spawn")
         self._workers: list[_Worker] = []
         try:
@@ -130,15 +132,17 @@ class WorkerPool:
                     continue
                 worker, job = busy[conn]
                 if not conn.poll():
-                    raise RecordingError(f"a worker died (exit code {worker.process.exitcode}) while recording {_describe(job)}")
+                    raise RecordingError(
+                        f"a worker died (exit code {worker.process.exitcode}) while {self._activity} {_describe(job)}"
+                    )
                 try:
                     status, payload = conn.recv()
                 except EOFError:
-                    raise RecordingError(f"a worker died while recording {_describe(job)}") from None
+                    raise RecordingError(f"a worker died while {self._activity} {_describe(job)}") from None
                 del busy[conn]
                 idle.append(worker)
                 if status == "error":
-                    raise RecordingError(f"recording {_describe(job)} failed:\n{payload}")
+                    raise RecordingError(f"{self._activity} {_describe(job)} failed:\n{payload}")
                 on_result(job, payload)
 
     def close(self) -> None:
@@ -164,6 +168,8 @@ class WorkerPool:
 
 
 def _describe(job: Any) -> str:
+    if hasattr(job, "describe"):
+        return job.describe()
     if all(hasattr(job, key) for key in ("task", "split", "seed")):
         return f"{job.task}/{job.split}/{job.seed}"
     return repr(job)

@@ -1,0 +1,261 @@
+"""Closed-loop evaluation: trained policies rolled out in MetaWorld.
+
+`pvrkit evaluate` (src/commands/evaluate.rs) finds the runs, checks them
+against their caches and archives, and hands this module a spec: per run, its
+directory, PVR weights and the camera, image size, render quality and step
+budget of the archive its features came from, and the episode seeds. Here each (run, episode seed)
+is one job for the worker pool; a worker keeps the policies it has loaded
+(`pvrkit.Policy`, the Rust encoder + augmentation + MLP through pyo3) and its
+GL contexts from one episode to the next.
+
+Each finished episode is appended to `<out>/episodes.jsonl` at once (flushed
+and fsynced), so an interrupted evaluation loses only the episodes in flight:
+a re-run skips every (run, policy weights, episode seed) already there. Rust
+turns the log into Parquet and the summary when this exits.
+
+Episode semantics follow the recorder's: step n is the state after n actions,
+the policy sees step n's frame and `obs[:4]`, and the episode succeeds if
+`info['success']` is set after any step within the budget (it stops there).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import EXIT_INTERRUPTED, EXIT_OK, UsageError
+from .pool import WorkerPool, worker_environment
+from .progress import ProgressBar, RunTotals
+from .rendering import CameraRig, ViewerCache, apply_quality, close_env, use_headless_gl
+from .spec import read_spec
+from .tasks import make_env, quiet_library_warnings
+
+LOG_NAME = "episodes.jsonl"
+#: Loaded policies a worker keeps (jobs come grouped by run, so a few suffice).
+POLICIES_KEPT = 4
+
+
+def add_parser(commands) -> None:
+    parser = commands.add_parser("evaluate", help="roll trained policies out in MetaWorld (closed loop)")
+    parser.add_argument("--spec", required=True, type=Path, help="JSON written by `pvrkit evaluate`")
+    parser.add_argument("--out", required=True, type=Path, help="evaluation directory (episodes.jsonl goes here)")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes")
+    parser.set_defaults(run=run)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    run: str
+    policy_sha256: str
+    weights: str | None
+    pvr: str
+    task: str
+    augmentation: str
+    seed: int
+    cache_key_hash: str
+    camera: str
+    image_size: int
+    render: str
+    max_steps: int
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    run: RunSpec
+    episode_seed: int
+
+    def describe(self) -> str:
+        """How the pool's messages name the job."""
+        return f"{self.run.run} on episode seed {self.episode_seed}"
+
+
+def read_log(path: Path) -> set[tuple[str, str, int]]:
+    """The (run, policy_sha256, episode_seed) already evaluated. A last line cut
+    off by a crash is dropped from the file, so appends continue cleanly."""
+    if not path.exists():
+        return set()
+    text = path.read_bytes()
+    complete = text[: text.rfind(b"\n") + 1]
+    if len(complete) != len(text):
+        with path.open("r+b") as stream:
+            stream.truncate(len(complete))
+    done = set()
+    for number, line in enumerate(complete.decode().splitlines(), start=1):
+        try:
+            row = json.loads(line)
+            done.add((row["run"], row["policy_sha256"], int(row["episode_seed"])))
+        except (ValueError, KeyError) as error:
+            raise UsageError(f"{path}: line {number} is not an evaluation row ({error}); move the file away to start over") from None
+    return done
+
+
+def load_spec(path: Path) -> tuple[list[RunSpec], list[int]]:
+    spec = read_spec(path, "evaluation")
+    try:
+        runs = [RunSpec(**run) for run in spec["runs"]]
+        seeds = [int(seed) for seed in spec["episode_seeds"]]
+    except (ValueError, KeyError, TypeError) as error:
+        raise UsageError(f"{path}: not an evaluation spec ({error})") from None
+    return runs, seeds
+
+
+def run(args) -> int:
+    try:
+        import pvrkit  # noqa: F401  (the Rust policy; fail before starting workers)
+    except ImportError:
+        raise UsageError(
+            "the pvrkit Python module is not built in this environment; run scripts/setup.sh "
+            "(it builds it with maturin)"
+        ) from None
+    runs, seeds = load_spec(args.spec)
+    args.out.mkdir(parents=True, exist_ok=True)
+    log_path = args.out / LOG_NAME
+    done = read_log(log_path)
+    jobs = [
+        EpisodeJob(run, seed)
+        for run in runs
+        for seed in seeds
+        if (run.run, run.policy_sha256, seed) not in done
+    ]
+    skipped = len(runs) * len(seeds) - len(jobs)
+    if skipped:
+        print(f"{skipped} episodes already evaluated in {log_path}, skipped", file=sys.stderr)
+    if not jobs:
+        return EXIT_OK
+
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    totals = RunTotals()
+    bar = ProgressBar(totals, len(jobs))
+    processes = max(1, min(args.workers, len(jobs)))
+    pending = iter(jobs)
+    try:
+        with log_path.open("a") as log, WorkerPool(
+            processes,
+            setup=worker_setup,
+            setup_args=(),
+            handler=worker_evaluate,
+            teardown=worker_teardown,
+            environment=evaluation_environment(processes),
+            activity="evaluating",
+        ) as pool:
+
+            def on_result(job: EpisodeJob, row: dict) -> None:
+                log.write(json.dumps(row) + "\n")
+                log.flush()
+                os.fsync(log.fileno())
+                totals.add(row["success"], row["steps"], 0)
+                outcome = "success at step {}".format(row["first_success_step"]) if row["success"] else "failed"
+                bar.update(f"{job.run.run} seed {job.episode_seed}: {outcome}")
+
+            pool.run(lambda previous: next(pending, None), on_result)
+    except KeyboardInterrupt:
+        bar.close()
+        print(
+            f"interrupted: {totals.episodes} episodes evaluated and kept in {log_path}; "
+            "run the same command again to evaluate the rest",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
+    bar.close()
+    print(
+        f"evaluated {totals.episodes} episodes, {totals.successes} successes, {totals.frames} steps "
+        f"in {totals.elapsed():.1f} s = {totals.episodes / max(totals.elapsed(), 1e-9):.2f} episodes/s",
+        file=sys.stderr,
+    )
+    return EXIT_OK
+
+
+def evaluation_environment(workers: int) -> dict[str, str]:
+    """The recorder's per-worker thread shares, plus the Rust encoder's thread pool."""
+    environment = worker_environment(workers)
+    if "RAYON_NUM_THREADS" not in os.environ:
+        environment["RAYON_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // workers))
+    return environment
+
+
+@dataclass
+class WorkerState:
+    policies: dict
+    viewers: ViewerCache
+
+
+def worker_setup() -> WorkerState:
+    use_headless_gl()
+    quiet_library_warnings()
+    return WorkerState({}, ViewerCache())
+
+
+def worker_teardown(state: WorkerState) -> None:
+    state.viewers.close()
+
+
+def policy_for(state: WorkerState, spec: RunSpec):
+    import pvrkit
+
+    policy = state.policies.get(spec.run)
+    if policy is None:
+        if len(state.policies) >= POLICIES_KEPT:
+            state.policies.pop(next(iter(state.policies)))
+        policy = pvrkit.Policy.load(spec.run, spec.weights)
+        state.policies[spec.run] = policy
+    return policy
+
+
+def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
+    spec = job.run
+    policy = policy_for(state, spec)
+    timings = dict.fromkeys(("setup", "render", "act", "physics"), 0.0)
+    clock = time.perf_counter()
+    env = make_env(spec.task, job.episode_seed, spec.camera, spec.image_size, spec.max_steps)
+    try:
+        apply_quality(env.unwrapped.model, spec.render)
+        obs, _ = env.reset(seed=job.episode_seed)
+        viewer = state.viewers.viewer(env, spec.task, spec.image_size, spec.render)
+        rig = CameraRig(env, [spec.camera], viewer)
+        policy.reset()
+        now = time.perf_counter()
+        timings["setup"] += now - clock
+        clock = now
+
+        steps, first_success = 0, None
+        while steps < spec.max_steps:
+            (frame,) = rig.render()
+            now = time.perf_counter()
+            timings["render"] += now - clock
+            clock = now
+            action = policy.act(frame, obs[:4].astype(np.float32).tolist(), steps)
+            now = time.perf_counter()
+            timings["act"] += now - clock
+            clock = now
+            obs, _, terminated, truncated, info = env.step(action)
+            now = time.perf_counter()
+            timings["physics"] += now - clock
+            clock = now
+            if float(info["success"]) > 0:
+                first_success = steps
+            steps += 1
+            if first_success is not None or terminated or truncated:
+                break
+    finally:
+        close_env(env)
+    return {
+        "run": spec.run,
+        "policy_sha256": spec.policy_sha256,
+        "pvr": spec.pvr,
+        "task": spec.task,
+        "augmentation": spec.augmentation,
+        "seed": spec.seed,
+        "episode_seed": job.episode_seed,
+        "success": first_success is not None,
+        "steps": steps,
+        "first_success_step": first_success,
+        "cache_key_hash": spec.cache_key_hash,
+        "seconds": timings,
+    }

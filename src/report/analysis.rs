@@ -1,0 +1,415 @@
+//! The report's numbers, all from `pvrkit::stats` and `pvrkit::pca`: success
+//! per run and its IQM over seeds, the gains of the augmentations, the paired
+//! tests, the per-PVR measures against success and the PCA of one episode.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use crate::augment::Augmentation;
+use crate::cache::read_episode_file;
+use crate::stats::{compare_paired, pearson, BootstrapConfig, CorrelationResult, PairedComparison};
+use crate::{Error, Result};
+
+use super::load::Results;
+use super::EpisodeRef;
+use crate::evaluation::EpisodeRow;
+
+/// The augmentations in the order the report shows them.
+pub const ORDER: [Augmentation; 4] = [
+    Augmentation::None,
+    Augmentation::Flare,
+    Augmentation::Te,
+    Augmentation::TePaperEq,
+];
+
+/// One (PVR, task, augmentation): each seed's success, and their IQM.
+#[derive(Clone, Debug)]
+pub struct Cell {
+    /// (seed, success rate over its episodes, episodes).
+    pub seeds: Vec<(u64, f64, usize)>,
+    pub iqm: f64,
+}
+
+pub type CellKey = (String, String, Augmentation);
+
+/// Success of every cell.
+pub struct Success {
+    pub cells: BTreeMap<CellKey, Cell>,
+    pub pvrs: Vec<String>,
+    pub tasks: Vec<String>,
+    /// The augmentations evaluated, in [`ORDER`].
+    pub augmentations: Vec<Augmentation>,
+}
+
+impl Success {
+    pub fn cell(&self, pvr: &str, task: &str, augmentation: Augmentation) -> Option<&Cell> {
+        self.cells
+            .get(&(pvr.to_string(), task.to_string(), augmentation))
+    }
+}
+
+/// Success = mean over a run's episodes; IQM over the seeds of each cell
+/// (`evaluation::summarize`, the numbers `pvrkit evaluate` prints).
+pub fn success(eval: &[EpisodeRow]) -> Result<Success> {
+    let summary = crate::evaluation::summarize(eval)?;
+    let augmentation = |text: &str| {
+        <Augmentation as clap::ValueEnum>::from_str(text, false)
+            .map_err(|_| Error::InvalidArgument(format!("unknown augmentation {text:?}")))
+    };
+    let mut cells = BTreeMap::new();
+    for condition in &summary.conditions {
+        let seeds = summary
+            .runs
+            .iter()
+            .filter(|run| {
+                (&run.pvr, &run.task, &run.augmentation)
+                    == (&condition.pvr, &condition.task, &condition.augmentation)
+            })
+            .map(|run| (run.seed, run.success_rate, run.episodes))
+            .collect();
+        cells.insert(
+            (
+                condition.pvr.clone(),
+                condition.task.clone(),
+                augmentation(&condition.augmentation)?,
+            ),
+            Cell {
+                seeds,
+                iqm: condition.iqm_success,
+            },
+        );
+    }
+    let pvrs: BTreeSet<String> = cells.keys().map(|k| k.0.clone()).collect();
+    let tasks: BTreeSet<String> = cells.keys().map(|k| k.1.clone()).collect();
+    let present: BTreeSet<Augmentation> = cells.keys().map(|k| k.2).collect();
+    Ok(Success {
+        cells,
+        pvrs: pvrs.into_iter().collect(),
+        tasks: tasks.into_iter().collect(),
+        augmentations: ORDER.into_iter().filter(|a| present.contains(a)).collect(),
+    })
+}
+
+/// One row of a Fig. 5 summary: a task (over PVRs) or a PVR (over tasks).
+#[derive(Clone, Debug)]
+pub struct SummaryRow {
+    pub name: String,
+    /// Mean of the cells' IQM success, per augmentation present.
+    pub success: BTreeMap<Augmentation, f64>,
+    /// Mean over the cells that have both of (IQM aug − IQM none), per
+    /// augmentation other than none.
+    pub gain: BTreeMap<Augmentation, f64>,
+}
+
+/// Fig. 5: per task (`by_task`) or per PVR, sorted by TE success, best first.
+pub fn summary(success: &Success, by_task: bool) -> Vec<SummaryRow> {
+    let names = if by_task {
+        &success.tasks
+    } else {
+        &success.pvrs
+    };
+    let others = if by_task {
+        &success.pvrs
+    } else {
+        &success.tasks
+    };
+    let mut rows: Vec<SummaryRow> = names
+        .iter()
+        .map(|name| {
+            let cell = |other: &String, augmentation| {
+                let (pvr, task) = if by_task {
+                    (other, name)
+                } else {
+                    (name, other)
+                };
+                success.cell(pvr, task, augmentation).map(|c| c.iqm)
+            };
+            let mut row = SummaryRow {
+                name: name.clone(),
+                success: BTreeMap::new(),
+                gain: BTreeMap::new(),
+            };
+            for &augmentation in &success.augmentations {
+                let values: Vec<f64> = others
+                    .iter()
+                    .filter_map(|o| cell(o, augmentation))
+                    .collect();
+                if !values.is_empty() {
+                    row.success.insert(augmentation, mean(&values));
+                }
+                if augmentation == Augmentation::None {
+                    continue;
+                }
+                let gains: Vec<f64> = others
+                    .iter()
+                    .filter_map(|o| Some(cell(o, augmentation)? - cell(o, Augmentation::None)?))
+                    .collect();
+                if !gains.is_empty() {
+                    row.gain.insert(augmentation, mean(&gains));
+                }
+            }
+            row
+        })
+        .collect();
+    let sort_by = [Augmentation::Te, Augmentation::None]
+        .into_iter()
+        .find(|a| success.augmentations.contains(a))
+        .or(success.augmentations.first().copied());
+    if let Some(augmentation) = sort_by {
+        let key = |row: &SummaryRow| row.success.get(&augmentation).copied().unwrap_or(f64::MIN);
+        rows.sort_by(|a, b| key(b).total_cmp(&key(a)).then(a.name.cmp(&b.name)));
+    }
+    rows
+}
+
+fn mean(values: &[f64]) -> f64 {
+    values.iter().sum::<f64>() / values.len() as f64
+}
+
+/// The three comparisons of the paper, as (a, b): differences a − b.
+pub const COMPARISONS: [(Augmentation, Augmentation); 3] = [
+    (Augmentation::Te, Augmentation::None),
+    (Augmentation::Te, Augmentation::Flare),
+    (Augmentation::Flare, Augmentation::None),
+];
+
+/// A paired test over the (PVR, task) cells that have both augmentations.
+pub struct Comparison {
+    pub a: Augmentation,
+    pub b: Augmentation,
+    pub result: PairedComparison,
+}
+
+/// Seeded, so the report's intervals are the same on every run.
+pub fn bootstrap() -> BootstrapConfig {
+    BootstrapConfig::default()
+}
+
+/// The paired tests of [`COMPARISONS`]; a comparison without a pair is a note.
+pub fn comparisons(success: &Success, notes: &mut Vec<String>) -> Result<Vec<Comparison>> {
+    let mut out = Vec::new();
+    for (a, b) in COMPARISONS {
+        let missing: Vec<String> = [a, b]
+            .into_iter()
+            .filter(|x| !success.augmentations.contains(x))
+            .map(|x| x.to_string())
+            .collect();
+        if !missing.is_empty() {
+            notes.push(format!(
+                "{a} vs {b}: not tested, no evaluated run with augmentation {}",
+                missing.join(" or ")
+            ));
+            continue;
+        }
+        let mut xs = Vec::new();
+        let mut ys = Vec::new();
+        for pvr in &success.pvrs {
+            for task in &success.tasks {
+                if let (Some(x), Some(y)) = (success.cell(pvr, task, a), success.cell(pvr, task, b))
+                {
+                    xs.push(x.iqm);
+                    ys.push(y.iqm);
+                }
+            }
+        }
+        if xs.is_empty() {
+            notes.push(format!(
+                "{a} vs {b}: not tested, no (PVR, task) cell was evaluated with both"
+            ));
+            continue;
+        }
+        let result = compare_paired(&xs, &ys, None, &bootstrap())?;
+        for (test, outcome) in [
+            ("Wilcoxon", result.wilcoxon.as_ref().err()),
+            ("t-test", result.ttest.as_ref().err()),
+        ] {
+            if let Some(error) = outcome {
+                notes.push(format!("{a} vs {b}, {test}: n/a ({error})"));
+            }
+        }
+        out.push(Comparison { a, b, result });
+    }
+    Ok(out)
+}
+
+/// One PVR's measures next to its average success.
+#[derive(Clone, Debug)]
+pub struct Measures {
+    pub pvr: String,
+    /// Mean over tasks of the IQM success with augmentation none, and the
+    /// number of tasks it averages.
+    pub average_success: Option<(f64, usize)>,
+    pub short_range: Option<f64>,
+    pub long_range: Option<f64>,
+    pub progression_loss: Option<f64>,
+}
+
+pub fn measures(results: &Results, success: Option<&Success>) -> Vec<Measures> {
+    results
+        .pvrs()
+        .into_iter()
+        .map(|pvr| {
+            let average_success = success.and_then(|success| {
+                let values: Vec<f64> = success
+                    .tasks
+                    .iter()
+                    .filter_map(|task| success.cell(&pvr, task, Augmentation::None))
+                    .map(|c| c.iqm)
+                    .collect();
+                (!values.is_empty()).then(|| (mean(&values), values.len()))
+            });
+            let metrics = results.metrics.get(&pvr).map(|(_, m)| m);
+            Measures {
+                average_success,
+                short_range: metrics.map(|m| m.short_range),
+                long_range: metrics.map(|m| m.long_range),
+                progression_loss: results.probe.get(&pvr).map(|(_, p)| p.mean),
+                pvr,
+            }
+        })
+        .collect()
+}
+
+/// Which measure a correlation is of.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Measure {
+    ShortRange,
+    LongRange,
+    ProgressionLoss,
+}
+
+impl Measure {
+    pub const ALL: [Measure; 3] = [
+        Measure::ShortRange,
+        Measure::LongRange,
+        Measure::ProgressionLoss,
+    ];
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Measure::ShortRange => "short-range entanglement",
+            Measure::LongRange => "long-range entanglement",
+            Measure::ProgressionLoss => "task-progression loss (probe test MSE)",
+        }
+    }
+
+    fn of(self, m: &Measures) -> Option<f64> {
+        match self {
+            Measure::ShortRange => m.short_range,
+            Measure::LongRange => m.long_range,
+            Measure::ProgressionLoss => m.progression_loss,
+        }
+    }
+}
+
+/// A measure against average success over the PVRs that have both.
+pub struct Correlation {
+    pub measure: Measure,
+    /// (PVR, measure, average success).
+    pub points: Vec<(String, f64, f64)>,
+    /// Pearson's r and p, or why there is none.
+    pub pearson: std::result::Result<CorrelationResult, String>,
+    /// Least-squares line success = intercept + slope · measure, with r.
+    pub line: Option<(f64, f64)>,
+}
+
+pub fn correlations(measures: &[Measures], notes: &mut Vec<String>) -> Vec<Correlation> {
+    Measure::ALL
+        .into_iter()
+        .map(|measure| {
+            let points: Vec<(String, f64, f64)> = measures
+                .iter()
+                .filter_map(|m| Some((m.pvr.clone(), measure.of(m)?, m.average_success?.0)))
+                .collect();
+            let x: Vec<f64> = points.iter().map(|p| p.1).collect();
+            let y: Vec<f64> = points.iter().map(|p| p.2).collect();
+            let pearson = pearson(&x, &y).map_err(|error| error.to_string());
+            if let Err(reason) = &pearson {
+                notes.push(format!(
+                    "{} vs average success: no correlation over {} PVR(s) ({reason})",
+                    measure.label(),
+                    points.len()
+                ));
+            }
+            let line = pearson.as_ref().ok().map(|_| least_squares(&x, &y));
+            Correlation {
+                measure,
+                points,
+                pearson,
+                line,
+            }
+        })
+        .collect()
+}
+
+/// (intercept, slope) of the least-squares line (x not constant: Pearson
+/// has checked that).
+fn least_squares(x: &[f64], y: &[f64]) -> (f64, f64) {
+    let (mx, my) = (mean(x), mean(y));
+    let sxy: f64 = x.iter().zip(y).map(|(a, b)| (a - mx) * (b - my)).sum();
+    let sxx: f64 = x.iter().map(|a| (a - mx) * (a - mx)).sum();
+    let slope = sxy / sxx;
+    (my - slope * mx, slope)
+}
+
+/// One PVR's expert episode on its first two principal components.
+pub struct PcaPanel {
+    pub pvr: String,
+    pub episode: String,
+    /// (PC1, PC2) per frame, in step order.
+    pub coords: Vec<[f32; 2]>,
+    /// The cache's progress label per frame: the trajectory stage.
+    pub progress: Vec<f32>,
+    pub explained: [f64; 2],
+}
+
+/// The PCA of `episode` (default: the first test episode of the first task)
+/// in every cache.
+pub fn pca(
+    results: &Results,
+    episode: Option<&EpisodeRef>,
+    notes: &mut Vec<String>,
+) -> Result<Vec<PcaPanel>> {
+    let mut panels = Vec::new();
+    for (pvr, cache) in &results.caches {
+        let stored = cache.stored()?;
+        let chosen = match episode {
+            Some(wanted) => stored.iter().find(|e| {
+                e.task == wanted.task && e.split == wanted.split && e.seed == wanted.seed
+            }),
+            // stored() is sorted by task, split, seed: the first test episode
+            // of the first task that has one.
+            None => stored.iter().find(|e| e.split == "test"),
+        };
+        let Some(chosen) = chosen else {
+            notes.push(format!(
+                "PCA: cache/{pvr} has no episode {}; its panel is left out",
+                episode
+                    .map(|e| e.to_string())
+                    .unwrap_or_else(|| "in the test split".into())
+            ));
+            continue;
+        };
+        let rows = read_episode_file(&chosen.path)?;
+        let projection = match crate::pca::project(&rows.features, rows.dim, 2) {
+            Ok(projection) => projection,
+            Err(Error::InvalidArgument(reason)) => {
+                notes.push(format!("PCA of {pvr}, {}: {reason}", rows.episode_id));
+                continue;
+            }
+            Err(error) => return Err(error),
+        };
+        panels.push(PcaPanel {
+            pvr: pvr.clone(),
+            coords: (0..rows.len())
+                .map(|n| [projection.row(n)[0], projection.row(n)[1]])
+                .collect(),
+            progress: (0..rows.len()).map(|n| rows.progress(n)).collect(),
+            explained: [
+                projection.explained_variance_ratio[0],
+                projection.explained_variance_ratio[1],
+            ],
+            episode: rows.episode_id,
+        });
+    }
+    Ok(panels)
+}

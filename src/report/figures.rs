@@ -1,0 +1,318 @@
+//! The figures as a JSON spec that `python -m pvrkit_collect figures` draws
+//! (python/collect/pvrkit_collect/figures.py): every number is computed here,
+//! Python only places it. Each figure has a fixed pixel size (figsize × dpi,
+//! no tight bounding box), checked against the PNG it gets back.
+
+use std::path::Path;
+
+use serde::Serialize;
+
+use crate::{Error, Result};
+
+use super::analysis::Measure;
+use super::Report;
+
+pub const DPI: u32 = 100;
+
+/// One PNG to draw.
+#[derive(Clone, Debug, Serialize)]
+pub struct Figure {
+    /// File name inside the figures directory.
+    pub file: String,
+    pub width: u32,
+    pub height: u32,
+    pub dpi: u32,
+    pub title: String,
+    #[serde(flatten)]
+    pub plot: Plot,
+    /// The report's caption (not drawn).
+    #[serde(skip)]
+    pub caption: String,
+}
+
+#[derive(Clone, Debug, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Plot {
+    /// Grouped bars, one panel per grouping.
+    Bars { panels: Vec<BarPanel> },
+    /// Points with an optional fitted line, one panel per measure.
+    Scatter { panels: Vec<ScatterPanel> },
+    /// 2-D trajectories coloured by a value in [0, 1], a grid of panels.
+    Trajectories {
+        columns: usize,
+        colour_label: String,
+        panels: Vec<TrajectoryPanel>,
+    },
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BarPanel {
+    pub title: String,
+    pub ylabel: String,
+    pub groups: Vec<String>,
+    pub series: Vec<BarSeries>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BarSeries {
+    pub label: String,
+    /// One per group; null where the group has no value.
+    pub values: Vec<Option<f64>>,
+    /// Printed above each bar ("+0.12"), or null.
+    pub annotations: Vec<Option<String>>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct ScatterPanel {
+    pub title: String,
+    pub xlabel: String,
+    pub ylabel: String,
+    pub points: Vec<Point>,
+    /// y = intercept + slope · x over the points' x range.
+    pub line: Option<Line>,
+    /// Shown in the panel's corner (r and p, or why there are none).
+    pub annotation: String,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Point {
+    pub label: String,
+    pub x: f64,
+    pub y: f64,
+}
+
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Line {
+    pub intercept: f64,
+    pub slope: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TrajectoryPanel {
+    pub title: String,
+    pub x: Vec<f32>,
+    pub y: Vec<f32>,
+    pub colour: Vec<f32>,
+}
+
+#[derive(Serialize)]
+struct Spec<'a> {
+    figures: &'a [Figure],
+}
+
+pub const SUCCESS_FIGURE: &str = "success_gains.png";
+pub const ENTANGLEMENT_FIGURE: &str = "entanglement_vs_success.png";
+pub const PROGRESSION_FIGURE: &str = "progression_vs_success.png";
+pub const PCA_FIGURE: &str = "pca_trajectories.png";
+
+fn p_text(p: f64) -> String {
+    if p >= 1e-3 {
+        format!("{p:.3}")
+    } else {
+        format!("{p:.1e}")
+    }
+}
+
+impl Report {
+    /// The figures this report's data can fill.
+    pub fn figures(&self) -> Vec<Figure> {
+        let mut figures = Vec::new();
+        if let Some(success) = &self.success {
+            let panel = |title: &str, rows: &[super::SummaryRow]| BarPanel {
+                title: title.into(),
+                ylabel: "IQM success".into(),
+                groups: rows.iter().map(|r| r.name.clone()).collect(),
+                series: success
+                    .augmentations
+                    .iter()
+                    .map(|&augmentation| BarSeries {
+                        label: augmentation.to_string(),
+                        values: rows
+                            .iter()
+                            .map(|r| r.success.get(&augmentation).copied())
+                            .collect(),
+                        annotations: rows
+                            .iter()
+                            .map(|r| r.gain.get(&augmentation).map(|g| format!("{g:+.2}")))
+                            .collect(),
+                    })
+                    .collect(),
+            };
+            figures.push(Figure {
+                file: SUCCESS_FIGURE.into(),
+                width: 1400,
+                height: 520,
+                dpi: DPI,
+                title: "Success with each temporal augmentation (labels: gain over none)".into(),
+                plot: Plot::Bars {
+                    panels: vec![
+                        panel("(a) per task, mean over PVRs", &self.by_task),
+                        panel("(b) per PVR, mean over tasks", &self.by_pvr),
+                    ],
+                },
+                caption: "Fig. 5: IQM success per task (a) and per PVR (b) with each \
+                          augmentation, sorted by TE; the numbers above the FLARE and TE bars \
+                          are their gains over none."
+                    .into(),
+            });
+        }
+        let scatter = |measure: Measure| {
+            let correlation = self.correlations.iter().find(|c| c.measure == measure)?;
+            if correlation.points.is_empty() {
+                return None;
+            }
+            Some(ScatterPanel {
+                title: measure.label().into(),
+                xlabel: measure.label().into(),
+                ylabel: "average success (IQM, none)".into(),
+                points: correlation
+                    .points
+                    .iter()
+                    .map(|(label, x, y)| Point {
+                        label: label.clone(),
+                        x: *x,
+                        y: *y,
+                    })
+                    .collect(),
+                line: correlation
+                    .line
+                    .map(|(intercept, slope)| Line { intercept, slope }),
+                annotation: match &correlation.pearson {
+                    Ok(r) => format!(
+                        "Pearson r = {:.3}, p = {}, n = {}",
+                        r.statistic,
+                        p_text(r.pvalue),
+                        r.n
+                    ),
+                    Err(_) => format!("n = {}: no correlation", correlation.points.len()),
+                },
+            })
+        };
+        let entanglement: Vec<ScatterPanel> = [Measure::ShortRange, Measure::LongRange]
+            .into_iter()
+            .filter_map(scatter)
+            .collect();
+        if !entanglement.is_empty() {
+            figures.push(Figure {
+                file: ENTANGLEMENT_FIGURE.into(),
+                width: 500 * entanglement.len() as u32,
+                height: 450,
+                dpi: DPI,
+                title: "Temporal entanglement against average success".into(),
+                plot: Plot::Scatter {
+                    panels: entanglement,
+                },
+                caption: "Fig. 3: short- and long-range temporal entanglement of each PVR \
+                          against its average success, with the least-squares line."
+                    .into(),
+            });
+        }
+        if let Some(panel) = scatter(Measure::ProgressionLoss) {
+            figures.push(Figure {
+                file: PROGRESSION_FIGURE.into(),
+                width: 500,
+                height: 450,
+                dpi: DPI,
+                title: "Task-progression loss against average success".into(),
+                plot: Plot::Scatter {
+                    panels: vec![panel],
+                },
+                caption: "Fig. 4: the task-progression probe's test loss of each PVR against \
+                          its average success, with the least-squares line."
+                    .into(),
+            });
+        }
+        if !self.pca.is_empty() {
+            let columns = self.pca.len().min(4);
+            let rows = self.pca.len().div_ceil(columns) as u32;
+            figures.push(Figure {
+                file: PCA_FIGURE.into(),
+                width: 320 * columns as u32 + 120,
+                height: 320 * rows + 60,
+                dpi: DPI,
+                title: "PCA of one expert episode's features".into(),
+                plot: Plot::Trajectories {
+                    columns,
+                    colour_label: "trajectory stage (progress)".into(),
+                    panels: self
+                        .pca
+                        .iter()
+                        .map(|panel| TrajectoryPanel {
+                            title: format!("{}\n{}", panel.pvr, panel.episode),
+                            x: panel.coords.iter().map(|c| c[0]).collect(),
+                            y: panel.coords.iter().map(|c| c[1]).collect(),
+                            colour: panel.progress.clone(),
+                        })
+                        .collect(),
+                },
+                caption: "Fig. 1: each PVR's features of one expert episode on their first \
+                          two principal components, coloured by trajectory stage (the \
+                          cache's progress label, start dark to end light)."
+                    .into(),
+            });
+        }
+        figures
+    }
+}
+
+/// Draws `figures` into `dir` with the project's Python and checks that every
+/// PNG has its stated size.
+pub fn draw(figures: &[Figure], dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|source| Error::io(dir, source))?;
+    if figures.is_empty() {
+        return Ok(());
+    }
+    let scratch = tempfile::tempdir().map_err(|source| Error::io(std::env::temp_dir(), source))?;
+    let spec_path = scratch.path().join("figures.json");
+    let spec = serde_json::to_string(&Spec { figures }).map_err(|error| {
+        Error::InvalidArgument(format!("figure spec does not serialise: {error}"))
+    })?;
+    std::fs::write(&spec_path, spec).map_err(|source| Error::io(&spec_path, source))?;
+    let args = [
+        "figures".to_string(),
+        "--spec".to_string(),
+        spec_path.display().to_string(),
+        "--out".to_string(),
+        dir.display().to_string(),
+    ];
+    let status = crate::python::run_collect(&args, &[])?;
+    if !status.success() {
+        return Err(Error::External {
+            program: "python -m pvrkit_collect figures".into(),
+            reason: format!("drawing the report's figures failed ({status})"),
+        });
+    }
+    for figure in figures {
+        let path = dir.join(&figure.file);
+        let bytes = std::fs::read(&path).map_err(|source| Error::io(&path, source))?;
+        match png_size(&bytes) {
+            Some(size) if size == (figure.width, figure.height) => {}
+            found => {
+                return Err(Error::External {
+                    program: "python -m pvrkit_collect figures".into(),
+                    reason: format!(
+                        "{}: expected a {}×{} PNG, found {}",
+                        path.display(),
+                        figure.width,
+                        figure.height,
+                        found
+                            .map(|(w, h)| format!("{w}×{h}"))
+                            .unwrap_or_else(|| "no PNG".into())
+                    ),
+                })
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Width and height from a PNG's IHDR chunk, if `bytes` start like a PNG.
+pub fn png_size(bytes: &[u8]) -> Option<(u32, u32)> {
+    const SIGNATURE: &[u8] = b"\x89PNG\r\n\x1a\n";
+    if bytes.len() < 24 || &bytes[..8] != SIGNATURE || &bytes[12..16] != b"IHDR" {
+        return None;
+    }
+    let be =
+        |at: usize| u32::from_be_bytes([bytes[at], bytes[at + 1], bytes[at + 2], bytes[at + 3]]);
+    Some((be(16), be(20)))
+}

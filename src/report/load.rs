@@ -1,0 +1,284 @@
+//! Reading a study's results directory (the layout in `report`'s module
+//! docs). What is missing becomes a note, not an error: a report of a study
+//! half done is still a report. Files that are present but unreadable are
+//! errors, naming the file.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use crate::augment::Augmentation;
+use crate::cache::Cache;
+use crate::evaluation::EpisodeRow;
+use crate::policy::train::{RunInfo, RUN_FILE};
+use crate::{Error, Result};
+
+/// The evaluation episodes file, relative to the results directory.
+pub const EVAL_FILE: &str = "eval/episodes.parquet";
+
+/// The parts of `pvrkit metrics --json` the report uses.
+#[derive(Clone, Debug, serde::Deserialize)]
+pub struct MetricsFile {
+    pub cache: PathBuf,
+    pub key_hash: String,
+    pub pvr: String,
+    pub pvrkit_version: String,
+    pub split: String,
+    pub augment: Augmentation,
+    pub only_augmentation: bool,
+    pub short_range: f64,
+    pub long_range: f64,
+    pub episodes: usize,
+}
+
+/// The parts of `pvrkit probe --json` the report uses.
+#[derive(Clone, Debug, serde::Deserialize)]
+pub struct ProbeFile {
+    pub cache: PathBuf,
+    pub key_hash: String,
+    pub pvr: String,
+    pub pvrkit_version: String,
+    pub test_split: String,
+    /// Test MSE averaged over tasks, mean over seeds.
+    pub mean: f64,
+    pub std: f64,
+    pub constant: f64,
+}
+
+/// A finished training run (a seed directory with its run.json).
+#[derive(Clone, Debug)]
+pub struct Run {
+    pub dir: PathBuf,
+    pub info: RunInfo,
+}
+
+/// Everything found in a results directory.
+pub struct Results {
+    pub dir: PathBuf,
+    /// `archive/`, if present.
+    pub archive: Option<PathBuf>,
+    /// `eval/episodes.parquet`, if present.
+    pub eval: Option<Vec<EpisodeRow>>,
+    /// By PVR id.
+    pub metrics: BTreeMap<String, (PathBuf, MetricsFile)>,
+    pub probe: BTreeMap<String, (PathBuf, ProbeFile)>,
+    pub caches: BTreeMap<String, Cache>,
+    pub runs: Vec<Run>,
+    /// What was missing or skipped.
+    pub notes: Vec<String>,
+}
+
+impl Results {
+    /// Every PVR any part of the results mentions, sorted.
+    pub fn pvrs(&self) -> Vec<String> {
+        let mut all: BTreeSet<String> = BTreeSet::new();
+        all.extend(self.metrics.keys().cloned());
+        all.extend(self.probe.keys().cloned());
+        all.extend(self.caches.keys().cloned());
+        all.extend(self.runs.iter().map(|run| run.info.pvr.clone()));
+        if let Some(eval) = &self.eval {
+            all.extend(eval.iter().map(|e| e.pvr.clone()));
+        }
+        all.into_iter().collect()
+    }
+
+    /// `path` relative to the results directory where it lies inside it.
+    pub fn show(&self, path: &Path) -> String {
+        path.strip_prefix(&self.dir)
+            .unwrap_or(path)
+            .display()
+            .to_string()
+    }
+}
+
+/// Reads the results directory `dir`.
+pub fn load(dir: &Path) -> Result<Results> {
+    if !dir.is_dir() {
+        return Err(Error::InvalidArgument(format!(
+            "{}: no such results directory",
+            dir.display()
+        )));
+    }
+    let parts = ["archive", "cache", "metrics", "probe", "runs", "eval"];
+    if !parts.iter().any(|part| dir.join(part).exists()) {
+        return Err(Error::InvalidArgument(format!(
+            "{}: not a study's results directory (it has none of {})",
+            dir.display(),
+            parts.map(|p| format!("{p}/")).join(", ")
+        )));
+    }
+    let mut results = Results {
+        dir: dir.to_path_buf(),
+        archive: Some(dir.join("archive")).filter(|a| a.is_dir()),
+        eval: None,
+        metrics: BTreeMap::new(),
+        probe: BTreeMap::new(),
+        caches: BTreeMap::new(),
+        runs: Vec::new(),
+        notes: Vec::new(),
+    };
+    let eval = dir.join(EVAL_FILE);
+    if eval.is_file() {
+        results.eval = Some(crate::evaluation::read_episodes(&eval)?);
+    } else {
+        results.notes.push(format!(
+            "no {EVAL_FILE} (run `pvrkit evaluate`): success, gains, tests and correlations are left out"
+        ));
+    }
+    results.metrics = read_json_dir(&dir.join("metrics"), "metrics", &mut results.notes)?;
+    results.probe = read_json_dir(&dir.join("probe"), "probe", &mut results.notes)?;
+    for (path, metrics) in results.metrics.values() {
+        if metrics.augment != Augmentation::None || metrics.only_augmentation {
+            results.notes.push(format!(
+                "{} measures {} with augmentation {}{}, not the plain features",
+                results.show(path),
+                metrics.pvr,
+                metrics.augment,
+                if metrics.only_augmentation {
+                    " alone"
+                } else {
+                    ""
+                }
+            ));
+        }
+    }
+    read_caches(&mut results)?;
+    read_runs(&mut results)?;
+    Ok(results)
+}
+
+/// `<dir>/<pvr>.json` files of one kind, by the PVR they name.
+fn read_json_dir<T: serde::de::DeserializeOwned + HasPvr>(
+    dir: &Path,
+    what: &str,
+    notes: &mut Vec<String>,
+) -> Result<BTreeMap<String, (PathBuf, T)>> {
+    let mut found = BTreeMap::new();
+    if !dir.is_dir() {
+        notes.push(format!(
+            "no {what}/ directory (run `pvrkit {what} --json {what}/<pvr>.json`)"
+        ));
+        return Ok(found);
+    }
+    for path in sorted_entries(dir)? {
+        if path.extension().and_then(|e| e.to_str()) != Some("json") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).map_err(|source| Error::io(&path, source))?;
+        let value: T = serde_json::from_str(&text).map_err(|error| Error::BadTable {
+            path: path.clone(),
+            reason: format!("not a `pvrkit {what} --json` report: {error}"),
+        })?;
+        let pvr = value.pvr().to_string();
+        let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+        if stem != pvr {
+            notes.push(format!(
+                "{what}/{stem}.json holds the numbers of PVR {pvr}; filed under {pvr}"
+            ));
+        }
+        found.insert(pvr, (path, value));
+    }
+    Ok(found)
+}
+
+trait HasPvr {
+    fn pvr(&self) -> &str;
+}
+impl HasPvr for MetricsFile {
+    fn pvr(&self) -> &str {
+        &self.pvr
+    }
+}
+impl HasPvr for ProbeFile {
+    fn pvr(&self) -> &str {
+        &self.pvr
+    }
+}
+
+fn sorted_entries(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut entries = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(|source| Error::io(dir, source))? {
+        let path = entry.map_err(|source| Error::io(dir, source))?.path();
+        let hidden = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with(['.', '_']));
+        if !hidden {
+            entries.push(path);
+        }
+    }
+    entries.sort();
+    Ok(entries)
+}
+
+fn read_caches(results: &mut Results) -> Result<()> {
+    let dir = results.dir.join("cache");
+    if !dir.is_dir() {
+        results.notes.push(
+            "no cache/ directory: the PCA figure and the caches' keys are left out".to_string(),
+        );
+        return Ok(());
+    }
+    for path in sorted_entries(&dir)? {
+        if !path.is_dir() {
+            continue;
+        }
+        match Cache::open(&path) {
+            Ok(cache) => {
+                results.caches.insert(cache.manifest.key.pvr.clone(), cache);
+            }
+            // A stray directory should not stop the report; say why it was skipped.
+            Err(error) => results.notes.push(format!("skipped {error}")),
+        }
+    }
+    Ok(())
+}
+
+/// `runs/<pvr>/<task>/<augmentation>/seed<k>/run.json`.
+fn read_runs(results: &mut Results) -> Result<()> {
+    let dir = results.dir.join("runs");
+    if !dir.is_dir() {
+        results
+            .notes
+            .push("no runs/ directory: the training runs are not listed".to_string());
+        return Ok(());
+    }
+    let mut unfinished = 0;
+    for pvr in sorted_entries(&dir)? {
+        for task in sorted_dirs(&pvr)? {
+            for augmentation in sorted_dirs(&task)? {
+                for seed in sorted_dirs(&augmentation)? {
+                    let path = seed.join(RUN_FILE);
+                    if !path.is_file() {
+                        unfinished += 1;
+                        continue;
+                    }
+                    let text = std::fs::read_to_string(&path)
+                        .map_err(|source| Error::io(&path, source))?;
+                    let info: RunInfo =
+                        serde_json::from_str(&text).map_err(|error| Error::BadRun {
+                            path: path.clone(),
+                            reason: format!("does not parse as a run.json: {error}"),
+                        })?;
+                    results.runs.push(Run { dir: seed, info });
+                }
+            }
+        }
+    }
+    if unfinished > 0 {
+        results.notes.push(format!(
+            "{unfinished} run director{} under runs/ without {RUN_FILE} (unfinished) skipped",
+            if unfinished == 1 { "y" } else { "ies" }
+        ));
+    }
+    Ok(())
+}
+
+fn sorted_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
+    if !dir.is_dir() {
+        return Ok(Vec::new());
+    }
+    Ok(sorted_entries(dir)?
+        .into_iter()
+        .filter(|p| p.is_dir())
+        .collect())
+}

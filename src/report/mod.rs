@@ -1,0 +1,212 @@
+//! `pvrkit report`: a study's results as Markdown and a self-contained HTML
+//! page with PNG figures (the paper's Figs. 1, 3, 4 and 5 and its tests).
+//!
+//! The input is a study's output directory:
+//!
+//! ```text
+//! RESULTS/archive/                  the MCAP archive (optional)
+//! RESULTS/cache/<pvr>/              feature caches
+//! RESULTS/metrics/<pvr>.json        `pvrkit metrics --json`
+//! RESULTS/probe/<pvr>.json          `pvrkit probe --json`
+//! RESULTS/runs/<pvr>/<task>/<augmentation>/seed<k>/run.json
+//! RESULTS/eval/episodes.parquet     one row per evaluation episode
+//! ```
+//!
+//! Rust computes every number ([`build`]); Python only draws them, from a
+//! JSON figure spec ([`figures::draw`]). Whatever part is missing becomes a
+//! note in the report.
+
+mod analysis;
+mod document;
+pub mod figures;
+pub mod load;
+mod tables;
+
+use std::path::{Path, PathBuf};
+
+use crate::augment::Augmentation;
+use crate::{Error, Result};
+
+pub use analysis::{Comparison, Correlation, Measure, Measures, PcaPanel, Success, SummaryRow};
+pub use document::{html, Block, Document, Table};
+pub use figures::Figure;
+pub use load::Results;
+
+/// `<task>/<split>/<seed>`: the episode whose features the PCA figure shows.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct EpisodeRef {
+    pub task: String,
+    pub split: String,
+    pub seed: u64,
+}
+
+impl std::str::FromStr for EpisodeRef {
+    type Err = Error;
+
+    fn from_str(text: &str) -> Result<Self> {
+        let bad = || {
+            Error::InvalidArgument(format!(
+                "episode {text:?}: expected <task>/<split>/<seed>, e.g. drawer-open/test/1000000"
+            ))
+        };
+        let parts: Vec<&str> = text.split('/').collect();
+        let [task, split, seed] = parts[..] else {
+            return Err(bad());
+        };
+        if task.is_empty() || split.is_empty() {
+            return Err(bad());
+        }
+        Ok(EpisodeRef {
+            task: task.into(),
+            split: split.into(),
+            seed: seed.parse().map_err(|_| bad())?,
+        })
+    }
+}
+
+impl std::fmt::Display for EpisodeRef {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}/{}", self.task, self.split, self.seed)
+    }
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct Options {
+    /// The PCA figure's episode; default the first test episode of the first task.
+    pub pca_episode: Option<EpisodeRef>,
+}
+
+/// Every number of the report.
+pub struct Report {
+    pub results: Results,
+    pub success: Option<Success>,
+    pub by_task: Vec<SummaryRow>,
+    pub by_pvr: Vec<SummaryRow>,
+    pub comparisons: Vec<Comparison>,
+    pub measures: Vec<Measures>,
+    pub correlations: Vec<Correlation>,
+    pub pca: Vec<PcaPanel>,
+    pub pca_episode: Option<EpisodeRef>,
+    /// What is missing or could not be computed, in the order found.
+    pub notes: Vec<String>,
+}
+
+/// Reads the results directory `dir` and computes the report.
+pub fn build(dir: &Path, options: &Options) -> Result<Report> {
+    let results = load::load(dir)?;
+    let mut notes = results.notes.clone();
+    let success = match &results.eval {
+        Some(eval) if eval.is_empty() => {
+            notes.push(format!("{} holds no episode", load::EVAL_FILE));
+            None
+        }
+        Some(eval) => Some(analysis::success(eval)?),
+        None => None,
+    };
+    let (by_task, by_pvr, comparisons) = match &success {
+        Some(success) => {
+            if !success.augmentations.contains(&Augmentation::None) {
+                notes.push(
+                    "no run was evaluated with augmentation none: no gains and no average success"
+                        .into(),
+                );
+            }
+            (
+                analysis::summary(success, true),
+                analysis::summary(success, false),
+                analysis::comparisons(success, &mut notes)?,
+            )
+        }
+        None => Default::default(),
+    };
+    let measures = analysis::measures(&results, success.as_ref());
+    for m in &measures {
+        let missing: Vec<&str> = [
+            (m.short_range.is_none(), "metrics"),
+            (m.progression_loss.is_none(), "probe"),
+            (
+                m.average_success.is_none() && success.is_some(),
+                "evaluation with augmentation none",
+            ),
+        ]
+        .into_iter()
+        .filter_map(|(missing, what)| missing.then_some(what))
+        .collect();
+        if !missing.is_empty() {
+            notes.push(format!("{}: no {}", m.pvr, missing.join(", no ")));
+        }
+    }
+    let correlations = analysis::correlations(&measures, &mut notes);
+    let pca = analysis::pca(&results, options.pca_episode.as_ref(), &mut notes)?;
+    check_keys(&results, &mut notes);
+    Ok(Report {
+        results,
+        success,
+        by_task,
+        by_pvr,
+        comparisons,
+        measures,
+        correlations,
+        pca,
+        pca_episode: options.pca_episode.clone(),
+        notes,
+    })
+}
+
+/// Every input of a PVR should come from the features of its cache: a note
+/// for each one that names another cache key.
+fn check_keys(results: &Results, notes: &mut Vec<String>) {
+    for (pvr, cache) in &results.caches {
+        let key = &cache.manifest.key_hash;
+        let mut other = |what: String, found: &str| {
+            if found != key {
+                notes.push(format!(
+                    "{what} names cache key {found}, but cache/{pvr} holds key {key}"
+                ));
+            }
+        };
+        if let Some((path, metrics)) = results.metrics.get(pvr) {
+            other(results.show(path), &metrics.key_hash);
+        }
+        if let Some((path, probe)) = results.probe.get(pvr) {
+            other(results.show(path), &probe.key_hash);
+        }
+        let mut eval_keys: Vec<&str> = results
+            .eval
+            .iter()
+            .flatten()
+            .filter(|e| &e.pvr == pvr)
+            .map(|e| e.cache_key_hash.as_str())
+            .collect();
+        eval_keys.sort();
+        eval_keys.dedup();
+        for found in eval_keys {
+            other(format!("{} ({pvr} rows)", load::EVAL_FILE), found);
+        }
+        let mut run_keys: Vec<&str> = results
+            .runs
+            .iter()
+            .filter(|r| &r.info.pvr == pvr)
+            .map(|r| r.info.cache.key_hash.as_str())
+            .collect();
+        run_keys.sort();
+        run_keys.dedup();
+        for found in run_keys {
+            other(format!("runs/{pvr}"), found);
+        }
+    }
+}
+
+/// The files `pvrkit report --out DIR` writes, relative to DIR.
+pub const MARKDOWN_FILE: &str = "report.md";
+pub const HTML_FILE: &str = "report.html";
+pub const FIGURES_DIR: &str = "figures";
+
+/// Where a report's files go.
+pub fn output_paths(out: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    (
+        out.join(MARKDOWN_FILE),
+        out.join(HTML_FILE),
+        out.join(FIGURES_DIR),
+    )
+}

@@ -1,0 +1,421 @@
+//! The report's text: its sections and tables, from the computed [`Report`].
+
+use std::collections::BTreeMap;
+
+use crate::augment::Augmentation;
+use crate::stats::Interval;
+
+use super::analysis::{bootstrap, SummaryRow};
+use super::document::Document;
+use super::figures::Figure;
+use super::{load, Report, FIGURES_DIR};
+
+fn rate(value: f64) -> String {
+    format!("{value:.4}")
+}
+
+fn signed(value: f64) -> String {
+    format!("{value:+.4}")
+}
+
+fn p_value(p: f64) -> String {
+    if p >= 1e-3 {
+        format!("{p:.4}")
+    } else {
+        format!("{p:.2e}")
+    }
+}
+
+fn or_dash(value: Option<String>) -> String {
+    value.unwrap_or_else(|| "–".into())
+}
+
+fn interval(estimate: f64, interval: &Interval) -> String {
+    format!(
+        "{estimate:+.4} [{:+.4}, {:+.4}]",
+        interval.low, interval.high
+    )
+}
+
+/// Augmentation names as the paper writes them.
+fn name(augmentation: Augmentation) -> String {
+    match augmentation {
+        Augmentation::None => "none".into(),
+        Augmentation::Flare => "FLARE".into(),
+        Augmentation::Te => "TE".into(),
+        Augmentation::TePaperEq => "TE (paper eq.)".into(),
+    }
+}
+
+impl Report {
+    /// The report as blocks; `figures` are those drawn (referenced under
+    /// `figures/`).
+    pub fn document(&self, figures: &[Figure]) -> Document {
+        let mut doc = Document::default();
+        let figure = |doc: &mut Document, file: &str| {
+            if let Some(figure) = figures.iter().find(|f| f.file == file) {
+                doc.figure(
+                    format!("{FIGURES_DIR}/{}", figure.file),
+                    figure.caption.clone(),
+                );
+            }
+        };
+        doc.heading(1, "pvrkit report");
+        doc.paragraph(format!(
+            "Results directory `{}`, reported by pvrkit {}. Provenance and notes on what is \
+             missing are at the end.",
+            self.results.dir.display(),
+            crate::VERSION
+        ));
+
+        doc.heading(2, "Success");
+        match &self.success {
+            None => doc.paragraph(format!(
+                "No evaluation episodes ({} is missing or empty), so no success, gains or \
+                 tests.",
+                load::EVAL_FILE
+            )),
+            Some(success) => {
+                doc.paragraph(
+                    "Success of a run (one training seed) is the mean success over its \
+                     evaluation episodes. Each cell is the IQM over seeds (interquartile mean, \
+                     `scipy.stats.trim_mean(x, 0.25)`), with the number of seeds in brackets; \
+                     a gain is the IQM with the augmentation minus the IQM with none, of the \
+                     same PVR and task.",
+                );
+                let augmentations = &success.augmentations;
+                let gains: Vec<Augmentation> = augmentations
+                    .iter()
+                    .copied()
+                    .filter(|a| *a != Augmentation::None)
+                    .collect();
+                let mut header: Vec<String> = vec!["PVR".into(), "task".into()];
+                header.extend(augmentations.iter().map(|a| name(*a)));
+                header.extend(gains.iter().map(|a| format!("{} − none", name(*a))));
+                let mut rows = Vec::new();
+                for pvr in &success.pvrs {
+                    for task in &success.tasks {
+                        let mut row = vec![pvr.clone(), task.clone()];
+                        for &a in augmentations {
+                            row.push(or_dash(
+                                success
+                                    .cell(pvr, task, a)
+                                    .map(|c| format!("{} ({})", rate(c.iqm), c.seeds.len())),
+                            ));
+                        }
+                        let none = success.cell(pvr, task, Augmentation::None);
+                        for &a in &gains {
+                            let gain = none
+                                .zip(success.cell(pvr, task, a))
+                                .map(|(n, c)| signed(c.iqm - n.iqm));
+                            row.push(or_dash(gain));
+                        }
+                        rows.push(row);
+                    }
+                }
+                let header: Vec<&str> = header.iter().map(String::as_str).collect();
+                doc.table(&header, rows);
+
+                doc.heading(3, "Gains per task and per PVR (Fig. 5)");
+                doc.paragraph(
+                    "Per task: the mean over PVRs of the cells' IQM success; per PVR: the mean \
+                     over tasks. A gain is the mean, over the cells that have both, of IQM with \
+                     the augmentation minus IQM with none. Rows sorted by TE success, best first.",
+                );
+                summary_table(&mut doc, "task", &self.by_task, augmentations, &gains);
+                summary_table(&mut doc, "PVR", &self.by_pvr, augmentations, &gains);
+                figure(&mut doc, super::figures::SUCCESS_FIGURE);
+
+                self.tests(&mut doc);
+            }
+        }
+
+        self.measures_section(&mut doc, &figure);
+        self.pca_section(&mut doc, &figure);
+        self.provenance(&mut doc);
+
+        doc.heading(2, "Notes");
+        if self.notes.is_empty() {
+            doc.paragraph("Nothing is missing.");
+        } else {
+            doc.list(self.notes.clone());
+        }
+        doc
+    }
+
+    fn tests(&self, doc: &mut Document) {
+        doc.heading(3, "Paired tests");
+        let config = bootstrap();
+        doc.paragraph(format!(
+            "Each pair is one (PVR, task) cell: its IQM success with augmentation a and with \
+             augmentation b; n is the number of cells evaluated with both. Differences are a − b; \
+             Wilcoxon signed-rank test and paired t-test, two-sided. The IQM difference's \
+             interval is a {:.0}% percentile bootstrap over pairs ({} resamples, seed {}).",
+            config.confidence * 100.0,
+            config.resamples,
+            config.seed
+        ));
+        if self.comparisons.is_empty() {
+            doc.paragraph("No comparison has pairs (see the notes).");
+            return;
+        }
+        let rows = self
+            .comparisons
+            .iter()
+            .map(|c| {
+                let r = &c.result;
+                let (w, p_w) = match &r.wilcoxon {
+                    Ok(w) => (format!("{}", w.statistic), p_value(w.pvalue)),
+                    Err(_) => ("n/a".into(), "n/a".into()),
+                };
+                let (t, df, p_t) = match &r.ttest {
+                    Ok(t) => (
+                        format!("{:.3}", t.statistic),
+                        format!("{}", t.df),
+                        p_value(t.pvalue),
+                    ),
+                    Err(_) => ("n/a".into(), "n/a".into(), "n/a".into()),
+                };
+                vec![
+                    format!("{} vs {}", name(c.a), name(c.b)),
+                    r.n.to_string(),
+                    rate(r.mean_a),
+                    rate(r.mean_b),
+                    signed(r.mean_difference),
+                    interval(r.iqm_difference, &r.intervals.iqm_difference),
+                    w,
+                    p_w,
+                    t,
+                    df,
+                    p_t,
+                ]
+            })
+            .collect();
+        doc.table(
+            &[
+                "a vs b",
+                "n",
+                "mean a",
+                "mean b",
+                "mean a − b",
+                "IQM a − IQM b [95% CI]",
+                "Wilcoxon W",
+                "p (Wilcoxon)",
+                "t",
+                "df",
+                "p (t-test)",
+            ],
+            rows,
+        );
+    }
+
+    fn measures_section(&self, doc: &mut Document, figure: &dyn Fn(&mut Document, &str)) {
+        doc.heading(
+            2,
+            "Temporal entanglement, task progression and success (Figs. 3, 4)",
+        );
+        doc.paragraph(
+            "Average success of a PVR is the mean over tasks of its IQM success with \
+             augmentation none (the number of tasks in brackets). Short- and long-range \
+             entanglement are from `metrics/<pvr>.json`, the task-progression loss is the \
+             probe's test MSE (mean over its seeds) from `probe/<pvr>.json`.",
+        );
+        let rows = self
+            .measures
+            .iter()
+            .map(|m| {
+                vec![
+                    m.pvr.clone(),
+                    or_dash(m.average_success.map(|(s, n)| format!("{} ({n})", rate(s)))),
+                    or_dash(m.short_range.map(rate)),
+                    or_dash(m.long_range.map(rate)),
+                    or_dash(m.progression_loss.map(|l| format!("{l:.6}"))),
+                ]
+            })
+            .collect();
+        doc.table(
+            &[
+                "PVR",
+                "average success",
+                "short-range",
+                "long-range",
+                "progression loss",
+            ],
+            rows,
+        );
+        let rows = self
+            .correlations
+            .iter()
+            .map(|c| {
+                let (r, p) = match &c.pearson {
+                    Ok(result) => (format!("{:.4}", result.statistic), p_value(result.pvalue)),
+                    Err(_) => ("n/a".into(), "n/a".into()),
+                };
+                vec![
+                    format!("{} vs average success", c.measure.label()),
+                    c.points.len().to_string(),
+                    r,
+                    p,
+                    or_dash(
+                        c.line
+                            .map(|(intercept, slope)| format!("{intercept:.4} {slope:+.4} · x")),
+                    ),
+                ]
+            })
+            .collect();
+        doc.table(
+            &[
+                "correlation",
+                "n PVRs",
+                "Pearson r",
+                "p",
+                "least-squares line",
+            ],
+            rows,
+        );
+        figure(doc, super::figures::ENTANGLEMENT_FIGURE);
+        figure(doc, super::figures::PROGRESSION_FIGURE);
+    }
+
+    fn pca_section(&self, doc: &mut Document, figure: &dyn Fn(&mut Document, &str)) {
+        doc.heading(2, "Feature trajectories (Fig. 1)");
+        let which = match &self.pca_episode {
+            Some(episode) => format!("episode `{episode}`"),
+            None => "the first test-split episode of the first task (sorted)".into(),
+        };
+        doc.paragraph(format!(
+            "The features of {which} in each PVR's cache, on their first two principal \
+             components (`pvrkit::pca`), coloured by the cache's progress label n / (L − 1)."
+        ));
+        if self.pca.is_empty() {
+            doc.paragraph("No cache holds the episode (see the notes).");
+            return;
+        }
+        let rows = self
+            .pca
+            .iter()
+            .map(|p| {
+                vec![
+                    p.pvr.clone(),
+                    p.episode.clone(),
+                    p.coords.len().to_string(),
+                    format!("{:.4}", p.explained[0]),
+                    format!("{:.4}", p.explained[1]),
+                ]
+            })
+            .collect();
+        doc.table(
+            &[
+                "PVR",
+                "episode",
+                "frames",
+                "PC1 variance share",
+                "PC2 variance share",
+            ],
+            rows,
+        );
+        figure(doc, super::figures::PCA_FIGURE);
+    }
+
+    fn provenance(&self, doc: &mut Document) {
+        let results = &self.results;
+        doc.heading(2, "Provenance");
+        let eval = match &results.eval {
+            Some(eval) => {
+                let runs: std::collections::BTreeSet<&str> =
+                    eval.iter().map(|e| e.run.as_str()).collect();
+                format!(
+                    "evaluation: `{}`, {} episodes of {} runs",
+                    load::EVAL_FILE,
+                    eval.len(),
+                    runs.len()
+                )
+            }
+            None => format!("evaluation: none (no `{}`)", load::EVAL_FILE),
+        };
+        doc.list(vec![
+            format!("pvrkit version: {}", crate::VERSION),
+            format!("results directory: `{}`", results.dir.display()),
+            match &results.archive {
+                Some(archive) => format!("archive: `{}`", results.show(archive)),
+                None => "archive: none in the results directory".into(),
+            },
+            format!(
+                "training runs: `runs/`, {} finished (with run.json)",
+                results.runs.len()
+            ),
+            eval,
+        ]);
+        let mut runs_per_pvr: BTreeMap<&str, usize> = BTreeMap::new();
+        for run in &results.runs {
+            *runs_per_pvr.entry(run.info.pvr.as_str()).or_default() += 1;
+        }
+        let rows = results
+            .pvrs()
+            .iter()
+            .map(|pvr| {
+                let cache = results.caches.get(pvr);
+                vec![
+                    pvr.clone(),
+                    or_dash(cache.map(|c| c.manifest.key_hash.clone())),
+                    or_dash(cache.map(|c| format!("`{}`", results.show(&c.dir)))),
+                    or_dash(cache.map(|c| c.manifest.feature_dim.to_string())),
+                    or_dash(cache.map(|c| c.manifest.source_archive.display().to_string())),
+                    or_dash(cache.map(|c| c.manifest.pvrkit_version.clone())),
+                    or_dash(results.metrics.get(pvr).map(|(_, m)| m.key_hash.clone())),
+                    or_dash(results.probe.get(pvr).map(|(_, p)| p.key_hash.clone())),
+                    runs_per_pvr
+                        .get(pvr.as_str())
+                        .copied()
+                        .unwrap_or(0)
+                        .to_string(),
+                ]
+            })
+            .collect();
+        doc.table(
+            &[
+                "PVR",
+                "cache key",
+                "cache",
+                "dim",
+                "source archive",
+                "encoded by",
+                "metrics key",
+                "probe key",
+                "runs",
+            ],
+            rows,
+        );
+    }
+}
+
+fn summary_table(
+    doc: &mut Document,
+    what: &str,
+    rows: &[SummaryRow],
+    augmentations: &[Augmentation],
+    gains: &[Augmentation],
+) {
+    let mut header: Vec<String> = vec![what.into()];
+    header.extend(augmentations.iter().map(|a| name(*a)));
+    header.extend(gains.iter().map(|a| format!("{} gain", name(*a))));
+    let rows = rows
+        .iter()
+        .map(|row| {
+            let mut cells = vec![row.name.clone()];
+            cells.extend(
+                augmentations
+                    .iter()
+                    .map(|a| or_dash(row.success.get(a).map(|v| rate(*v)))),
+            );
+            cells.extend(
+                gains
+                    .iter()
+                    .map(|a| or_dash(row.gain.get(a).map(|v| signed(*v)))),
+            );
+            cells
+        })
+        .collect();
+    let header: Vec<&str> = header.iter().map(String::as_str).collect();
+    doc.table(&header, rows);
+}

@@ -1,0 +1,30 @@
+"""The evaluation log: what an interrupted `pvrkit evaluate` leaves behind is
+read back so that a re-run appends cleanly and skips what is done."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pvrkit_collect.errors import UsageError
+from pvrkit_collect.evaluate import read_log
+
+
+def row(seed: int) -> dict:
+    return {"run": "runs/a", "policy_sha256": "ab", "episode_seed": seed, "success": True}
+
+
+def test_a_cut_off_last_line_is_dropped_from_the_file(tmp_path):
+    log = tmp_path / "episodes.jsonl"
+    log.write_text(json.dumps(row(1)) + "\n" + json.dumps(row(2)) + "\n" + '{"run": "runs/a", "pol')
+    assert read_log(log) == {("runs/a", "ab", 1), ("runs/a", "ab", 2)}
+    assert log.read_text().endswith("}\n"), "appends continue on a fresh line"
+    assert read_log(tmp_path / "missing.jsonl") == set()
+
+
+def test_a_line_that_is_not_a_row_is_refused_with_its_number(tmp_path):
+    log = tmp_path / "episodes.jsonl"
+    log.write_text(json.dumps(row(1)) + "\n" + '{"something": "else"}\n')
+    with pytest.raises(UsageError, match="line 2"):
+        read_log(log)

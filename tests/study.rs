@@ -1,0 +1,223 @@
+//! `pvrkit study` end to end on the demo study at its smallest setting
+//! (studies/demo.toml with the tiny archive's sizes and a few training
+//! steps): interrupted in the middle of training, resumed, finished, with
+//! nothing that was finished done again.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant, SystemTime};
+
+use common::{pvrkit, run_ok, scratch, tiny_archive};
+
+/// studies/demo.toml, shrunk: the tiny archive's 64×64 frames and episode
+/// counts (so the already-recorded tiny archive is complete for it), a
+/// hundred training steps, one evaluation episode per run.
+fn smallest_demo(out: &Path) -> PathBuf {
+    let mut text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("studies/demo.toml"))
+            .expect("studies/demo.toml");
+    for (from, to) in [
+        (
+            "out = \"../out/demo\"",
+            format!("out = {:?}", out.display().to_string()),
+        ),
+        ("train_episodes = 3", "train_episodes = 2".into()),
+        ("test_episodes = 2", "test_episodes = 1".into()),
+        ("image_size = 128", "image_size = 64".into()),
+        ("steps = 1000             #", "steps = 100 #".into()),
+        ("steps = 1000\n", "steps = 100\n".into()),
+        ("episodes = 2 ", "episodes = 1 ".into()),
+    ] {
+        assert!(
+            text.contains(from),
+            "studies/demo.toml no longer has `{from}`"
+        );
+        text = text.replace(from, &to);
+    }
+    let file = out.with_extension("toml");
+    std::fs::write(&file, text).unwrap();
+    file
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
+
+/// Every run.json under `runs`, with its modification time.
+fn finished_runs(runs: &Path) -> Vec<(PathBuf, SystemTime)> {
+    let mut found = Vec::new();
+    let mut pending = vec![runs.to_path_buf()];
+    while let Some(dir) = pending.pop() {
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        for entry in entries.flatten() {
+            let path = entry.path();
+            if path.is_dir() {
+                pending.push(path);
+            } else if path.file_name().is_some_and(|n| n == "run.json") {
+                found.push((path, entry.metadata().unwrap().modified().unwrap()));
+            }
+        }
+    }
+    found.sort();
+    found
+}
+
+/// The progress and state columns of a `study status` row.
+fn row(status: &str, stage: &str, item: &str) -> (String, String) {
+    status
+        .lines()
+        .filter_map(|line| {
+            let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+            (cells.len() == 6 && cells[1] == stage && cells[2] == item)
+                .then(|| (cells[3].to_string(), cells[4].to_string()))
+        })
+        .next()
+        .unwrap_or_else(|| panic!("no {stage} {item} row in\n{status}"))
+}
+
+fn status(study: &Path) -> String {
+    let output = run_ok(pvrkit().args(["study", "status"]).arg(study));
+    String::from_utf8_lossy(&output.stdout).into_owned()
+}
+
+#[test]
+fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
+    let dir = scratch("study-demo-smallest");
+    let out = dir.join("demo");
+    let study = smallest_demo(&out);
+    copy_dir(tiny_archive(), &out.join("archive"));
+
+    // Start the study and kill it once training has finished some cells.
+    let mut child = pvrkit()
+        .args(["study", "run", "--workers", "2"])
+        .arg(&study)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    while finished_runs(&out.join("runs")).is_empty() {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the study ended before training"
+        );
+        assert!(
+            started.elapsed() < Duration::from_secs(600),
+            "no run finished in 10 minutes"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let before = finished_runs(&out.join("runs"));
+    assert!(
+        !before.is_empty() && before.len() < 24,
+        "{} runs",
+        before.len()
+    );
+
+    let midway = status(&study);
+    assert!(midway.contains("not running"), "{midway}");
+    let pixels_runs = before
+        .iter()
+        .filter(|(path, _)| path.to_string_lossy().contains("/runs/pixels/"))
+        .count();
+    assert_eq!(
+        row(&midway, "train", "pixels"),
+        (format!("{pixels_runs}/12 runs"), "left".into())
+    );
+    assert_eq!(
+        row(&midway, "record", "archive"),
+        ("6/6 episodes".into(), "done".into())
+    );
+    assert_eq!(
+        row(&midway, "evaluate", "pixels"),
+        ("0/12 episodes".into(), "left".into())
+    );
+
+    // The same command resumes (taking over the dead run's lock) and finishes.
+    let output = run_ok(
+        pvrkit()
+            .args(["study", "run", "--workers", "2"])
+            .arg(&study),
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("taking it over"),
+        "the stale lock is reported:\n{stderr}"
+    );
+    let after = finished_runs(&out.join("runs"));
+    assert_eq!(
+        after.len(),
+        2 * 2 * 3 * 2,
+        "every (PVR, task, augmentation, seed)"
+    );
+    for (path, modified) in &before {
+        let now = after
+            .iter()
+            .find(|(p, _)| p == path)
+            .expect("still there")
+            .1;
+        assert_eq!(&now, modified, "{} was trained again", path.display());
+    }
+
+    let done = status(&study);
+    assert!(done.trim_end().ends_with("finished"), "{done}");
+    assert!(!done.contains("| left"), "{done}");
+    for file in [
+        "metrics/pixels.json",
+        "probe/random-resnet18.json",
+        "eval/episodes.parquet",
+        "eval/summary.md",
+        "report/report.md",
+        "report/report.html",
+        "inspect/drawer-open-test-1000000.rrd",
+        "study.json",
+    ] {
+        assert!(out.join(file).is_file(), "{file} missing");
+    }
+    let log = std::fs::read_to_string(out.join("eval/episodes.jsonl")).unwrap();
+    assert_eq!(log.lines().count(), 24, "one episode per run");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(stdout.contains("report/report.html"), "{stdout}");
+
+    // Run once more: everything is up to date, nothing is trained or rolled out.
+    let output = run_ok(pvrkit().args(["study", "run"]).arg(&study));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("24 episodes already evaluated"), "{stderr}");
+    assert!(
+        stderr.contains("metrics pixels: up to date, skipped"),
+        "{stderr}"
+    );
+    assert_eq!(finished_runs(&out.join("runs")), after);
+}
+
+#[test]
+fn a_study_file_with_a_mistake_is_refused_naming_it() {
+    let dir = scratch("study-bad");
+    let file = dir.join("bad.toml");
+    std::fs::write(
+        &file,
+        "[study]\nname = \"bad\"\n[archive]\ntasks = []\n[[pvr]]\nid = \"pixels\"\n",
+    )
+    .unwrap();
+    let output = pvrkit().args(["study", "run"]).arg(&file).output().unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("bad.toml") && stderr.contains("tasks is empty"),
+        "{stderr}"
+    );
+}
