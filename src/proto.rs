@@ -15,6 +15,16 @@ pub mod foxglove {
 pub const DESCRIPTOR_SET: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/pvrkit_descriptor_set.bin"));
 
+/// The descriptor set in a temporary file, for the Python side's
+/// `--descriptor-set` (removed when dropped).
+pub fn descriptor_set_file() -> crate::Result<tempfile::NamedTempFile> {
+    let file = tempfile::NamedTempFile::new()
+        .map_err(|source| crate::Error::io(std::env::temp_dir(), source))?;
+    std::fs::write(file.path(), DESCRIPTOR_SET)
+        .map_err(|source| crate::Error::io(file.path(), source))?;
+    Ok(file)
+}
+
 /// Fully qualified protobuf names, as they appear in MCAP schema records.
 pub const STEP_SCHEMA: &str = "pvrkit.Step";
 pub const RAW_IMAGE_SCHEMA: &str = "foxglove.RawImage";

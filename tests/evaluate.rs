@@ -1,6 +1,7 @@
 //! `pvrkit evaluate` end to end: a policy trained on the tiny archive's
 //! pixels cache rolled out in the real MetaWorld (the Rust policy through the
-//! pyo3 module), its rows as Parquet, the summary, resumption, and refusals.
+//! pyo3 module), its rows as Parquet, the summary, the rollouts recorded as
+//! an archive, resumption, and refusals.
 
 mod common;
 
@@ -34,8 +35,8 @@ fn trained_run(runs: &Path) -> std::path::PathBuf {
     runs.join("pixels").join(TASK).join("flare").join("seed0")
 }
 
-fn evaluate(runs: &Path, out: &Path) -> std::process::Output {
-    run_ok(pvrkit().args([
+fn evaluate(runs: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    run_ok(pvrkit().args(extra).args([
         "evaluate",
         "--runs",
         &runs.display().to_string(),
@@ -53,7 +54,8 @@ fn a_closed_loop_evaluation_writes_its_rows_and_resumes() {
     let dir = scratch("evaluate-closed-loop");
     let run = trained_run(&dir.join("runs"));
     let out = dir.join("eval");
-    evaluate(&dir.join("runs"), &out);
+    let record = dir.join("rollouts").display().to_string();
+    evaluate(&dir.join("runs"), &out, &["--record", &record]);
 
     let file = File::open(out.join("episodes.parquet")).expect("episodes.parquet written");
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)
@@ -109,9 +111,27 @@ fn a_closed_loop_evaluation_writes_its_rows_and_resumes() {
     let successes = (0..2).filter(|&i| success.value(i)).count() as f64;
     assert_eq!(condition["iqm_success"].as_f64().unwrap(), successes / 2.0);
 
+    // The rollouts were recorded as an archive of the run, read back by pvrkit.
+    let rollouts = dir.join("rollouts/pixels/drawer-open/flare/seed0");
+    let validated = run_ok(pvrkit().args(["archive", "validate"]).arg(&rollouts));
+    assert!(
+        String::from_utf8_lossy(&validated.stdout).contains("2 episode(s), no problems"),
+        "{}",
+        String::from_utf8_lossy(&validated.stdout)
+    );
+    let archive = pvrkit::archive::Archive::open(&rollouts).unwrap();
+    let ids: Vec<String> = archive.episodes.iter().map(|e| e.id()).collect();
+    assert_eq!(ids, ["drawer-open/test/1000000", "drawer-open/test/1000001"]);
+    for (i, file) in archive.episodes.iter().enumerate() {
+        let episode = pvrkit::archive::Episode::read(&file.path).unwrap();
+        assert_eq!(episode.steps.len() as u32, steps.value(i), "{}", file.path.display());
+        assert_eq!(episode.meta.all["expert_policy"], "pvrkit.Policy");
+        assert_eq!(episode.meta.all["policy_run"], run.display().to_string());
+    }
+
     // A second run finds every episode done and rolls nothing out again.
     let log = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
-    let again = evaluate(&dir.join("runs"), &out);
+    let again = evaluate(&dir.join("runs"), &out, &[]);
     let stderr = String::from_utf8_lossy(&again.stderr);
     assert!(stderr.contains("2 episodes already evaluated"), "{stderr}");
     assert_eq!(

@@ -41,6 +41,10 @@ pub struct EvaluateArgs {
     /// [default: as `pvrkit encode` finds it].
     #[arg(long, value_parser = parse_weights)]
     pub weights: Vec<(String, PathBuf)>,
+    /// Also write every rollout as an MCAP episode (the archive format), one
+    /// archive per run: RECORD/<pvr>/<task>/<augmentation>/seed<k>/<task>/test/<seed>.mcap.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
     /// Evaluation directory.
     #[arg(long)]
     pub out: PathBuf,
@@ -100,6 +104,15 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<ExitCode> {
     ];
     if let Some(workers) = args.workers {
         collect_args.extend(["--workers".into(), workers.to_string()]);
+    }
+    let descriptor_file = pvrkit::proto::descriptor_set_file()?;
+    if let Some(record) = &args.record {
+        collect_args.extend([
+            "--record".into(),
+            record.display().to_string(),
+            "--descriptor-set".into(),
+            descriptor_file.path().display().to_string(),
+        ]);
     }
     let status = pvrkit::python::run_collect(&collect_args, &[])?;
 

@@ -8,7 +8,6 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::Context;
 use clap::{Args, ValueEnum};
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -101,10 +100,7 @@ impl RecordArgs {
 }
 
 pub fn run(args: RecordArgs) -> anyhow::Result<ExitCode> {
-    let mut descriptor_file =
-        tempfile::NamedTempFile::new().context("creating a temporary schema file")?;
-    std::io::Write::write_all(&mut descriptor_file, pvrkit::proto::DESCRIPTOR_SET)
-        .context("writing the temporary schema file")?;
+    let descriptor_file = pvrkit::proto::descriptor_set_file()?;
     let status = pvrkit::python::run_collect(&args.to_collect_args(descriptor_file.path()), &[])?;
     Ok(match status.code() {
         Some(0) => ExitCode::SUCCESS,

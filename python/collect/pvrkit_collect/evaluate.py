@@ -8,6 +8,9 @@ is one job for the worker pool; a worker keeps the policies it has loaded
 (`pvrkit.Policy`, the Rust encoder + augmentation + MLP through pyo3) and its
 GL contexts from one episode to the next.
 
+With `--record`, each rollout is also written as an MCAP episode in the
+archive format, one archive per run (`rollout_path`), before its row is logged.
+
 Each finished episode is appended to `<out>/episodes.jsonl` at once (flushed
 and fsynced), so an interrupted evaluation loses only the episodes in flight:
 a re-run skips every (run, policy weights, episode seed) already there. Rust
@@ -30,10 +33,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .archive import episode_path
+from .episode_file import StepEncoder, time_ns
 from .errors import EXIT_INTERRUPTED, EXIT_OK, UsageError
 from .pool import WorkerPool, worker_environment
 from .progress import ProgressBar, RunTotals
+from .recording import RecordSettings, episode_metadata, write_episode
 from .rendering import CameraRig, ViewerCache, apply_quality, close_env, use_headless_gl
+from .schemas import Schemas
 from .spec import read_spec
 from .tasks import make_env, quiet_library_warnings
 
@@ -47,6 +54,8 @@ def add_parser(commands) -> None:
     parser.add_argument("--spec", required=True, type=Path, help="JSON written by `pvrkit evaluate`")
     parser.add_argument("--out", required=True, type=Path, help="evaluation directory (episodes.jsonl goes here)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes")
+    parser.add_argument("--record", type=Path, help="also write each rollout as an MCAP episode under this directory")
+    parser.add_argument("--descriptor-set", type=Path, help="FileDescriptorSet of schemas/ (needed with --record)")
     parser.set_defaults(run=run)
 
 
@@ -70,6 +79,8 @@ class RunSpec:
 class EpisodeJob:
     run: RunSpec
     episode_seed: int
+    #: Where the rollout's MCAP file goes (None: not recorded).
+    record_path: Path | None = None
 
     def describe(self) -> str:
         """How the pool's messages name the job."""
@@ -115,11 +126,13 @@ def run(args) -> int:
             "(it builds it with maturin)"
         ) from None
     runs, seeds = load_spec(args.spec)
+    if args.record is not None and args.descriptor_set is None:
+        raise UsageError("--record needs --descriptor-set")
     args.out.mkdir(parents=True, exist_ok=True)
     log_path = args.out / LOG_NAME
     done = read_log(log_path)
     jobs = [
-        EpisodeJob(run, seed)
+        EpisodeJob(run, seed, rollout_path(args.record, run, seed) if args.record else None)
         for run in runs
         for seed in seeds
         if (run.run, run.policy_sha256, seed) not in done
@@ -139,7 +152,7 @@ def run(args) -> int:
         with log_path.open("a") as log, WorkerPool(
             processes,
             setup=worker_setup,
-            setup_args=(),
+            setup_args=(str(args.descriptor_set) if args.descriptor_set else None,),
             handler=worker_evaluate,
             teardown=worker_teardown,
             environment=evaluation_environment(processes),
@@ -180,16 +193,24 @@ def evaluation_environment(workers: int) -> dict[str, str]:
     return environment
 
 
+def rollout_path(record: Path, run: RunSpec, seed: int) -> Path:
+    """Each run's rollouts form an archive of their own (data/README.md):
+    `<record>/<pvr>/<task>/<augmentation>/seed<k>/<task>/test/<episode seed>.mcap`."""
+    root = record / run.pvr / run.task / run.augmentation / f"seed{run.seed}"
+    return episode_path(root, run.task, "test", seed)
+
+
 @dataclass
 class WorkerState:
     policies: dict
     viewers: ViewerCache
+    schemas: Schemas | None
 
 
-def worker_setup() -> WorkerState:
+def worker_setup(descriptor_set: str | None) -> WorkerState:
     use_headless_gl()
     quiet_library_warnings()
-    return WorkerState({}, ViewerCache())
+    return WorkerState({}, ViewerCache(), Schemas.load(descriptor_set) if descriptor_set else None)
 
 
 def worker_teardown(state: WorkerState) -> None:
@@ -215,10 +236,12 @@ def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
     clock = time.perf_counter()
     env = make_env(spec.task, job.episode_seed, spec.camera, spec.image_size, spec.max_steps)
     try:
-        apply_quality(env.unwrapped.model, spec.render)
+        render_settings = apply_quality(env.unwrapped.model, spec.render)
         obs, _ = env.reset(seed=job.episode_seed)
         viewer = state.viewers.viewer(env, spec.task, spec.image_size, spec.render)
         rig = CameraRig(env, [spec.camera], viewer)
+        encoder = StepEncoder(state.schemas, spec.image_size) if job.record_path else None
+        recorded: list[tuple[int, list[bytes], bytes]] = []  # as the recorder keeps them
         policy.reset()
         now = time.perf_counter()
         timings["setup"] += now - clock
@@ -226,6 +249,7 @@ def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
 
         steps, first_success = 0, None
         while steps < spec.max_steps:
+            sim_time = float(env.unwrapped.data.time)
             (frame,) = rig.render()
             now = time.perf_counter()
             timings["render"] += now - clock
@@ -234,17 +258,34 @@ def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
             now = time.perf_counter()
             timings["act"] += now - clock
             clock = now
-            obs, _, terminated, truncated, info = env.step(action)
+            next_obs, reward, terminated, truncated, info = env.step(action)
             now = time.perf_counter()
             timings["physics"] += now - clock
             clock = now
-            if float(info["success"]) > 0:
+            success = float(info["success"]) > 0
+            if encoder is not None:
+                nanos = time_ns(sim_time)
+                recorded.append(
+                    (
+                        nanos,
+                        [encoder.frame(spec.camera, nanos, frame)],
+                        encoder.step(steps, sim_time, obs, action, float(reward), success, info, bool(truncated)),
+                    )
+                )
+            if success:
                 first_success = steps
             steps += 1
             if first_success is not None or terminated or truncated:
                 break
+            obs = next_obs
+        if job.record_path is not None:
+            settings = RecordSettings((spec.camera,), spec.image_size, spec.max_steps, 0, spec.render)
+            metadata = episode_metadata(spec.task, job.episode_seed, settings, rig, "pvrkit.Policy", render_settings, env)
+            metadata.update(split="test", policy_run=spec.run, policy_sha256=spec.policy_sha256)
     finally:
         close_env(env)
+    if job.record_path is not None:
+        write_episode(job.record_path, state.schemas, (spec.camera,), metadata, recorded, first_success)
     return {
         "run": spec.run,
         "policy_sha256": spec.policy_sha256,

@@ -151,45 +151,14 @@ def record_episode(job: EpisodeJob, schemas: Schemas, viewers: ViewerCache) -> E
             if terminated or truncated:
                 break
             obs = next_obs
-        metadata_base = {
-            "task": job.task,
-            "env_name": env_name(job.task),
-            "seed": str(job.seed),
-            **settings.metadata(),
-            "image_flip": ",".join(rig.image_flip),
-            "expert_policy": type(expert).__name__,
-            "render_settings": render_settings_json(render_settings),
-            "env_dt": repr(float(env.unwrapped.dt)),
-        }
+        metadata_base = episode_metadata(job.task, job.seed, settings, rig, type(expert).__name__, render_settings, env)
     finally:
         close_env(env)
 
     succeeded = first_success is not None
     split = job.split if succeeded else job.failed_split
     path = episode_path(job.archive, job.task, split, job.seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    metadata = {
-        **metadata_base,
-        "split": split,
-        **software_versions(),
-        "recorder": RECORDER,
-        "schema_version": SCHEMA_VERSION,
-    }
-    clock = time.perf_counter()
-    with EpisodeWriter(path, schemas, list(settings.cameras), metadata) as writer:
-        for n, (nanos, frames, step) in enumerate(steps):
-            writer.write_step(n, nanos, frames, step)
-        now = time.perf_counter()
-        timings["write"] += now - clock
-        clock = now
-        size = writer.commit(
-            {
-                "length": str(len(steps)),
-                "success": "true" if succeeded else "false",
-                "first_success_step": "" if first_success is None else str(first_success),
-            }
-        )
-    timings["commit"] += time.perf_counter() - clock
+    size = write_episode(path, schemas, settings.cameras, {**metadata_base, "split": split}, steps, first_success, timings)
 
     return EpisodeResult(
         job=job,
@@ -202,6 +171,53 @@ def record_episode(job: EpisodeJob, schemas: Schemas, viewers: ViewerCache) -> E
         size=size,
         timings=timings,
     )
+
+
+def episode_metadata(task: str, seed: int, settings: RecordSettings, rig: CameraRig, actor: str, render_settings: dict, env) -> dict[str, str]:
+    """The `pvrkit.episode` metadata of an episode, all but its split (data/README.md)."""
+    return {
+        "task": task,
+        "env_name": env_name(task),
+        "seed": str(seed),
+        **settings.metadata(),
+        "image_flip": ",".join(rig.image_flip),
+        "expert_policy": actor,
+        "render_settings": render_settings_json(render_settings),
+        "env_dt": repr(float(env.unwrapped.dt)),
+        **software_versions(),
+        "recorder": RECORDER,
+        "schema_version": SCHEMA_VERSION,
+    }
+
+
+def write_episode(
+    path: Path,
+    schemas: Schemas,
+    cameras: tuple[str, ...],
+    metadata: dict[str, str],
+    steps: list[tuple[int, list[bytes], bytes]],
+    first_success: int | None,
+    timings: dict[str, float] | None = None,
+) -> int:
+    """Writes an episode's encoded steps (time in ns, frames, Step) to `path`
+    (temp + rename) with its outcome; returns the file's size."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    clock = time.perf_counter()
+    with EpisodeWriter(path, schemas, list(cameras), metadata) as writer:
+        for n, (nanos, frames, step) in enumerate(steps):
+            writer.write_step(n, nanos, frames, step)
+        written = time.perf_counter()
+        size = writer.commit(
+            {
+                "length": str(len(steps)),
+                "success": "true" if first_success is not None else "false",
+                "first_success_step": "" if first_success is None else str(first_success),
+            }
+        )
+    if timings is not None:
+        timings["write"] += written - clock
+        timings["commit"] += time.perf_counter() - written
+    return size
 
 
 @dataclass
