@@ -39,8 +39,9 @@ fi
 
 # 3. Rust: the release build, installed next to the venv's python, and the
 #    `pvrkit` Python module (the policy for closed-loop evaluation) built into
-#    the venv by maturin. Both share target/: only pvrkit itself and pyo3 are
-#    compiled twice.
+#    the venv by maturin (into the same target/; the module's build recompiles
+#    much of the dependency tree, since pyo3 changes the features and flags of
+#    shared crates: a few minutes the first time, seconds after).
 if ! command -v cargo >/dev/null 2>&1; then
   echo "error: cargo not found; install Rust (https://rustup.rs) first" >&2
   exit 1

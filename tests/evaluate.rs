@@ -36,17 +36,21 @@ fn trained_run(runs: &Path) -> std::path::PathBuf {
 }
 
 fn evaluate(runs: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
-    run_ok(pvrkit().args(extra).args([
-        "evaluate",
-        "--runs",
-        &runs.display().to_string(),
-        "--episodes",
-        "2",
-        "--workers",
-        "2",
-        "--out",
-        &out.display().to_string(),
-    ]))
+    run_ok(
+        pvrkit()
+            .args([
+                "evaluate",
+                "--runs",
+                &runs.display().to_string(),
+                "--episodes",
+                "2",
+                "--workers",
+                "2",
+                "--out",
+                &out.display().to_string(),
+            ])
+            .args(extra),
+    )
 }
 
 #[test]
@@ -121,10 +125,18 @@ fn a_closed_loop_evaluation_writes_its_rows_and_resumes() {
     );
     let archive = pvrkit::archive::Archive::open(&rollouts).unwrap();
     let ids: Vec<String> = archive.episodes.iter().map(|e| e.id()).collect();
-    assert_eq!(ids, ["drawer-open/test/1000000", "drawer-open/test/1000001"]);
+    assert_eq!(
+        ids,
+        ["drawer-open/test/1000000", "drawer-open/test/1000001"]
+    );
     for (i, file) in archive.episodes.iter().enumerate() {
         let episode = pvrkit::archive::Episode::read(&file.path).unwrap();
-        assert_eq!(episode.steps.len() as u32, steps.value(i), "{}", file.path.display());
+        assert_eq!(
+            episode.steps.len() as u32,
+            steps.value(i),
+            "{}",
+            file.path.display()
+        );
         assert_eq!(episode.meta.all["expert_policy"], "pvrkit.Policy");
         assert_eq!(episode.meta.all["policy_run"], run.display().to_string());
     }
