@@ -8,7 +8,7 @@
 //! the rollouts append to into `episodes.parquet` and the per-condition
 //! summary (IQM over seeds, as the paper reports).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -98,13 +98,76 @@ pub fn find_runs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     Ok(found)
 }
 
-/// The rendering a run's policy must see: that of the archive its cache was
-/// encoded from, read from the archive's episode metadata. The cache key
-/// records camera, size and render quality too; any disagreement between the
-/// two is refused (the archive was re-recorded under the cache's feet).
-/// `weights` maps PVR ids to their weights files, for PVRs that have one.
-pub fn prepare(run_dir: &Path, weights: &BTreeMap<String, PathBuf>) -> Result<(RunInfo, RunSpec)> {
-    let info = read_run(run_dir)?;
+/// The rendering a run's policy must see, shared by the runs of one cache
+/// and task: that of the archive the cache was encoded from.
+#[derive(Clone, Debug)]
+struct Rendering {
+    key_hash: String,
+    camera: String,
+    image_size: u32,
+    render: String,
+    max_steps: u32,
+}
+
+/// Prepares runs for rollouts. The rendering is read from the archive's
+/// episode metadata once per (cache, task), however many runs share it.
+#[derive(Default)]
+pub struct RunPreparer {
+    renderings: HashMap<(PathBuf, String), Rendering>,
+}
+
+impl RunPreparer {
+    /// `weights` maps PVR ids to their weights files, for PVRs that have one.
+    pub fn prepare(
+        &mut self,
+        run_dir: &Path,
+        weights: &BTreeMap<String, PathBuf>,
+    ) -> Result<(RunInfo, RunSpec)> {
+        let info = read_run(run_dir)?;
+        let slot = (info.cache.dir.clone(), info.task.clone());
+        let rendering = match self.renderings.get(&slot) {
+            Some(rendering) => rendering.clone(),
+            None => {
+                let rendering = rendering_of(run_dir, &info)?;
+                self.renderings.insert(slot, rendering.clone());
+                rendering
+            }
+        };
+        if rendering.key_hash != info.cache.key_hash {
+            return Err(Error::BadEvaluation {
+                path: run_dir.to_path_buf(),
+                reason: format!(
+                    "trained on cache key {}, but {} now holds key {}",
+                    info.cache.key_hash,
+                    info.cache.dir.display(),
+                    rendering.key_hash
+                ),
+            });
+        }
+        let spec = RunSpec {
+            run: run_dir.display().to_string(),
+            policy_sha256: crate::digest::file_sha256(&run_dir.join(&info.weights))?,
+            weights: weights.get(&info.pvr).map(|w| w.display().to_string()),
+            pvr: info.pvr.clone(),
+            task: info.task.clone(),
+            augmentation: info.augmentation.to_string(),
+            seed: info.seed,
+            cache_key_hash: info.cache.key_hash.clone(),
+            camera: rendering.camera,
+            image_size: rendering.image_size,
+            render: rendering.render,
+            max_steps: rendering.max_steps,
+        };
+        Ok((info, spec))
+    }
+}
+
+/// The camera, frame size, render quality and step budget of the archive the
+/// run's cache was encoded from, read from the archive's episode metadata.
+/// The cache key records camera, size and render quality too; any
+/// disagreement between the two is refused (the archive was re-recorded
+/// under the cache's feet).
+fn rendering_of(run_dir: &Path, info: &RunInfo) -> Result<Rendering> {
     let bad = |reason: String| Error::BadEvaluation {
         path: run_dir.to_path_buf(),
         reason,
@@ -115,14 +178,6 @@ pub fn prepare(run_dir: &Path, weights: &BTreeMap<String, PathBuf>) -> Result<(R
             info.cache.dir.display()
         ))
     })?;
-    if cache.manifest.key_hash != info.cache.key_hash {
-        return Err(bad(format!(
-            "trained on cache key {}, but {} now holds key {}",
-            info.cache.key_hash,
-            cache.dir.display(),
-            cache.manifest.key_hash
-        )));
-    }
     let archive_dir = &cache.manifest.source_archive;
     let archive = Archive::open(archive_dir).map_err(|error| {
         bad(format!(
@@ -168,22 +223,13 @@ pub fn prepare(run_dir: &Path, weights: &BTreeMap<String, PathBuf>) -> Result<(R
             size.0, size.1
         )));
     }
-    let weights_file = run_dir.join(&info.weights);
-    let spec = RunSpec {
-        run: run_dir.display().to_string(),
-        policy_sha256: crate::digest::file_sha256(&weights_file)?,
-        weights: weights.get(&info.pvr).map(|w| w.display().to_string()),
-        pvr: info.pvr.clone(),
-        task: info.task.clone(),
-        augmentation: info.augmentation.to_string(),
-        seed: info.seed,
-        cache_key_hash: info.cache.key_hash.clone(),
+    Ok(Rendering {
+        key_hash: cache.manifest.key_hash.clone(),
         camera: key.camera.clone(),
         image_size: size.0,
-        render: meta.render_quality.clone(),
+        render: meta.render_quality,
         max_steps: meta.max_steps,
-    };
-    Ok((info, spec))
+    })
 }
 
 /// One evaluation episode: a line of the log, a row of `episodes.parquet`.

@@ -84,6 +84,27 @@ fn entities(rrd: &Path) -> BTreeMap<String, (usize, Vec<String>)> {
     found
 }
 
+/// Runs `pvrkit inspect` of `episode` with the pixels cache, which must fail;
+/// returns its stderr.
+fn refused(archive: &Path, episode: &str, out: &Path) -> String {
+    let output = pvrkit()
+        .args([
+            "inspect",
+            "--archive",
+            &archive.display().to_string(),
+            "--cache",
+            &pixels_cache().display().to_string(),
+            "--episode",
+            episode,
+            "--out",
+            &out.display().to_string(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
 #[test]
 fn one_episode_with_two_pvrs_gives_a_recording_rerun_reads() {
     let out = scratch("inspect-one").join("episode.rrd");
@@ -167,22 +188,7 @@ fn several_episodes_go_under_their_ids() {
 #[test]
 fn an_unknown_episode_is_refused_with_ones_that_exist() {
     let out = scratch("inspect-unknown").join("none.rrd");
-    let output = pvrkit()
-        .args([
-            "inspect",
-            "--archive",
-            &tiny_archive().display().to_string(),
-            "--cache",
-            &pixels_cache().display().to_string(),
-            "--episode",
-            "drawer-open/test/7",
-            "--out",
-            &out.display().to_string(),
-        ])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(!output.status.success());
+    let stderr = refused(tiny_archive(), "drawer-open/test/7", &out);
     assert!(
         stderr.contains("drawer-open/test/7") && stderr.contains(EPISODE),
         "{stderr}"
@@ -196,22 +202,7 @@ fn a_cache_of_other_frames_is_refused() {
     let archive = scratch("inspect-other-size").join("archive");
     record_sized(&archive, "drawer-open", 0, 1, 32);
     let out = archive.with_file_name("refused.rrd");
-    let output = pvrkit()
-        .args([
-            "inspect",
-            "--archive",
-            &archive.display().to_string(),
-            "--cache",
-            &pixels_cache().display().to_string(),
-            "--episode",
-            EPISODE,
-            "--out",
-            &out.display().to_string(),
-        ])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(!output.status.success());
+    let stderr = refused(&archive, EPISODE, &out);
     assert!(
         stderr.contains("64×64") && stderr.contains("32×32") && stderr.contains("1000000.mcap"),
         "{stderr}"

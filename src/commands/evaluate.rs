@@ -69,8 +69,9 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<ExitCode> {
     let run_dirs = evaluation::find_runs(&args.runs)?;
     let mut specs = Vec::new();
     let mut checked_encoders = HashSet::new();
+    let mut preparer = evaluation::RunPreparer::default();
     for dir in &run_dirs {
-        let (info, spec) = evaluation::prepare(dir, &weights)?;
+        let (info, spec) = preparer.prepare(dir, &weights)?;
         if checked_encoders.insert((info.pvr.clone(), info.cache.key_hash.clone())) {
             let file = weights.get(&info.pvr).map(PathBuf::as_path);
             let encoder = pvrkit::encoders::load(&info.pvr, file, &candle_core::Device::Cpu)?;
