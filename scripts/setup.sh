@@ -37,11 +37,13 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "$want" > "$stamp"
 fi
 
-# 3. Rust: the release build, installed next to the venv's python, and the
-#    `pvrkit` Python module (the policy for closed-loop evaluation) built into
-#    the venv by maturin (into the same target/; the module's build recompiles
-#    much of the dependency tree, since pyo3 changes the features and flags of
-#    shared crates: a few minutes the first time, seconds after).
+# 3. Rust: the release build of the binary, installed next to the venv's python,
+#    and the `pvrkit` Python module (the policy for closed-loop evaluation). Both
+#    are plain cargo builds into the same target/ and profile, so the module's
+#    build reuses every compiled dependency of the binary's and compiles only
+#    pyo3, numpy and pvrkit itself (Cargo.toml keeps the shared crates' features
+#    the same with and without `python`); `cargo test --release` then reuses
+#    them too. maturin (pyproject.toml) still builds wheels for distribution.
 if ! command -v cargo >/dev/null 2>&1; then
   echo "error: cargo not found; install Rust (https://rustup.rs) first" >&2
   exit 1
@@ -49,7 +51,14 @@ fi
 log "building pvrkit (release)"
 cargo build --release --locked --quiet
 install -m 755 target/release/pvrkit .venv/bin/pvrkit
-log "building the pvrkit Python module (maturin, release)"
-VIRTUAL_ENV="$PWD/.venv" PATH="$PWD/.venv/bin:$PATH" \
-  .venv/bin/maturin develop --release --locked --quiet >/dev/null
+log "building the pvrkit Python module (release)"
+# pyo3 reads the interpreter to build for from PYO3_PYTHON, and links no
+# libpython when PYO3_BUILD_EXTENSION_MODULE is set (what maturin does).
+PYO3_PYTHON="$PWD/.venv/bin/python" PYO3_BUILD_EXTENSION_MODULE=1 \
+  cargo rustc --release --locked --quiet --lib --features python --crate-type cdylib
+site_packages="$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["platlib"])')"
+ext_suffix="$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_config_var("EXT_SUFFIX"))')"
+# An earlier `maturin develop` installed a package directory that would shadow the module.
+rm -rf "$site_packages/pvrkit" "$site_packages"/pvrkit-*.dist-info
+install -m 755 target/release/libpvrkit.so "$site_packages/pvrkit$ext_suffix"
 log "ready: . .venv/bin/activate, then pvrkit --help"

@@ -1,4 +1,5 @@
-//! The `pvrkit` Python module (cargo feature `python`, built by maturin):
+//! The `pvrkit` Python module (cargo feature `python`, built by `scripts/setup.sh`;
+//! `maturin build` makes a wheel):
 //!
 //! ```python
 //! import pvrkit

@@ -172,9 +172,7 @@ fn chunk_offsets(bytes: &[u8]) -> Vec<usize> {
 #[test]
 fn a_file_cut_mid_chunk_is_recovered_up_to_its_last_complete_chunk() {
     // Full-size frames, so that one episode spans several chunks.
-    let source = scratch("truncated-source").join("archive");
-    common::record_sized(&source, "drawer-open", 1, 0, 224);
-    let archive = Archive::open(&source).expect("archive");
+    let archive = Archive::open(common::full_size_archive()).expect("archive");
     let file = archive.select("drawer-open", "train").next().unwrap();
     let complete = Episode::read(&file.path).unwrap();
     let bytes = std::fs::read(&file.path).unwrap();
@@ -207,9 +205,10 @@ fn a_file_cut_mid_chunk_is_recovered_up_to_its_last_complete_chunk() {
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        !output.status.success(),
-        "validate fails on a truncated file"
+    assert_eq!(
+        output.status.code(),
+        Some(3),
+        "validate exits 3 (problems in the data) on a truncated file"
     );
     assert!(stdout.contains(&damaged.display().to_string()), "{stdout}");
     assert!(stdout.contains("truncated at byte"), "{stdout}");
@@ -274,4 +273,15 @@ fn archive_commands_name_a_missing_directory() {
         stderr.contains("/nonexistent/archive") && stderr.contains("no such directory"),
         "{stderr}"
     );
+    // validate: 1 when it cannot check at all, 2 for a usage error (3 is problems found).
+    let missing = pvrkit()
+        .args(["archive", "validate", "/nonexistent/archive"])
+        .output()
+        .unwrap();
+    assert_eq!(missing.status.code(), Some(1));
+    let usage = pvrkit()
+        .args(["archive", "validate", "--no-such-flag"])
+        .output()
+        .unwrap();
+    assert_eq!(usage.status.code(), Some(2));
 }

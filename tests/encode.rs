@@ -6,10 +6,9 @@ mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use common::{encode, pvrkit, python, run_ok, scratch, tiny_archive};
+use common::{encode, pvrkit, python, resnet_test_cache, run_ok, scratch, tiny_archive};
 use pvrkit::cache::{read_episode_file, Cache, Selection};
 
 /// Every cache file's rows, by relative path.
@@ -24,20 +23,6 @@ fn contents(cache: &Path) -> Vec<(PathBuf, pvrkit::cache::EpisodeRows)> {
             (stored.path.strip_prefix(cache).unwrap().to_path_buf(), rows)
         })
         .collect()
-}
-
-/// The tiny archive's test split through random-resnet18, uninterrupted.
-fn resnet_reference() -> &'static Path {
-    static CACHE: OnceLock<PathBuf> = OnceLock::new();
-    CACHE.get_or_init(|| {
-        let dir = scratch("encode-resnet-reference").join("cache");
-        encode(
-            &dir,
-            "random-resnet18",
-            &["--splits", "test", "--batch", "16"],
-        );
-        dir
-    })
 }
 
 #[test]
@@ -129,7 +114,7 @@ fn two_shards_make_the_same_dataset_as_one_run() {
 
 #[test]
 fn random_resnet18_features_are_512_d_and_deterministic() {
-    let reference = resnet_reference();
+    let reference = resnet_test_cache();
     let cache = Cache::open(reference).unwrap();
     assert_eq!(cache.manifest.feature_dim, 512);
     assert_eq!(cache.manifest.key.pvr, "random-resnet18");
@@ -185,7 +170,7 @@ fn a_killed_encode_resumes_to_the_same_content() {
         &["--splits", "test", "--batch", "16"],
     );
     assert!(resumed.contains("encoded"), "{resumed}");
-    assert_eq!(contents(&dir), contents(resnet_reference()));
+    assert_eq!(contents(&dir), contents(resnet_test_cache()));
     let leftovers: Vec<_> = walk(&dir)
         .into_iter()
         .filter(|p| {
@@ -355,7 +340,7 @@ fn fixture_weight_resnet50_and_vitb16_encode_the_archive() {
 fn a_truncated_episode_is_encoded_as_far_as_it_goes_or_skipped() {
     let dir = scratch("encode-truncated");
     let archive = dir.join("archive");
-    common::record_sized(&archive, "drawer-open", 1, 0, 224);
+    common::copy_dir(common::full_size_archive(), &archive);
     let file = archive.join("drawer-open/train/0.mcap");
     let bytes = std::fs::read(&file).unwrap();
     let complete = pvrkit::archive::Episode::read(&file).unwrap().steps.len();

@@ -5,11 +5,12 @@
 mod common;
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
-use std::sync::OnceLock;
 
-use common::{encode, pixels_cache, pvrkit, python, record_sized, run_ok, scratch, tiny_archive};
+use common::{
+    pixels_cache, pvrkit, python, record_sized, resnet_test_cache, run_ok, scratch, tiny_archive,
+};
 use pvrkit::cache::{Cache, Selection};
 
 const EPISODE: &str = "drawer-open/test/1000000";
@@ -17,20 +18,6 @@ const EPISODE: &str = "drawer-open/test/1000000";
 /// The rerun CLI installed with rerun-sdk, next to the venv's Python.
 fn rerun() -> Command {
     Command::new(python().with_file_name("rerun"))
-}
-
-/// The tiny archive's test split through random-resnet18, once.
-fn resnet_cache() -> &'static Path {
-    static CACHE: OnceLock<PathBuf> = OnceLock::new();
-    CACHE.get_or_init(|| {
-        let dir = scratch("inspect-resnet").join("cache");
-        encode(
-            &dir,
-            "random-resnet18",
-            &["--splits", "test", "--batch", "16"],
-        );
-        dir
-    })
 }
 
 /// Steps of `EPISODE`, from the cache.
@@ -108,7 +95,11 @@ fn refused(archive: &Path, episode: &str, out: &Path) -> String {
 #[test]
 fn one_episode_with_two_pvrs_gives_a_recording_rerun_reads() {
     let out = scratch("inspect-one").join("episode.rrd");
-    let caches = format!("{},{}", pixels_cache().display(), resnet_cache().display());
+    let caches = format!(
+        "{},{}",
+        pixels_cache().display(),
+        resnet_test_cache().display()
+    );
     let output = run_ok(pvrkit().args([
         "inspect",
         "--archive",

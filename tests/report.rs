@@ -102,25 +102,12 @@ fn the_figures_are_the_same_on_a_second_run() {
     }
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let path = entry.unwrap().path();
-        let target = to.join(path.file_name().unwrap());
-        if path.is_dir() {
-            copy_dir(&path, &target);
-        } else {
-            std::fs::copy(&path, &target).unwrap();
-        }
-    }
-}
-
 #[test]
 fn missing_parts_are_notes_not_failures() {
     // One PVR, no metrics, no evaluation: nothing to correlate or test.
     let dir = scratch("report-missing");
     let results = dir.join("results");
-    copy_dir(&fixture(), &results);
+    common::copy_dir(&fixture(), &results);
     for gone in [
         "eval",
         "metrics",
@@ -215,7 +202,7 @@ fn a_study_file_reports_its_out_directory() {
     let dir = scratch("report-study");
     let study = dir.join("study.toml");
     // `out` relative to the study file, as the study module resolves it.
-    copy_dir(&fixture(), &dir.join("results"));
+    common::copy_dir(&fixture(), &dir.join("results"));
     std::fs::write(
         &study,
         "[study]\nname = \"fixture\"\nout = \"results\"\n\

@@ -40,19 +40,6 @@ fn smallest_demo(out: &Path) -> PathBuf {
     file
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_dir(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
-}
-
 /// Every run.json under `runs`, with its modification time.
 fn finished_runs(runs: &Path) -> Vec<(PathBuf, SystemTime)> {
     let mut found = Vec::new();
@@ -97,7 +84,7 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     let dir = scratch("study-demo-smallest");
     let out = dir.join("demo");
     let study = smallest_demo(&out);
-    copy_dir(tiny_archive(), &out.join("archive"));
+    common::copy_dir(tiny_archive(), &out.join("archive"));
 
     // Start the study and kill it once training has finished some cells.
     let mut child = pvrkit()
@@ -220,4 +207,40 @@ fn a_study_file_with_a_mistake_is_refused_naming_it() {
         stderr.contains("bad.toml") && stderr.contains("tasks is empty"),
         "{stderr}"
     );
+}
+
+/// The README's paragraph on the demo quotes studies/demo.toml's numbers.
+#[test]
+fn the_readme_describes_the_demo_study_as_it_is() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let study: toml::Table = std::fs::read_to_string(root.join("studies/demo.toml"))
+        .unwrap()
+        .parse()
+        .unwrap();
+    let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
+    let number = |table: &str, key: &str| study[table][key].as_integer().unwrap();
+    let archive = &study["archive"];
+    let tasks = archive["tasks"].as_array().unwrap().len();
+    let size = number("archive", "image_size");
+    let pvrs = study["pvr"].as_array().unwrap().len();
+    let augmentations = study["train"]["augmentations"].as_array().unwrap().len();
+    let runs = pvrs * augmentations * number("train", "seeds") as usize * tasks;
+    for quoted in [
+        format!(
+            "{tasks}\ntasks, {} train + {} test episodes, {size}×{size}",
+            number("archive", "train_episodes"),
+            number("archive", "test_episodes")
+        ),
+        format!(
+            "({} seeds × {} steps)",
+            number("train", "seeds"),
+            number("train", "steps")
+        ),
+        format!("evaluates all {runs} policies"),
+    ] {
+        assert!(
+            readme.contains(&quoted),
+            "README.md no longer says {quoted:?} of studies/demo.toml"
+        );
+    }
 }

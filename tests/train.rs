@@ -65,6 +65,13 @@ fn training_lowers_the_loss_and_a_seed_fixes_the_weights() {
         "same seed, same weights"
     );
     assert_eq!(a0.info.loss_curve, b0.info.loss_curve);
+    let weights = |out: &Path| {
+        std::fs::read(seed_dir(out, Augmentation::Te, 0).join(train::WEIGHTS_FILE)).unwrap()
+    };
+    assert!(
+        weights(&first) == weights(&second),
+        "same seed, byte-identical weights file (evaluation keys on its SHA-256)"
+    );
     assert_ne!(
         a0.mlp.parameters(),
         a1.mlp.parameters(),

@@ -21,12 +21,20 @@ pub enum ArchiveCommand {
         json: Option<PathBuf>,
     },
     /// Check every episode: schemas, step continuity, image sizes, metadata,
-    /// truncation. Prints each problem with its file; exits 1 if any.
+    /// truncation. Prints each problem with its file.
+    ///
+    /// Exit status (as the mcap CLI's): 0 every file is sound, 1 pvrkit could
+    /// not do the check (e.g. no such archive), 2 usage error, 3 problems were
+    /// found in the data.
     Validate {
         /// The archive directory.
         archive: PathBuf,
     },
 }
+
+/// `archive validate`'s exit status when it found problems in the data (1 is an
+/// error of its own, 2 a usage error).
+const PROBLEMS_FOUND: u8 = 3;
 
 pub fn run(command: ArchiveCommand) -> anyhow::Result<ExitCode> {
     match command {
@@ -190,6 +198,6 @@ fn validate(root: &std::path::Path) -> anyhow::Result<ExitCode> {
             files_with_problems,
             archive.episodes.len()
         );
-        Ok(ExitCode::FAILURE)
+        Ok(ExitCode::from(PROBLEMS_FOUND))
     }
 }

@@ -240,6 +240,7 @@ impl Mlp {
             .collect::<std::result::Result<Vec<_>, _>>()
             .map_err(|e| bad_weights(path, e))?;
         let file = safetensors::serialize(views, Some(info)).map_err(|e| bad_weights(path, e))?;
+        let file = with_sorted_header(file).map_err(|e| bad_weights(path, e))?;
         crate::atomic::write_atomically(path, &file)
     }
 
@@ -287,6 +288,32 @@ impl Mlp {
             metadata,
         ))
     }
+}
+
+/// safetensors writes the header's `__metadata__` from a `HashMap`, in a random
+/// order, so the same weights gave different bytes on every save (and a retrained
+/// seed a new `policy_sha256`). The header is rewritten as JSON with its keys
+/// sorted, padded to 8 bytes as the format asks; readers find tensors by offsets.
+fn with_sorted_header(file: Vec<u8>) -> std::result::Result<Vec<u8>, String> {
+    let length_bytes: [u8; 8] = file
+        .get(..8)
+        .and_then(|bytes| bytes.try_into().ok())
+        .ok_or("shorter than its header length")?;
+    let header_end = usize::try_from(u64::from_le_bytes(length_bytes))
+        .ok()
+        .and_then(|length| length.checked_add(8))
+        .filter(|&end| end <= file.len())
+        .ok_or("header length past the end")?;
+    // serde_json's map is ordered by key (no `preserve_order` in this build).
+    let header: serde_json::Value =
+        serde_json::from_slice(&file[8..header_end]).map_err(|e| e.to_string())?;
+    let mut sorted = serde_json::to_vec(&header).map_err(|e| e.to_string())?;
+    sorted.resize(sorted.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + sorted.len() + file.len() - header_end);
+    out.extend_from_slice(&(sorted.len() as u64).to_le_bytes());
+    out.extend_from_slice(&sorted);
+    out.extend_from_slice(&file[header_end..]);
+    Ok(out)
 }
 
 fn bad_weights(path: &Path, reason: impl std::fmt::Display) -> Error {
@@ -955,6 +982,33 @@ mod tests {
         assert_eq!(read.get("seed").map(String::as_str), Some("3"));
         let (x, _) = batch(3, &mlp, 1);
         assert_eq!(loaded.predict(&x).unwrap(), mlp.predict(&x).unwrap());
+    }
+
+    #[test]
+    fn the_same_weights_and_metadata_save_to_the_same_bytes() {
+        let mlp = tiny(OutputActivation::Tanh);
+        let dir = tempfile::tempdir().unwrap();
+        // Each HashMap has its own random iteration order.
+        let metadata = || -> HashMap<String, String> {
+            (0..12)
+                .map(|k| (format!("key{k}"), format!("value{k}")))
+                .collect()
+        };
+        let (a, b) = (
+            dir.path().join("a.safetensors"),
+            dir.path().join("b.safetensors"),
+        );
+        mlp.save(&a, &metadata()).unwrap();
+        mlp.save(&b, &metadata()).unwrap();
+        assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+        let (loaded, read) = Mlp::load(&a).unwrap();
+        assert_eq!(loaded.params, mlp.params);
+        assert_eq!(read, metadata());
+        // The header stays 8-byte aligned and safetensors reads every tensor.
+        let bytes = std::fs::read(&a).unwrap();
+        let header = u64::from_le_bytes(bytes[..8].try_into().unwrap());
+        assert_eq!(header % 8, 0);
+        assert!(SafeTensors::deserialize(&bytes).is_ok());
     }
 
     #[test]

@@ -1,5 +1,5 @@
-"""The `pvrkit` Python module (cargo feature `python`; `maturin develop --release`
-builds it into the active venv): a trained policy acting from the archive's
+"""The `pvrkit` Python module (cargo feature `python`; `scripts/setup.sh` builds it
+into the project's venv): a trained policy acting from the archive's
 frames, and a cache read into numpy arrays.
 
 `Policy.encode` on each recorded frame must give the cache's features for that
@@ -16,7 +16,10 @@ import numpy as np
 import pytest
 from conftest import TASK, frames, pvrkit_binary
 
-pvrkit = pytest.importorskip("pvrkit", reason="the pvrkit module is not built: maturin develop --release")
+try:
+    import pvrkit
+except ImportError as error:  # a failure, not a skip: CI must not pass without the module
+    raise ImportError(f"the pvrkit module is not built ({error}): run bash scripts/setup.sh") from error
 
 
 def run(*args: str) -> None:
