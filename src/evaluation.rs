@@ -199,22 +199,15 @@ fn rendering_of(run_dir: &Path, info: &RunInfo) -> Result<Rendering> {
     let meta = EpisodeSummary::read(&first.path)?.meta;
     let key = &cache.manifest.key;
     let size = (meta.image_width, meta.image_height);
-    if !meta.cameras.contains(&key.camera)
-        || size != key.image_size
-        || meta.render_quality != key.render_quality
-    {
+    if let Some(mismatch) = crate::cache::Rendering::of_key(key).mismatch(&meta) {
         return Err(bad(format!(
-            "its cache was encoded from camera {} at {}x{}, render {}, but {} has cameras {} at {}x{}, \
-             render {}; re-encode the cache from this archive, or evaluate against the original archive",
+            "its cache was encoded from camera '{}' at {}×{} '{}', but {}: {mismatch}; re-encode \
+             the cache from this archive, or evaluate against the original archive",
             key.camera,
             key.image_size.0,
             key.image_size.1,
             key.render_quality,
             first.path.display(),
-            meta.cameras.join(","),
-            size.0,
-            size.1,
-            meta.render_quality
         )));
     }
     if size.0 != size.1 {

@@ -12,6 +12,7 @@ pub mod augment;
 #[cfg(feature = "python")]
 mod bindings;
 pub mod cache;
+pub mod defaults;
 pub mod digest;
 pub mod encoders;
 pub mod error;

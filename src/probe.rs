@@ -24,12 +24,13 @@ pub struct ProbeConfig {
 
 impl Default for ProbeConfig {
     fn default() -> Self {
+        use crate::defaults;
         ProbeConfig {
-            hidden: vec![256],
-            steps: 2000,
-            batch: 128,
-            lr: 1e-3,
-            seeds: vec![0, 1, 2],
+            hidden: defaults::PROBE_HIDDEN.to_vec(),
+            steps: defaults::PROBE_STEPS,
+            batch: defaults::PROBE_BATCH,
+            lr: defaults::PROBE_LR,
+            seeds: (0..defaults::PROBE_SEEDS).collect(),
         }
     }
 }

@@ -49,6 +49,19 @@ pub fn interpreter() -> Result<PathBuf> {
     })
 }
 
+/// The exit code a subcommand passes on from a finished `python -m
+/// pvrkit_collect` (`what` it was, e.g. "the Python recorder"): its own exit
+/// status (1 for one out of range), or an error if a signal killed it.
+pub fn exit_code(status: ExitStatus, what: &str) -> Result<u8> {
+    match status.code() {
+        Some(code) => Ok(u8::try_from(code).unwrap_or(1)),
+        None => Err(Error::External {
+            program: "python -m pvrkit_collect".into(),
+            reason: format!("{what} was killed by a signal ({status})"),
+        }),
+    }
+}
+
 /// Runs `python -m pvrkit_collect <args>` with the inherited terminal and
 /// returns its exit status.
 pub fn run_collect(args: &[String], envs: &[(&str, &Path)]) -> Result<ExitStatus> {

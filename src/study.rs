@@ -18,6 +18,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::augment::Augmentation;
+use crate::defaults;
 use crate::{Error, Result};
 
 /// A parsed study file; relative paths in it are resolved against the
@@ -41,9 +42,9 @@ pub struct Study {
 #[serde(deny_unknown_fields)]
 pub struct ArchiveSettings {
     pub tasks: Vec<String>,
-    #[serde(default = "default_episodes")]
+    #[serde(default = "default_train_episodes")]
     pub train_episodes: u32,
-    #[serde(default = "default_episodes")]
+    #[serde(default = "default_test_episodes")]
     pub test_episodes: u32,
     #[serde(default = "default_camera")]
     pub camera: String,
@@ -105,44 +106,48 @@ pub struct InspectSettings {
     pub episodes: Option<Vec<String>>,
 }
 
-fn default_episodes() -> u32 {
-    25
+// The study file's defaults are the subcommands' (crate::defaults).
+fn default_train_episodes() -> u32 {
+    defaults::TRAIN_EPISODES
+}
+fn default_test_episodes() -> u32 {
+    defaults::TEST_EPISODES
 }
 fn default_camera() -> String {
-    "corner".into()
+    defaults::CAMERA.into()
 }
 fn default_image_size() -> u32 {
-    224
+    defaults::IMAGE_SIZE
 }
 fn default_max_steps() -> u32 {
-    175
+    defaults::MAX_STEPS
 }
 fn default_render() -> String {
-    "default".into()
+    defaults::RENDER.into()
 }
 fn default_augmentations() -> Vec<Augmentation> {
     vec![Augmentation::None, Augmentation::Flare, Augmentation::Te]
 }
 fn default_seeds() -> u64 {
-    5
+    defaults::TRAIN_SEEDS
 }
 fn default_steps() -> usize {
-    80_000
+    defaults::TRAIN_STEPS
 }
 fn default_batch() -> usize {
-    128
+    defaults::TRAIN_BATCH
 }
 fn default_lr() -> f32 {
-    1e-4
+    defaults::TRAIN_LR
 }
 fn default_probe_seeds() -> u64 {
-    3
+    defaults::PROBE_SEEDS
 }
 fn default_probe_steps() -> usize {
-    2000
+    defaults::PROBE_STEPS
 }
 fn default_eval_episodes() -> u32 {
-    50
+    defaults::EVAL_EPISODES
 }
 
 /// The file as written; `Study` is this with paths resolved.

@@ -110,6 +110,22 @@ fn two_shards_make_the_same_dataset_as_one_run() {
         "{one}{two}"
     );
     assert_eq!(contents(&whole), contents(&sharded));
+    // Byte for byte, too: the same inputs make the same files, however the work was split.
+    let bytes = |cache: &Path| -> Vec<(PathBuf, Vec<u8>)> {
+        let mut files: Vec<_> = walk(cache)
+            .into_iter()
+            .filter(|path| path.extension().is_some_and(|ext| ext == "parquet"))
+            .map(|path| {
+                let bytes = std::fs::read(&path).unwrap();
+                (path.strip_prefix(cache).unwrap().to_path_buf(), bytes)
+            })
+            .collect();
+        files.sort();
+        files
+    };
+    let (whole_files, sharded_files) = (bytes(&whole), bytes(&sharded));
+    assert_eq!(whole_files.len(), 6);
+    assert!(whole_files == sharded_files, "cache files differ in bytes");
 }
 
 #[test]

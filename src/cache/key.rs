@@ -3,6 +3,8 @@
 
 use sha2::{Digest, Sha256};
 
+use crate::archive::EpisodeMeta;
+
 /// The parts of a cache key, as stored in `_cache.json` and in every file's
 /// Parquet key-value metadata.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -32,9 +34,98 @@ impl CacheKey {
     }
 }
 
+/// The frames a cache's features were computed from: one camera, one frame size,
+/// one render quality. `encode` holds every episode of a cache to it, `evaluate`
+/// renders a run's rollouts with it, and `inspect` shows features only next to the
+/// frames they came from; all three check an archive episode with [`Rendering::mismatch`].
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Rendering {
+    pub camera: String,
+    /// (width, height) in pixels.
+    pub image_size: (u32, u32),
+    pub render_quality: String,
+}
+
+impl Rendering {
+    /// The rendering a cache key records.
+    pub fn of_key(key: &CacheKey) -> Self {
+        Rendering {
+            camera: key.camera.clone(),
+            image_size: key.image_size,
+            render_quality: key.render_quality.clone(),
+        }
+    }
+
+    /// The rendering of `camera` in an episode with metadata `meta`.
+    pub fn of_episode(meta: &EpisodeMeta, camera: &str) -> Self {
+        Rendering {
+            camera: camera.to_string(),
+            image_size: (meta.image_width, meta.image_height),
+            render_quality: meta.render_quality.clone(),
+        }
+    }
+
+    /// How an episode's frames differ from this rendering, or `None` if the
+    /// episode has this camera at this size and render quality.
+    pub fn mismatch(&self, meta: &EpisodeMeta) -> Option<String> {
+        if !meta.cameras.contains(&self.camera) {
+            return Some(format!(
+                "it has no camera '{}' (it has {})",
+                self.camera,
+                meta.cameras.join(", ")
+            ));
+        }
+        let size = (meta.image_width, meta.image_height);
+        (size != self.image_size || meta.render_quality != self.render_quality).then(|| {
+            format!(
+                "its frames are {}×{} '{}', not {}×{} '{}'",
+                size.0,
+                size.1,
+                meta.render_quality,
+                self.image_size.0,
+                self.image_size.1,
+                self.render_quality
+            )
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn meta(cameras: &[&str], size: u32, render: &str) -> EpisodeMeta {
+        EpisodeMeta {
+            task: "drawer-open".into(),
+            env_name: "drawer-open-v3".into(),
+            split: "train".into(),
+            seed: 0,
+            cameras: cameras.iter().map(|c| c.to_string()).collect(),
+            image_width: size,
+            image_height: size,
+            max_steps: 175,
+            post_success_steps: 0,
+            render_quality: render.into(),
+            schema_version: 1,
+            all: Default::default(),
+        }
+    }
+
+    #[test]
+    fn a_rendering_names_what_an_episode_lacks() {
+        let rendering = Rendering::of_key(&key());
+        assert_eq!(rendering.mismatch(&meta(&["corner2", "corner"], 64, "default")), None);
+        let camera = rendering.mismatch(&meta(&["corner2"], 64, "default")).unwrap();
+        assert!(camera.contains("no camera 'corner'") && camera.contains("corner2"), "{camera}");
+        let size = rendering.mismatch(&meta(&["corner"], 128, "default")).unwrap();
+        assert!(size.contains("128×128 'default', not 64×64 'default'"), "{size}");
+        let quality = rendering.mismatch(&meta(&["corner"], 64, "fast")).unwrap();
+        assert!(quality.contains("'fast', not 64×64 'default'"), "{quality}");
+        assert_eq!(
+            Rendering::of_episode(&meta(&["corner"], 64, "default"), "corner"),
+            rendering
+        );
+    }
 
     fn key() -> CacheKey {
         CacheKey {

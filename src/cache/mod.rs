@@ -28,7 +28,7 @@ use parquet::schema::types::ColumnPath;
 use rayon::prelude::*;
 
 pub use crate::digest::file_sha256;
-pub use key::CacheKey;
+pub use key::{CacheKey, Rendering};
 pub use lock::{live_holder, WriterLock, LOCK_FILE};
 pub use table::{schema, EpisodeRows, ACTION_DIM, PROPRIO_DIM};
 

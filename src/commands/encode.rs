@@ -8,8 +8,8 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use clap::Args;
 use pvrkit::archive::{Archive, Episode, EpisodeFile, EpisodeSummary};
-use pvrkit::cache::{self, Cache, CacheKey, EpisodeRows, Source, WriterLock};
-use pvrkit::encoders::{self, LoadedPvr};
+use pvrkit::cache::{self, Cache, CacheKey, EpisodeRows, Rendering, Source, WriterLock};
+use pvrkit::encoders::{self, LoadedPvr, RgbImage};
 use pvrkit::Error;
 use sha2::{Digest, Sha256};
 
@@ -133,36 +133,22 @@ pub fn run(args: EncodeArgs) -> anyhow::Result<ExitCode> {
         .camera
         .clone()
         .unwrap_or_else(|| first.summary.meta.cameras[0].clone());
-    let image_size = (
-        first.summary.meta.image_width,
-        first.summary.meta.image_height,
-    );
-    let render_quality = first.summary.meta.render_quality.clone();
+    let rendering = Rendering::of_episode(&first.summary.meta, &camera);
     for episode in &planned {
-        let meta = &episode.summary.meta;
-        if !meta.cameras.contains(&camera) {
+        if let Some(mismatch) = rendering.mismatch(&episode.summary.meta) {
             bail!(
-                "{}: has no camera '{camera}' (it has {})",
+                "{}: {mismatch}; one cache holds one camera, frame size and render quality \
+                 (here those of {})",
                 episode.file.path.display(),
-                meta.cameras.join(", ")
-            );
-        }
-        if (meta.image_width, meta.image_height) != image_size
-            || meta.render_quality != render_quality
-        {
-            bail!(
-                "{}: {}x{} {} frames, but {} has {}x{} {}; one cache holds one image size and quality",
-                episode.file.path.display(),
-                meta.image_width,
-                meta.image_height,
-                meta.render_quality,
                 first.file.path.display(),
-                image_size.0,
-                image_size.1,
-                render_quality
             );
         }
     }
+    let Rendering {
+        camera,
+        image_size,
+        render_quality,
+    } = rendering;
 
     let device = device(args.cuda)?;
     let pvr = encoders::load(&args.pvr, args.weights.as_deref(), &device)?;
@@ -324,21 +310,17 @@ pub fn encode_episode(
         .position(|name| name == camera)
         .with_context(|| format!("{}: no camera '{camera}'", file.path.display()))?;
     let dim = pvr.encoder.feature_dim();
+    let camera_frames: Vec<&RgbImage> = episode
+        .steps
+        .iter()
+        .map(|r| &r.frames[camera_index])
+        .collect();
     let mut features = Vec::with_capacity(episode.steps.len() * dim);
-    for chunk in episode.steps.chunks(batch) {
-        let frames: Vec<_> = chunk
-            .iter()
-            .map(|r| r.frames[camera_index].clone())
-            .collect();
-        let output = pvr.encoder.encode(&frames)?;
-        if output.len() != frames.len() * dim {
-            bail!(
-                "encoder {} returned {} values for {} frames of dim {dim}",
-                pvr.id,
-                output.len(),
-                frames.len()
-            );
-        }
+    for start in (0..camera_frames.len()).step_by(batch) {
+        let steps = start..(start + batch).min(camera_frames.len());
+        let windows = steps.len();
+        let frames = encoders::window_frames(&camera_frames, pvr.window(), steps);
+        let output = pvr.encode(&frames)?;
         if let Some(index) = output.iter().position(|v| !v.is_finite()) {
             return Err(Error::NonFiniteFeature {
                 episode: format!("{} ({})", file.id(), file.path.display()),
@@ -348,7 +330,7 @@ pub fn encode_episode(
             .into());
         }
         features.extend_from_slice(&output);
-        on_frames(frames.len());
+        on_frames(windows);
     }
     let vector4 = |values: &[f32], what: &str, n: usize| -> anyhow::Result<[f32; 4]> {
         values.try_into().map_err(|_| {

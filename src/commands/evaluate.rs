@@ -7,6 +7,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Args;
+use pvrkit::defaults;
 use pvrkit::evaluation::{self, EpisodeRow, RunSpec, Summary};
 
 use super::{markdown_table, write_json};
@@ -28,7 +29,7 @@ pub struct EvaluateArgs {
     #[arg(long, num_args = 1.., required = true)]
     pub runs: Vec<PathBuf>,
     /// Episodes per run, on the first seeds of --split.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = defaults::EVAL_EPISODES)]
     pub episodes: u32,
     /// Seed range to evaluate on: `test` (the archive's test seeds, never
     /// trained on) or `train`.
@@ -122,21 +123,16 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<ExitCode> {
     if !rows.is_empty() {
         write_outputs(&args.out, &rows)?;
     }
-    Ok(match status.code() {
-        Some(0) => {
-            if rows.len() < specs.len() * seeds.len() {
-                anyhow::bail!(
-                    "only {} of {} episodes are in {}",
-                    rows.len(),
-                    specs.len() * seeds.len(),
-                    args.out.join(evaluation::LOG_FILE).display()
-                );
-            }
-            ExitCode::SUCCESS
-        }
-        Some(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),
-        None => anyhow::bail!("the Python evaluation was killed by a signal ({status})"),
-    })
+    let code = pvrkit::python::exit_code(status, "the Python evaluation")?;
+    if code == 0 && rows.len() < specs.len() * seeds.len() {
+        anyhow::bail!(
+            "only {} of {} episodes are in {}",
+            rows.len(),
+            specs.len() * seeds.len(),
+            args.out.join(evaluation::LOG_FILE).display()
+        );
+    }
+    Ok(ExitCode::from(code))
 }
 
 /// The log's rows for these runs (at their current weights) and seeds, one

@@ -15,7 +15,8 @@ use anyhow::{bail, Context};
 use clap::Args;
 use pvrkit::archive::{Archive, EpisodeFile, EpisodeSummary};
 use pvrkit::cache::{
-    file_sha256, read_episode_file, Cache, EpisodeRows, StoredEpisode, ACTION_DIM, PROPRIO_DIM,
+    file_sha256, read_episode_file, Cache, EpisodeRows, Rendering, StoredEpisode, ACTION_DIM,
+    PROPRIO_DIM,
 };
 
 #[derive(Args)]
@@ -142,11 +143,10 @@ pub fn run(args: InspectArgs) -> anyhow::Result<ExitCode> {
         args.out.display().to_string(),
     ];
     let status = pvrkit::python::run_collect(&collect_args, &[])?;
-    Ok(match status.code() {
-        Some(0) => ExitCode::SUCCESS,
-        Some(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),
-        None => bail!("the Python rerun writer was killed by a signal ({status})"),
-    })
+    Ok(ExitCode::from(pvrkit::python::exit_code(
+        status,
+        "the Python rerun writer",
+    )?))
 }
 
 /// The items in first-seen order, repeats dropped.
@@ -255,25 +255,15 @@ fn episode_spec(
         let key = &open.cache.manifest.key;
         // Features of another camera, frame size or render would be shown
         // next to frames they were not computed from.
-        if !meta.cameras.contains(&key.camera) {
+        if let Some(mismatch) = Rendering::of_key(key).mismatch(meta) {
             bail!(
-                "{dir}: holds features of camera '{}', but {} has only {}",
-                key.camera,
-                file.path.display(),
-                meta.cameras.join(", ")
-            );
-        }
-        if key.image_size != image_size || key.render_quality != meta.render_quality {
-            bail!(
-                "{dir}: holds features of {}×{} '{}' frames, but {} has {}×{} '{}' frames; \
+                "{dir}: holds features of camera '{}' at {}×{} '{}', but {}: {mismatch}; \
                  use a cache encoded from this archive",
+                key.camera,
                 key.image_size.0,
                 key.image_size.1,
                 key.render_quality,
                 file.path.display(),
-                image_size.0,
-                image_size.1,
-                meta.render_quality
             );
         }
         let Some(stored) = open.stored.get(&id) else {

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Args;
+use pvrkit::defaults;
 use pvrkit::cache::{Cache, Selection};
 use pvrkit::probe::{self, ProbeConfig, ProbeResult};
 
@@ -23,19 +24,19 @@ pub struct ProbeArgs {
     pub test_split: String,
     /// Number of seeds (0, 1, ..., N-1); the loss is reported as mean and
     /// spread over them.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = defaults::PROBE_SEEDS)]
     pub seeds: u64,
     /// Training steps per seed.
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = defaults::PROBE_STEPS)]
     pub steps: usize,
     /// Frames per training batch.
-    #[arg(long, default_value_t = 128)]
+    #[arg(long, default_value_t = defaults::PROBE_BATCH)]
     pub batch: usize,
     /// Adam learning rate.
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = defaults::PROBE_LR)]
     pub lr: f32,
     /// Comma-separated hidden layer widths of the probe.
-    #[arg(long, value_delimiter = ',', default_value = "256")]
+    #[arg(long, value_delimiter = ',', default_value = defaults::PROBE_HIDDEN_ARG)]
     pub hidden: Vec<usize>,
     /// Also write the numbers as JSON to this file.
     #[arg(long)]

@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, ValueEnum};
+use pvrkit::defaults;
 
 #[derive(Clone, Copy, ValueEnum)]
 pub enum RenderQuality {
@@ -29,28 +30,28 @@ pub struct RecordArgs {
     #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<String>,
     /// Successful expert demonstrations per task in `train` (seeds 0, 1, ...).
-    #[arg(long, default_value_t = 25)]
+    #[arg(long, default_value_t = defaults::TRAIN_EPISODES)]
     pub train_episodes: u32,
     /// Held-out episodes per task in `test` (seeds from 1000000).
-    #[arg(long, default_value_t = 25)]
+    #[arg(long, default_value_t = defaults::TEST_EPISODES)]
     pub test_episodes: u32,
     /// Comma-separated camera names; `corner*` cameras are flipped upright.
-    #[arg(long, value_delimiter = ',', default_value = "corner")]
+    #[arg(long, value_delimiter = ',', default_value = defaults::CAMERA)]
     pub cameras: Vec<String>,
     /// Square image size in pixels.
-    #[arg(long, default_value_t = 224)]
+    #[arg(long, default_value_t = defaults::IMAGE_SIZE)]
     pub image_size: u32,
     /// Step budget per episode.
-    #[arg(long, default_value_t = 175)]
+    #[arg(long, default_value_t = defaults::MAX_STEPS)]
     pub max_steps: u32,
     /// Steps to keep recording after the first success.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = defaults::POST_SUCCESS_STEPS)]
     pub post_success_steps: u32,
     /// Put failed expert episodes in `train` instead of `failed`.
     #[arg(long)]
     pub keep_failed: bool,
     /// Render quality, recorded in each episode's metadata.
-    #[arg(long, value_enum, default_value_t = RenderQuality::Default)]
+    #[arg(long, value_enum, default_value = defaults::RENDER)]
     pub render: RenderQuality,
     /// Worker processes [default: one per core].
     #[arg(long)]
@@ -84,10 +85,12 @@ impl RecordArgs {
             "--descriptor-set".into(),
             descriptor_set.display().to_string(),
         ];
-        if !self.tasks.is_empty() {
-            args.push("--tasks".into());
-            args.push(self.tasks.join(","));
-        }
+        args.push("--tasks".into());
+        args.push(if self.tasks.is_empty() {
+            defaults::TASKS.join(",")
+        } else {
+            self.tasks.join(",")
+        });
         if self.keep_failed {
             args.push("--keep-failed".into());
         }
@@ -102,9 +105,8 @@ impl RecordArgs {
 pub fn run(args: RecordArgs) -> anyhow::Result<ExitCode> {
     let descriptor_file = pvrkit::proto::descriptor_set_file()?;
     let status = pvrkit::python::run_collect(&args.to_collect_args(descriptor_file.path()), &[])?;
-    Ok(match status.code() {
-        Some(0) => ExitCode::SUCCESS,
-        Some(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),
-        None => anyhow::bail!("the Python recorder was killed by a signal ({status})"),
-    })
+    Ok(ExitCode::from(pvrkit::python::exit_code(
+        status,
+        "the Python recorder",
+    )?))
 }

@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use std::sync::Mutex;
 
 use clap::Args;
+use pvrkit::defaults;
 use pvrkit::augment::Augmentation;
 use pvrkit::cache::Cache;
 use pvrkit::policy::train::{self, BcRequest, Hyperparameters, SeedOutcome};
@@ -24,19 +25,19 @@ pub struct TrainArgs {
     #[arg(long, value_enum, default_value_t = Augmentation::None)]
     pub augment: Augmentation,
     /// Seeds: a range `0..5` (end excluded), `0..=4`, a list `0,3,4`, or one number.
-    #[arg(long, default_value = "0..5", value_parser = parse_seeds)]
+    #[arg(long, default_value = defaults::TRAIN_SEEDS_ARG, value_parser = parse_seeds)]
     pub seeds: Seeds,
     /// Adam steps per seed.
-    #[arg(long, default_value_t = 80_000)]
+    #[arg(long, default_value_t = defaults::TRAIN_STEPS)]
     pub steps: usize,
     /// Frames per batch, drawn uniformly (with replacement) from the train split.
-    #[arg(long, default_value_t = 128)]
+    #[arg(long, default_value_t = defaults::TRAIN_BATCH)]
     pub batch: usize,
     /// Adam learning rate.
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = defaults::TRAIN_LR)]
     pub lr: f32,
     /// A loss-curve point (mean training loss) every this many steps.
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = defaults::TRAIN_LOG_EVERY)]
     pub log_every: usize,
     /// Retrain seeds whose run directory holds a finished run with other settings.
     #[arg(long)]

@@ -27,12 +27,39 @@ pub use crate::image::RgbImage;
 use crate::{Error, Result};
 use registry::{Arch, Entry, Weights};
 
-/// A frozen image encoder.
+/// A frozen encoder: one feature per step, computed from a window of the
+/// step's frame and the ones before it (one frame for image PVRs, a frame
+/// buffer of N_f for video PVRs). Callers go through [`LoadedPvr::encode`],
+/// which checks what comes back, and build windows with [`window_frames`].
 pub trait Encoder: Send + Sync {
     fn feature_dim(&self) -> usize;
-    /// Encodes a batch of frames (one forward pass); returns row-major
-    /// `frames.len() × feature_dim` values.
+    /// Frames one feature is computed from, oldest first and the step's own
+    /// frame last: 1 for image PVRs.
+    fn window(&self) -> usize {
+        1
+    }
+    /// Encodes a batch of windows (one forward pass): `frames` holds the
+    /// windows one after the other, `window()` frames each. Returns row-major
+    /// `windows × feature_dim` values.
     fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>>;
+}
+
+/// The frames of the windows ending at each step of `steps`, one window after
+/// the other, for an encoder of `window` frames: oldest first, the step's own
+/// frame last, and before the episode's first frame padded by repeating it (the
+/// paper's frame buffer). With `window` 1 these are the steps' own frames.
+pub fn window_frames(
+    frames: &[&RgbImage],
+    window: usize,
+    steps: std::ops::Range<usize>,
+) -> Vec<RgbImage> {
+    let mut out = Vec::with_capacity(steps.len() * window);
+    for step in steps {
+        for back in (0..window).rev() {
+            out.push(frames[step.saturating_sub(back)].clone());
+        }
+    }
+    out
 }
 
 /// An encoder ready to run, with what identifies its outputs.
@@ -45,6 +72,36 @@ pub struct LoadedPvr {
     /// Everything besides the weights that affects the outputs: architecture,
     /// preprocessing, output definition, seed.
     pub preprocessing: serde_json::Value,
+}
+
+impl LoadedPvr {
+    /// Frames one feature is computed from (1 for image PVRs).
+    pub fn window(&self) -> usize {
+        self.encoder.window()
+    }
+
+    /// One feature per window of `frames` (see [`Encoder::encode`]), checked:
+    /// whole windows in, `windows × feature_dim` values out.
+    pub fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>> {
+        let (window, dim) = (self.encoder.window(), self.encoder.feature_dim());
+        if frames.len() % window != 0 {
+            return Err(Error::InvalidArgument(format!(
+                "encoder {} takes windows of {window} frames, got {} frames",
+                self.id,
+                frames.len()
+            )));
+        }
+        let windows = frames.len() / window;
+        let out = self.encoder.encode(frames)?;
+        if out.len() != windows * dim {
+            return Err(Error::InvalidArgument(format!(
+                "encoder {} returned {} values for {windows} window(s) of dimension {dim}",
+                self.id,
+                out.len(),
+            )));
+        }
+        Ok(out)
+    }
 }
 
 /// The ids of every PVR, in registry order.
@@ -265,16 +322,74 @@ impl Encoder for Network {
             let y = self.forward(&x)?;
             y.to_dtype(DType::F32)?.flatten_all()?.to_vec1()
         };
-        let out = run().map_err(|e| model_error(&self.id, "forward pass", e))?;
-        if out.len() != frames.len() * self.dim {
-            return Err(Error::InvalidArgument(format!(
-                "encoder {} returned {} values for {} frames of dimension {}",
-                self.id,
-                out.len(),
-                frames.len(),
-                self.dim
-            )));
+        run().map_err(|e| model_error(&self.id, "forward pass", e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(value: u8) -> RgbImage {
+        RgbImage {
+            width: 1,
+            height: 1,
+            data: vec![value; 3],
         }
-        Ok(out)
+    }
+
+    #[test]
+    fn windows_end_at_their_step_and_repeat_the_first_frame_before_the_episode() {
+        let frames: Vec<RgbImage> = (0..4).map(frame).collect();
+        let refs: Vec<&RgbImage> = frames.iter().collect();
+        let values = |window, steps| -> Vec<u8> {
+            window_frames(&refs, window, steps)
+                .iter()
+                .map(|f| f.data[0])
+                .collect()
+        };
+        assert_eq!(values(1, 0..4), [0, 1, 2, 3]);
+        assert_eq!(values(3, 0..4), [0, 0, 0, 0, 0, 1, 0, 1, 2, 1, 2, 3]);
+        assert_eq!(values(2, 2..3), [1, 2]);
+    }
+
+    /// An encoder of 2-frame windows that returns one value too few.
+    struct Broken;
+    impl Encoder for Broken {
+        fn feature_dim(&self) -> usize {
+            4
+        }
+        fn window(&self) -> usize {
+            2
+        }
+        fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>> {
+            Ok(vec![0.0; frames.len() / 2 * 4 - 1])
+        }
+    }
+
+    #[test]
+    fn a_loaded_pvr_checks_whole_windows_in_and_one_feature_per_window_out() {
+        let pvr = LoadedPvr {
+            id: "broken".into(),
+            encoder: Box::new(Broken),
+            weights_sha256: None,
+            weights_path: None,
+            preprocessing: serde_json::Value::Null,
+        };
+        let frames: Vec<RgbImage> = (0..4).map(frame).collect();
+        let short = pvr.encode(&frames).unwrap_err().to_string();
+        assert!(short.contains("returned 7 values for 2 window(s) of dimension 4"), "{short}");
+        let partial = pvr.encode(&frames[..3]).unwrap_err().to_string();
+        assert!(partial.contains("windows of 2 frames, got 3"), "{partial}");
+
+        let pixels = load("pixels", None, &Device::Cpu).unwrap();
+        let frames: Vec<RgbImage> = (0..2u8)
+            .map(|v| RgbImage {
+                width: 64,
+                height: 64,
+                data: vec![v; 64 * 64 * 3],
+            })
+            .collect();
+        assert_eq!(pixels.encode(&frames).unwrap().len(), 2 * 32 * 32 * 3);
     }
 }

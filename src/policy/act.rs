@@ -47,6 +47,15 @@ impl ImagePolicy {
         let run = Run::load(run_dir)?;
         let pvr = encoders::load(&run.info.pvr, weights, &Device::Cpu)?;
         check_encoder(run_dir, &run.info.cache.key, &pvr)?;
+        if pvr.window() != 1 {
+            // Acting needs the frame buffer `encode` builds with `window_frames`.
+            return Err(Error::InvalidArgument(format!(
+                "{}: {} encodes windows of {} frames; acting with a frame buffer is not built yet",
+                run_dir.display(),
+                pvr.id,
+                pvr.window()
+            )));
+        }
         Ok(ImagePolicy {
             pvr,
             policy: FeaturePolicy::new(run),
@@ -60,7 +69,7 @@ impl ImagePolicy {
 
     /// The PVR features of one frame.
     pub fn encode(&self, image: &RgbImage) -> Result<Vec<f32>> {
-        let features = self.pvr.encoder.encode(std::slice::from_ref(image))?;
+        let features = self.pvr.encode(std::slice::from_ref(image))?;
         if let Some(index) = features.iter().position(|v| !v.is_finite()) {
             return Err(Error::NonFiniteFeature {
                 episode: format!("policy {}", self.policy.run.dir.display()),

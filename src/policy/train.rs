@@ -43,9 +43,9 @@ impl Hyperparameters {
     /// The paper's: LayerNorm → 512 → 256 → 128 → tanh, Adam 1e-4, batch 128, 80K steps.
     pub fn paper() -> Self {
         Hyperparameters {
-            steps: 80_000,
-            batch: 128,
-            lr: 1e-4,
+            steps: crate::defaults::TRAIN_STEPS,
+            batch: crate::defaults::TRAIN_BATCH,
+            lr: crate::defaults::TRAIN_LR,
             hidden: vec![512, 256, 128],
             output_activation: OutputActivation::Tanh,
             sampling: Sampling::Uniform,
@@ -55,7 +55,7 @@ impl Hyperparameters {
             weight_decay: 0.0,
             loss: "mse (fixed-std Gaussian, sigma 0.1: the NLL is the MSE up to constants)".into(),
             init: "orthogonal weights, zero biases, LayerNorm 1/0 (PVM-Robotics)".into(),
-            log_every: 200,
+            log_every: crate::defaults::TRAIN_LOG_EVERY,
         }
     }
 

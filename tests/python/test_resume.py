@@ -20,6 +20,9 @@ from mcap_protobuf.decoder import DecoderFactory
 
 # Test episodes are always kept, and 30 steps are enough here.
 SHORT = dict(train_episodes=0, max_steps=30)
+#: Episodes of a recording that is interrupted: enough that it is still running
+#: seconds after its first file appears, however busy the machine is.
+INTERRUPTED = 12
 
 
 def complete_files(archive):
@@ -74,24 +77,24 @@ def wait_for_first_file(out, process, timeout=60.0):
 
 
 def test_killed_recorder_leaves_complete_files(tmp_path, descriptor_set):
-    options = dict(test_episodes=6, **SHORT)
+    options = dict(test_episodes=INTERRUPTED, **SHORT)
     process = start(tmp_path, descriptor_set, **options)
     wait_for_first_file(tmp_path, process)
     os.killpg(process.pid, signal.SIGKILL)
     process.communicate()
     survivors = complete_files(tmp_path)
-    assert 1 <= len(survivors) < 6
+    assert 1 <= len(survivors) < INTERRUPTED
     for path in survivors:
         assert_complete(path)
 
     result = record(tmp_path, descriptor_set, **options)
     assert f"({len(survivors)} already complete, skipped)" in result.stderr
-    assert len(complete_files(tmp_path)) == 6
+    assert len(complete_files(tmp_path)) == INTERRUPTED
     assert not list(tmp_path.rglob("*.partial"))
 
 
 def test_ctrl_c_exits_cleanly(tmp_path, descriptor_set):
-    process = start(tmp_path, descriptor_set, test_episodes=6, **SHORT)
+    process = start(tmp_path, descriptor_set, test_episodes=INTERRUPTED, **SHORT)
     wait_for_first_file(tmp_path, process)
     os.killpg(process.pid, signal.SIGINT)  # what a terminal sends the whole job
     _, stderr = process.communicate(timeout=30)

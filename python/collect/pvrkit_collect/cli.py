@@ -50,32 +50,35 @@ def _positive(value: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .tasks import METAWORLD_MAX_PATH_LENGTH, PAPER_TASKS
+    from .tasks import METAWORLD_MAX_PATH_LENGTH
 
     parser = _Parser(prog="python -m pvrkit_collect", description="pvrkit's MetaWorld recorder (see data/README.md).")
     parser.add_argument("--version", action="version", version=f"pvrkit-collect {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
+    # No defaults here: `pvrkit record` passes every setting, its defaults written
+    # once in Rust (src/defaults.rs).
     record = commands.add_parser("record", help="record expert episodes into an MCAP archive")
     record.add_argument("--out", required=True, type=Path, help="archive directory (created if missing)")
     record.add_argument(
-        "--tasks",
-        type=_comma_list,
-        default=list(PAPER_TASKS),
-        help="comma-separated MetaWorld v3 task names without -v3 (default: the paper's ten)",
+        "--tasks", required=True, type=_comma_list, help="comma-separated MetaWorld v3 task names without -v3"
     )
-    record.add_argument("--train-episodes", type=_non_negative, default=25, help="successful train episodes per task")
-    record.add_argument("--test-episodes", type=_non_negative, default=25, help="test episodes per task")
-    record.add_argument("--cameras", type=_comma_list, default=["corner"], help="comma-separated camera names")
-    record.add_argument("--image-size", type=_positive, default=224, help="square frame size in pixels")
+    record.add_argument(
+        "--train-episodes", required=True, type=_non_negative, help="successful train episodes per task"
+    )
+    record.add_argument("--test-episodes", required=True, type=_non_negative, help="test episodes per task")
+    record.add_argument("--cameras", required=True, type=_comma_list, help="comma-separated camera names")
+    record.add_argument("--image-size", required=True, type=_positive, help="square frame size in pixels")
     record.add_argument(
         "--max-steps",
+        required=True,
         type=_positive,
-        default=175,
         help=f"step budget per episode (at most {METAWORLD_MAX_PATH_LENGTH}, MetaWorld's limit)",
     )
-    record.add_argument("--post-success-steps", type=_non_negative, default=0, help="steps kept after the first success")
-    record.add_argument("--render", choices=QUALITIES, default="default", help="render quality")
+    record.add_argument(
+        "--post-success-steps", required=True, type=_non_negative, help="steps kept after the first success"
+    )
+    record.add_argument("--render", required=True, choices=QUALITIES, help="render quality")
     record.add_argument(
         "--descriptor-set",
         required=True,

@@ -12,20 +12,6 @@ from functools import lru_cache
 
 from .errors import UsageError
 
-#: The paper's ten MetaWorld tasks, the default of `--tasks`.
-PAPER_TASKS = (
-    "assembly",
-    "coffee-pull",
-    "button-press-wall",
-    "pick-place-wall",
-    "bin-picking",
-    "drawer-open",
-    "peg-insert-side",
-    "shelf-place",
-    "disassemble",
-    "box-close",
-)
-
 #: MetaWorld raises once an env has taken this many steps without a reset.
 METAWORLD_MAX_PATH_LENGTH = 500
 

@@ -1,0 +1,73 @@
+//! Every default of the paper's setting, written once: the subcommands' `--help`
+//! defaults, the study file's defaults and the training recipe all read them from
+//! here, and the Python recorder receives them on its command line (it has none of
+//! its own).
+
+/// The paper's ten MetaWorld tasks (v3 names, without `-v3`).
+pub const TASKS: [&str; 10] = [
+    "assembly",
+    "coffee-pull",
+    "button-press-wall",
+    "pick-place-wall",
+    "bin-picking",
+    "drawer-open",
+    "peg-insert-side",
+    "shelf-place",
+    "disassemble",
+    "box-close",
+];
+/// Successful expert demonstrations per task (`train` split).
+pub const TRAIN_EPISODES: u32 = 25;
+/// Held-out episodes per task (`test` split).
+pub const TEST_EPISODES: u32 = 25;
+/// The camera the paper's frames come from.
+pub const CAMERA: &str = "corner";
+/// Square frame size in pixels.
+pub const IMAGE_SIZE: u32 = 224;
+/// Step budget of an episode, recorded and in closed loop.
+pub const MAX_STEPS: u32 = 175;
+/// Steps recorded after the first success.
+pub const POST_SUCCESS_STEPS: u32 = 0;
+/// Render quality: MetaWorld's own rendering.
+pub const RENDER: &str = "default";
+
+/// BC training: Adam steps per seed.
+pub const TRAIN_STEPS: usize = 80_000;
+/// BC training: frames per batch.
+pub const TRAIN_BATCH: usize = 128;
+/// BC training: Adam learning rate.
+pub const TRAIN_LR: f32 = 1e-4;
+/// BC training: seeds 0..TRAIN_SEEDS per condition.
+pub const TRAIN_SEEDS: u64 = 5;
+/// `--seeds` of `pvrkit train` spelled as it parses (the same seeds as `TRAIN_SEEDS`).
+pub const TRAIN_SEEDS_ARG: &str = "0..5";
+/// BC training: a loss-curve point every this many steps.
+pub const TRAIN_LOG_EVERY: usize = 200;
+
+/// Task-progression probe: seeds 0..PROBE_SEEDS (the paper does not say; see `--help`).
+pub const PROBE_SEEDS: u64 = 3;
+/// Task-progression probe: Adam steps per seed.
+pub const PROBE_STEPS: usize = 2000;
+/// Task-progression probe: frames per batch.
+pub const PROBE_BATCH: usize = 128;
+/// Task-progression probe: Adam learning rate.
+pub const PROBE_LR: f32 = 1e-3;
+/// Task-progression probe: hidden layer widths.
+pub const PROBE_HIDDEN: &[usize] = &[256];
+/// `--hidden` of `pvrkit probe` spelled as it parses (the same as `PROBE_HIDDEN`).
+pub const PROBE_HIDDEN_ARG: &str = "256";
+
+/// Closed-loop evaluation: episodes per run, on the test seeds.
+pub const EVAL_EPISODES: u32 = 50;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_spelled_out_arguments_say_the_same_as_the_numbers() {
+        assert_eq!(TRAIN_SEEDS_ARG, format!("0..{TRAIN_SEEDS}"));
+        let hidden: Vec<String> = PROBE_HIDDEN.iter().map(usize::to_string).collect();
+        assert_eq!(PROBE_HIDDEN_ARG, hidden.join(","));
+    }
+}
