@@ -8,7 +8,9 @@
 #   bash bench/ci_bench.sh cd957a3 HEAD        # a baseline, then this one (docs/BENCHMARKS.md)
 #
 # Prints one row per revision: pip, binary, Python module, test build, tests, total
-# (seconds, read off the set-up's and test script's own progress lines).
+# (wall seconds, read off the set-up's and test script's own progress lines), and
+# the CPU seconds (user + system) of the whole run, which a busy machine inflates
+# far less than wall time.
 set -euo pipefail
 repo="$(cd "$(dirname "$0")/.." && pwd)"
 work="${BENCH_DIR:-/tmp/pvrkit-ci-bench}"
@@ -54,6 +56,7 @@ for rev in "$@"; do
   echo "== $sha: CI=true bash .ci/run in $dir (log: $log)" >&2
   status=0
   ( cd "$dir" && CI=true CARGO_HOME="$work/cargo-home-$sha" PATH="$HOME/.cargo/bin:$PATH" \
-      PIP_NO_CACHE_DIR=1 bash .ci/run < /dev/null 2>&1 ) | stamp > "$log" || status=$?
-  echo "$sha (exit $status): $(steps "$log")"
+      PIP_NO_CACHE_DIR=1 /usr/bin/time -f "cpu %U user %S system" -o "$work/$sha.cpu" \
+      bash .ci/run < /dev/null 2>&1 ) | stamp > "$log" || status=$?
+  echo "$sha (exit $status): $(steps "$log") | $(cat "$work/$sha.cpu") (uptime: $(uptime | sed 's/.*load/load/'))"
 done

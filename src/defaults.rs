@@ -31,6 +31,13 @@ pub const POST_SUCCESS_STEPS: u32 = 0;
 /// Render quality: MetaWorld's own rendering.
 pub const RENDER: &str = "default";
 
+/// Encoding: frames (windows) per forward pass.
+pub const ENCODE_BATCH: usize = 32;
+/// Encoding: the splits a cache holds.
+pub const ENCODE_SPLITS: &[&str] = &["train", "test"];
+/// `--splits` of `pvrkit encode` spelled as it parses (the same as `ENCODE_SPLITS`).
+pub const ENCODE_SPLITS_ARG: &str = "train,test";
+
 /// BC training: Adam steps per seed.
 pub const TRAIN_STEPS: usize = 80_000;
 /// BC training: frames per batch.
@@ -67,6 +74,7 @@ mod tests {
     #[test]
     fn the_spelled_out_arguments_say_the_same_as_the_numbers() {
         assert_eq!(TRAIN_SEEDS_ARG, format!("0..{TRAIN_SEEDS}"));
+        assert_eq!(ENCODE_SPLITS_ARG, ENCODE_SPLITS.join(","));
         let hidden: Vec<String> = PROBE_HIDDEN.iter().map(usize::to_string).collect();
         assert_eq!(PROBE_HIDDEN_ARG, hidden.join(","));
     }

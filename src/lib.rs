@@ -14,6 +14,7 @@ mod bindings;
 pub mod cache;
 pub mod defaults;
 pub mod digest;
+pub mod encode;
 pub mod encoders;
 pub mod error;
 pub mod evaluation;

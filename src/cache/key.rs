@@ -114,11 +114,24 @@ mod tests {
     #[test]
     fn a_rendering_names_what_an_episode_lacks() {
         let rendering = Rendering::of_key(&key());
-        assert_eq!(rendering.mismatch(&meta(&["corner2", "corner"], 64, "default")), None);
-        let camera = rendering.mismatch(&meta(&["corner2"], 64, "default")).unwrap();
-        assert!(camera.contains("no camera 'corner'") && camera.contains("corner2"), "{camera}");
-        let size = rendering.mismatch(&meta(&["corner"], 128, "default")).unwrap();
-        assert!(size.contains("128×128 'default', not 64×64 'default'"), "{size}");
+        assert_eq!(
+            rendering.mismatch(&meta(&["corner2", "corner"], 64, "default")),
+            None
+        );
+        let camera = rendering
+            .mismatch(&meta(&["corner2"], 64, "default"))
+            .unwrap();
+        assert!(
+            camera.contains("no camera 'corner'") && camera.contains("corner2"),
+            "{camera}"
+        );
+        let size = rendering
+            .mismatch(&meta(&["corner"], 128, "default"))
+            .unwrap();
+        assert!(
+            size.contains("128×128 'default', not 64×64 'default'"),
+            "{size}"
+        );
         let quality = rendering.mismatch(&meta(&["corner"], 64, "fast")).unwrap();
         assert!(quality.contains("'fast', not 64×64 'default'"), "{quality}");
         assert_eq!(

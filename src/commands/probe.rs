@@ -5,8 +5,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Args;
-use pvrkit::defaults;
 use pvrkit::cache::{Cache, Selection};
+use pvrkit::defaults;
 use pvrkit::probe::{self, ProbeConfig, ProbeResult};
 
 use super::{markdown_table, progress, write_json, CacheProvenance};

@@ -14,6 +14,7 @@ use std::process::ExitCode;
 use anyhow::{bail, Context};
 use clap::{Args, FromArgMatches, Subcommand};
 use pvrkit::cache::{live_holder, WriterLock};
+use pvrkit::encode::EncodeRequest;
 use pvrkit::study::{up_to_date, Study, LOCK_FILE, STAGE_FILE};
 
 use super::markdown_table;
@@ -158,24 +159,12 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
     for pvr in &study.pvrs {
         let cache = study.cache_dir(&pvr.id);
         announce(&out, &format!("encode {}", pvr.id));
-        let mut encode = vec![
-            "--archive".into(),
-            path(&archive),
-            "--pvr".into(),
-            pvr.id.clone(),
-            "--camera".into(),
-            settings.camera.clone(),
-            "--cache".into(),
-            path(&cache),
-        ];
-        if let Some(weights) = &pvr.weights {
-            encode.extend(["--weights".into(), path(weights)]);
-        }
-        stage(
-            &out,
-            "encode",
-            super::encode::run(subcommand_args("encode", encode)?),
-        )?;
+        let request = EncodeRequest {
+            weights: pvr.weights.clone(),
+            camera: Some(settings.camera.clone()),
+            ..EncodeRequest::new(archive.clone(), &pvr.id, cache)
+        };
+        stage(&out, "encode", super::encode::run_request(request))?;
     }
     if until == Stage::Encode {
         return Ok(ExitCode::SUCCESS);

@@ -6,9 +6,9 @@ use std::process::ExitCode;
 use std::sync::Mutex;
 
 use clap::Args;
-use pvrkit::defaults;
 use pvrkit::augment::Augmentation;
 use pvrkit::cache::Cache;
+use pvrkit::defaults;
 use pvrkit::policy::train::{self, BcRequest, Hyperparameters, SeedOutcome};
 
 use super::progress;

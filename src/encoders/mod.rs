@@ -378,7 +378,10 @@ mod tests {
         };
         let frames: Vec<RgbImage> = (0..4).map(frame).collect();
         let short = pvr.encode(&frames).unwrap_err().to_string();
-        assert!(short.contains("returned 7 values for 2 window(s) of dimension 4"), "{short}");
+        assert!(
+            short.contains("returned 7 values for 2 window(s) of dimension 4"),
+            "{short}"
+        );
         let partial = pvr.encode(&frames[..3]).unwrap_err().to_string();
         assert!(partial.contains("windows of 2 frames, got 3"), "{partial}");
 

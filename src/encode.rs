@@ -1,0 +1,409 @@
+//! The encode stage (`pvrkit encode`): an archive's frames through one frozen
+//! PVR into its feature cache, as a typed request → plan → execute, so the CLI,
+//! the study runner and any scheduler call the same code.
+//!
+//! [`plan`] reads the archive's metadata, checks that the selected episodes share
+//! one rendering (camera, frame size, render quality), loads the encoder, opens or
+//! creates the cache for that key and takes its one-writer lock. [`execute`]
+//! encodes the episodes whose source file is new or changed (each source's SHA-256
+//! is stored with its features) and writes each one atomically, so a killed run
+//! loses at most the episode in flight.
+
+use std::collections::{HashMap, HashSet};
+use std::path::PathBuf;
+use std::time::Instant;
+
+use sha2::{Digest, Sha256};
+
+use crate::archive::{Archive, Episode, EpisodeFile, EpisodeSummary};
+use crate::cache::{self, Cache, CacheKey, EpisodeRows, Rendering, Source, WriterLock};
+use crate::encoders::{self, LoadedPvr, RgbImage};
+use crate::{defaults, Error, Result};
+
+/// What to encode, with what, into which cache.
+#[derive(Clone, Debug)]
+pub struct EncodeRequest {
+    pub archive: PathBuf,
+    /// PVR registry id.
+    pub pvr: String,
+    /// Weights file; `None`: as [`encoders::load`] finds it.
+    pub weights: Option<PathBuf>,
+    /// Camera whose frames to encode; `None`: the archive's first camera.
+    pub camera: Option<String>,
+    /// Windows per forward pass.
+    pub batch: usize,
+    /// Only shard K of N (1-based): episodes are split by a hash of their id.
+    pub shard: Option<(u64, u64)>,
+    pub splits: Vec<String>,
+    /// Tasks to encode; empty: every task of the archive.
+    pub tasks: Vec<String>,
+    /// Skip cut-off archive files instead of encoding the steps they still hold.
+    pub skip_damaged: bool,
+    /// Run the encoder on the first CUDA GPU.
+    pub cuda: bool,
+    pub cache: PathBuf,
+}
+
+/// An episode to encode unless its cached features are from the same file.
+struct Planned {
+    file: EpisodeFile,
+    summary: EpisodeSummary,
+}
+
+impl Planned {
+    fn steps(&self) -> u64 {
+        self.summary
+            .outcome
+            .as_ref()
+            .map_or(0, |outcome| u64::from(outcome.length))
+    }
+}
+
+/// A checked request: the encoder loaded, the cache opened and locked.
+pub struct Plan {
+    request: EncodeRequest,
+    episodes: Vec<Planned>,
+    camera: String,
+    pub pvr: LoadedPvr,
+    pub cache: Cache,
+    /// Steps of the planned episodes, as their metadata says (for progress).
+    pub total_steps: u64,
+    _lock: WriterLock,
+}
+
+/// What [`execute`] reports as it goes.
+pub trait Observer {
+    /// `steps` more steps are done (encoded, or found unchanged).
+    fn steps_done(&mut self, steps: u64);
+    /// Something the user should know that does not stop the run.
+    fn warning(&mut self, message: String);
+}
+
+/// What a run did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Outcome {
+    pub encoded: usize,
+    pub unchanged: usize,
+    pub skipped: usize,
+    pub frames: u64,
+    /// Bytes of the cache files written.
+    pub bytes: u64,
+    pub seconds: f64,
+    /// Cached episodes of this selection that the archive no longer holds (kept).
+    pub leftover: Vec<String>,
+}
+
+/// The shard (1-based) an episode belongs to among `shards`.
+pub fn shard_of(episode_id: &str, shards: u64) -> u64 {
+    let digest = Sha256::digest(episode_id.as_bytes());
+    let mut first = [0u8; 8];
+    first.copy_from_slice(&digest[..8]);
+    u64::from_le_bytes(first) % shards + 1
+}
+
+fn device(cuda: bool) -> Result<candle_core::Device> {
+    if cuda {
+        candle_core::Device::new_cuda(0).map_err(|error| {
+            Error::InvalidArgument(format!(
+                "--cuda: no CUDA device (is this a build with `--features cuda`?): {error}"
+            ))
+        })
+    } else {
+        Ok(candle_core::Device::Cpu)
+    }
+}
+
+impl EncodeRequest {
+    /// Every episode of `archive` through `pvr` into `cache`, with the defaults
+    /// of `pvrkit encode` for the rest.
+    pub fn new(archive: PathBuf, pvr: &str, cache: PathBuf) -> Self {
+        EncodeRequest {
+            archive,
+            pvr: pvr.to_string(),
+            weights: None,
+            camera: None,
+            batch: defaults::ENCODE_BATCH,
+            shard: None,
+            splits: defaults::ENCODE_SPLITS
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            tasks: Vec::new(),
+            skip_damaged: false,
+            cuda: false,
+            cache,
+        }
+    }
+
+    /// Whether an episode id belongs to the tasks, splits and shard asked for.
+    fn selects(&self, id: &str, task: &str, split: &str) -> bool {
+        self.splits.iter().any(|s| s == split)
+            && (self.tasks.is_empty() || self.tasks.iter().any(|t| t == task))
+            && self.shard.is_none_or(|(k, n)| shard_of(id, n) == k)
+    }
+}
+
+/// Checks the request against the archive, loads the encoder and opens the cache.
+pub fn plan(request: EncodeRequest) -> Result<Plan> {
+    if request.batch == 0 {
+        return Err(Error::InvalidArgument("--batch must be at least 1".into()));
+    }
+    let archive = Archive::open(&request.archive)?;
+    if let Some(unknown) = request.tasks.iter().find(|t| !archive.tasks().contains(t)) {
+        return Err(Error::InvalidArgument(format!(
+            "{}: no task '{unknown}' in this archive (it has {})",
+            archive.root.display(),
+            archive.tasks().join(", ")
+        )));
+    }
+    let mut episodes = Vec::new();
+    for file in &archive.episodes {
+        if request.selects(&file.id(), &file.task, &file.split) {
+            let summary = EpisodeSummary::read(&file.path)?;
+            episodes.push(Planned {
+                file: file.clone(),
+                summary,
+            });
+        }
+    }
+    let Some(first) = episodes.first() else {
+        return Err(Error::InvalidArgument(format!(
+            "{}: no episode in split(s) {}{}",
+            archive.root.display(),
+            request.splits.join(","),
+            request
+                .shard
+                .map(|(k, n)| format!(" of shard {k}/{n}"))
+                .unwrap_or_default()
+        )));
+    };
+    let camera = request
+        .camera
+        .clone()
+        .unwrap_or_else(|| first.summary.meta.cameras[0].clone());
+    let rendering = Rendering::of_episode(&first.summary.meta, &camera);
+    for episode in &episodes {
+        if let Some(mismatch) = rendering.mismatch(&episode.summary.meta) {
+            return Err(Error::BadEpisode {
+                path: episode.file.path.clone(),
+                reason: format!(
+                    "{mismatch}; one cache holds one camera, frame size and render quality \
+                     (here those of {})",
+                    first.file.path.display()
+                ),
+            });
+        }
+    }
+
+    let pvr = encoders::load(
+        &request.pvr,
+        request.weights.as_deref(),
+        &device(request.cuda)?,
+    )?;
+    let key = CacheKey {
+        pvr: pvr.id.clone(),
+        weights_sha256: pvr.weights_sha256.clone(),
+        preprocessing: pvr.preprocessing.clone(),
+        camera: rendering.camera,
+        image_size: rendering.image_size,
+        render_quality: rendering.render_quality,
+    };
+    let cache = Cache::open_or_create(
+        &request.cache,
+        &key,
+        pvr.encoder.feature_dim(),
+        &archive.root,
+    )?;
+    let lock = WriterLock::acquire(&cache.dir)?;
+    let total_steps = episodes.iter().map(Planned::steps).sum();
+    Ok(Plan {
+        camera: key.camera,
+        request,
+        episodes,
+        pvr,
+        cache,
+        total_steps,
+        _lock: lock,
+    })
+}
+
+/// Encodes every planned episode whose cached features are missing or from
+/// another version of its file.
+pub fn execute(plan: Plan, observer: &mut dyn Observer) -> Result<Outcome> {
+    let stored = plan.cache.stored()?;
+    let stored: HashMap<String, &cache::StoredEpisode> = cache::stored_by_id(&stored);
+    let started = Instant::now();
+    let mut outcome = Outcome {
+        encoded: 0,
+        unchanged: 0,
+        skipped: 0,
+        frames: 0,
+        bytes: 0,
+        seconds: 0.0,
+        leftover: Vec::new(),
+    };
+    for episode in &plan.episodes {
+        let id = episode.file.id();
+        let path = &episode.file.path;
+        let sha256 = cache::file_sha256(path)?;
+        if stored
+            .get(&id)
+            .is_some_and(|s| s.source_sha256.as_deref() == Some(sha256.as_str()))
+        {
+            outcome.unchanged += 1;
+            observer.steps_done(episode.steps());
+            continue;
+        }
+        let read = Episode::read(path)?;
+        if let Some(truncation) = &read.truncation {
+            if plan.request.skip_damaged {
+                observer.warning(format!(
+                    "warning: {}: cut off at byte {}; skipped (--skip-damaged)",
+                    path.display(),
+                    truncation.offset
+                ));
+                outcome.skipped += 1;
+                continue;
+            }
+            observer.warning(format!(
+                "warning: {}: cut off at byte {}; encoding the {} step(s) it still holds",
+                path.display(),
+                truncation.offset,
+                truncation.steps_recovered
+            ));
+        }
+        if read.steps.is_empty() {
+            observer.warning(format!(
+                "warning: {}: no complete step; skipped",
+                path.display()
+            ));
+            outcome.skipped += 1;
+            continue;
+        }
+        let rows = encode_episode(
+            &plan.pvr,
+            &read,
+            &episode.file,
+            &plan.camera,
+            plan.request.batch,
+            &mut |steps| observer.steps_done(steps as u64),
+        )?;
+        outcome.bytes += plan.cache.write_episode(
+            &rows,
+            &Source {
+                sha256,
+                truncated: read.truncation.is_some(),
+            },
+        )?;
+        outcome.frames += rows.len() as u64;
+        outcome.encoded += 1;
+    }
+    outcome.seconds = started.elapsed().as_secs_f64();
+    let planned: HashSet<String> = plan.episodes.iter().map(|p| p.file.id()).collect();
+    outcome.leftover = stored
+        .keys()
+        .filter(|id| !planned.contains(*id))
+        .filter(|id| {
+            let mut parts = id.split('/');
+            let (task, split) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
+            plan.request.selects(id, task, split)
+        })
+        .cloned()
+        .collect();
+    outcome.leftover.sort();
+    Ok(outcome)
+}
+
+/// Runs every step of one camera through the encoder, a batch of windows at a
+/// time, into the episode's cache rows.
+pub fn encode_episode(
+    pvr: &LoadedPvr,
+    episode: &Episode,
+    file: &EpisodeFile,
+    camera: &str,
+    batch: usize,
+    on_steps: &mut dyn FnMut(usize),
+) -> Result<EpisodeRows> {
+    let bad = |reason: String| Error::BadEpisode {
+        path: file.path.clone(),
+        reason,
+    };
+    let camera_index = episode
+        .meta
+        .cameras
+        .iter()
+        .position(|name| name == camera)
+        .ok_or_else(|| bad(format!("no camera '{camera}'")))?;
+    let dim = pvr.encoder.feature_dim();
+    let camera_frames: Vec<&RgbImage> = episode
+        .steps
+        .iter()
+        .map(|r| &r.frames[camera_index])
+        .collect();
+    let mut features = Vec::with_capacity(episode.steps.len() * dim);
+    // `plan` refuses a batch of 0.
+    let batch = batch.max(1);
+    for start in (0..camera_frames.len()).step_by(batch) {
+        let steps = start..(start + batch).min(camera_frames.len());
+        let windows = steps.len();
+        let frames = encoders::window_frames(&camera_frames, pvr.window(), steps);
+        let output = pvr.encode(&frames)?;
+        if let Some(index) = output.iter().position(|v| !v.is_finite()) {
+            return Err(Error::NonFiniteFeature {
+                episode: format!("{} ({})", file.id(), file.path.display()),
+                step: features.len() / dim + index / dim,
+                index: index % dim,
+            });
+        }
+        features.extend_from_slice(&output);
+        on_steps(windows);
+    }
+    let vector4 = |values: &[f32], what: &str, n: usize| -> Result<[f32; 4]> {
+        values.try_into().map_err(|_| {
+            bad(format!(
+                "step {n}: {what} has {} values, expected 4",
+                values.len()
+            ))
+        })
+    };
+    let mut proprio = Vec::with_capacity(episode.steps.len());
+    let mut action = Vec::with_capacity(episode.steps.len());
+    for (n, record) in episode.steps.iter().enumerate() {
+        proprio.push(vector4(&record.step.proprio, "proprio", n)?);
+        action.push(vector4(&record.step.action, "action", n)?);
+    }
+    Ok(EpisodeRows {
+        episode_id: file.id(),
+        task: file.task.clone(),
+        split: file.split.clone(),
+        seed: file.seed,
+        proprio,
+        action,
+        success: episode.steps.iter().map(|r| r.step.success).collect(),
+        features,
+        dim,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_split_the_episodes_and_together_cover_them() {
+        let ids: Vec<String> = (0..200)
+            .map(|seed| format!("drawer-open/train/{seed}"))
+            .collect();
+        let mut counts = [0usize; 3];
+        for id in &ids {
+            let shard = shard_of(id, 3);
+            assert!((1..=3).contains(&shard));
+            counts[shard as usize - 1] += 1;
+        }
+        assert!(counts.iter().all(|&n| n > 40), "{counts:?}");
+        assert_eq!(
+            shard_of("drawer-open/train/7", 3),
+            shard_of("drawer-open/train/7", 3)
+        );
+    }
+}
