@@ -6,6 +6,13 @@ use std::path::Path;
 
 use crate::{Error, Result};
 
+/// Writes `value` to `path` as pretty JSON with a final newline, atomically.
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|error| Error::InvalidArgument(format!("{}: {error}", path.display())))?;
+    write_atomically(path, (text + "\n").as_bytes())
+}
+
 /// Writes `bytes` to `path` atomically. The file is readable by everyone who
 /// can read the directory (temp files start out private).
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {

@@ -51,6 +51,13 @@ pub const TRAIN_SEEDS_ARG: &str = "0..5";
 /// BC training: a loss-curve point every this many steps.
 pub const TRAIN_LOG_EVERY: usize = 200;
 
+/// Entanglement metrics: the split measured (the demonstrations).
+pub const METRICS_SPLIT: &str = "train";
+
+/// Task-progression probe: the split it is trained on.
+pub const PROBE_TRAIN_SPLIT: &str = "train";
+/// Task-progression probe: the split its loss is measured on (the held-out seeds).
+pub const PROBE_TEST_SPLIT: &str = "test";
 /// Task-progression probe: seeds 0..PROBE_SEEDS (the paper does not say; see `--help`).
 pub const PROBE_SEEDS: u64 = 3;
 /// Task-progression probe: Adam steps per seed.

@@ -35,6 +35,71 @@ impl Default for ProbeConfig {
     }
 }
 
+/// The probe stage (`pvrkit probe`): which cache, which splits, which settings.
+#[derive(Clone, Debug)]
+pub struct ProbeRequest {
+    pub cache: std::path::PathBuf,
+    pub train_split: String,
+    pub test_split: String,
+    pub config: ProbeConfig,
+}
+
+impl ProbeRequest {
+    /// Trained on `train`, measured on `test`, the default settings.
+    pub fn new(cache: std::path::PathBuf) -> Self {
+        ProbeRequest {
+            cache,
+            train_split: crate::defaults::PROBE_TRAIN_SPLIT.into(),
+            test_split: crate::defaults::PROBE_TEST_SPLIT.into(),
+            config: ProbeConfig::default(),
+        }
+    }
+}
+
+/// What the probe stage found, as `pvrkit probe --json` writes it.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct ProbeReport {
+    #[serde(flatten)]
+    pub provenance: crate::cache::Provenance,
+    pub train_split: String,
+    pub test_split: String,
+    pub config: ProbeConfig,
+    #[serde(flatten)]
+    pub result: ProbeResult,
+    /// Width of the features probed.
+    #[serde(skip)]
+    pub dim: usize,
+}
+
+/// Loads both splits of the cache and runs the probe; `observer` sees
+/// (seed index, steps done, training loss) now and then.
+pub fn run(
+    request: &ProbeRequest,
+    observer: &(dyn Fn(usize, usize, f32) + Sync),
+) -> Result<ProbeReport> {
+    use crate::cache::{Cache, Selection};
+    let cache = Cache::open(&request.cache)?;
+    let train = cache.load(&Selection::split(&request.train_split))?;
+    let test = cache.load(&Selection::split(&request.test_split))?;
+    for (split, features) in [(&request.train_split, &train), (&request.test_split, &test)] {
+        if features.episodes.is_empty() {
+            return Err(Error::BadCache {
+                path: cache.dir.clone(),
+                reason: format!("split '{split}' holds no episode"),
+            });
+        }
+    }
+    let result = progression_probe(&train, &test, &request.config, observer)?;
+    Ok(ProbeReport {
+        provenance: crate::cache::Provenance::of(&cache),
+        train_split: request.train_split.clone(),
+        test_split: request.test_split.clone(),
+        config: request.config.clone(),
+        result,
+        dim: train.dim,
+    })
+}
+
 /// Test-split losses of one task.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct TaskLoss {

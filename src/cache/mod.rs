@@ -38,6 +38,26 @@ use crate::{Error, Result};
 /// The description of a cache directory.
 pub const MANIFEST_FILE: &str = "_cache.json";
 
+/// Where a report's numbers came from: every JSON report of a cache starts with it.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Provenance {
+    pub cache: PathBuf,
+    pub key_hash: String,
+    pub pvr: String,
+    pub pvrkit_version: String,
+}
+
+impl Provenance {
+    pub fn of(cache: &Cache) -> Self {
+        Provenance {
+            cache: cache.dir.clone(),
+            key_hash: cache.manifest.key_hash.clone(),
+            pvr: cache.manifest.key.pvr.clone(),
+            pvrkit_version: crate::VERSION.to_string(),
+        }
+    }
+}
+
 /// Parquet key-value metadata keys of every cache file.
 pub mod meta_keys {
     pub const VERSION: &str = "pvrkit.version";

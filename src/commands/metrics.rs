@@ -1,15 +1,16 @@
 //! `pvrkit metrics`: short- and long-range temporal entanglement of a cache's
-//! features, per task and averaged over tasks (see `pvrkit::metrics`).
+//! features, per task and averaged over tasks: arguments → `pvrkit::metrics`
+//! (`MetricsRequest` → `measure`) → the table and the JSON report.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Args;
 use pvrkit::augment::Augmentation;
-use pvrkit::cache::{Cache, Selection};
-use pvrkit::metrics::{self, Entanglement, Measured};
+use pvrkit::defaults;
+use pvrkit::metrics::{self, Measured, MetricsRequest};
 
-use super::{markdown_table, write_json, CacheProvenance};
+use super::{markdown_table, write_json};
 
 #[derive(Args)]
 pub struct MetricsArgs {
@@ -17,7 +18,7 @@ pub struct MetricsArgs {
     #[arg(long)]
     pub cache: PathBuf,
     /// Split whose episodes to measure.
-    #[arg(long, default_value = "train")]
+    #[arg(long, default_value = defaults::METRICS_SPLIT)]
     pub split: String,
     /// Comma-separated tasks [default: every task in the split].
     #[arg(long, value_delimiter = ',')]
@@ -35,60 +36,40 @@ pub struct MetricsArgs {
     pub json: Option<PathBuf>,
 }
 
-/// What `--json` writes.
-#[derive(serde::Serialize)]
-struct Report<'a> {
-    #[serde(flatten)]
-    provenance: CacheProvenance<'a>,
-    split: &'a str,
-    augment: Augmentation,
-    only_augmentation: bool,
-    #[serde(flatten)]
-    entanglement: &'a Entanglement,
+impl From<&MetricsArgs> for MetricsRequest {
+    fn from(args: &MetricsArgs) -> Self {
+        MetricsRequest {
+            cache: args.cache.clone(),
+            split: args.split.clone(),
+            tasks: args.tasks.clone(),
+            measured: Measured {
+                augmentation: args.augment,
+                only_augmentation: args.only_augmentation,
+            },
+        }
+    }
 }
 
 pub fn run(args: MetricsArgs) -> anyhow::Result<ExitCode> {
-    let cache = Cache::open(&args.cache)?;
-    let selection = Selection {
-        splits: Some(vec![args.split.clone()]),
-        tasks: (!args.tasks.is_empty()).then(|| args.tasks.clone()),
-    };
-    let features = cache.load(&selection)?;
-    if let Some(missing) = args.tasks.iter().find(|t| !features.tasks().contains(t)) {
-        anyhow::bail!(
-            "{}: no episode of task '{missing}' in split '{}' (tasks there: {})",
-            cache.dir.display(),
-            args.split,
-            cache
-                .load(&Selection::split(&args.split))
-                .map(|all| all.tasks().join(", "))
-                .unwrap_or_default()
-        );
-    }
-    if features.episodes.is_empty() {
-        anyhow::bail!(
-            "{}: split '{}' holds no episode",
-            cache.dir.display(),
-            args.split
-        );
-    }
-    let measured = Measured {
-        augmentation: args.augment,
-        only_augmentation: args.only_augmentation,
-    };
-    let result = metrics::entanglement(&features, measured)?;
+    run_request(&MetricsRequest::from(&args), args.json.as_deref())
+}
 
-    let what = match (args.augment, args.only_augmentation) {
-        (Augmentation::None, _) => cache.manifest.key.pvr.clone(),
+/// Runs the stage, prints its table and writes `json` if asked.
+pub fn run_request(request: &MetricsRequest, json: Option<&Path>) -> anyhow::Result<ExitCode> {
+    let report = metrics::measure(request)?;
+    let result = &report.entanglement;
+    let provenance = &report.provenance;
+    let what = match (report.augment, report.only_augmentation) {
+        (Augmentation::None, _) => provenance.pvr.clone(),
         (kind, true) => format!("{kind} alone"),
-        (kind, false) => format!("{}+{kind}", cache.manifest.key.pvr),
+        (kind, false) => format!("{}+{kind}", provenance.pvr),
     };
     println!(
         "temporal entanglement of {what} ({}-d), split {}, cache {} ({})\n",
         result.dim,
-        args.split,
-        cache.dir.display(),
-        cache.manifest.key_hash
+        report.split,
+        provenance.cache.display(),
+        provenance.key_hash
     );
     let mut rows: Vec<Vec<String>> = result
         .tasks
@@ -117,14 +98,7 @@ pub fn run(args: MetricsArgs) -> anyhow::Result<ExitCode> {
             &rows
         )
     );
-    if let Some(path) = &args.json {
-        let report = Report {
-            provenance: CacheProvenance::of(&cache),
-            split: &args.split,
-            augment: args.augment,
-            only_augmentation: args.only_augmentation,
-            entanglement: &result,
-        };
+    if let Some(path) = json {
         write_json(path, &report)?;
     }
     Ok(ExitCode::SUCCESS)

@@ -17,31 +17,9 @@ pub mod stats;
 pub mod study;
 pub mod train;
 
-/// Where a report's numbers came from: every JSON report of a cache starts with it.
-#[derive(serde::Serialize)]
-pub struct CacheProvenance<'a> {
-    pub cache: &'a std::path::Path,
-    pub key_hash: &'a str,
-    pub pvr: &'a str,
-    pub pvrkit_version: &'a str,
-}
-
-impl<'a> CacheProvenance<'a> {
-    pub fn of(cache: &'a pvrkit::cache::Cache) -> Self {
-        CacheProvenance {
-            cache: &cache.dir,
-            key_hash: &cache.manifest.key_hash,
-            pvr: &cache.manifest.key.pvr,
-            pvrkit_version: pvrkit::VERSION,
-        }
-    }
-}
-
-/// Writes `value` as pretty JSON to `path`.
+/// Writes `value` as pretty JSON to `path` (atomically).
 pub fn write_json(path: &std::path::Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
-    let text = serde_json::to_string_pretty(value)?;
-    std::fs::write(path, text + "\n").map_err(|source| pvrkit::Error::io(path, source))?;
-    Ok(())
+    Ok(pvrkit::atomic::write_json(path, value)?)
 }
 
 /// A Markdown table with columns padded to line up in a terminal.

@@ -1,15 +1,15 @@
-//! `pvrkit probe`: the task-progression probe of a cache's features (see
-//! `pvrkit::probe`).
+//! `pvrkit probe`: the task-progression probe of a cache's features:
+//! arguments → `pvrkit::probe` (`ProbeRequest` → `run`) → the table and the
+//! JSON report.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Args;
-use pvrkit::cache::{Cache, Selection};
 use pvrkit::defaults;
-use pvrkit::probe::{self, ProbeConfig, ProbeResult};
+use pvrkit::probe::{self, ProbeConfig, ProbeRequest};
 
-use super::{markdown_table, progress, write_json, CacheProvenance};
+use super::{markdown_table, progress, write_json};
 
 #[derive(Args)]
 pub struct ProbeArgs {
@@ -17,10 +17,10 @@ pub struct ProbeArgs {
     #[arg(long)]
     pub cache: PathBuf,
     /// Split the probe is trained on.
-    #[arg(long, default_value = "train")]
+    #[arg(long, default_value = defaults::PROBE_TRAIN_SPLIT)]
     pub train_split: String,
     /// Split the loss is measured on (held-out seeds).
-    #[arg(long, default_value = "test")]
+    #[arg(long, default_value = defaults::PROBE_TEST_SPLIT)]
     pub test_split: String,
     /// Number of seeds (0, 1, ..., N-1); the loss is reported as mean and
     /// spread over them.
@@ -43,36 +43,40 @@ pub struct ProbeArgs {
     pub json: Option<PathBuf>,
 }
 
-#[derive(serde::Serialize)]
-struct Report<'a> {
-    #[serde(flatten)]
-    provenance: CacheProvenance<'a>,
-    train_split: &'a str,
-    test_split: &'a str,
-    config: &'a ProbeConfig,
-    #[serde(flatten)]
-    result: &'a ProbeResult,
+impl From<&ProbeArgs> for ProbeRequest {
+    fn from(args: &ProbeArgs) -> Self {
+        ProbeRequest {
+            cache: args.cache.clone(),
+            train_split: args.train_split.clone(),
+            test_split: args.test_split.clone(),
+            config: ProbeConfig {
+                hidden: args.hidden.clone(),
+                steps: args.steps,
+                batch: args.batch,
+                lr: args.lr,
+                seeds: (0..args.seeds).collect(),
+            },
+        }
+    }
 }
 
 pub fn run(args: ProbeArgs) -> anyhow::Result<ExitCode> {
-    let cache = Cache::open(&args.cache)?;
-    let train = cache.load(&Selection::split(&args.train_split))?;
-    let test = cache.load(&Selection::split(&args.test_split))?;
-    for (split, features) in [(&args.train_split, &train), (&args.test_split, &test)] {
-        if features.episodes.is_empty() {
-            anyhow::bail!("{}: split '{split}' holds no episode", cache.dir.display());
-        }
-    }
-    let config = ProbeConfig {
-        hidden: args.hidden.clone(),
-        steps: args.steps,
-        batch: args.batch,
-        lr: args.lr,
-        seeds: (0..args.seeds).collect(),
-    };
-    let bar = progress::bar(args.steps as u64 * args.seeds, "steps");
-    bar.set_prefix(format!("probe {}", cache.manifest.key.pvr));
-    let done: Vec<std::sync::atomic::AtomicUsize> = (0..args.seeds)
+    run_request(&ProbeRequest::from(&args), args.json.as_deref())
+}
+
+/// Runs the stage with progress on the terminal, prints its table and writes
+/// `json` if asked.
+pub fn run_request(request: &ProbeRequest, json: Option<&Path>) -> anyhow::Result<ExitCode> {
+    let config = &request.config;
+    let seeds = config.seeds.len();
+    let bar = progress::bar((config.steps * seeds) as u64, "steps");
+    let name = request
+        .cache
+        .file_name()
+        .unwrap_or_default()
+        .to_string_lossy();
+    bar.set_prefix(format!("probe {name}"));
+    let done: Vec<std::sync::atomic::AtomicUsize> = (0..seeds)
         .map(|_| std::sync::atomic::AtomicUsize::new(0))
         .collect();
     let observer = |seed: usize, steps: usize, loss: f32| {
@@ -80,17 +84,17 @@ pub fn run(args: ProbeArgs) -> anyhow::Result<ExitCode> {
         bar.inc((steps - before.min(steps)) as u64);
         bar.set_message(format!("loss {loss:.4}"));
     };
-    let result = probe::progression_probe(&train, &test, &config, &observer)?;
+    let report = probe::run(request, &observer)?;
     bar.finish_and_clear();
+    let result = &report.result;
 
     println!(
-        "task-progression loss (test MSE) of {} ({}-d), probe {:?} trained on {} frames of '{}', {} seed(s)\n",
-        cache.manifest.key.pvr,
-        train.dim,
+        "task-progression loss (test MSE) of {} ({}-d), probe {:?} trained on {} frames of '{}', {seeds} seed(s)\n",
+        report.provenance.pvr,
+        report.dim,
         config.hidden,
         result.train_frames,
-        args.train_split,
-        args.seeds
+        report.train_split,
     );
     let mut rows: Vec<Vec<String>> = result
         .tasks
@@ -135,14 +139,7 @@ pub fn run(args: ProbeArgs) -> anyhow::Result<ExitCode> {
             &rows
         )
     );
-    if let Some(path) = &args.json {
-        let report = Report {
-            provenance: CacheProvenance::of(&cache),
-            train_split: &args.train_split,
-            test_split: &args.test_split,
-            config: &config,
-            result: &result,
-        };
+    if let Some(path) = json {
         write_json(path, &report)?;
     }
     Ok(ExitCode::SUCCESS)

@@ -15,6 +15,8 @@ use anyhow::{bail, Context};
 use clap::{Args, FromArgMatches, Subcommand};
 use pvrkit::cache::{live_holder, WriterLock};
 use pvrkit::encode::EncodeRequest;
+use pvrkit::metrics::MetricsRequest;
+use pvrkit::probe::ProbeRequest;
 use pvrkit::study::{up_to_date, Study, LOCK_FILE, STAGE_FILE};
 
 use super::markdown_table;
@@ -178,16 +180,11 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
         } else {
             announce(&out, &format!("metrics {}", pvr.id));
             create_parent(&metrics)?;
-            let args = vec![
-                "--cache".into(),
-                path(&cache),
-                "--json".into(),
-                path(&metrics),
-            ];
+            let request = MetricsRequest::new(cache);
             stage(
                 &out,
                 "metrics",
-                super::metrics::run(subcommand_args("metrics", args)?),
+                super::metrics::run_request(&request, Some(&metrics)),
             )?;
         }
     }
@@ -203,20 +200,13 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
         } else {
             announce(&out, &format!("probe {}", pvr.id));
             create_parent(&probe)?;
-            let args = vec![
-                "--cache".into(),
-                path(&cache),
-                "--seeds".into(),
-                study.probe.seeds.to_string(),
-                "--steps".into(),
-                study.probe.steps.to_string(),
-                "--json".into(),
-                path(&probe),
-            ];
+            let mut request = ProbeRequest::new(cache);
+            request.config.seeds = (0..study.probe.seeds).collect();
+            request.config.steps = study.probe.steps;
             stage(
                 &out,
                 "probe",
-                super::probe::run(subcommand_args("probe", args)?),
+                super::probe::run_request(&request, Some(&probe)),
             )?;
         }
     }

@@ -18,8 +18,79 @@ use std::borrow::Cow;
 use rayon::prelude::*;
 
 use crate::augment::Augmentation;
-use crate::cache::Features;
+use crate::cache::{Cache, Features, Provenance, Selection};
 use crate::{Error, Result};
+
+/// The metrics stage (`pvrkit metrics`): which cache, split, tasks and inputs.
+#[derive(Clone, Debug)]
+pub struct MetricsRequest {
+    pub cache: std::path::PathBuf,
+    pub split: String,
+    /// Tasks to measure; empty: every task of the split.
+    pub tasks: Vec<String>,
+    pub measured: Measured,
+}
+
+impl MetricsRequest {
+    /// The PVR's own features on the train split, every task (the defaults of `pvrkit metrics`).
+    pub fn new(cache: std::path::PathBuf) -> Self {
+        MetricsRequest {
+            cache,
+            split: crate::defaults::METRICS_SPLIT.into(),
+            tasks: Vec::new(),
+            measured: Measured {
+                augmentation: Augmentation::None,
+                only_augmentation: false,
+            },
+        }
+    }
+}
+
+/// What the metrics stage found, as `pvrkit metrics --json` writes it.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct MetricsReport {
+    #[serde(flatten)]
+    pub provenance: Provenance,
+    pub split: String,
+    pub augment: Augmentation,
+    pub only_augmentation: bool,
+    #[serde(flatten)]
+    pub entanglement: Entanglement,
+}
+
+/// Loads the requested episodes of the cache and measures their entanglement.
+pub fn measure(request: &MetricsRequest) -> Result<MetricsReport> {
+    let cache = Cache::open(&request.cache)?;
+    let selection = Selection {
+        splits: Some(vec![request.split.clone()]),
+        tasks: (!request.tasks.is_empty()).then(|| request.tasks.clone()),
+    };
+    let features = cache.load(&selection)?;
+    let bad = |reason: String| Error::BadCache {
+        path: cache.dir.clone(),
+        reason,
+    };
+    if let Some(missing) = request.tasks.iter().find(|t| !features.tasks().contains(t)) {
+        return Err(bad(format!(
+            "no episode of task '{missing}' in split '{}' (tasks there: {})",
+            request.split,
+            cache
+                .load(&Selection::split(&request.split))
+                .map(|all| all.tasks().join(", "))
+                .unwrap_or_default()
+        )));
+    }
+    if features.episodes.is_empty() {
+        return Err(bad(format!("split '{}' holds no episode", request.split)));
+    }
+    Ok(MetricsReport {
+        provenance: Provenance::of(&cache),
+        split: request.split.clone(),
+        augment: request.measured.augmentation,
+        only_augmentation: request.measured.only_augmentation,
+        entanglement: entanglement(&features, request.measured)?,
+    })
+}
 
 /// Entanglement of one task.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
