@@ -25,6 +25,7 @@ pub mod policy;
 pub mod probe;
 pub mod proto;
 pub mod python;
+pub mod record;
 pub mod report;
 pub mod stats;
 pub mod study;

@@ -1,15 +1,13 @@
-//! `pvrkit record`: MetaWorld expert rollouts into an MCAP archive.
-//!
-//! The simulator lives in Python, so this command checks nothing itself beyond
-//! argument types: it hands the parsed options to `python -m pvrkit_collect
-//! record` together with the schemas compiled into this binary, and returns the
-//! recorder's exit code.
+//! `pvrkit record`: MetaWorld expert rollouts into an MCAP archive: arguments
+//! → `pvrkit::record::RecordRequest` → the Python recorder, whose exit code
+//! is the command's.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, ValueEnum};
 use pvrkit::defaults;
+use pvrkit::record::RecordRequest;
 
 #[derive(Clone, Copy, ValueEnum)]
 pub enum RenderQuality {
@@ -58,55 +56,36 @@ pub struct RecordArgs {
     pub workers: Option<u32>,
 }
 
-impl RecordArgs {
-    /// The recorder's command line (`python -m pvrkit_collect record ...`).
-    fn to_collect_args(&self, descriptor_set: &std::path::Path) -> Vec<String> {
-        let mut args = vec![
-            "record".to_string(),
-            "--out".into(),
-            self.out.display().to_string(),
-            "--train-episodes".into(),
-            self.train_episodes.to_string(),
-            "--test-episodes".into(),
-            self.test_episodes.to_string(),
-            "--cameras".into(),
-            self.cameras.join(","),
-            "--image-size".into(),
-            self.image_size.to_string(),
-            "--max-steps".into(),
-            self.max_steps.to_string(),
-            "--post-success-steps".into(),
-            self.post_success_steps.to_string(),
-            "--render".into(),
-            match self.render {
+impl From<RecordArgs> for RecordRequest {
+    fn from(args: RecordArgs) -> Self {
+        RecordRequest {
+            out: args.out,
+            tasks: if args.tasks.is_empty() {
+                RecordRequest::new(PathBuf::new()).tasks
+            } else {
+                args.tasks
+            },
+            train_episodes: args.train_episodes,
+            test_episodes: args.test_episodes,
+            cameras: args.cameras,
+            image_size: args.image_size,
+            max_steps: args.max_steps,
+            post_success_steps: args.post_success_steps,
+            keep_failed: args.keep_failed,
+            render: match args.render {
                 RenderQuality::Default => "default".into(),
                 RenderQuality::Fast => "fast".into(),
             },
-            "--descriptor-set".into(),
-            descriptor_set.display().to_string(),
-        ];
-        args.push("--tasks".into());
-        args.push(if self.tasks.is_empty() {
-            defaults::TASKS.join(",")
-        } else {
-            self.tasks.join(",")
-        });
-        if self.keep_failed {
-            args.push("--keep-failed".into());
+            workers: args.workers,
         }
-        if let Some(workers) = self.workers {
-            args.push("--workers".into());
-            args.push(workers.to_string());
-        }
-        args
     }
 }
 
 pub fn run(args: RecordArgs) -> anyhow::Result<ExitCode> {
-    let descriptor_file = pvrkit::proto::descriptor_set_file()?;
-    let status = pvrkit::python::run_collect(&args.to_collect_args(descriptor_file.path()), &[])?;
-    Ok(ExitCode::from(pvrkit::python::exit_code(
-        status,
-        "the Python recorder",
-    )?))
+    run_request(&args.into())
+}
+
+/// Runs the recorder; its exit code is the command's.
+pub fn run_request(request: &RecordRequest) -> anyhow::Result<ExitCode> {
+    Ok(ExitCode::from(pvrkit::record::run(request)?))
 }

@@ -17,6 +17,7 @@ use pvrkit::cache::{live_holder, WriterLock};
 use pvrkit::encode::EncodeRequest;
 use pvrkit::metrics::MetricsRequest;
 use pvrkit::probe::ProbeRequest;
+use pvrkit::record::RecordRequest;
 use pvrkit::study::{up_to_date, Study, LOCK_FILE, STAGE_FILE};
 
 use super::markdown_table;
@@ -128,32 +129,18 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
     // Always handed to the recorder, even when complete: it checks that the
     // archive's settings are the study's, and records only what is missing.
     announce(&out, "record");
-    let mut record = vec![
-        "--out".into(),
-        path(&archive),
-        "--tasks".into(),
-        settings.tasks.join(","),
-        "--train-episodes".into(),
-        settings.train_episodes.to_string(),
-        "--test-episodes".into(),
-        settings.test_episodes.to_string(),
-        "--cameras".into(),
-        settings.camera.clone(),
-        "--image-size".into(),
-        settings.image_size.to_string(),
-        "--max-steps".into(),
-        settings.max_steps.to_string(),
-        "--render".into(),
-        settings.render.clone(),
-    ];
-    if let Some(workers) = workers {
-        record.extend(["--workers".into(), workers.to_string()]);
-    }
-    stage(
-        &out,
-        "record",
-        super::record::run(subcommand_args("record", record)?),
-    )?;
+    let record = RecordRequest {
+        tasks: settings.tasks.clone(),
+        train_episodes: settings.train_episodes,
+        test_episodes: settings.test_episodes,
+        cameras: vec![settings.camera.clone()],
+        image_size: settings.image_size,
+        max_steps: settings.max_steps,
+        render: settings.render.clone(),
+        workers,
+        ..RecordRequest::new(archive.clone())
+    };
+    stage(&out, "record", super::record::run_request(&record))?;
     if until == Stage::Record {
         return Ok(ExitCode::SUCCESS);
     }

@@ -1,0 +1,112 @@
+//! The record stage's Rust side (`pvrkit record`): the simulator lives in
+//! Python, so a [`RecordRequest`] becomes the command line of `python -m
+//! pvrkit_collect record`, handed the schemas compiled into this binary. The
+//! recorder checks tasks and cameras against MetaWorld and records only the
+//! episodes still missing.
+
+use std::path::PathBuf;
+
+use crate::{defaults, Result};
+
+/// What to record, where.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecordRequest {
+    pub out: PathBuf,
+    /// MetaWorld v3 task names without `-v3`.
+    pub tasks: Vec<String>,
+    pub train_episodes: u32,
+    pub test_episodes: u32,
+    pub cameras: Vec<String>,
+    pub image_size: u32,
+    pub max_steps: u32,
+    pub post_success_steps: u32,
+    /// Put failed expert episodes in `train` instead of `failed`.
+    pub keep_failed: bool,
+    /// `default` (MetaWorld's own rendering) or `fast`.
+    pub render: String,
+    /// Worker processes; `None`: one per core.
+    pub workers: Option<u32>,
+}
+
+impl RecordRequest {
+    /// The paper's archive (src/defaults.rs) into `out`.
+    pub fn new(out: PathBuf) -> Self {
+        RecordRequest {
+            out,
+            tasks: defaults::TASKS.iter().map(|t| t.to_string()).collect(),
+            train_episodes: defaults::TRAIN_EPISODES,
+            test_episodes: defaults::TEST_EPISODES,
+            cameras: vec![defaults::CAMERA.to_string()],
+            image_size: defaults::IMAGE_SIZE,
+            max_steps: defaults::MAX_STEPS,
+            post_success_steps: defaults::POST_SUCCESS_STEPS,
+            keep_failed: false,
+            render: defaults::RENDER.to_string(),
+            workers: None,
+        }
+    }
+
+    /// The recorder's command line (every setting spelled out: it has no defaults).
+    pub fn collect_args(&self, descriptor_set: &std::path::Path) -> Vec<String> {
+        let mut args = vec![
+            "record".to_string(),
+            "--out".into(),
+            self.out.display().to_string(),
+            "--tasks".into(),
+            self.tasks.join(","),
+            "--train-episodes".into(),
+            self.train_episodes.to_string(),
+            "--test-episodes".into(),
+            self.test_episodes.to_string(),
+            "--cameras".into(),
+            self.cameras.join(","),
+            "--image-size".into(),
+            self.image_size.to_string(),
+            "--max-steps".into(),
+            self.max_steps.to_string(),
+            "--post-success-steps".into(),
+            self.post_success_steps.to_string(),
+            "--render".into(),
+            self.render.clone(),
+            "--descriptor-set".into(),
+            descriptor_set.display().to_string(),
+        ];
+        if self.keep_failed {
+            args.push("--keep-failed".into());
+        }
+        if let Some(workers) = self.workers {
+            args.push("--workers".into());
+            args.push(workers.to_string());
+        }
+        args
+    }
+}
+
+/// Runs the recorder (its progress on the inherited terminal); returns its exit code.
+pub fn run(request: &RecordRequest) -> Result<u8> {
+    let descriptor_file = crate::proto::descriptor_set_file()?;
+    let status = crate::python::run_collect(&request.collect_args(descriptor_file.path()), &[])?;
+    crate::python::exit_code(status, "the Python recorder")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_recorder_is_handed_every_setting() {
+        let mut request = RecordRequest::new("archive".into());
+        request.workers = Some(3);
+        let args = request.collect_args(std::path::Path::new("s.fds"));
+        let value = |flag: &str| {
+            let at = args.iter().position(|a| a == flag).unwrap();
+            args[at + 1].clone()
+        };
+        assert_eq!(value("--tasks").split(',').count(), 10);
+        assert_eq!(value("--image-size"), "224");
+        assert_eq!(value("--max-steps"), "175");
+        assert_eq!(value("--render"), "default");
+        assert_eq!(value("--workers"), "3");
+        assert!(!args.contains(&"--keep-failed".to_string()));
+    }
+}
