@@ -170,6 +170,17 @@ pub enum Error {
         source: candle_core::Error,
     },
 
+    #[error("policy {policy}: {context}: {source}")]
+    PolicyModel {
+        policy: String,
+        context: String,
+        #[source]
+        source: candle_core::Error,
+    },
+
+    #[error("--device {device}: {reason}")]
+    DeviceUnavailable { device: String, reason: String },
+
     #[error("{path}: no {split} episodes of task {task:?}; tasks with {split} episodes in this cache: {valid}")]
     UnknownTask {
         path: PathBuf,

@@ -60,8 +60,8 @@ fn training_lowers_the_loss_and_a_seed_fixes_the_weights() {
         );
     }
     assert_eq!(
-        a0.mlp.parameters(),
-        b0.mlp.parameters(),
+        a0.mlp().unwrap().parameters(),
+        b0.mlp().unwrap().parameters(),
         "same seed, same weights"
     );
     assert_eq!(a0.info.loss_curve, b0.info.loss_curve);
@@ -73,8 +73,8 @@ fn training_lowers_the_loss_and_a_seed_fixes_the_weights() {
         "same seed, byte-identical weights file (evaluation keys on its SHA-256)"
     );
     assert_ne!(
-        a0.mlp.parameters(),
-        a1.mlp.parameters(),
+        a0.mlp().unwrap().parameters(),
+        a1.mlp().unwrap().parameters(),
         "another seed, other weights"
     );
 
@@ -110,9 +110,9 @@ fn the_checkpoint_round_trips_and_acts_as_it_was_trained() {
 
     // Saved again and loaded again: the same parameters, the same outputs.
     let copy = out.join("copy.safetensors");
-    run.mlp.save(&copy, &Default::default()).unwrap();
+    run.mlp().unwrap().save(&copy, &Default::default()).unwrap();
     let (reloaded, _) = Mlp::load(&copy).unwrap();
-    assert_eq!(reloaded.parameters(), run.mlp.parameters());
+    assert_eq!(reloaded.parameters(), run.mlp().unwrap().parameters());
 
     // The trained weights fit the training data better than the first batches did.
     let cache = Cache::open(pixels_cache()).unwrap();
@@ -326,4 +326,53 @@ fn acting_from_frames_reproduces_the_cache_and_the_feature_policy() {
         data: vec![0; 32 * 32 * 3],
     };
     assert!(from_frames.act(&wrong_size, &[0.0; 4], 0).is_err());
+}
+
+#[test]
+fn an_mlp_run_json_names_no_policy_or_engine_and_reads_as_the_mlp() {
+    let out = scratch("train-policy-field");
+    train(&out, &["--seeds", "0", "--steps", "20", "--device", "cpu"]);
+    let dir = seed_dir(&out, Augmentation::None, 0);
+    let path = dir.join(train::RUN_FILE);
+    let text = std::fs::read_to_string(&path).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    // The run.json of the fused CPU path is what it was before policy types and engines.
+    assert!(
+        json.get("policy").is_none() && json.get("engine").is_none(),
+        "{text}"
+    );
+    let run = Run::load(&dir).unwrap();
+    assert_eq!(run.info.policy, pvrkit::policy::PolicyKind::Mlp);
+    assert!(run.mlp().is_some());
+
+    // Naming the MLP (as other policy types will name theirs) reads the same.
+    let mut named = json.clone();
+    named["policy"] = "mlp".into();
+    std::fs::write(&path, serde_json::to_string_pretty(&named).unwrap()).unwrap();
+    let again = Run::load(&dir).unwrap();
+    assert_eq!(
+        again.mlp().unwrap().parameters(),
+        run.mlp().unwrap().parameters()
+    );
+    named["policy"] = "no-such-policy".into();
+    std::fs::write(&path, serde_json::to_string_pretty(&named).unwrap()).unwrap();
+    let error = Run::load(&dir).unwrap_err().to_string();
+    assert!(error.contains("no-such-policy"), "{error}");
+}
+
+#[test]
+fn cuda_without_the_feature_says_how_to_rebuild() {
+    if cfg!(feature = "cuda") {
+        return;
+    }
+    let cache = pixels_cache().display().to_string();
+    let out = scratch("train-cuda").display().to_string();
+    let output = pvrkit()
+        .args(["train", "--cache", &cache, "--task", TASK, "--out", &out])
+        .args(["--seeds", "0", "--steps", "5", "--device", "cuda"])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("--features cuda"), "{stderr}");
 }

@@ -9,6 +9,7 @@ use clap::Args;
 use pvrkit::augment::Augmentation;
 use pvrkit::cache::Cache;
 use pvrkit::policy::train::{self, BcRequest, Hyperparameters, SeedOutcome};
+use pvrkit::policy::{DeviceRequest, Engine};
 
 use super::progress;
 
@@ -44,6 +45,10 @@ pub struct TrainArgs {
     /// Runs directory: each seed goes to OUT/<pvr>/<task>/<augment>/seed<k>/.
     #[arg(long)]
     pub out: PathBuf,
+    /// Where to train: the CPU (the fused fast path, bit for bit the same for a
+    /// seed) or a CUDA GPU (candle; agrees with the CPU to rounding).
+    #[arg(long, value_enum, default_value_t = DeviceRequest::Auto)]
+    pub device: DeviceRequest,
 }
 
 /// A set of seeds, in the order given, without repeats.
@@ -99,6 +104,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
         hyperparameters,
         out: args.out.clone(),
         overwrite: args.overwrite,
+        engine: Engine::for_device(args.device)?,
     };
     let plan = train::plan(&cache, &request)?;
     let pending: Vec<u64> = plan.pending.iter().map(|(_, info)| info.seed).collect();

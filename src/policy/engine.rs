@@ -7,13 +7,16 @@
 //! from stream 1, so a seed fixes the result bit for bit — also across thread
 //! counts (see `mlp::Trainer`), which lets several seeds train side by side.
 
+use std::ops::Range;
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use super::candle_mlp::CandleMlp;
 use super::mlp::{Mlp, MlpConfig, OutputActivation, Trainer};
+use super::{Engine, Learner};
 use crate::{Error, Result};
 
 /// Rows of inputs and targets, row-major.
@@ -23,6 +26,9 @@ pub struct Dataset<'a> {
     pub targets: &'a [f32],
     pub input_dim: usize,
     pub output_dim: usize,
+    /// The rows of each episode, in order and covering every row (see
+    /// [`Dataset::with_episodes`]); empty when windows are not needed.
+    pub episodes: &'a [Range<usize>],
 }
 
 impl<'a> Dataset<'a> {
@@ -45,6 +51,7 @@ impl<'a> Dataset<'a> {
             targets,
             input_dim,
             output_dim,
+            episodes: &[],
         };
         if inputs.len() / input_dim != targets.len() / output_dim {
             return Err(Error::InvalidArgument(format!(
@@ -63,6 +70,28 @@ impl<'a> Dataset<'a> {
 
     pub fn rows(&self) -> usize {
         self.inputs.len() / self.input_dim
+    }
+
+    /// The same rows split into episodes (`episodes[k]` the rows of episode
+    /// k), which windows of consecutive steps never cross.
+    pub fn with_episodes(self, episodes: &'a [Range<usize>]) -> Result<Self> {
+        let mut next = 0;
+        for (k, rows) in episodes.iter().enumerate() {
+            if rows.start != next || rows.is_empty() {
+                return Err(Error::InvalidArgument(format!(
+                    "episode {k} holds rows {rows:?}; episodes must be non-empty and follow \
+                     each other from row 0 (the previous one ended at {next})"
+                )));
+            }
+            next = rows.end;
+        }
+        if next != self.rows() {
+            return Err(Error::InvalidArgument(format!(
+                "the episodes cover rows 0..{next} of a dataset of {} rows",
+                self.rows()
+            )));
+        }
+        Ok(Dataset { episodes, ..self })
     }
 }
 
@@ -135,7 +164,7 @@ pub fn train_regressor(
     threads: usize,
     observer: Observer,
 ) -> Result<Trained> {
-    train_one(data, config, threads, 0, observer)
+    train_one(data, config, threads, 0, observer, None)
 }
 
 /// Trains one network per config (typically one per seed). With at least as
@@ -158,10 +187,33 @@ pub fn train_each<T: Send>(
     observer: Observer,
     finish: &(dyn Fn(usize, Trained) -> Result<T> + Sync),
 ) -> Result<Vec<T>> {
+    train_each_on(data, configs, Engine::FusedCpu, observer, finish)
+}
+
+/// [`train_each`] with the given engine: the fused CPU path, or candle's
+/// autograd and optimiser on a candle device (the same network, initialised
+/// and fed the same batches from the seed; see `candle_mlp`).
+pub fn train_each_on<T: Send>(
+    data: &Dataset,
+    configs: &[TrainConfig],
+    engine: Engine,
+    observer: Observer,
+    finish: &(dyn Fn(usize, Trained) -> Result<T> + Sync),
+) -> Result<Vec<T>> {
+    let device = engine.candle_device()?;
     let cores = rayon::current_num_threads();
     let one = |index: usize, config: &TrainConfig, threads: usize| {
-        finish(index, train_one(data, config, threads, index, observer)?)
+        let trained = train_one(data, config, threads, index, observer, device.as_ref())?;
+        finish(index, trained)
     };
+    if device.as_ref().is_some_and(|d| !d.is_cpu()) {
+        // One GPU: the seeds take turns on it.
+        return configs
+            .iter()
+            .enumerate()
+            .map(|(index, config)| one(index, config, cores))
+            .collect();
+    }
     if configs.len() >= 2 && configs.len() >= cores {
         configs
             .par_iter()
@@ -178,12 +230,14 @@ pub fn train_each<T: Send>(
     }
 }
 
+/// Trains one MLP from its seed, with the fused path (`device` None) or candle on `device`.
 fn train_one(
     data: &Dataset,
     config: &TrainConfig,
     threads: usize,
     index: usize,
     observer: Observer,
+    device: Option<&candle_core::Device>,
 ) -> Result<Trained> {
     config.check()?;
     let started = Instant::now();
@@ -196,21 +250,42 @@ fn train_one(
     let mut init_rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut sample_rng = ChaCha8Rng::seed_from_u64(config.seed);
     sample_rng.set_stream(1);
-    let mut trainer = Trainer::new(Mlp::new(architecture, &mut init_rng)?, config.lr, threads);
-    let mut sampler = BatchSampler::new(config.sampling, data.rows());
+    let initial = Mlp::new(architecture, &mut init_rng)?;
+    let (mlp, curve) = match device {
+        None => {
+            let learner = Trainer::new(initial, config.lr, threads);
+            run_steps(learner, data, config, &mut sample_rng, index, observer)?
+        }
+        Some(device) => {
+            let learner = CandleMlp::new(&initial, config.lr, device)?;
+            run_steps(learner, data, config, &mut sample_rng, index, observer)?
+        }
+    };
+    Ok(Trained {
+        mlp,
+        curve,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
 
-    let mut inputs = vec![0.0f32; config.batch * data.input_dim];
-    let mut targets = vec![0.0f32; config.batch * data.output_dim];
+/// The training loop every learner shares: `config.steps` batches drawn
+/// from `rng`, the loss curve, and the check that the loss stays finite.
+pub fn run_steps<L: Learner>(
+    mut learner: L,
+    data: &Dataset,
+    config: &TrainConfig,
+    rng: &mut ChaCha8Rng,
+    index: usize,
+    observer: Observer,
+) -> Result<(L::Trained, Vec<LossPoint>)> {
+    config.check()?;
+    let mut sampler = WindowSampler::new(config.sampling, data, learner.window())?;
+    let mut batch = Batch::new(config.batch, learner.window(), data);
     let mut curve = Vec::with_capacity(config.steps / config.log_every + 1);
     let (mut sum, mut count) = (0.0f64, 0usize);
     for step in 1..=config.steps {
-        for b in 0..config.batch {
-            let row = sampler.next(&mut sample_rng);
-            let (di, dt) = (data.input_dim, data.output_dim);
-            inputs[b * di..(b + 1) * di].copy_from_slice(&data.inputs[row * di..(row + 1) * di]);
-            targets[b * dt..(b + 1) * dt].copy_from_slice(&data.targets[row * dt..(row + 1) * dt]);
-        }
-        let loss = trainer.step(&inputs, &targets)?;
+        batch.fill(data, &mut sampler, rng);
+        let loss = learner.step(&batch)?;
         if !loss.is_finite() {
             return Err(Error::NumericalFailure {
                 function: "train",
@@ -232,11 +307,104 @@ fn train_one(
             (sum, count) = (0.0, 0);
         }
     }
-    Ok(Trained {
-        mlp: trainer.into_mlp(),
-        curve,
-        seconds: started.elapsed().as_secs_f64(),
-    })
+    Ok((learner.finish()?, curve))
+}
+
+/// One training batch: `samples` windows of `window` consecutive steps of
+/// one episode, each ending at its sampled step. A window that would reach
+/// back before its episode's first step is shorter; it sits at the end of
+/// its slot, after zeros whose `mask` is 0 (the causal transformer predicts
+/// at every position, the last one included). With `window` 1 these are
+/// plain rows, all real.
+#[derive(Clone, Debug)]
+pub struct Batch {
+    pub samples: usize,
+    pub window: usize,
+    /// `samples × window × input_dim`.
+    pub inputs: Vec<f32>,
+    /// `samples × window × output_dim`.
+    pub targets: Vec<f32>,
+    /// `samples × window`: 1 for a real step, 0 for padding.
+    pub mask: Vec<f32>,
+}
+
+impl Batch {
+    fn new(samples: usize, window: usize, data: &Dataset) -> Self {
+        Batch {
+            samples,
+            window,
+            inputs: vec![0.0; samples * window * data.input_dim],
+            targets: vec![0.0; samples * window * data.output_dim],
+            mask: vec![0.0; samples * window],
+        }
+    }
+
+    /// Draws the next batch.
+    fn fill(&mut self, data: &Dataset, sampler: &mut WindowSampler, rng: &mut ChaCha8Rng) {
+        let (di, dt, w) = (data.input_dim, data.output_dim, self.window);
+        for b in 0..self.samples {
+            let rows = sampler.next(rng);
+            let pad = w - rows.len();
+            let (first, last) = (b * w, (b + 1) * w);
+            self.inputs[first * di..(first + pad) * di].fill(0.0);
+            self.targets[first * dt..(first + pad) * dt].fill(0.0);
+            self.mask[first..first + pad].fill(0.0);
+            self.mask[first + pad..last].fill(1.0);
+            self.inputs[(first + pad) * di..last * di]
+                .copy_from_slice(&data.inputs[rows.start * di..rows.end * di]);
+            self.targets[(first + pad) * dt..last * dt]
+                .copy_from_slice(&data.targets[rows.start * dt..rows.end * dt]);
+        }
+    }
+}
+
+/// Draws windows: the last step as [`BatchSampler`] draws rows (so every
+/// step ends windows, and windows of 1 are exactly the rows it draws), then
+/// up to `window − 1` steps before it within its episode.
+pub struct WindowSampler {
+    rows: BatchSampler,
+    window: usize,
+    /// The first row of each row's episode (empty for windows of 1).
+    episode_start: Vec<usize>,
+}
+
+impl WindowSampler {
+    pub fn new(sampling: Sampling, data: &Dataset, window: usize) -> Result<Self> {
+        if window == 0 {
+            return Err(Error::InvalidArgument(
+                "a training window holds at least one step".into(),
+            ));
+        }
+        let mut episode_start = Vec::new();
+        if window > 1 {
+            if data.episodes.is_empty() {
+                return Err(Error::InvalidArgument(format!(
+                    "windows of {window} steps need the dataset's episodes (Dataset::with_episodes)"
+                )));
+            }
+            episode_start.reserve(data.rows());
+            for rows in data.episodes {
+                episode_start.extend(std::iter::repeat_n(rows.start, rows.len()));
+            }
+        }
+        Ok(WindowSampler {
+            rows: BatchSampler::new(sampling, data.rows()),
+            window,
+            episode_start,
+        })
+    }
+
+    /// The rows of the next window, in step order.
+    pub fn next(&mut self, rng: &mut ChaCha8Rng) -> Range<usize> {
+        let last = self.rows.next(rng);
+        if self.window == 1 {
+            return last..last + 1;
+        }
+        let first = (last + 1)
+            .saturating_sub(self.window)
+            .max(self.episode_start[last]);
+        first..last + 1
+    }
 }
 
 /// Draws row indices as [`Sampling`] says.
@@ -361,6 +529,109 @@ mod tests {
             side_by_side[1].mlp.parameters()
         );
         assert_eq!(side_by_side[0].curve, alone.curve);
+    }
+
+    #[test]
+    fn windows_stay_in_their_episode_and_every_step_ends_some() {
+        // Episodes of 1, 5, 2 and 13 steps; each row's input holds its own index.
+        let lengths = [1usize, 5, 2, 13];
+        let mut episodes = Vec::new();
+        for &length in &lengths {
+            let start = episodes.last().map_or(0, |e: &Range<usize>| e.end);
+            episodes.push(start..start + length);
+        }
+        let rows: usize = lengths.iter().sum();
+        let x: Vec<f32> = (0..rows).flat_map(|r| [r as f32, 1.0]).collect();
+        let y: Vec<f32> = (0..rows).map(|r| r as f32 + 0.5).collect();
+        let data = Dataset::new(&x, 2, &y, 1)
+            .unwrap()
+            .with_episodes(&episodes)
+            .unwrap();
+        let episode_of = |row: usize| episodes.iter().position(|e| e.contains(&row)).unwrap();
+        for sampling in [Sampling::Uniform, Sampling::Shuffled] {
+            let draw = |seed: u64| {
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let mut sampler = WindowSampler::new(sampling, &data, 4).unwrap();
+                let mut batch = Batch::new(8, 4, &data);
+                let mut windows = Vec::new();
+                for _ in 0..40 {
+                    batch.fill(&data, &mut sampler, &mut rng);
+                    windows.push(batch.clone());
+                }
+                windows
+            };
+            let batches = draw(3);
+            let mut ends = vec![false; rows];
+            for batch in &batches {
+                for s in 0..batch.samples {
+                    let mask = &batch.mask[s * 4..(s + 1) * 4];
+                    let real = mask.iter().filter(|&&m| m == 1.0).count();
+                    // Padding first, then the real steps: 0…0 1…1.
+                    assert!(mask[4 - real..].iter().all(|&m| m == 1.0) && real >= 1);
+                    let row_at = |p: usize| batch.inputs[(s * 4 + p) * 2] as usize;
+                    let last = row_at(3);
+                    ends[last] = true;
+                    let episode = episode_of(last);
+                    for p in 0..4 {
+                        if mask[p] == 0.0 {
+                            assert_eq!(&batch.inputs[(s * 4 + p) * 2..][..2], &[0.0, 0.0]);
+                            assert_eq!(batch.targets[s * 4 + p], 0.0);
+                        } else {
+                            let row = row_at(p);
+                            assert_eq!(
+                                episode_of(row),
+                                episode,
+                                "{sampling:?}: window crosses episodes"
+                            );
+                            assert_eq!(row + 3 - p, last, "consecutive steps");
+                            assert_eq!(batch.targets[s * 4 + p], row as f32 + 0.5);
+                        }
+                    }
+                    // As long as the episode allows, up to the window.
+                    let wanted = (last + 1 - episodes[episode].start).min(4);
+                    assert_eq!(real, wanted);
+                }
+            }
+            assert!(
+                ends.iter().all(|&e| e),
+                "{sampling:?}: some step ends no window"
+            );
+            let again = draw(3);
+            assert!(
+                batches
+                    .iter()
+                    .zip(&again)
+                    .all(|(a, b)| a.inputs == b.inputs && a.mask == b.mask),
+                "a seed fixes the windows"
+            );
+        }
+        assert!(Dataset::new(&x, 2, &y, 1)
+            .unwrap()
+            .with_episodes(&[0..3, 4..rows])
+            .is_err());
+        let no_episodes = Dataset::new(&x, 2, &y, 1).unwrap();
+        assert!(WindowSampler::new(Sampling::Uniform, &no_episodes, 4).is_err());
+    }
+
+    #[test]
+    fn windows_of_one_are_the_rows_the_row_sampler_draws() {
+        // The MLP's batches must not change with the window machinery.
+        let (x, y) = problem(50);
+        let episodes = [0..20, 20..50];
+        let data = Dataset::new(&x, 6, &y, 2)
+            .unwrap()
+            .with_episodes(&episodes)
+            .unwrap();
+        for sampling in [Sampling::Uniform, Sampling::Shuffled] {
+            let mut a = ChaCha8Rng::seed_from_u64(8);
+            let mut b = ChaCha8Rng::seed_from_u64(8);
+            let mut rows = BatchSampler::new(sampling, data.rows());
+            let mut windows = WindowSampler::new(sampling, &data, 1).unwrap();
+            for _ in 0..200 {
+                let row = rows.next(&mut a);
+                assert_eq!(windows.next(&mut b), row..row + 1);
+            }
+        }
     }
 
     #[test]

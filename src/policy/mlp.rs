@@ -6,7 +6,9 @@
 //! row-major) in ONE flat buffer, so Adam updates every parameter in a single
 //! pass and a training step allocates nothing once its buffers exist.
 //!
-//! Why not candle's autograd: on this MLP it runs at ~0.18× PyTorch on CPU;
+//! This is the CPU fast path; `candle_mlp.rs` trains the same network with
+//! candle's autograd (the GPU path) and is tested to agree with it.
+//! Why not candle's autograd on the CPU: on this MLP it runs at ~0.18× PyTorch;
 //! the time goes into graph building, many small ops and allocations around
 //! the matmuls. Here every matmul is one `gemm` call writing into a reused
 //! buffer (biases accumulate onto pre-filled rows), the element-wise parts are
@@ -31,6 +33,9 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
+use super::engine::Batch;
+use super::{Learner, Policy, PolicyKind};
+use crate::cache::ACTION_DIM;
 use crate::{Error, Result};
 
 /// PyTorch's `nn.LayerNorm` default.
@@ -192,6 +197,33 @@ impl Mlp {
     /// Every parameter, in the layout of the safetensors file.
     pub fn parameters(&self) -> &[f32] {
         &self.params
+    }
+
+    /// A network with the given parameters, laid out as [`Mlp::parameters`]
+    /// (how another engine hands its trained weights back).
+    pub fn from_parameters(config: MlpConfig, params: Vec<f32>) -> Result<Self> {
+        config.check()?;
+        let layout = Layout::new(&config);
+        if params.len() != layout.len {
+            return Err(Error::InvalidArgument(format!(
+                "MLP of input {} → hidden {:?} → output {} has {} parameters, got {}",
+                config.input_dim,
+                config.hidden,
+                config.output_dim,
+                layout.len,
+                params.len()
+            )));
+        }
+        Ok(Mlp {
+            config,
+            layout,
+            params,
+        })
+    }
+
+    /// Each tensor's PyTorch `state_dict` name, shape and place in [`Mlp::parameters`].
+    pub fn named_tensors(&self) -> Vec<(String, Vec<usize>, std::ops::Range<usize>)> {
+        self.layout.tensors()
     }
 
     /// Outputs of `rows` inputs (`inputs` is `rows × input_dim`), single-threaded:
@@ -744,6 +776,68 @@ impl Trainer {
             }
         }
         Ok((loss / f64::from(n)) as f32)
+    }
+}
+
+impl Learner for Trainer {
+    type Trained = Mlp;
+
+    fn window(&self) -> usize {
+        1
+    }
+
+    fn step(&mut self, batch: &Batch) -> Result<f32> {
+        if batch.window != 1 {
+            return Err(Error::InvalidArgument(format!(
+                "the MLP trains on single steps, got windows of {}",
+                batch.window
+            )));
+        }
+        Trainer::step(self, &batch.inputs, &batch.targets)
+    }
+
+    fn finish(self) -> Result<Mlp> {
+        Ok(self.mlp)
+    }
+}
+
+/// The MLP acts on each step's input alone: it has no history to keep.
+impl Policy for Mlp {
+    fn kind(&self) -> PolicyKind {
+        PolicyKind::Mlp
+    }
+
+    fn input_dim(&self) -> usize {
+        self.config.input_dim
+    }
+
+    fn output_dim(&self) -> usize {
+        self.config.output_dim
+    }
+
+    fn save(&self, path: &Path, metadata: &HashMap<String, String>) -> Result<()> {
+        Mlp::save(self, path, metadata)
+    }
+
+    fn reset(&mut self) {}
+
+    fn act(&mut self, input: &[f32]) -> Result<[f32; ACTION_DIM]> {
+        let out = self.predict(input)?;
+        out.as_slice().try_into().map_err(|_| {
+            Error::InvalidArgument(format!(
+                "the MLP gave {} values for one input row of {}, not one {ACTION_DIM}-d action",
+                out.len(),
+                input.len()
+            ))
+        })
+    }
+
+    fn clone_box(&self) -> Box<dyn Policy> {
+        Box::new(self.clone())
+    }
+
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
     }
 }
 

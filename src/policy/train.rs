@@ -6,10 +6,12 @@
 //! atomically (temp file + rename), so a killed run leaves nothing half-made.
 
 use std::collections::HashMap;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use super::engine::{self, Dataset, LossPoint, Observer, Sampling, TrainConfig};
 use super::mlp::{Mlp, OutputActivation};
+use super::{Engine, Policy, PolicyKind};
 use crate::augment::{Augmentation, OnlineAugmenter};
 use crate::cache::{Cache, CacheKey, Selection, ACTION_DIM, PROPRIO_DIM};
 use crate::{Error, Result};
@@ -120,6 +122,11 @@ pub struct RunInfo {
     pub task: String,
     pub augmentation: Augmentation,
     pub seed: u64,
+    /// The policy type. Written only for types other than the MLP, so an MLP
+    /// run's run.json is what it was before there were other types (and older
+    /// files, which have no such field, read as the MLP).
+    #[serde(default, skip_serializing_if = "PolicyKind::is_mlp")]
+    pub policy: PolicyKind,
     pub hyperparameters: Hyperparameters,
     pub input: InputLayout,
     /// Train-split episode ids the samples were drawn from, and their frames.
@@ -128,6 +135,11 @@ pub struct RunInfo {
     pub loss_curve: Vec<LossPoint>,
     pub wall_seconds: f64,
     pub weights: String,
+    /// What trained it, written only when not the fused CPU path (which
+    /// every older run used). Not part of [`RunInfo::same_training`]: the
+    /// engines agree to rounding.
+    #[serde(default, skip_serializing_if = "Engine::is_fused_cpu")]
+    pub engine: Engine,
 }
 
 impl RunInfo {
@@ -137,6 +149,7 @@ impl RunInfo {
             && self.task == other.task
             && self.augmentation == other.augmentation
             && self.seed == other.seed
+            && self.policy == other.policy
             && self.hyperparameters.without_logging() == other.hyperparameters.without_logging()
             && self.input == other.input
             && self.train_episodes == other.train_episodes
@@ -178,6 +191,8 @@ pub struct BcData {
     pub inputs: Vec<f32>,
     pub targets: Vec<f32>,
     pub episodes: Vec<String>,
+    /// The rows of each of `episodes`, for windows of consecutive steps.
+    pub episode_rows: Vec<Range<usize>>,
 }
 
 impl BcData {
@@ -191,7 +206,8 @@ impl BcData {
             self.layout.input_dim,
             &self.targets,
             ACTION_DIM,
-        )
+        )?
+        .with_episodes(&self.episode_rows)
     }
 }
 
@@ -231,7 +247,10 @@ pub fn load_bc_data(cache: &Cache, task: &str, augmentation: Augmentation) -> Re
     let layout = InputLayout::new(features.dim, augmentation);
     let mut inputs = Vec::with_capacity(features.rows() * layout.input_dim);
     let mut targets = Vec::with_capacity(features.rows() * ACTION_DIM);
+    let mut episode_rows = Vec::with_capacity(features.episodes.len());
     for episode in &features.episodes {
+        let first = targets.len() / ACTION_DIM;
+        episode_rows.push(first..first + episode.rows.len());
         let rows = episode.rows.clone();
         let values = &features.values[rows.start * features.dim..rows.end * features.dim];
         // FLARE's history and TE's step index both live within the episode.
@@ -263,6 +282,7 @@ pub fn load_bc_data(cache: &Cache, task: &str, augmentation: Augmentation) -> Re
         inputs,
         targets,
         episodes: features.episodes.iter().map(|e| e.id.clone()).collect(),
+        episode_rows,
     })
 }
 
@@ -290,25 +310,25 @@ pub fn read_run(dir: &Path) -> Result<RunInfo> {
     })
 }
 
-/// A finished run: its description and network.
+/// A finished run: its description and policy.
 #[derive(Clone, Debug)]
 pub struct Run {
     pub dir: PathBuf,
     pub info: RunInfo,
-    pub mlp: Mlp,
+    pub policy: Box<dyn Policy>,
 }
 
 impl Run {
     pub fn load(dir: &Path) -> Result<Self> {
         let info = read_run(dir)?;
-        let (mlp, _) = Mlp::load(&dir.join(&info.weights))?;
-        if mlp.config().input_dim != info.input.input_dim || mlp.config().output_dim != ACTION_DIM {
+        let policy = info.policy.load(&dir.join(&info.weights))?;
+        if policy.input_dim() != info.input.input_dim || policy.output_dim() != ACTION_DIM {
             return Err(Error::BadRun {
                 path: dir.to_path_buf(),
                 reason: format!(
                     "the weights take {} inputs and give {} outputs; run.json says {} and {ACTION_DIM}",
-                    mlp.config().input_dim,
-                    mlp.config().output_dim,
+                    policy.input_dim(),
+                    policy.output_dim(),
                     info.input.input_dim
                 ),
             });
@@ -316,13 +336,19 @@ impl Run {
         Ok(Run {
             dir: dir.to_path_buf(),
             info,
-            mlp,
+            policy,
         })
+    }
+
+    /// The network of an MLP run (`None` for other policy types).
+    pub fn mlp(&self) -> Option<&Mlp> {
+        self.policy.as_any().downcast_ref::<Mlp>()
     }
 }
 
 /// A trained policy acting step by step from PVR features: the augmentation
-/// (keeping FLARE's history) and the MLP. The encoder is the caller's.
+/// (keeping FLARE's history) and the policy (keeping its own). The encoder is
+/// the caller's.
 #[derive(Clone, Debug)]
 pub struct FeaturePolicy {
     pub run: Run,
@@ -342,6 +368,7 @@ impl FeaturePolicy {
     /// Forgets the episode's history: call before every episode.
     pub fn reset(&mut self) {
         self.augmenter.reset();
+        self.run.policy.reset();
     }
 
     /// The action at step `step` of an episode, given the frame's features.
@@ -368,10 +395,7 @@ impl FeaturePolicy {
             &augmented[layout.feature_dim..],
             &mut self.input,
         );
-        let out = self.run.mlp.predict(&self.input)?;
-        let mut action = [0.0; ACTION_DIM];
-        action.copy_from_slice(&out);
-        Ok(action)
+        self.run.policy.act(&self.input)
     }
 }
 
@@ -394,6 +418,8 @@ pub struct BcRequest {
     pub out: PathBuf,
     /// Retrain seeds whose run directory holds a finished run with other settings.
     pub overwrite: bool,
+    /// What trains the policy (`Engine::for_device`).
+    pub engine: Engine,
 }
 
 /// The seeds of a request that still need training, with their run
@@ -426,6 +452,7 @@ pub fn plan(cache: &Cache, request: &BcRequest) -> Result<Plan> {
             task: request.task.clone(),
             augmentation: request.augmentation,
             seed,
+            policy: PolicyKind::Mlp,
             hyperparameters: request.hyperparameters.clone(),
             input: data.layout,
             train_episodes: data.episodes.clone(),
@@ -433,6 +460,7 @@ pub fn plan(cache: &Cache, request: &BcRequest) -> Result<Plan> {
             loss_curve: Vec::new(),
             wall_seconds: 0.0,
             weights: WEIGHTS_FILE.to_string(),
+            engine: request.engine,
         };
         if dir.join(RUN_FILE).exists() {
             let existing = read_run(&dir)?;
@@ -465,6 +493,12 @@ fn describe_difference(existing: &RunInfo, wanted: &RunInfo) -> String {
         parts.push(format!(
             "cache key {} vs {}",
             existing.cache.key_hash, wanted.cache.key_hash
+        ));
+    }
+    if existing.policy != wanted.policy {
+        parts.push(format!(
+            "policy {:?} vs {:?}",
+            existing.policy, wanted.policy
         ));
     }
     if existing.hyperparameters.without_logging() != wanted.hyperparameters.without_logging() {
@@ -503,18 +537,34 @@ pub fn execute(plan: Plan, observer: Observer) -> Result<Vec<SeedOutcome>> {
         .map(|(_, info)| info.hyperparameters.engine_config(info.seed))
         .collect();
     // Each seed is written as soon as it is trained: a crash later loses only the seeds still running.
-    let write = |index: usize, result: engine::Trained| -> Result<SeedOutcome> {
+    let write = |index: usize,
+                 policy: &dyn Policy,
+                 curve: Vec<LossPoint>,
+                 seconds: f64|
+     -> Result<SeedOutcome> {
         let (dir, mut info) = pending[index].clone();
-        info.loss_curve = result.curve;
-        info.wall_seconds = result.seconds;
-        write_run(&dir, &info, &result.mlp)?;
+        info.loss_curve = curve;
+        info.wall_seconds = seconds;
+        write_run(&dir, &info, policy)?;
         Ok(SeedOutcome::Trained { dir, info })
     };
-    finished.extend(engine::train_each(&dataset, &configs, observer, &write)?);
+    // One plan trains one policy type and one engine (`plan` sets them for every seed).
+    let (kind, engine) = pending
+        .first()
+        .map(|(_, info)| (info.policy, info.engine))
+        .unwrap_or_default();
+    let outcomes = match kind {
+        PolicyKind::Mlp => {
+            engine::train_each_on(&dataset, &configs, engine, observer, &|index, trained| {
+                write(index, &trained.mlp, trained.curve, trained.seconds)
+            })?
+        }
+    };
+    finished.extend(outcomes);
     Ok(finished)
 }
 
-fn write_run(dir: &Path, info: &RunInfo, mlp: &Mlp) -> Result<()> {
+fn write_run(dir: &Path, info: &RunInfo, policy: &dyn Policy) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|source| Error::io(dir, source))?;
     let metadata = HashMap::from([
         ("pvrkit.pvr".to_string(), info.pvr.clone()),
@@ -527,7 +577,7 @@ fn write_run(dir: &Path, info: &RunInfo, mlp: &Mlp) -> Result<()> {
         ("pvrkit.seed".to_string(), info.seed.to_string()),
         ("pvrkit.version".to_string(), info.pvrkit_version.clone()),
     ]);
-    mlp.save(&dir.join(WEIGHTS_FILE), &metadata)?;
+    policy.save(&dir.join(WEIGHTS_FILE), &metadata)?;
     let text = serde_json::to_string_pretty(info).map_err(|error| Error::BadRun {
         path: dir.join(RUN_FILE),
         reason: error.to_string(),

@@ -1,0 +1,367 @@
+//! The policy MLP of `mlp.rs` built from candle-nn parts and trained with
+//! candle's autograd (`loss.backward()`) and optimiser, on any candle device:
+//! the GPU path of `pvrkit train --device cuda`. On the CPU the fused path of
+//! `mlp.rs` is ~5× faster and is the one chosen; this one must agree with it
+//! (see the tests: same initial weights, same batches → the same weights).
+//!
+//! The network is the fused path's, parameter for parameter: LayerNorm with
+//! ε = 1e-5 (mean and biased variance over the input row, affine γ/β) →
+//! Linear → ReLU → … → Linear → optional tanh, the tensors named as in the
+//! safetensors file (`norm.weight`, `layers.0.weight`, …). It starts from an
+//! [`Mlp`]'s parameters and hands its weights back as an [`Mlp`], which is
+//! what a run directory stores and what acts.
+//!
+//! The optimiser is `candle_nn::AdamW` with weight decay 0, which is Adam as
+//! PyTorch (and the fused path) computes it: m and v with β = (0.9, 0.999),
+//! `θ −= lr · (m / (1 − β₁ᵗ)) / (√(v / (1 − β₂ᵗ)) + ε)`, ε = 1e-8. The fused
+//! path computes the same expression as `(lr / (1 − β₁ᵗ)) · m / (√v / √(1 − β₂ᵗ) + ε)`
+//! with its bias corrections in f32 (candle: f64, then scales the tensors), so
+//! the two agree up to rounding, not bit for bit.
+
+use candle_core::{DType, Device, Module, Tensor, Var};
+use candle_nn::{Linear, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+
+use super::engine::Batch;
+use super::mlp::{Mlp, MlpConfig, OutputActivation, LAYER_NORM_EPS};
+use super::Learner;
+use crate::{Error, Result};
+
+/// The MLP being trained with candle.
+pub struct CandleMlp {
+    config: MlpConfig,
+    device: Device,
+    /// Every parameter, by its safetensors name.
+    varmap: VarMap,
+    norm_weight: Tensor,
+    norm_bias: Tensor,
+    layers: Vec<Linear>,
+    optimiser: candle_nn::AdamW,
+    /// The tensors' names, shapes and places in the flat parameter vector of [`Mlp`].
+    tensors: Vec<(String, Vec<usize>, std::ops::Range<usize>)>,
+}
+
+impl CandleMlp {
+    /// `initial`'s parameters on `device`, with Adam at learning rate `lr`.
+    pub fn new(initial: &Mlp, lr: f32, device: &Device) -> Result<Self> {
+        let varmap = VarMap::new();
+        let tensors = initial.named_tensors();
+        {
+            let mut vars = varmap.data().lock().map_err(|_| {
+                model_error("filling the parameters", "the VarMap lock is poisoned")
+            })?;
+            for (name, shape, range) in &tensors {
+                let values = &initial.parameters()[range.clone()];
+                let var = Var::from_slice(values, shape.as_slice(), device)
+                    .map_err(|e| candle_error(&format!("copying {name} to {device:?}"), e))?;
+                vars.insert(name.clone(), var);
+            }
+        }
+        // The builder hands out the Vars just filled (the init hints are never used).
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let config = initial.config().clone();
+        let d = config.input_dim;
+        let get = |shape: &[usize], name: &str| {
+            vb.get_with_hints(shape, name, candle_nn::Init::Const(0.0))
+                .map_err(|e| candle_error(&format!("building {name}"), e))
+        };
+        let norm_weight = get(&[d], "norm.weight")?;
+        let norm_bias = get(&[d], "norm.bias")?;
+        let mut widths = vec![d];
+        widths.extend(&config.hidden);
+        widths.push(config.output_dim);
+        let layers = widths
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| {
+                let weight = get(&[w[1], w[0]], &format!("layers.{i}.weight"))?;
+                let bias = get(&[w[1]], &format!("layers.{i}.bias"))?;
+                Ok(Linear::new(weight, Some(bias)))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let adam = ParamsAdamW {
+            lr: f64::from(lr),
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.0,
+        };
+        let optimiser = candle_nn::AdamW::new(varmap.all_vars(), adam)
+            .map_err(|e| candle_error("creating Adam", e))?;
+        Ok(CandleMlp {
+            config,
+            device: device.clone(),
+            varmap,
+            norm_weight,
+            norm_bias,
+            layers,
+            optimiser,
+            tensors,
+        })
+    }
+
+    /// The outputs of `x` (`rows × input_dim`), as a graph autograd can differentiate.
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        // Not candle_nn::LayerNorm: on contiguous inputs it runs a fused op
+        // without a backward pass, and γ, β would get no gradient.
+        let mut h =
+            candle_nn::ops::layer_norm_slow(x, &self.norm_weight, &self.norm_bias, LAYER_NORM_EPS)?;
+        let last = self.layers.len() - 1;
+        for (l, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(&h)?;
+            if l < last {
+                h = h.relu()?;
+            } else if self.config.output_activation == OutputActivation::Tanh {
+                h = h.tanh()?;
+            }
+        }
+        Ok(h)
+    }
+
+    /// One Adam step on rows of inputs and targets; the batch's mean squared
+    /// error before the update (the fused path's loss).
+    pub fn step(&mut self, inputs: &[f32], targets: &[f32]) -> Result<f32> {
+        let (d, outputs) = (self.config.input_dim, self.config.output_dim);
+        let rows = inputs.len() / d;
+        if rows == 0 || inputs.len() % d != 0 || targets.len() != rows * outputs {
+            return Err(Error::InvalidArgument(format!(
+                "training batch of {} input values ({d}-d rows) with {} target values",
+                inputs.len(),
+                targets.len()
+            )));
+        }
+        let loss = (|| {
+            let x = Tensor::from_slice(inputs, (rows, d), &self.device)?;
+            let y = Tensor::from_slice(targets, (rows, outputs), &self.device)?;
+            let loss = self.forward(&x)?.sub(&y)?.sqr()?.mean_all()?;
+            self.optimiser.backward_step(&loss)?;
+            loss.to_scalar::<f32>()
+        })()
+        .map_err(|e| candle_error("training step", e))?;
+        Ok(loss)
+    }
+
+    /// The current weights as the fused path's network.
+    pub fn to_mlp(&self) -> Result<Mlp> {
+        let vars =
+            self.varmap.data().lock().map_err(|_| {
+                model_error("reading the parameters", "the VarMap lock is poisoned")
+            })?;
+        let total = self.tensors.last().map_or(0, |(_, _, range)| range.end);
+        let mut params = vec![0.0f32; total];
+        for (name, _, range) in &self.tensors {
+            let var = vars
+                .get(name)
+                .ok_or_else(|| model_error("reading the parameters", &format!("no {name}")))?;
+            let values = var
+                .as_tensor()
+                .flatten_all()
+                .and_then(|t| t.to_vec1::<f32>())
+                .map_err(|e| candle_error(&format!("reading {name}"), e))?;
+            params[range.clone()].copy_from_slice(&values);
+        }
+        Mlp::from_parameters(self.config.clone(), params)
+    }
+}
+
+impl Learner for CandleMlp {
+    type Trained = Mlp;
+
+    fn window(&self) -> usize {
+        1
+    }
+
+    fn step(&mut self, batch: &Batch) -> Result<f32> {
+        if batch.window != 1 {
+            return Err(Error::InvalidArgument(format!(
+                "the MLP trains on single steps, got windows of {}",
+                batch.window
+            )));
+        }
+        CandleMlp::step(self, &batch.inputs, &batch.targets)
+    }
+
+    fn finish(self) -> Result<Mlp> {
+        self.to_mlp()
+    }
+}
+
+fn candle_error(context: &str, source: candle_core::Error) -> Error {
+    Error::PolicyModel {
+        policy: "mlp (candle)".into(),
+        context: context.into(),
+        source,
+    }
+}
+
+fn model_error(context: &str, reason: &str) -> Error {
+    Error::InvalidArgument(format!("policy mlp (candle): {context}: {reason}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::engine::{run_steps, Dataset, Sampling, TrainConfig};
+    use crate::policy::mlp::Trainer;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    const STEPS: usize = 200;
+
+    fn config() -> MlpConfig {
+        MlpConfig {
+            input_dim: 40,
+            hidden: vec![64, 32],
+            output_dim: 4,
+            output_activation: OutputActivation::Tanh,
+        }
+    }
+
+    /// 512 rows of a smooth target the MLP can learn, inputs off-centre so
+    /// the LayerNorm matters.
+    fn problem() -> (Vec<f32>, Vec<f32>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let x: Vec<f32> = (0..512 * 40)
+            .map(|_| rng.random::<f32>() * 3.0 - 1.0)
+            .collect();
+        let y = x
+            .chunks_exact(40)
+            .flat_map(|r| {
+                [
+                    (r[0] * r[1] + r[2]).sin() * 0.8,
+                    (r[3] - r[4] * r[5]) * 0.3,
+                    (r[6] + r[7]).tanh(),
+                    r[8..20].iter().sum::<f32>() * 0.05,
+                ]
+            })
+            .collect();
+        (x, y)
+    }
+
+    fn train_config(lr: f32) -> TrainConfig {
+        TrainConfig {
+            hidden: config().hidden,
+            output_activation: OutputActivation::Tanh,
+            steps: STEPS,
+            batch: 16,
+            lr,
+            seed: 5,
+            sampling: Sampling::Uniform,
+            log_every: 1,
+        }
+    }
+
+    /// Both engines from the same initial weights through the same batches
+    /// (the engine's own sampler, from the same seed).
+    fn both(lr: f32) -> ((Mlp, Vec<f32>), (Mlp, Vec<f32>)) {
+        let (x, y) = problem();
+        let data = Dataset::new(&x, 40, &y, 4).unwrap();
+        let initial = Mlp::seeded(config(), 5).unwrap();
+        let run = |learner_is_candle: bool| {
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            rng.set_stream(1);
+            let tc = train_config(lr);
+            let (mlp, curve) = if learner_is_candle {
+                let learner = CandleMlp::new(&initial, lr, &Device::Cpu).unwrap();
+                run_steps(learner, &data, &tc, &mut rng, 0, &|_, _, _| {}).unwrap()
+            } else {
+                let learner = Trainer::new(initial.clone(), lr, 1);
+                run_steps(learner, &data, &tc, &mut rng, 0, &|_, _, _| {}).unwrap()
+            };
+            (mlp, curve.iter().map(|p| p.loss).collect::<Vec<f32>>())
+        };
+        (run(false), run(true))
+    }
+
+    /// |a − b| ≤ 1e-5 · max(1, |a|): absolute for the weights near or below
+    /// 1 in size (nearly all), relative above.
+    fn max_scaled_difference(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(a, b)| (a - b).abs() / a.abs().max(1.0))
+            .fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn candle_and_the_fused_path_agree_after_200_steps() {
+        for lr in [1e-4f32, 1e-3] {
+            let ((fused, fused_curve), (candle, candle_curve)) = both(lr);
+            assert_eq!(fused.config(), candle.config());
+            let initial = Mlp::seeded(config(), 5).unwrap();
+            let moved = max_scaled_difference(initial.parameters(), fused.parameters());
+            assert!(
+                moved > 1e-3,
+                "lr {lr}: training moved the weights by only {moved}"
+            );
+            let max_abs = fused
+                .parameters()
+                .iter()
+                .zip(candle.parameters())
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            let scaled = max_scaled_difference(fused.parameters(), candle.parameters());
+            let loss_gap = fused_curve
+                .iter()
+                .zip(&candle_curve)
+                .map(|(a, b)| (a - b).abs() / a.abs())
+                .fold(0.0f32, f32::max);
+            eprintln!(
+                "lr {lr}: after {STEPS} steps max |fused − candle| over every parameter {max_abs:e} \
+                 (scaled {scaled:e}); loss curves differ by at most {loss_gap:e} (relative)"
+            );
+            assert!(scaled <= 1e-5, "lr {lr}: weights differ by {scaled}");
+            assert_eq!(fused_curve.len(), STEPS);
+            assert_eq!(candle_curve.len(), STEPS);
+            for (step, (a, b)) in fused_curve.iter().zip(&candle_curve).enumerate() {
+                assert!(
+                    (a - b).abs() <= 1e-5 * a.abs().max(1e-3),
+                    "lr {lr}, step {}: loss {a} vs {b}",
+                    step + 1
+                );
+            }
+            assert!(fused_curve[STEPS - 1] < fused_curve[0]);
+        }
+    }
+
+    #[test]
+    fn the_engine_trains_on_candle_from_the_same_seed() {
+        // Through train_each_on, as `pvrkit train` calls it: same seed, same
+        // initial weights and batches on either engine.
+        let (x, y) = problem();
+        let data = Dataset::new(&x, 40, &y, 4).unwrap();
+        let mut tc = train_config(1e-3);
+        tc.steps = 50;
+        tc.log_every = 10;
+        let run = |engine| {
+            crate::policy::train_each_on(&data, &[tc.clone()], engine, &|_, _, _| {}, &|_, t| Ok(t))
+                .unwrap()
+                .remove(0)
+        };
+        let fused = run(crate::policy::Engine::FusedCpu);
+        let candle = run(crate::policy::Engine::CandleCpu);
+        assert_eq!(fused.curve.len(), 5);
+        let diff = max_scaled_difference(fused.mlp.parameters(), candle.mlp.parameters());
+        assert!(diff <= 1e-5, "{diff}");
+        assert_ne!(
+            fused.mlp.parameters(),
+            Mlp::seeded(config(), 5).unwrap().parameters()
+        );
+    }
+
+    #[test]
+    fn the_first_gradient_step_matches_the_fused_adam_step() {
+        // Adam's first step moves each parameter by lr against its gradient's
+        // sign, so one step compares the gradients' signs everywhere.
+        let (x, y) = problem();
+        let initial = Mlp::seeded(config(), 9).unwrap();
+        let mut fused = Trainer::new(initial.clone(), 1e-3, 1);
+        let mut candle = CandleMlp::new(&initial, 1e-3, &Device::Cpu).unwrap();
+        let (a, b) = (
+            fused.step(&x[..32 * 40], &y[..32 * 4]).unwrap(),
+            candle.step(&x[..32 * 40], &y[..32 * 4]).unwrap(),
+        );
+        assert!((a - b).abs() < 1e-6, "loss {a} vs {b}");
+        let after = candle.to_mlp().unwrap();
+        let diff = max_scaled_difference(fused.mlp().parameters(), after.parameters());
+        assert!(diff < 1e-6, "{diff}");
+    }
+}
