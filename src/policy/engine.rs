@@ -6,6 +6,11 @@
 //! (`ChaCha8Rng`): the initialisation from stream 0 of the seed, the batches
 //! from stream 1, so a seed fixes the result bit for bit — also across thread
 //! counts (see `mlp::Trainer`), which lets several seeds train side by side.
+//!
+//! The loop ([`run_steps`]) is every [`Learner`]'s: the fused MLP, the candle
+//! MLP, and policies that learn from windows of consecutive steps of one
+//! episode ([`WindowSampler`], [`Batch`]); a window of 1 draws exactly the rows
+//! the row sampler always drew, so the MLP's batches are what they were.
 
 use std::ops::Range;
 use std::time::Instant;
