@@ -18,7 +18,7 @@
 //! with its bias corrections in f32 (candle: f64, then scales the tensors), so
 //! the two agree up to rounding, not bit for bit.
 
-use candle_core::{DType, Device, Module, Tensor, Var};
+use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Linear, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 
 use super::engine::Batch;
@@ -30,51 +30,47 @@ use crate::{Error, Result};
 pub struct CandleMlp {
     config: MlpConfig,
     device: Device,
-    /// Every parameter, by its safetensors name.
-    varmap: VarMap,
     norm_weight: Tensor,
     norm_bias: Tensor,
     layers: Vec<Linear>,
     optimiser: candle_nn::AdamW,
-    /// The tensors' names, shapes and places in the flat parameter vector of [`Mlp`].
-    tensors: Vec<(String, Vec<usize>, std::ops::Range<usize>)>,
+    /// Each parameter tensor (sharing its Var's storage, so it sees every
+    /// update) and its place in the flat parameter vector of [`Mlp`].
+    parameters: Vec<(String, Tensor, std::ops::Range<usize>)>,
 }
 
 impl CandleMlp {
     /// `initial`'s parameters on `device`, with Adam at learning rate `lr`.
     pub fn new(initial: &Mlp, lr: f32, device: &Device) -> Result<Self> {
-        let varmap = VarMap::new();
-        let tensors = initial.named_tensors();
-        {
-            let mut vars = varmap.data().lock().map_err(|_| {
-                model_error("filling the parameters", "the VarMap lock is poisoned")
-            })?;
-            for (name, shape, range) in &tensors {
-                let values = &initial.parameters()[range.clone()];
-                let var = Var::from_slice(values, shape.as_slice(), device)
-                    .map_err(|e| candle_error(&format!("copying {name} to {device:?}"), e))?;
-                vars.insert(name.clone(), var);
-            }
-        }
-        // The builder hands out the Vars just filled (the init hints are never used).
+        let mut varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-        let config = initial.config().clone();
-        let d = config.input_dim;
-        let get = |shape: &[usize], name: &str| {
-            vb.get_with_hints(shape, name, candle_nn::Init::Const(0.0))
-                .map_err(|e| candle_error(&format!("building {name}"), e))
+        let mut parameters = Vec::new();
+        for (name, shape, range) in initial.named_tensors() {
+            // The builder makes each Var (zeros), then it takes the fast path's values.
+            let tensor = vb
+                .get_with_hints(shape.as_slice(), &name, candle_nn::Init::Const(0.0))
+                .and_then(|tensor| {
+                    let values = &initial.parameters()[range.clone()];
+                    varmap.set_one(&name, Tensor::from_slice(values, shape.as_slice(), device)?)?;
+                    Ok(tensor)
+                })
+                .map_err(|e| candle_error(&format!("copying {name} to {device:?}"), e))?;
+            parameters.push((name, tensor, range));
+        }
+        let find = |name: &str| {
+            parameters
+                .iter()
+                .find(|(n, _, _)| n == name)
+                .map(|(_, tensor, _)| tensor.clone())
+                .ok_or_else(|| Error::InvalidArgument(format!("the MLP has no tensor {name}")))
         };
-        let norm_weight = get(&[d], "norm.weight")?;
-        let norm_bias = get(&[d], "norm.bias")?;
-        let mut widths = vec![d];
-        widths.extend(&config.hidden);
-        widths.push(config.output_dim);
-        let layers = widths
-            .windows(2)
-            .enumerate()
-            .map(|(i, w)| {
-                let weight = get(&[w[1], w[0]], &format!("layers.{i}.weight"))?;
-                let bias = get(&[w[1]], &format!("layers.{i}.bias"))?;
+        let config = initial.config().clone();
+        let norm_weight = find("norm.weight")?;
+        let norm_bias = find("norm.bias")?;
+        let layers = (0..=config.hidden.len())
+            .map(|i| {
+                let weight = find(&format!("layers.{i}.weight"))?;
+                let bias = find(&format!("layers.{i}.bias"))?;
                 Ok(Linear::new(weight, Some(bias)))
             })
             .collect::<Result<Vec<_>>>()?;
@@ -90,12 +86,11 @@ impl CandleMlp {
         Ok(CandleMlp {
             config,
             device: device.clone(),
-            varmap,
             norm_weight,
             norm_bias,
             layers,
             optimiser,
-            tensors,
+            parameters,
         })
     }
 
@@ -142,18 +137,15 @@ impl CandleMlp {
 
     /// The current weights as the fused path's network.
     pub fn to_mlp(&self) -> Result<Mlp> {
-        let vars =
-            self.varmap.data().lock().map_err(|_| {
-                model_error("reading the parameters", "the VarMap lock is poisoned")
-            })?;
-        let total = self.tensors.last().map_or(0, |(_, _, range)| range.end);
+        let total = self
+            .parameters
+            .iter()
+            .map(|(_, _, r)| r.end)
+            .max()
+            .unwrap_or(0);
         let mut params = vec![0.0f32; total];
-        for (name, _, range) in &self.tensors {
-            let var = vars
-                .get(name)
-                .ok_or_else(|| model_error("reading the parameters", &format!("no {name}")))?;
-            let values = var
-                .as_tensor()
+        for (name, tensor, range) in &self.parameters {
+            let values = tensor
                 .flatten_all()
                 .and_then(|t| t.to_vec1::<f32>())
                 .map_err(|e| candle_error(&format!("reading {name}"), e))?;
@@ -191,10 +183,6 @@ fn candle_error(context: &str, source: candle_core::Error) -> Error {
         context: context.into(),
         source,
     }
-}
-
-fn model_error(context: &str, reason: &str) -> Error {
-    Error::InvalidArgument(format!("policy mlp (candle): {context}: {reason}"))
 }
 
 #[cfg(test)]

@@ -78,9 +78,9 @@ pub trait Learner {
     fn finish(self) -> Result<Self::Trained>;
 }
 
-/// The policy types, as `run.json` names them. Every type is registered here
-/// (loading below, training in `train::execute`); a run.json without the
-/// field predates it and holds the MLP.
+/// The policy types, as `run.json` names them. Every type is registered here,
+/// in [`PolicyKind::train_each`] and [`PolicyKind::load`]; a run.json without
+/// the field predates it and holds the MLP.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum PolicyKind {
@@ -94,10 +94,50 @@ impl PolicyKind {
         *self == PolicyKind::Mlp
     }
 
+    /// Trains one policy of this kind per config (typically one per seed) on
+    /// `engine`, handing each to `finish` (with its config's index) as soon as
+    /// it is trained.
+    pub fn train_each<T: Send>(
+        self,
+        data: &Dataset,
+        configs: &[TrainConfig],
+        engine: Engine,
+        observer: engine::Observer,
+        finish: &(dyn Fn(usize, TrainedPolicy) -> Result<T> + Sync),
+    ) -> Result<Vec<T>> {
+        match self {
+            PolicyKind::Mlp => train_each_on(data, configs, engine, observer, &|index, trained| {
+                let policy = Box::new(trained.mlp);
+                finish(
+                    index,
+                    TrainedPolicy::new(policy, trained.curve, trained.seconds),
+                )
+            }),
+        }
+    }
+
     /// Reads a weights file written by this kind's [`Policy::save`].
     pub fn load(self, path: &Path) -> Result<Box<dyn Policy>> {
         match self {
             PolicyKind::Mlp => Ok(Box::new(Mlp::load(path)?.0)),
+        }
+    }
+}
+
+/// A trained policy of any kind and how it got there.
+#[derive(Debug)]
+pub struct TrainedPolicy {
+    pub policy: Box<dyn Policy>,
+    pub curve: Vec<LossPoint>,
+    pub seconds: f64,
+}
+
+impl TrainedPolicy {
+    fn new(policy: Box<dyn Policy>, curve: Vec<LossPoint>, seconds: f64) -> Self {
+        TrainedPolicy {
+            policy,
+            curve,
+            seconds,
         }
     }
 }

@@ -9,9 +9,9 @@ use std::collections::HashMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use super::engine::{self, Dataset, LossPoint, Observer, Sampling, TrainConfig};
+use super::engine::{Dataset, LossPoint, Observer, Sampling, TrainConfig};
 use super::mlp::{Mlp, OutputActivation};
-use super::{Engine, Policy, PolicyKind};
+use super::{Engine, Policy, PolicyKind, TrainedPolicy};
 use crate::augment::{Augmentation, OnlineAugmenter};
 use crate::cache::{Cache, CacheKey, Selection, ACTION_DIM, PROPRIO_DIM};
 use crate::{Error, Result};
@@ -537,29 +537,19 @@ pub fn execute(plan: Plan, observer: Observer) -> Result<Vec<SeedOutcome>> {
         .map(|(_, info)| info.hyperparameters.engine_config(info.seed))
         .collect();
     // Each seed is written as soon as it is trained: a crash later loses only the seeds still running.
-    let write = |index: usize,
-                 policy: &dyn Policy,
-                 curve: Vec<LossPoint>,
-                 seconds: f64|
-     -> Result<SeedOutcome> {
+    let write = |index: usize, trained: TrainedPolicy| -> Result<SeedOutcome> {
         let (dir, mut info) = pending[index].clone();
-        info.loss_curve = curve;
-        info.wall_seconds = seconds;
-        write_run(&dir, &info, policy)?;
+        info.loss_curve = trained.curve;
+        info.wall_seconds = trained.seconds;
+        write_run(&dir, &info, trained.policy.as_ref())?;
         Ok(SeedOutcome::Trained { dir, info })
     };
-    // One plan trains one policy type and one engine (`plan` sets them for every seed).
+    // One plan trains one policy type on one engine (`plan` sets them for every seed).
     let (kind, engine) = pending
         .first()
         .map(|(_, info)| (info.policy, info.engine))
         .unwrap_or_default();
-    let outcomes = match kind {
-        PolicyKind::Mlp => {
-            engine::train_each_on(&dataset, &configs, engine, observer, &|index, trained| {
-                write(index, &trained.mlp, trained.curve, trained.seconds)
-            })?
-        }
-    };
+    let outcomes = kind.train_each(&dataset, &configs, engine, observer, &write)?;
     finished.extend(outcomes);
     Ok(finished)
 }
