@@ -376,3 +376,60 @@ fn cuda_without_the_feature_says_how_to_rebuild() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("--features cuda"), "{stderr}");
 }
+
+#[test]
+fn candle_on_the_cpu_trains_the_run_the_fused_path_trains() {
+    // The whole library path (plan, engine, run directory) on candle's
+    // autograd, as --device cuda takes it, only on the CPU.
+    use pvrkit::policy::train::{BcRequest, Hyperparameters};
+    use pvrkit::policy::Engine;
+    let cache = Cache::open(pixels_cache()).unwrap();
+    let out = scratch("train-candle-cpu");
+    let mut dirs = Vec::new();
+    for (engine, name) in [(Engine::FusedCpu, "fused"), (Engine::CandleCpu, "candle")] {
+        let request = BcRequest {
+            task: TASK.into(),
+            augmentation: Augmentation::Te,
+            seeds: vec![0],
+            hyperparameters: Hyperparameters {
+                steps: 40,
+                log_every: 10,
+                ..Hyperparameters::paper()
+            },
+            out: out.join(name),
+            overwrite: false,
+            engine,
+        };
+        let plan = train::plan(&cache, &request).unwrap();
+        train::execute(plan, &|_, _, _| {}).unwrap();
+        dirs.push(seed_dir(&out.join(name), Augmentation::Te, 0));
+    }
+    let (fused, candle) = (Run::load(&dirs[0]).unwrap(), Run::load(&dirs[1]).unwrap());
+    assert_eq!(candle.info.engine, Engine::CandleCpu);
+    let text = std::fs::read_to_string(dirs[1].join(train::RUN_FILE)).unwrap();
+    assert!(text.contains("\"engine\": \"candle-cpu\""), "{text}");
+    // On the paper's 1.8M-parameter network a few hundred weights end up to
+    // ~1.5 lr apart: Adam moves a parameter by about ±lr whatever its gradient's
+    // size, so where a gradient is at rounding level the two engines' rounding
+    // picks the sign. Everything else agrees to 1e-5 (as in candle_mlp's test).
+    let (a, b) = (fused.mlp().unwrap(), candle.mlp().unwrap());
+    let lr = fused.info.hyperparameters.lr;
+    let diffs: Vec<f32> = a
+        .parameters()
+        .iter()
+        .zip(b.parameters())
+        .map(|(x, y)| (x - y).abs() / x.abs().max(1.0))
+        .collect();
+    let worst = diffs.iter().copied().fold(0.0f32, f32::max);
+    let apart = diffs.iter().filter(|&&d| d > 1e-5).count();
+    assert!(worst <= 3.0 * lr, "weights differ by {worst}");
+    assert!(
+        apart * 1000 <= diffs.len(),
+        "{apart} of {} weights differ by more than 1e-5",
+        diffs.len()
+    );
+    for (p, q) in fused.info.loss_curve.iter().zip(&candle.info.loss_curve) {
+        assert_eq!(p.step, q.step);
+        assert!((p.loss - q.loss).abs() <= 1e-4 * p.loss, "{p:?} vs {q:?}");
+    }
+}
