@@ -409,9 +409,11 @@ fn candle_on_the_cpu_trains_the_run_the_fused_path_trains() {
     let text = std::fs::read_to_string(dirs[1].join(train::RUN_FILE)).unwrap();
     assert!(text.contains("\"engine\": \"candle-cpu\""), "{text}");
     // On the paper's 1.8M-parameter network a few hundred weights end up to
-    // ~1.5 lr apart: Adam moves a parameter by about ±lr whatever its gradient's
-    // size, so where a gradient is at rounding level the two engines' rounding
-    // picks the sign. Everything else agrees to 1e-5 (as in candle_mlp's test).
+    // ~1.5 lr apart: rounding-level differences put a ReLU on one side of its
+    // kink in one engine and on the other in the other for some row, which for
+    // a unit active on few rows changes its weights' gradient outright, and
+    // Adam moves a parameter by about ±lr whatever its gradient's size.
+    // Everything else agrees to 1e-5 (as in candle_mlp's 200-step test).
     let (a, b) = (fused.mlp().unwrap(), candle.mlp().unwrap());
     let lr = fused.info.hyperparameters.lr;
     let diffs: Vec<f32> = a
