@@ -60,8 +60,8 @@ fn training_lowers_the_loss_and_a_seed_fixes_the_weights() {
         );
     }
     assert_eq!(
-        a0.mlp.parameters(),
-        b0.mlp.parameters(),
+        a0.mlp().unwrap().parameters(),
+        b0.mlp().unwrap().parameters(),
         "same seed, same weights"
     );
     assert_eq!(a0.info.loss_curve, b0.info.loss_curve);
@@ -73,8 +73,8 @@ fn training_lowers_the_loss_and_a_seed_fixes_the_weights() {
         "same seed, byte-identical weights file (evaluation keys on its SHA-256)"
     );
     assert_ne!(
-        a0.mlp.parameters(),
-        a1.mlp.parameters(),
+        a0.mlp().unwrap().parameters(),
+        a1.mlp().unwrap().parameters(),
         "another seed, other weights"
     );
 
@@ -110,9 +110,9 @@ fn the_checkpoint_round_trips_and_acts_as_it_was_trained() {
 
     // Saved again and loaded again: the same parameters, the same outputs.
     let copy = out.join("copy.safetensors");
-    run.mlp.save(&copy, &Default::default()).unwrap();
+    run.mlp().unwrap().save(&copy, &Default::default()).unwrap();
     let (reloaded, _) = Mlp::load(&copy).unwrap();
-    assert_eq!(reloaded.parameters(), run.mlp.parameters());
+    assert_eq!(reloaded.parameters(), run.mlp().unwrap().parameters());
 
     // The trained weights fit the training data better than the first batches did.
     let cache = Cache::open(pixels_cache()).unwrap();
@@ -326,4 +326,112 @@ fn acting_from_frames_reproduces_the_cache_and_the_feature_policy() {
         data: vec![0; 32 * 32 * 3],
     };
     assert!(from_frames.act(&wrong_size, &[0.0; 4], 0).is_err());
+}
+
+#[test]
+fn an_mlp_run_json_names_no_policy_or_engine_and_reads_as_the_mlp() {
+    let out = scratch("train-policy-field");
+    train(&out, &["--seeds", "0", "--steps", "20", "--device", "cpu"]);
+    let dir = seed_dir(&out, Augmentation::None, 0);
+    let path = dir.join(train::RUN_FILE);
+    let text = std::fs::read_to_string(&path).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    // The run.json of the fused CPU path is what it was before policy types and engines.
+    assert!(
+        json.get("policy").is_none() && json.get("engine").is_none(),
+        "{text}"
+    );
+    let run = Run::load(&dir).unwrap();
+    assert_eq!(run.info.policy, pvrkit::policy::PolicyKind::Mlp);
+    assert!(run.mlp().is_some());
+
+    // Naming the MLP (as other policy types will name theirs) reads the same.
+    let mut named = json.clone();
+    named["policy"] = "mlp".into();
+    std::fs::write(&path, serde_json::to_string_pretty(&named).unwrap()).unwrap();
+    let again = Run::load(&dir).unwrap();
+    assert_eq!(
+        again.mlp().unwrap().parameters(),
+        run.mlp().unwrap().parameters()
+    );
+    named["policy"] = "no-such-policy".into();
+    std::fs::write(&path, serde_json::to_string_pretty(&named).unwrap()).unwrap();
+    let error = Run::load(&dir).unwrap_err().to_string();
+    assert!(error.contains("no-such-policy"), "{error}");
+}
+
+#[test]
+fn cuda_without_the_feature_says_how_to_rebuild() {
+    if cfg!(feature = "cuda") {
+        return;
+    }
+    let cache = pixels_cache().display().to_string();
+    let out = scratch("train-cuda").display().to_string();
+    let output = pvrkit()
+        .args(["train", "--cache", &cache, "--task", TASK, "--out", &out])
+        .args(["--seeds", "0", "--steps", "5", "--device", "cuda"])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("--features cuda"), "{stderr}");
+}
+
+#[test]
+fn candle_on_the_cpu_trains_the_run_the_fused_path_trains() {
+    // The whole library path (plan, engine, run directory) on candle's
+    // autograd, as --device cuda takes it, only on the CPU.
+    use pvrkit::policy::train::{BcRequest, Hyperparameters};
+    use pvrkit::policy::Engine;
+    let cache = Cache::open(pixels_cache()).unwrap();
+    let out = scratch("train-candle-cpu");
+    let mut dirs = Vec::new();
+    for (engine, name) in [(Engine::FusedCpu, "fused"), (Engine::CandleCpu, "candle")] {
+        let request = BcRequest {
+            task: TASK.into(),
+            augmentation: Augmentation::Te,
+            seeds: vec![0],
+            hyperparameters: Hyperparameters {
+                steps: 40,
+                log_every: 10,
+                ..Hyperparameters::paper()
+            },
+            out: out.join(name),
+            overwrite: false,
+            engine,
+        };
+        let plan = train::plan(&cache, &request).unwrap();
+        train::execute(plan, &|_, _, _| {}).unwrap();
+        dirs.push(seed_dir(&out.join(name), Augmentation::Te, 0));
+    }
+    let (fused, candle) = (Run::load(&dirs[0]).unwrap(), Run::load(&dirs[1]).unwrap());
+    assert_eq!(candle.info.engine, Engine::CandleCpu);
+    let text = std::fs::read_to_string(dirs[1].join(train::RUN_FILE)).unwrap();
+    assert!(text.contains("\"engine\": \"candle-cpu\""), "{text}");
+    // On the paper's 1.8M-parameter network a few hundred weights end up to
+    // ~1.5 lr apart: rounding-level differences put a ReLU on one side of its
+    // kink in one engine and on the other in the other for some row, which for
+    // a unit active on few rows changes its weights' gradient outright, and
+    // Adam moves a parameter by about ±lr whatever its gradient's size.
+    // Everything else agrees to 1e-5 (as in candle_mlp's 200-step test).
+    let (a, b) = (fused.mlp().unwrap(), candle.mlp().unwrap());
+    let lr = fused.info.hyperparameters.lr;
+    let diffs: Vec<f32> = a
+        .parameters()
+        .iter()
+        .zip(b.parameters())
+        .map(|(x, y)| (x - y).abs() / x.abs().max(1.0))
+        .collect();
+    let worst = diffs.iter().copied().fold(0.0f32, f32::max);
+    let apart = diffs.iter().filter(|&&d| d > 1e-5).count();
+    assert!(worst <= 3.0 * lr, "weights differ by {worst}");
+    assert!(
+        apart * 1000 <= diffs.len(),
+        "{apart} of {} weights differ by more than 1e-5",
+        diffs.len()
+    );
+    for (p, q) in fused.info.loss_curve.iter().zip(&candle.info.loss_curve) {
+        assert_eq!(p.step, q.step);
+        assert!((p.loss - q.loss).abs() <= 1e-4 * p.loss, "{p:?} vs {q:?}");
+    }
 }
