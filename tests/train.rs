@@ -72,6 +72,18 @@ fn training_lowers_the_loss_and_a_seed_fixes_the_weights() {
         weights(&first) == weights(&second),
         "same seed, byte-identical weights file (evaluation keys on its SHA-256)"
     );
+    let run_json = |out: &Path| {
+        std::fs::read(seed_dir(out, Augmentation::Te, 0).join(train::RUN_FILE)).unwrap()
+    };
+    assert!(
+        run_json(&first) == run_json(&second),
+        "same seed, byte-identical run.json"
+    );
+    let timing: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(seed_dir(&first, Augmentation::Te, 0).join(train::TIMING_FILE)).unwrap(),
+    )
+    .unwrap();
+    assert!(timing["wall_seconds"].as_f64().unwrap() > 0.0, "{timing}");
     assert_ne!(
         a0.mlp().unwrap().parameters(),
         a1.mlp().unwrap().parameters(),

@@ -17,6 +17,8 @@ use crate::cache::{Cache, CacheKey, Selection, ACTION_DIM, PROPRIO_DIM};
 use crate::{Error, Result};
 
 pub const WEIGHTS_FILE: &str = "weights.safetensors";
+/// How long a run took to train: beside run.json, not in it (timing is not reproducible).
+pub const TIMING_FILE: &str = "timing.json";
 pub const RUN_FILE: &str = "run.json";
 
 /// The split a policy trains on.
@@ -133,6 +135,10 @@ pub struct RunInfo {
     pub train_episodes: Vec<String>,
     pub train_frames: usize,
     pub loss_curve: Vec<LossPoint>,
+    /// Training time. Not written to run.json, which the same inputs and seed
+    /// make byte for byte, but to [`TIMING_FILE`] beside it (older run.json
+    /// files that hold it still read).
+    #[serde(default, skip_serializing)]
     pub wall_seconds: f64,
     pub weights: String,
     /// What trained it, written only when not the fused CPU path (which
@@ -568,6 +574,10 @@ fn write_run(dir: &Path, info: &RunInfo, policy: &dyn Policy) -> Result<()> {
         ("pvrkit.version".to_string(), info.pvrkit_version.clone()),
     ]);
     policy.save(&dir.join(WEIGHTS_FILE), &metadata)?;
+    crate::atomic::write_json(
+        &dir.join(TIMING_FILE),
+        &serde_json::json!({ "wall_seconds": info.wall_seconds }),
+    )?;
     let text = serde_json::to_string_pretty(info).map_err(|error| Error::BadRun {
         path: dir.join(RUN_FILE),
         reason: error.to_string(),
