@@ -163,13 +163,8 @@ impl Learner for CandleMlp {
     }
 
     fn step(&mut self, batch: &Batch) -> Result<f32> {
-        if batch.window != 1 {
-            return Err(Error::InvalidArgument(format!(
-                "the MLP trains on single steps, got windows of {}",
-                batch.window
-            )));
-        }
-        CandleMlp::step(self, &batch.inputs, &batch.targets)
+        let (inputs, targets) = batch.single_steps("the MLP")?;
+        CandleMlp::step(self, inputs, targets)
     }
 
     fn finish(self) -> Result<Mlp> {

@@ -334,6 +334,18 @@ pub struct Batch {
 }
 
 impl Batch {
+    /// The inputs and targets of a batch of single steps (window 1), for
+    /// policies that see one step at a time; an error naming `policy` otherwise.
+    pub fn single_steps(&self, policy: &str) -> Result<(&[f32], &[f32])> {
+        if self.window != 1 {
+            return Err(Error::InvalidArgument(format!(
+                "{policy} trains on single steps, got windows of {}",
+                self.window
+            )));
+        }
+        Ok((&self.inputs, &self.targets))
+    }
+
     fn new(samples: usize, window: usize, data: &Dataset) -> Self {
         Batch {
             samples,

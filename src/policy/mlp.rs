@@ -787,13 +787,8 @@ impl Learner for Trainer {
     }
 
     fn step(&mut self, batch: &Batch) -> Result<f32> {
-        if batch.window != 1 {
-            return Err(Error::InvalidArgument(format!(
-                "the MLP trains on single steps, got windows of {}",
-                batch.window
-            )));
-        }
-        Trainer::step(self, &batch.inputs, &batch.targets)
+        let (inputs, targets) = batch.single_steps("the MLP")?;
+        Trainer::step(self, inputs, targets)
     }
 
     fn finish(self) -> Result<Mlp> {
