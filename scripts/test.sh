@@ -5,8 +5,8 @@
 #
 # The suites run one after the other: each keeps both cores of a small machine
 # busy on its own (two test threads, recorders and evaluations with two
-# workers); run side by side they saved 26 s of 300 and made timing-dependent
-# tests (a recorder interrupted mid-run) race the machine (docs/BENCHMARKS.md).
+# workers); run side by side they saved 26 s of 300 (docs/BENCHMARKS.md), not
+# worth interleaving their output.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

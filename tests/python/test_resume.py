@@ -57,6 +57,13 @@ def test_rerun_skips_complete_and_redoes_partial(tmp_path, descriptor_set):
     assert [p.name for p in complete_files(tmp_path)] == ["1000000.mcap", "1000001.mcap"]
 
 
+def _interruptible():
+    """Ctrl-C's default action in the recorder, as in a terminal: a test run
+    started as a background job of a script inherits SIGINT ignored, and
+    Python then installs no KeyboardInterrupt handler."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start(out, descriptor_set, **options):
     return subprocess.Popen(
         [sys.executable, "-m", "pvrkit_collect", *record_args(out, descriptor_set, **options)],
@@ -65,6 +72,7 @@ def start(out, descriptor_set, **options):
         text=True,
         env=recorder_env(),
         start_new_session=True,  # its own process group, like a shell job
+        preexec_fn=_interruptible,
     )
 
 
