@@ -61,7 +61,7 @@ impl From<RecordArgs> for RecordRequest {
         RecordRequest {
             out: args.out,
             tasks: if args.tasks.is_empty() {
-                RecordRequest::new(PathBuf::new()).tasks
+                defaults::TASKS.iter().map(|t| t.to_string()).collect()
             } else {
                 args.tasks
             },
