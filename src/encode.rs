@@ -93,6 +93,35 @@ pub struct Outcome {
     pub leftover: Vec<String>,
 }
 
+/// How many episodes the request selects from the archive, and how many of
+/// them the cache holds in a file written after their archive file: the
+/// done-check a study reads from disk (no hashing; `execute` compares each
+/// episode's SHA-256).
+pub fn coverage(request: &EncodeRequest) -> (usize, usize) {
+    let Ok(archive) = Archive::open(&request.archive) else {
+        return (0, 0);
+    };
+    let stored = Cache::open(&request.cache)
+        .and_then(|cache| cache.stored())
+        .unwrap_or_default();
+    let stored = crate::cache::stored_by_id(&stored);
+    let modified = |path: &std::path::Path| std::fs::metadata(path).and_then(|m| m.modified()).ok();
+    let mut selected = 0;
+    let mut covered = 0;
+    for file in &archive.episodes {
+        let id = file.id();
+        if !request.selects(&id, &file.task, &file.split) {
+            continue;
+        }
+        selected += 1;
+        let fresh = stored.get(&id).is_some_and(|episode| {
+            matches!((modified(&episode.path), modified(&file.path)), (Some(a), Some(b)) if a >= b)
+        });
+        covered += fresh as usize;
+    }
+    (selected, covered)
+}
+
 /// The shard (1-based) an episode belongs to among `shards`.
 pub fn shard_of(episode_id: &str, shards: u64) -> u64 {
     let digest = Sha256::digest(episode_id.as_bytes());

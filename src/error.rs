@@ -178,6 +178,9 @@ pub enum Error {
         source: candle_core::Error,
     },
 
+    #[error("study item {item}: {reason}")]
+    WorkFailed { item: String, reason: String },
+
     #[error("--device {device}: {reason}")]
     DeviceUnavailable { device: String, reason: String },
 

@@ -34,6 +34,7 @@ use crate::{Error, Result};
 pub const LOG_FILE: &str = "episodes.jsonl";
 pub const EPISODES_FILE: &str = "episodes.parquet";
 pub const SUMMARY_FILE: &str = "summary.json";
+pub const SUMMARY_MARKDOWN_FILE: &str = "summary.md";
 
 /// A run ready to roll out: what the Python side needs to know about it.
 #[derive(Clone, Debug, Serialize)]

@@ -6,7 +6,7 @@
 
 use std::path::PathBuf;
 
-use crate::{defaults, Result};
+use crate::{defaults, Error, Result};
 
 /// What to record, where.
 #[derive(Clone, Debug, PartialEq)]
@@ -79,6 +79,69 @@ impl RecordRequest {
             args.push(workers.to_string());
         }
         args
+    }
+}
+
+/// Complete episodes the archive holds towards the request and how many it
+/// asks for: per task, train successes up to `train_episodes` (failed seeds do
+/// not count) and test episodes up to `test_episodes`. The first episode of
+/// each task is checked against the request's settings (the recorder checks
+/// every file when it runs): a difference is an error listing each one.
+pub fn coverage(request: &RecordRequest) -> Result<(usize, usize)> {
+    let wanted = (request.train_episodes + request.test_episodes) as usize;
+    let total = request.tasks.len() * wanted;
+    let archive = match crate::archive::Archive::open(&request.out) {
+        Ok(archive) => archive,
+        Err(_) => return Ok((0, total)),
+    };
+    let mut done = 0;
+    for task in &request.tasks {
+        let of_task: Vec<_> = archive.episodes.iter().filter(|e| &e.task == task).collect();
+        let count = |split: &str| of_task.iter().filter(|e| e.split == split).count();
+        done += count("train").min(request.train_episodes as usize)
+            + count("test").min(request.test_episodes as usize);
+        if let Some(first) = of_task.first() {
+            let summary = crate::archive::EpisodeSummary::read(&first.path)?;
+            let differences = request.differences(&summary.meta);
+            if !differences.is_empty() {
+                return Err(Error::BadEpisode {
+                    path: first.path.clone(),
+                    reason: format!(
+                        "recorded with other settings: {}; record into another archive or \
+                         delete the old episodes",
+                        differences.join(", ")
+                    ),
+                });
+            }
+        }
+    }
+    Ok((done, total))
+}
+
+impl RecordRequest {
+    /// The recording settings in which an episode's metadata differs from
+    /// the request, as `name: episode's (requested)`.
+    pub fn differences(&self, meta: &crate::archive::EpisodeMeta) -> Vec<String> {
+        let mut differences = Vec::new();
+        let mut compare = |name: &str, found: String, wanted: String| {
+            if found != wanted {
+                differences.push(format!("{name} {found} (asked: {wanted})"));
+            }
+        };
+        compare("cameras", meta.cameras.join(","), self.cameras.join(","));
+        compare(
+            "image size",
+            format!("{}x{}", meta.image_width, meta.image_height),
+            format!("{0}x{0}", self.image_size),
+        );
+        compare("max_steps", meta.max_steps.to_string(), self.max_steps.to_string());
+        compare(
+            "post_success_steps",
+            meta.post_success_steps.to_string(),
+            self.post_success_steps.to_string(),
+        );
+        compare("render", meta.render_quality.clone(), self.render.clone());
+        differences
     }
 }
 

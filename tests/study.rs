@@ -183,7 +183,16 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     // Run once more: everything is up to date, nothing is trained or rolled out.
     let output = run_ok(pvrkit().args(["study", "run"]).arg(&study));
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("24 episodes already evaluated"), "{stderr}");
+    for skipped in [
+        "record archive: 2 items up to date, skipped",
+        "train pixels: 12 items up to date, skipped",
+        "evaluate random-resnet18: 12 items up to date, skipped",
+        "evaluate tables: up to date, skipped",
+        "report report.md: up to date, skipped",
+    ] {
+        assert!(stderr.contains(skipped), "{skipped:?} missing from\n{stderr}");
+    }
+    assert!(stderr.contains("0 item(s) ran"), "{stderr}");
     assert!(
         stderr.contains("metrics pixels: up to date, skipped"),
         "{stderr}"

@@ -1,24 +1,22 @@
 //! `pvrkit study run|status STUDY.toml`: the whole experiment of a study file
 //! (see `pvrkit::study` for the file and the output layout).
 //!
-//! `run` executes the stages in data-flow order by calling the other
-//! subcommands with the arguments a user would type, so a study does exactly
-//! what the individual commands do. Each stage resumes on its own terms:
-//! recording skips complete episodes, encoding is incremental, training
-//! skips finished seeds, evaluation finished episodes; metrics, probe, report
-//! and inspection are redone only when their inputs are newer.
+//! `run` expands the study into its work items (`Study::work_items`: typed
+//! requests of the stages, in dependency order, each with a done-check read
+//! from disk) and hands them to an executor (`pvrkit::executor`), which runs
+//! those not done through each stage's `run_request`, so a study does exactly
+//! what the individual commands do and prints what they print. `status`
+//! reads the same items' done-checks.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyhow::{bail, Context};
-use clap::{Args, FromArgMatches, Subcommand};
+use anyhow::Context;
+use clap::{Args, Subcommand};
 use pvrkit::cache::{live_holder, WriterLock};
-use pvrkit::encode::EncodeRequest;
-use pvrkit::metrics::MetricsRequest;
-use pvrkit::probe::ProbeRequest;
-use pvrkit::record::RecordRequest;
-use pvrkit::study::{up_to_date, Study, LOCK_FILE, STAGE_FILE};
+use pvrkit::evaluate::EvaluateRequest;
+use pvrkit::executor::{ExecutorKind, Observer, Runner};
+use pvrkit::study::{Stage, Study, Work, WorkItem, LOCK_FILE, STAGE_FILE};
 
 use super::markdown_table;
 
@@ -54,6 +52,10 @@ pub struct StudyRunArgs {
     /// Stop after this stage.
     #[arg(long, value_enum)]
     pub until: Option<Stage>,
+    /// What runs the study's work items: `local`, one after the other in
+    /// this process.
+    #[arg(long, value_enum, default_value_t)]
+    pub executor: ExecutorKind,
 }
 
 #[derive(Args)]
@@ -62,55 +64,12 @@ pub struct StudyStatusArgs {
     pub study: PathBuf,
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum)]
-pub enum Stage {
-    Record,
-    Encode,
-    Metrics,
-    Probe,
-    Train,
-    Evaluate,
-    Report,
-    Inspect,
-}
 
 pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
     match command {
         StudyCommand::Run(args) => run_study(args),
         StudyCommand::Status(args) => status(args),
     }
-}
-
-/// Parses `args` as subcommand `name` would, so every default stays where
-/// the subcommand defines it.
-fn subcommand_args<A: Args + FromArgMatches>(
-    name: &'static str,
-    args: Vec<String>,
-) -> anyhow::Result<A> {
-    let command = A::augment_args(clap::Command::new(name));
-    let matches = command
-        .try_get_matches_from(std::iter::once(name.to_string()).chain(args))
-        .with_context(|| format!("building the arguments of pvrkit {name}"))?;
-    Ok(A::from_arg_matches(&matches)?)
-}
-
-fn path(path: &Path) -> String {
-    path.display().to_string()
-}
-
-/// Runs one stage's subcommand, failing the study if it fails.
-fn stage(out: &Path, label: &str, result: anyhow::Result<ExitCode>) -> anyhow::Result<()> {
-    let code = result.with_context(|| format!("study stage {label}"))?;
-    if code != ExitCode::SUCCESS {
-        bail!("study stage {label} did not finish ({code:?}); fix what it reported and run the study again to resume");
-    }
-    let _ = std::fs::remove_file(out.join(STAGE_FILE));
-    Ok(())
-}
-
-fn announce(out: &Path, label: &str) {
-    eprintln!("\n=== {label}");
-    let _ = std::fs::write(out.join(STAGE_FILE), label);
 }
 
 fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
@@ -120,191 +79,133 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
         .with_context(|| format!("creating the study directory {}", out.display()))?;
     let _lock = WriterLock::acquire_file(out.join(LOCK_FILE))?;
     super::write_json(&out.join("study.json"), &study)?;
-    let workers = args.workers.or(study.workers);
     let until = args.until.unwrap_or(Stage::Inspect);
-    let archive = study.archive_dir();
-    let settings = &study.archive;
-    eprintln!("study {} -> {}", study.name, out.display());
-
-    // Always handed to the recorder, even when complete: it checks that the
-    // archive's settings are the study's, and records only what is missing.
-    announce(&out, "record");
-    let record = RecordRequest {
-        tasks: settings.tasks.clone(),
-        train_episodes: settings.train_episodes,
-        test_episodes: settings.test_episodes,
-        cameras: vec![settings.camera.clone()],
-        image_size: settings.image_size,
-        max_steps: settings.max_steps,
-        render: settings.render.clone(),
-        workers,
-        ..RecordRequest::new(archive.clone())
+    let items: Vec<WorkItem> = study
+        .work_items(args.workers)
+        .into_iter()
+        .filter(|item| item.stage <= until)
+        .collect();
+    eprintln!(
+        "study {} -> {} ({} items, {} executor)",
+        study.name,
+        out.display(),
+        items.len(),
+        args.executor.name()
+    );
+    let mut progress = Announcer {
+        out: &out,
+        skipped: Vec::new(),
     };
-    stage(&out, "record", super::record::run_request(&record))?;
-    if until == Stage::Record {
-        return Ok(ExitCode::SUCCESS);
+    let outcome = args
+        .executor
+        .executor()
+        .execute(&items, &InProcess, &mut progress);
+    progress.flush_skipped();
+    let _ = std::fs::remove_file(out.join(STAGE_FILE));
+    let summary = outcome.context(
+        "the study stopped; fix what it reported and run the study again to resume",
+    )?;
+    eprintln!(
+        "\n{} item(s) ran, {} were done already",
+        summary.ran, summary.skipped
+    );
+    if until == Stage::Inspect {
+        print_outputs(&study);
     }
+    Ok(ExitCode::SUCCESS)
+}
 
-    for pvr in &study.pvrs {
-        let cache = study.cache_dir(&pvr.id);
-        announce(&out, &format!("encode {}", pvr.id));
-        let request = EncodeRequest {
-            weights: pvr.weights.clone(),
-            camera: Some(settings.camera.clone()),
-            ..EncodeRequest::new(archive.clone(), &pvr.id, cache)
+/// Runs a work item's stage in this process, with the progress and printing
+/// of its subcommand.
+struct InProcess;
+
+impl Runner for InProcess {
+    fn run(&self, items: &[&WorkItem], work: &Work) -> pvrkit::Result<()> {
+        let result = match work {
+            Work::Record(request) => super::record::run_request(request),
+            Work::Encode { request, .. } => super::encode::run_request(request.clone()),
+            Work::Metrics { request, out } => create_parent(out)
+                .and_then(|()| super::metrics::run_request(request, Some(out))),
+            Work::Probe { request, out } => {
+                create_parent(out).and_then(|()| super::probe::run_request(request, Some(out)))
+            }
+            Work::Train { cache, request, .. } => super::train::run_request(cache, request),
+            Work::Evaluate(request) => super::evaluate::run_request(request.clone()),
+            Work::EvaluationTables(request) => evaluation_tables(request),
+            Work::Report(request) => super::report::run_request(request),
+            Work::Inspect(request) => super::inspect::run_request(request),
         };
-        stage(&out, "encode", super::encode::run_request(request))?;
-    }
-    if until == Stage::Encode {
-        return Ok(ExitCode::SUCCESS);
-    }
-
-    for pvr in &study.pvrs {
-        let cache = study.cache_dir(&pvr.id);
-        let metrics = study.metrics_file(&pvr.id);
-        if up_to_date(&metrics, std::slice::from_ref(&cache)) {
-            eprintln!("\n=== metrics {}: up to date, skipped", pvr.id);
-        } else {
-            announce(&out, &format!("metrics {}", pvr.id));
-            create_parent(&metrics)?;
-            let request = MetricsRequest::new(cache);
-            stage(
-                &out,
-                "metrics",
-                super::metrics::run_request(&request, Some(&metrics)),
-            )?;
+        let failed = |reason: String| pvrkit::Error::WorkFailed {
+            item: items.first().map(|item| item.label()).unwrap_or_default(),
+            reason,
+        };
+        match result {
+            Ok(code) if code == ExitCode::SUCCESS => Ok(()),
+            Ok(code) => Err(failed(format!("did not finish ({code:?})"))),
+            Err(error) => Err(failed(format!("{error:#}"))),
         }
     }
-    if until == Stage::Metrics {
-        return Ok(ExitCode::SUCCESS);
-    }
+}
 
-    for pvr in &study.pvrs {
-        let cache = study.cache_dir(&pvr.id);
-        let probe = study.probe_file(&pvr.id);
-        if up_to_date(&probe, std::slice::from_ref(&cache)) {
-            eprintln!("\n=== probe {}: up to date, skipped", pvr.id);
-        } else {
-            announce(&out, &format!("probe {}", pvr.id));
-            create_parent(&probe)?;
-            let mut request = ProbeRequest::new(cache);
-            request.config.seeds = (0..study.probe.seeds).collect();
-            request.config.steps = study.probe.steps;
-            stage(
-                &out,
-                "probe",
-                super::probe::run_request(&request, Some(&probe)),
-            )?;
+fn evaluation_tables(request: &EvaluateRequest) -> anyhow::Result<ExitCode> {
+    match pvrkit::evaluate::tables(request)? {
+        Some((rows, summary)) => {
+            println!("{}", pvrkit::evaluate::summary_markdown(&summary));
+            eprintln!(
+                "wrote {rows} episodes to {}",
+                request.out.join(pvrkit::evaluation::EPISODES_FILE).display()
+            );
         }
+        None => eprintln!("no evaluated episode yet: no tables written"),
     }
-    if until == Stage::Probe {
-        return Ok(ExitCode::SUCCESS);
-    }
+    Ok(ExitCode::SUCCESS)
+}
 
-    let train = &study.train;
-    for pvr in &study.pvrs {
-        for task in &settings.tasks {
-            for augmentation in &train.augmentations {
-                announce(&out, &format!("train {} {task} {augmentation}", pvr.id));
-                let args = vec![
-                    "--cache".into(),
-                    path(&study.cache_dir(&pvr.id)),
-                    "--task".into(),
-                    task.clone(),
-                    "--augment".into(),
-                    augmentation.to_string(),
-                    "--seeds".into(),
-                    format!("0..{}", train.seeds),
-                    "--steps".into(),
-                    train.steps.to_string(),
-                    "--batch".into(),
-                    train.batch.to_string(),
-                    "--lr".into(),
-                    train.lr.to_string(),
-                    "--out".into(),
-                    path(&study.runs_dir()),
-                ];
-                stage(
-                    &out,
-                    "train",
-                    super::train::run(subcommand_args("train", args)?),
-                )?;
+/// Prints each piece of work as it starts (and writes it to the stage file
+/// `study status` shows), and what was done already, a line per status row.
+struct Announcer<'a> {
+    out: &'a Path,
+    /// Consecutive skipped items, not yet printed.
+    skipped: Vec<WorkItem>,
+}
+
+impl Announcer<'_> {
+    fn flush_skipped(&mut self) {
+        let mut groups: Vec<(String, usize)> = Vec::new();
+        for item in self.skipped.drain(..) {
+            let row = format!("{} {}", item.stage, item.group);
+            match groups.last_mut() {
+                Some((last, count)) if *last == row => *count += 1,
+                _ => groups.push((row, 1)),
+            }
+        }
+        for (row, count) in groups {
+            if count == 1 {
+                eprintln!("\n=== {row}: up to date, skipped");
+            } else {
+                eprintln!("\n=== {row}: {count} items up to date, skipped");
             }
         }
     }
-    if until == Stage::Train {
-        return Ok(ExitCode::SUCCESS);
+}
+
+impl Observer for Announcer<'_> {
+    fn skipped(&mut self, item: &WorkItem) {
+        self.skipped.push(item.clone());
     }
 
-    announce(&out, "evaluate");
-    let mut evaluate = vec!["--runs".to_string()];
-    evaluate.extend(
-        study
-            .train_cells()
-            .iter()
-            .map(|cell| path(&study.run_dir(cell))),
-    );
-    evaluate.extend([
-        "--episodes".into(),
-        study.evaluate.episodes.to_string(),
-        "--out".into(),
-        path(&study.eval_dir()),
-    ]);
-    for pvr in &study.pvrs {
-        if let Some(weights) = &pvr.weights {
-            evaluate.extend(["--weights".into(), format!("{}={}", pvr.id, path(weights))]);
-        }
-    }
-    if let Some(workers) = workers {
-        evaluate.extend(["--workers".into(), workers.to_string()]);
-    }
-    stage(
-        &out,
-        "evaluate",
-        super::evaluate::run(subcommand_args("evaluate", evaluate)?),
-    )?;
-    if until == Stage::Evaluate {
-        return Ok(ExitCode::SUCCESS);
+    fn started(&mut self, items: &[&WorkItem]) {
+        self.flush_skipped();
+        let label = match items {
+            [one] => one.label(),
+            [first, ..] => format!("{} (+{} folded in)", first.label(), items.len() - 1),
+            [] => return,
+        };
+        eprintln!("\n=== {label}");
+        let _ = std::fs::write(self.out.join(STAGE_FILE), &label);
     }
 
-    announce(&out, "report");
-    let report = vec![path(&out), "--out".into(), path(&study.report_dir())];
-    stage(
-        &out,
-        "report",
-        super::report::run(subcommand_args("report", report)?),
-    )?;
-    if until == Stage::Report {
-        return Ok(ExitCode::SUCCESS);
-    }
-
-    let caches: Vec<PathBuf> = study.pvrs.iter().map(|p| study.cache_dir(&p.id)).collect();
-    for (episode, file) in study.inspect_files() {
-        if up_to_date(&file, &caches) {
-            eprintln!("\n=== inspect {episode}: up to date, skipped");
-            continue;
-        }
-        announce(&out, &format!("inspect {episode}"));
-        create_parent(&file)?;
-        let mut inspect = vec!["--archive".into(), path(&archive)];
-        for cache in &caches {
-            inspect.extend(["--cache".into(), path(cache)]);
-        }
-        inspect.extend([
-            "--episode".into(),
-            episode.clone(),
-            "--out".into(),
-            path(&file),
-        ]);
-        stage(
-            &out,
-            "inspect",
-            super::inspect::run(subcommand_args("inspect", inspect)?),
-        )?;
-    }
-
-    print_outputs(&study);
-    Ok(ExitCode::SUCCESS)
+    fn finished(&mut self, _items: &[&WorkItem]) {}
 }
 
 fn create_parent(file: &Path) -> anyhow::Result<()> {
@@ -351,7 +252,7 @@ fn print_outputs(study: &Study) {
 
 fn status(args: StudyStatusArgs) -> anyhow::Result<ExitCode> {
     let study = Study::load(&args.study)?;
-    let stages = study.status();
+    let stages = study.status()?;
     let rows: Vec<Vec<String>> = stages
         .iter()
         .map(|s| {

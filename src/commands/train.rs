@@ -1,7 +1,7 @@
 //! `pvrkit train`: behaviour cloning of the paper's MLP policy from a
 //! feature cache, one run directory per seed (see `pvrkit::policy::train`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Mutex;
 
@@ -84,36 +84,33 @@ fn parse_seeds(text: &str) -> Result<Seeds, String> {
 }
 
 pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
-    let cache = Cache::open(&args.cache)?;
-    let hyperparameters = Hyperparameters {
-        steps: args.steps,
-        batch: args.batch,
-        lr: args.lr,
-        log_every: args.log_every,
-        ..Hyperparameters::paper()
-    };
-    if args.steps == 0 || args.batch == 0 || args.log_every == 0 {
-        anyhow::bail!("--steps, --batch and --log-every must be at least 1");
-    }
-    if !(args.lr.is_finite() && args.lr > 0.0) {
-        anyhow::bail!("--lr {} is not a positive number", args.lr);
-    }
     let request = BcRequest {
-        task: args.task.clone(),
-        augmentation: args.augment,
-        seeds: args.seeds.0.clone(),
-        hyperparameters,
-        out: args.out.clone(),
+        seeds: args.seeds.0,
+        hyperparameters: Hyperparameters {
+            steps: args.steps,
+            batch: args.batch,
+            lr: args.lr,
+            log_every: args.log_every,
+            ..Hyperparameters::paper()
+        },
         overwrite: args.overwrite,
         engine: Engine::for_device(args.device)?,
+        ..BcRequest::new(&args.task, args.augment, args.out)
     };
-    let plan = train::plan(&cache, &request)?;
+    run_request(&args.cache, &request)
+}
+
+/// Trains the request's pending seeds from the cache in `cache_dir`, with a
+/// progress bar, and prints what became of each seed.
+pub fn run_request(cache_dir: &Path, request: &BcRequest) -> anyhow::Result<ExitCode> {
+    let cache = Cache::open(cache_dir)?;
+    let plan = train::plan(&cache, request)?;
     let pending: Vec<u64> = plan.pending.iter().map(|(_, info)| info.seed).collect();
     eprintln!(
         "{} / {} / {}: {} train frames from {} episode(s), input {}-d; {} seed(s) to train, {} already done",
         cache.manifest.key.pvr,
-        args.task,
-        args.augment,
+        request.task,
+        request.augmentation,
         plan.data.rows(),
         plan.data.episodes.len(),
         plan.data.layout.input_dim,
@@ -121,8 +118,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
         plan.finished.len()
     );
 
-    let bar = progress::bar((args.steps * pending.len()) as u64, "steps");
-    bar.set_prefix(format!("train {} {}", args.task, args.augment));
+    let bar = progress::bar((request.hyperparameters.steps * pending.len()) as u64, "steps");
+    bar.set_prefix(format!("train {} {}", request.task, request.augmentation));
     // Per pending seed: steps done and the latest loss.
     let state = Mutex::new(vec![(0usize, f32::NAN); pending.len()]);
     let observer = |index: usize, step: usize, loss: f32| {

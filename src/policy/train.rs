@@ -64,7 +64,7 @@ impl Hyperparameters {
     }
 
     /// The settings that change the weights (the loss-curve interval does not).
-    fn without_logging(&self) -> Hyperparameters {
+    pub fn without_logging(&self) -> Hyperparameters {
         Hyperparameters {
             log_every: 0,
             ..self.clone()
@@ -436,8 +436,44 @@ pub struct Plan {
     pub finished: Vec<SeedOutcome>,
 }
 
-/// Loads the data and decides, per seed, whether to train or skip.
+impl BcRequest {
+    /// The paper's recipe (src/defaults.rs) for `task`, seeds 0..5, on the CPU fast path.
+    pub fn new(task: &str, augmentation: Augmentation, out: PathBuf) -> Self {
+        BcRequest {
+            task: task.to_string(),
+            augmentation,
+            seeds: (0..crate::defaults::TRAIN_SEEDS).collect(),
+            hyperparameters: Hyperparameters::paper(),
+            out,
+            overwrite: false,
+            engine: Engine::FusedCpu,
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        let h = &self.hyperparameters;
+        if h.steps == 0 || h.batch == 0 || h.log_every == 0 {
+            return Err(Error::InvalidArgument(
+                "--steps, --batch and --log-every must be at least 1".into(),
+            ));
+        }
+        if !(h.lr.is_finite() && h.lr > 0.0) {
+            return Err(Error::InvalidArgument(format!(
+                "--lr {} is not a positive number",
+                h.lr
+            )));
+        }
+        if self.seeds.is_empty() {
+            return Err(Error::InvalidArgument("no seed to train".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Checks the request, loads the data and decides, per seed, whether to
+/// train or skip.
 pub fn plan(cache: &Cache, request: &BcRequest) -> Result<Plan> {
+    request.check()?;
     let data = load_bc_data(cache, &request.task, request.augmentation)?;
     let mut pending = Vec::new();
     let mut finished = Vec::new();

@@ -1,5 +1,5 @@
-//! The report as a list of blocks, rendered once as Markdown (by the CLI,
-//! with its shared table helper) and once as a self-contained HTML page here.
+//! The report as a list of blocks, rendered once as Markdown and once as a
+//! self-contained HTML page; and the Markdown table every text output uses.
 
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -76,6 +76,58 @@ th,td{border:1px solid #ccc;padding:.25em .6em;text-align:left}\
 th{background:#f3f3f3}tr:nth-child(even) td{background:#fafafa}\
 figure{margin:1.5em 0}img{max-width:100%;height:auto}\
 figcaption{font-size:90%;color:#555}code{background:#f3f3f3;padding:0 .2em}";
+
+/// The document as Markdown (tables by the shared helper).
+pub fn markdown(document: &Document) -> String {
+    let mut out = String::new();
+    for block in &document.blocks {
+        match block {
+            Block::Heading(level, text) => {
+                out += &format!("{} {text}\n\n", "#".repeat(*level as usize));
+            }
+            Block::Paragraph(text) => out += &format!("{text}\n\n"),
+            Block::List(items) => {
+                for item in items {
+                    out += &format!("- {item}\n");
+                }
+                out += "\n";
+            }
+            Block::Table(table) => {
+                let header: Vec<&str> = table.header.iter().map(String::as_str).collect();
+                out += &markdown_table(&header, &table.rows);
+                out += "\n";
+            }
+            Block::Figure { file, caption } => {
+                out += &format!("![{caption}]({file})\n\n*{caption}*\n\n");
+            }
+        }
+    }
+    out
+}
+
+/// A Markdown table with columns padded to line up in a terminal.
+pub fn markdown_table(header: &[&str], rows: &[Vec<String>]) -> String {
+    let mut widths: Vec<usize> = header.iter().map(|h| h.len()).collect();
+    for row in rows {
+        for (width, cell) in widths.iter_mut().zip(row) {
+            *width = (*width).max(cell.chars().count());
+        }
+    }
+    let line = |cells: Vec<String>| {
+        let padded: Vec<String> = cells
+            .iter()
+            .zip(&widths)
+            .map(|(cell, width)| format!("{cell:<width$}"))
+            .collect();
+        format!("| {} |\n", padded.join(" | "))
+    };
+    let mut out = line(header.iter().map(|h| h.to_string()).collect());
+    out.push_str(&line(widths.iter().map(|w| "-".repeat(*w)).collect()));
+    for row in rows {
+        out.push_str(&line(row.clone()));
+    }
+    out
+}
 
 /// The page: every figure inline as a `data:` URI (`pngs` maps each
 /// [`Block::Figure`] file to its bytes), no external references.

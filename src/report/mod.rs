@@ -28,7 +28,7 @@ use crate::augment::Augmentation;
 use crate::{Error, Result};
 
 pub use analysis::{Comparison, Correlation, Measure, Measures, PcaPanel, Success, SummaryRow};
-pub use document::{html, Block, Document, Table};
+pub use document::{html, markdown, markdown_table, Block, Document, Table};
 pub use figures::Figure;
 pub use load::Results;
 
@@ -209,4 +209,68 @@ pub fn output_paths(out: &Path) -> (PathBuf, PathBuf, PathBuf) {
         out.join(HTML_FILE),
         out.join(FIGURES_DIR),
     )
+}
+
+/// What to report, into which directory.
+#[derive(Clone, Debug, Default)]
+pub struct ReportRequest {
+    /// A study's results directory (archive/, cache/, metrics/, probe/, runs/, eval/).
+    pub results: PathBuf,
+    /// Directory for report.md, report.html and figures/ (created if missing).
+    pub out: PathBuf,
+    pub options: Options,
+}
+
+/// What [`write`] wrote.
+#[derive(Clone, Debug)]
+pub struct Written {
+    pub markdown: PathBuf,
+    pub html: PathBuf,
+    pub figures: usize,
+    /// Notes on missing parts (listed at the end of the report).
+    pub notes: usize,
+}
+
+/// The results directory named by `input`: a study file's `out`, or the
+/// directory itself.
+pub fn results_dir(input: &Path) -> Result<PathBuf> {
+    let is_study = input.extension().and_then(|e| e.to_str()) == Some("toml");
+    if is_study && input.is_file() {
+        return Ok(crate::study::Study::load(input)?.out);
+    }
+    if is_study {
+        return Err(Error::InvalidArgument(format!(
+            "{}: no such study file",
+            input.display()
+        )));
+    }
+    Ok(input.to_path_buf())
+}
+
+/// Builds the report, draws its figures and writes report.md and the
+/// self-contained report.html (each atomically).
+pub fn write(request: &ReportRequest) -> Result<Written> {
+    let report = build(&request.results, &request.options)?;
+    let figures = report.figures();
+    let (markdown_path, html_path, figures_dir) = output_paths(&request.out);
+    figures::draw(&figures, &figures_dir)?;
+    let document = report.document(&figures);
+
+    let mut pngs = std::collections::BTreeMap::new();
+    for file in document.figure_files() {
+        let path = request.out.join(file);
+        let bytes = std::fs::read(&path).map_err(|source| Error::io(&path, source))?;
+        pngs.insert(file.to_string(), bytes);
+    }
+    crate::atomic::write_atomically(&markdown_path, markdown(&document).as_bytes())?;
+    crate::atomic::write_atomically(
+        &html_path,
+        html(&document, "pvrkit report", &pngs).as_bytes(),
+    )?;
+    Ok(Written {
+        markdown: markdown_path,
+        html: html_path,
+        figures: figures.len(),
+        notes: report.notes.len(),
+    })
 }

@@ -17,6 +17,10 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+mod work;
+
+pub use work::{DiskState, Progress, Stage, StageStatus, Work, WorkItem};
+
 use crate::augment::Augmentation;
 use crate::defaults;
 use crate::{Error, Result};
@@ -346,23 +350,6 @@ fn normalize(path: &Path) -> PathBuf {
 pub const LOCK_FILE: &str = ".study.lock";
 pub const STAGE_FILE: &str = ".study-stage";
 
-/// How far one stage of a study has come, for one item (a PVR, the archive).
-#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
-pub struct StageStatus {
-    pub stage: &'static str,
-    pub item: String,
-    pub done: usize,
-    pub total: usize,
-    /// What the counts are of (episodes, runs, files).
-    pub unit: &'static str,
-}
-
-impl StageStatus {
-    pub fn finished(&self) -> bool {
-        self.done >= self.total
-    }
-}
-
 /// The newest modification time of the files under `dir` (None: no files).
 pub fn newest_file(dir: &Path) -> Option<std::time::SystemTime> {
     let mut newest = None;
@@ -396,134 +383,6 @@ pub fn up_to_date(output: &Path, inputs: &[PathBuf]) -> bool {
 }
 
 impl Study {
-    /// Archive episodes recorded so far per task (train successes count
-    /// towards train, failed seeds do not), capped at what the study asks.
-    fn recorded(&self) -> (usize, usize) {
-        let total = self.archive.tasks.len()
-            * (self.archive.train_episodes + self.archive.test_episodes) as usize;
-        let Ok(archive) = crate::archive::Archive::open(&self.archive_dir()) else {
-            return (0, total);
-        };
-        let mut done = 0;
-        for task in &self.archive.tasks {
-            let count = |split: &str| {
-                archive
-                    .episodes
-                    .iter()
-                    .filter(|e| &e.task == task && e.split == split)
-                    .count()
-            };
-            done += count("train").min(self.archive.train_episodes as usize)
-                + count("test").min(self.archive.test_episodes as usize);
-        }
-        (done, total)
-    }
-
-    /// Every stage's progress, read from the output directory alone.
-    pub fn status(&self) -> Vec<StageStatus> {
-        let mut stages = Vec::new();
-        let (done, total) = self.recorded();
-        stages.push(StageStatus {
-            stage: "record",
-            item: "archive".into(),
-            done,
-            total,
-            unit: "episodes",
-        });
-        let archive_episodes = crate::archive::Archive::open(&self.archive_dir())
-            .map(|a| a.episodes.iter().filter(|e| e.split != "failed").count())
-            .unwrap_or(total);
-        let eval_rows =
-            crate::evaluation::read_log(&self.eval_dir().join(crate::evaluation::LOG_FILE))
-                .unwrap_or_default();
-        let cells = self.train_cells();
-        for pvr in &self.pvrs {
-            let cache_dir = self.cache_dir(&pvr.id);
-            let encoded = crate::cache::Cache::open(&cache_dir)
-                .and_then(|cache| cache.stored())
-                .map(|stored| stored.len())
-                .unwrap_or(0);
-            stages.push(StageStatus {
-                stage: "encode",
-                item: pvr.id.clone(),
-                done: encoded,
-                total: archive_episodes.max(encoded),
-                unit: "episodes",
-            });
-            for (stage, file) in [
-                ("metrics", self.metrics_file(&pvr.id)),
-                ("probe", self.probe_file(&pvr.id)),
-            ] {
-                stages.push(StageStatus {
-                    stage,
-                    item: pvr.id.clone(),
-                    done: up_to_date(&file, std::slice::from_ref(&cache_dir)) as usize,
-                    total: 1,
-                    unit: "files",
-                });
-            }
-            let runs: Vec<PathBuf> = cells
-                .iter()
-                .filter(|cell| cell.pvr == pvr.id)
-                .map(|cell| self.run_dir(cell))
-                .collect();
-            stages.push(StageStatus {
-                stage: "train",
-                item: pvr.id.clone(),
-                done: runs
-                    .iter()
-                    .filter(|run| run.join(crate::policy::train::RUN_FILE).is_file())
-                    .count(),
-                total: runs.len(),
-                unit: "runs",
-            });
-            let run_names: std::collections::HashSet<String> =
-                runs.iter().map(|run| run.display().to_string()).collect();
-            let seeds: std::collections::HashSet<u64> =
-                crate::archive::split_seeds("test", self.evaluate.episodes)
-                    .unwrap_or_default()
-                    .into_iter()
-                    .collect();
-            let evaluated: std::collections::HashSet<(&str, u64)> = eval_rows
-                .iter()
-                .filter(|row| run_names.contains(&row.run) && seeds.contains(&row.episode_seed))
-                .map(|row| (row.run.as_str(), row.episode_seed))
-                .collect();
-            stages.push(StageStatus {
-                stage: "evaluate",
-                item: pvr.id.clone(),
-                done: evaluated.len(),
-                total: runs.len() * self.evaluate.episodes as usize,
-                unit: "episodes",
-            });
-        }
-        let report_inputs = [
-            self.eval_dir(),
-            self.out.join("metrics"),
-            self.out.join("probe"),
-        ];
-        stages.push(StageStatus {
-            stage: "report",
-            item: "report.md".into(),
-            done: up_to_date(&self.report_dir().join("report.md"), &report_inputs) as usize,
-            total: 1,
-            unit: "files",
-        });
-        let inspected = self.inspect_files();
-        let caches: Vec<PathBuf> = self.pvrs.iter().map(|p| self.cache_dir(&p.id)).collect();
-        stages.push(StageStatus {
-            stage: "inspect",
-            item: "rerun".into(),
-            done: inspected
-                .iter()
-                .filter(|(_, file)| up_to_date(file, &caches))
-                .count(),
-            total: inspected.len(),
-            unit: "files",
-        });
-        stages
-    }
-
     /// The episodes to inspect and their `.rrd` files.
     pub fn inspect_files(&self) -> Vec<(String, PathBuf)> {
         let episodes = self.inspect.episodes.clone().unwrap_or_else(|| {
@@ -557,7 +416,7 @@ pub struct TrainCell {
 mod tests {
     use super::*;
 
-    const SMALL: &str = r#"
+    pub(super) const SMALL: &str = r#"
         [study]
         name = "small"
         [archive]

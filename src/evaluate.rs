@@ -1,0 +1,264 @@
+//! The evaluate stage (`pvrkit evaluate`): closed-loop rollouts of trained
+//! policies on the archive's test seeds.
+//!
+//! [`plan`] checks everything before any rollout — each run, its cache, the
+//! archive the cache came from and that archive's rendering, the PVR's
+//! encoder against the cache key (see `pvrkit::evaluation`). [`execute`] hands
+//! the runs to the Python rollouts (`python -m pvrkit_collect evaluate`,
+//! MetaWorld stepping, the Rust policy through pyo3), which append one row per
+//! finished episode to the log; an interrupted evaluation resumes from it.
+//! [`write_tables`] turns the log's rows into `episodes.parquet` and the
+//! summary (IQM over seeds per condition).
+
+use std::collections::{BTreeMap, HashSet};
+use std::path::{Path, PathBuf};
+
+use crate::evaluation::{self, EpisodeRow, RunSpec, Summary};
+use crate::{defaults, Error, Result};
+
+/// Which runs to roll out, on which seeds, into which evaluation directory.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvaluateRequest {
+    /// Run directories, or directories holding them (searched recursively).
+    pub runs: Vec<PathBuf>,
+    /// Episodes per run, on the first seeds of `split`.
+    pub episodes: u32,
+    /// `test` (the archive's test seeds, never trained on) or `train`.
+    pub split: String,
+    /// Worker processes; `None`: one per core.
+    pub workers: Option<u32>,
+    /// Weights files of PVRs that have one [default: as `encode` finds them].
+    pub weights: BTreeMap<String, PathBuf>,
+    /// Also write every rollout as an MCAP episode under this directory.
+    pub record: Option<PathBuf>,
+    pub out: PathBuf,
+    /// Write `episodes.parquet` and the summary of the runs asked for. A study
+    /// that evaluates run by run writes them once, over all its runs.
+    pub tables: bool,
+}
+
+impl EvaluateRequest {
+    /// The paper's evaluation (src/defaults.rs) of `runs` into `out`.
+    pub fn new(runs: Vec<PathBuf>, out: PathBuf) -> Self {
+        EvaluateRequest {
+            runs,
+            episodes: defaults::EVAL_EPISODES,
+            split: "test".into(),
+            workers: None,
+            weights: BTreeMap::new(),
+            record: None,
+            out,
+            tables: true,
+        }
+    }
+}
+
+/// A checked request: every run prepared, the seeds chosen.
+pub struct Plan {
+    pub request: EvaluateRequest,
+    pub specs: Vec<RunSpec>,
+    pub seeds: Vec<u64>,
+}
+
+/// What [`execute`] did.
+pub struct Outcome {
+    /// The Python rollouts' exit code (0: every episode ran).
+    pub exit_code: u8,
+    /// The log's rows of the runs and seeds asked for.
+    pub rows: Vec<EpisodeRow>,
+    /// The summary written, when the request asked for tables and rows exist.
+    pub summary: Option<Summary>,
+}
+
+/// Checks the runs, their caches, archives and encoders before any rollout.
+pub fn plan(request: EvaluateRequest) -> Result<Plan> {
+    if request.episodes == 0 {
+        return Err(Error::InvalidArgument(
+            "--episodes must be at least 1".into(),
+        ));
+    }
+    let seeds = crate::archive::split_seeds(&request.split, request.episodes).ok_or_else(|| {
+        Error::InvalidArgument(format!(
+            "--split {}: expected test or train",
+            request.split
+        ))
+    })?;
+    let run_dirs = evaluation::find_runs(&request.runs)?;
+    let mut specs = Vec::new();
+    let mut checked_encoders = HashSet::new();
+    let mut preparer = evaluation::RunPreparer::default();
+    for dir in &run_dirs {
+        let (info, spec) = preparer.prepare(dir, &request.weights)?;
+        if checked_encoders.insert((info.pvr.clone(), info.cache.key_hash.clone())) {
+            let file = request.weights.get(&info.pvr).map(PathBuf::as_path);
+            let encoder = crate::encoders::load(&info.pvr, file, &candle_core::Device::Cpu)?;
+            crate::policy::act::check_encoder(dir, &info.cache.key, &encoder)?;
+        }
+        specs.push(spec);
+    }
+    Ok(Plan {
+        request,
+        specs,
+        seeds,
+    })
+}
+
+/// Runs the rollouts still missing from the log (progress on the inherited
+/// terminal), then writes the tables of whatever finished, an interrupted
+/// run included.
+pub fn execute(plan: &Plan) -> Result<Outcome> {
+    let request = &plan.request;
+    let out = &request.out;
+    std::fs::create_dir_all(out).map_err(|source| Error::io(out, source))?;
+    let spec_file =
+        tempfile::NamedTempFile::new().map_err(|e| Error::io(std::env::temp_dir(), e))?;
+    let spec = serde_json::json!({ "runs": plan.specs, "episode_seeds": plan.seeds });
+    crate::atomic::write_json(spec_file.path(), &spec)?;
+    let mut collect_args = vec![
+        "evaluate".to_string(),
+        "--spec".into(),
+        spec_file.path().display().to_string(),
+        "--out".into(),
+        out.display().to_string(),
+    ];
+    if let Some(workers) = request.workers {
+        collect_args.extend(["--workers".into(), workers.to_string()]);
+    }
+    let descriptor_file = crate::proto::descriptor_set_file()?;
+    if let Some(record) = &request.record {
+        collect_args.extend([
+            "--record".into(),
+            record.display().to_string(),
+            "--descriptor-set".into(),
+            descriptor_file.path().display().to_string(),
+        ]);
+    }
+    let status = crate::python::run_collect(&collect_args, &[])?;
+
+    let rows = rows_asked_for(out, &plan.specs, &plan.seeds)?;
+    let summary = if request.tables && !rows.is_empty() {
+        Some(write_tables(out, &rows)?)
+    } else {
+        None
+    };
+    let exit_code = crate::python::exit_code(status, "the Python evaluation")?;
+    let expected = plan.specs.len() * plan.seeds.len();
+    if exit_code == 0 && rows.len() < expected {
+        return Err(Error::BadEvaluation {
+            path: out.join(evaluation::LOG_FILE),
+            reason: format!("only {} of {expected} episodes are in the log", rows.len()),
+        });
+    }
+    Ok(Outcome {
+        exit_code,
+        rows,
+        summary,
+    })
+}
+
+/// Writes the tables over every run and seed of `request` that the log of
+/// `request.out` holds (no rollouts): how a study that evaluates run by run
+/// writes them once at the end. Returns the rows' count and the summary, or
+/// `None` when the log holds none of them.
+pub fn tables(request: &EvaluateRequest) -> Result<Option<(usize, Summary)>> {
+    let seeds = crate::archive::split_seeds(&request.split, request.episodes).ok_or_else(|| {
+        Error::InvalidArgument(format!("--split {}: expected test or train", request.split))
+    })?;
+    let mut preparer = evaluation::RunPreparer::default();
+    let specs = evaluation::find_runs(&request.runs)?
+        .iter()
+        .map(|dir| Ok(preparer.prepare(dir, &request.weights)?.1))
+        .collect::<Result<Vec<RunSpec>>>()?;
+    let rows = rows_asked_for(&request.out, &specs, &seeds)?;
+    if rows.is_empty() {
+        return Ok(None);
+    }
+    Ok(Some((rows.len(), write_tables(&request.out, &rows)?)))
+}
+
+/// The log's rows for these runs (at their current weights) and seeds, one
+/// per (run, seed), in run then seed order.
+pub fn rows_asked_for(out: &Path, specs: &[RunSpec], seeds: &[u64]) -> Result<Vec<EpisodeRow>> {
+    let wanted: HashSet<(&str, &str)> = specs
+        .iter()
+        .map(|s| (s.run.as_str(), s.policy_sha256.as_str()))
+        .collect();
+    let seeds: HashSet<u64> = seeds.iter().copied().collect();
+    let mut rows: BTreeMap<(String, u64), EpisodeRow> = BTreeMap::new();
+    for row in evaluation::read_log(&out.join(evaluation::LOG_FILE))? {
+        if wanted.contains(&(row.run.as_str(), row.policy_sha256.as_str()))
+            && seeds.contains(&row.episode_seed)
+        {
+            rows.insert((row.run.clone(), row.episode_seed), row);
+        }
+    }
+    Ok(rows.into_values().collect())
+}
+
+/// `episodes.parquet`, `summary.json` and `summary.md` of `rows` in `out`.
+pub fn write_tables(out: &Path, rows: &[EpisodeRow]) -> Result<Summary> {
+    evaluation::write_episodes(rows, &out.join(evaluation::EPISODES_FILE))?;
+    let summary = evaluation::summarize(rows)?;
+    crate::atomic::write_json(
+        &out.join(evaluation::SUMMARY_FILE),
+        &serde_json::json!({
+            "pvrkit_version": crate::VERSION,
+            "episodes": rows.len(),
+            "runs": summary.runs,
+            "conditions": summary.conditions,
+        }),
+    )?;
+    crate::atomic::write_atomically(
+        &out.join(evaluation::SUMMARY_MARKDOWN_FILE),
+        summary_markdown(&summary).as_bytes(),
+    )?;
+    Ok(summary)
+}
+
+/// The summary as Markdown tables (summary.md).
+pub fn summary_markdown(summary: &Summary) -> String {
+    use crate::report::markdown_table;
+    let conditions: Vec<Vec<String>> = summary
+        .conditions
+        .iter()
+        .map(|c| {
+            vec![
+                c.pvr.clone(),
+                c.task.clone(),
+                c.augmentation.clone(),
+                c.seeds.to_string(),
+                format!("{:.3}", c.iqm_success),
+                format!("{:.3}", c.mean_success),
+                format!("{:.3}..{:.3}", c.min_success, c.max_success),
+            ]
+        })
+        .collect();
+    let runs: Vec<Vec<String>> = summary
+        .runs
+        .iter()
+        .map(|r| {
+            vec![
+                r.run.clone(),
+                r.episodes.to_string(),
+                r.successes.to_string(),
+                format!("{:.3}", r.success_rate),
+            ]
+        })
+        .collect();
+    format!(
+        "## Success per condition (IQM over seeds)\n\n{}\n## Success per run\n\n{}",
+        markdown_table(
+            &[
+                "pvr",
+                "task",
+                "augmentation",
+                "seeds",
+                "IQM success",
+                "mean",
+                "range"
+            ],
+            &conditions
+        ),
+        markdown_table(&["run", "episodes", "successes", "success rate"], &runs)
+    )
+}

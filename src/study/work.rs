@@ -1,0 +1,719 @@
+//! A study as a list of work items: each a typed, idempotent unit of one
+//! stage — record a task's episodes, encode the archive with a PVR, measure
+//! or probe a cache, train one (PVR, task, augmentation, seed), evaluate one
+//! run, write the evaluation tables, the report, one rerun recording — with
+//! the items it needs, its inputs and outputs, and a done-check read from disk.
+//!
+//! The list is in dependency order. An executor (`pvrkit::executor`) runs the
+//! items that are not done; `pvrkit study status` reads the same list.
+
+use std::cell::RefCell;
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use super::{up_to_date, Study};
+use crate::encode::EncodeRequest;
+use crate::evaluate::EvaluateRequest;
+use crate::inspect::InspectRequest;
+use crate::metrics::MetricsRequest;
+use crate::policy::train::{read_run, BcRequest, Hyperparameters};
+use crate::probe::ProbeRequest;
+use crate::record::RecordRequest;
+use crate::report::ReportRequest;
+use crate::{evaluation, Result};
+
+/// The stages of a study, in data-flow order.
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    Record,
+    Encode,
+    Metrics,
+    Probe,
+    Train,
+    Evaluate,
+    Report,
+    Inspect,
+}
+
+impl std::fmt::Display for Stage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let name = match self {
+            Stage::Record => "record",
+            Stage::Encode => "encode",
+            Stage::Metrics => "metrics",
+            Stage::Probe => "probe",
+            Stage::Train => "train",
+            Stage::Evaluate => "evaluate",
+            Stage::Report => "report",
+            Stage::Inspect => "inspect",
+        };
+        f.write_str(name)
+    }
+}
+
+/// What an item does: a stage's typed request.
+#[derive(Clone, Debug)]
+pub enum Work {
+    Record(RecordRequest),
+    /// `expected`: the episodes the study's archive will hold (the total
+    /// shown before there is an archive to count).
+    Encode {
+        request: EncodeRequest,
+        expected: usize,
+    },
+    Metrics {
+        request: MetricsRequest,
+        out: PathBuf,
+    },
+    Probe {
+        request: ProbeRequest,
+        out: PathBuf,
+    },
+    /// One or more seeds of a (PVR, task, augmentation).
+    Train {
+        pvr: String,
+        cache: PathBuf,
+        request: BcRequest,
+    },
+    /// Rollouts of the request's runs into the study's log (no tables).
+    Evaluate(EvaluateRequest),
+    /// `episodes.parquet` and the summary over every run of the study.
+    EvaluationTables(EvaluateRequest),
+    Report(ReportRequest),
+    Inspect(InspectRequest),
+}
+
+impl Work {
+    /// Folds `other` into this work when one call can do both (the seeds of
+    /// one training condition train side by side; runs roll out in one pool
+    /// of workers). What the result holds is the same either way.
+    pub fn absorb(&mut self, other: &Work) -> bool {
+        match (self, other) {
+            (
+                Work::Train { cache, request, .. },
+                Work::Train {
+                    cache: other_cache,
+                    request: other_request,
+                    ..
+                },
+            ) if cache == other_cache && request.same_but_seeds(other_request) => {
+                request.seeds.extend(&other_request.seeds);
+                true
+            }
+            (Work::Evaluate(request), Work::Evaluate(other))
+                if EvaluateRequest {
+                    runs: other.runs.clone(),
+                    ..request.clone()
+                } == *other =>
+            {
+                request.runs.extend(other.runs.iter().cloned());
+                true
+            }
+            _ => false,
+        }
+    }
+}
+
+/// One unit of a study.
+#[derive(Clone, Debug)]
+pub struct WorkItem {
+    /// Unique within the study and stable across runs, e.g.
+    /// `train/pixels/drawer-open/te/seed0`.
+    pub id: String,
+    pub stage: Stage,
+    /// The `study status` row it counts towards: `archive`, a PVR id,
+    /// `tables`, `report.md`, `rerun`.
+    pub group: String,
+    /// Ids of the items whose outputs this one reads.
+    pub needs: Vec<String>,
+    pub inputs: Vec<PathBuf>,
+    pub outputs: Vec<PathBuf>,
+    pub work: Work,
+}
+
+/// How far an item has come, read from disk.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct Progress {
+    pub done: usize,
+    pub total: usize,
+    /// What the counts are of (episodes, runs, files).
+    pub unit: &'static str,
+}
+
+impl Progress {
+    pub fn finished(&self) -> bool {
+        self.done >= self.total
+    }
+
+    fn file(done: bool) -> Progress {
+        Progress {
+            done: done as usize,
+            total: 1,
+            unit: "files",
+        }
+    }
+}
+
+/// What the done-checks read more than once, kept between checks while the
+/// files behind it are unchanged.
+#[derive(Default)]
+pub struct DiskState {
+    /// Per log file: its (length, modification time) and, per (run, policy
+    /// SHA-256), the seeds it holds.
+    logs: RefCell<HashMap<PathBuf, LogIndex>>,
+    /// Per cache directory: its key hash (a directory never changes key).
+    key_hashes: RefCell<HashMap<PathBuf, String>>,
+}
+
+type LogIndex = (
+    (u64, Option<std::time::SystemTime>),
+    HashMap<(String, String), HashSet<u64>>,
+);
+
+impl DiskState {
+    fn logged_seeds(&self, log: &Path, run: &str, sha256: &str) -> HashSet<u64> {
+        let stamp = std::fs::metadata(log)
+            .map(|m| (m.len(), m.modified().ok()))
+            .unwrap_or((0, None));
+        let mut logs = self.logs.borrow_mut();
+        let stale = logs.get(log).is_none_or(|(seen, _)| *seen != stamp);
+        if stale {
+            let mut index: HashMap<(String, String), HashSet<u64>> = HashMap::new();
+            for row in evaluation::read_log(log).unwrap_or_default() {
+                index
+                    .entry((row.run, row.policy_sha256))
+                    .or_default()
+                    .insert(row.episode_seed);
+            }
+            logs.insert(log.to_path_buf(), (stamp, index));
+        }
+        logs.get(log)
+            .and_then(|(_, index)| index.get(&(run.to_string(), sha256.to_string())))
+            .cloned()
+            .unwrap_or_default()
+    }
+
+    fn key_hash(&self, cache: &Path) -> Option<String> {
+        if let Some(hash) = self.key_hashes.borrow().get(cache) {
+            return Some(hash.clone());
+        }
+        let hash = crate::cache::Cache::open(cache).ok()?.manifest.key_hash;
+        self.key_hashes
+            .borrow_mut()
+            .insert(cache.to_path_buf(), hash.clone());
+        Some(hash)
+    }
+}
+
+impl WorkItem {
+    /// "train pixels drawer-open te seed0": the id as a line of progress.
+    pub fn label(&self) -> String {
+        self.id.replace('/', " ")
+    }
+
+    /// The item's progress, read from its outputs on disk. An error is a
+    /// finding that no run can fix (an archive recorded with other settings).
+    pub fn progress(&self, disk: &DiskState) -> Result<Progress> {
+        Ok(match &self.work {
+            Work::Record(request) => {
+                let (done, total) = crate::record::coverage(request)?;
+                Progress {
+                    done,
+                    total,
+                    unit: "episodes",
+                }
+            }
+            Work::Encode { request, expected } => {
+                let (selected, covered) = crate::encode::coverage(request);
+                Progress {
+                    done: covered,
+                    total: if selected == 0 { *expected } else { selected },
+                    unit: "episodes",
+                }
+            }
+            Work::Metrics { request, out } => {
+                Progress::file(up_to_date(out, std::slice::from_ref(&request.cache)))
+            }
+            Work::Probe { request, out } => {
+                Progress::file(up_to_date(out, std::slice::from_ref(&request.cache)))
+            }
+            Work::Train {
+                pvr,
+                cache,
+                request,
+            } => {
+                let done = request.seeds.iter().filter(|&&seed| {
+                    let dir = crate::policy::train::run_dir(
+                        &request.out,
+                        pvr,
+                        &request.task,
+                        request.augmentation,
+                        seed,
+                    );
+                    run_is_current(&dir, cache, request, disk)
+                });
+                Progress {
+                    done: done.count(),
+                    total: request.seeds.len(),
+                    unit: "runs",
+                }
+            }
+            Work::Evaluate(request) => {
+                let seeds = crate::archive::split_seeds(&request.split, request.episodes)
+                    .unwrap_or_default();
+                let log = request.out.join(evaluation::LOG_FILE);
+                let mut done = 0;
+                for run in &request.runs {
+                    if let Some(sha256) = policy_sha256(run) {
+                        let logged = disk.logged_seeds(&log, &run.display().to_string(), &sha256);
+                        done += seeds.iter().filter(|s| logged.contains(s)).count();
+                    }
+                }
+                Progress {
+                    done,
+                    total: request.runs.len() * seeds.len(),
+                    unit: "episodes",
+                }
+            }
+            Work::EvaluationTables(request) => {
+                let log = request.out.join(evaluation::LOG_FILE);
+                Progress::file(
+                    up_to_date(&request.out.join(evaluation::EPISODES_FILE), &[log.clone()])
+                        && up_to_date(
+                            &request.out.join(evaluation::SUMMARY_MARKDOWN_FILE),
+                            &[log],
+                        ),
+                )
+            }
+            Work::Report(_) | Work::Inspect(_) => {
+                let (output, inputs) = (&self.outputs[0], &self.inputs);
+                Progress::file(up_to_date(output, inputs))
+            }
+        })
+    }
+}
+
+/// Whether `dir` holds a finished run of `request`'s settings on the cache's
+/// current key (what `train` would skip; a run of other settings is not
+/// done: training it reports the conflict).
+fn run_is_current(dir: &Path, cache: &Path, request: &BcRequest, disk: &DiskState) -> bool {
+    let Ok(info) = read_run(dir) else {
+        return false;
+    };
+    dir.join(&info.weights).is_file()
+        && info.task == request.task
+        && info.augmentation == request.augmentation
+        && info.hyperparameters.without_logging() == request.hyperparameters.without_logging()
+        && disk.key_hash(cache).as_deref() == Some(info.cache.key_hash.as_str())
+}
+
+/// The SHA-256 of a run's policy weights (`None`: no finished run there).
+fn policy_sha256(run: &Path) -> Option<String> {
+    let info = read_run(run).ok()?;
+    crate::digest::file_sha256(&run.join(&info.weights)).ok()
+}
+
+impl BcRequest {
+    /// Whether `other` is this request with other seeds.
+    fn same_but_seeds(&self, other: &BcRequest) -> bool {
+        self.task == other.task
+            && self.augmentation == other.augmentation
+            && self.hyperparameters == other.hyperparameters
+            && self.out == other.out
+            && self.overwrite == other.overwrite
+            && self.engine == other.engine
+    }
+}
+
+impl Study {
+    /// Every item of the study, in dependency order. `workers`: processes
+    /// for recording and evaluation (`None`: the study file's, else one per core).
+    pub fn work_items(&self, workers: Option<u32>) -> Vec<WorkItem> {
+        let workers = workers.or(self.workers);
+        let settings = &self.archive;
+        let archive = self.archive_dir();
+        let mut items = Vec::new();
+
+        let mut recorded = Vec::new();
+        for task in &settings.tasks {
+            let id = format!("record/{task}");
+            recorded.push(id.clone());
+            items.push(WorkItem {
+                id,
+                stage: Stage::Record,
+                group: "archive".into(),
+                needs: Vec::new(),
+                inputs: Vec::new(),
+                outputs: vec![archive.join(task)],
+                work: Work::Record(RecordRequest {
+                    tasks: vec![task.clone()],
+                    train_episodes: settings.train_episodes,
+                    test_episodes: settings.test_episodes,
+                    cameras: vec![settings.camera.clone()],
+                    image_size: settings.image_size,
+                    max_steps: settings.max_steps,
+                    render: settings.render.clone(),
+                    workers,
+                    ..RecordRequest::new(archive.clone())
+                }),
+            });
+        }
+        let expected = settings.tasks.len()
+            * (settings.train_episodes + settings.test_episodes) as usize;
+
+        for pvr in &self.pvrs {
+            items.push(WorkItem {
+                id: format!("encode/{}", pvr.id),
+                stage: Stage::Encode,
+                group: pvr.id.clone(),
+                needs: recorded.clone(),
+                inputs: vec![archive.clone()],
+                outputs: vec![self.cache_dir(&pvr.id)],
+                work: Work::Encode {
+                    request: EncodeRequest {
+                        weights: pvr.weights.clone(),
+                        camera: Some(settings.camera.clone()),
+                        ..EncodeRequest::new(archive.clone(), &pvr.id, self.cache_dir(&pvr.id))
+                    },
+                    expected,
+                },
+            });
+        }
+        let encoded = |pvr: &str| vec![format!("encode/{pvr}")];
+
+        for pvr in &self.pvrs {
+            let out = self.metrics_file(&pvr.id);
+            items.push(WorkItem {
+                id: format!("metrics/{}", pvr.id),
+                stage: Stage::Metrics,
+                group: pvr.id.clone(),
+                needs: encoded(&pvr.id),
+                inputs: vec![self.cache_dir(&pvr.id)],
+                outputs: vec![out.clone()],
+                work: Work::Metrics {
+                    request: MetricsRequest::new(self.cache_dir(&pvr.id)),
+                    out,
+                },
+            });
+        }
+        for pvr in &self.pvrs {
+            let out = self.probe_file(&pvr.id);
+            let mut request = ProbeRequest::new(self.cache_dir(&pvr.id));
+            request.config.seeds = (0..self.probe.seeds).collect();
+            request.config.steps = self.probe.steps;
+            items.push(WorkItem {
+                id: format!("probe/{}", pvr.id),
+                stage: Stage::Probe,
+                group: pvr.id.clone(),
+                needs: encoded(&pvr.id),
+                inputs: vec![self.cache_dir(&pvr.id)],
+                outputs: vec![out.clone()],
+                work: Work::Probe { request, out },
+            });
+        }
+
+        let hyperparameters = Hyperparameters {
+            steps: self.train.steps,
+            batch: self.train.batch,
+            lr: self.train.lr,
+            ..Hyperparameters::paper()
+        };
+        let cells = self.train_cells();
+        for cell in &cells {
+            let request = BcRequest {
+                seeds: vec![cell.seed],
+                hyperparameters: hyperparameters.clone(),
+                ..BcRequest::new(&cell.task, cell.augmentation, self.runs_dir())
+            };
+            items.push(WorkItem {
+                id: train_id(cell),
+                stage: Stage::Train,
+                group: cell.pvr.clone(),
+                needs: encoded(&cell.pvr),
+                inputs: vec![self.cache_dir(&cell.pvr)],
+                outputs: vec![self.run_dir(cell)],
+                work: Work::Train {
+                    pvr: cell.pvr.clone(),
+                    cache: self.cache_dir(&cell.pvr),
+                    request,
+                },
+            });
+        }
+
+        let weights: BTreeMap<String, PathBuf> = self
+            .pvrs
+            .iter()
+            .filter_map(|p| Some((p.id.clone(), p.weights.clone()?)))
+            .collect();
+        let evaluation = |runs: Vec<PathBuf>, tables: bool| EvaluateRequest {
+            episodes: self.evaluate.episodes,
+            workers,
+            weights: weights.clone(),
+            tables,
+            ..EvaluateRequest::new(runs, self.eval_dir())
+        };
+        let mut evaluated = Vec::new();
+        for cell in &cells {
+            let id = format!("evaluate/{}", train_id(cell).trim_start_matches("train/"));
+            evaluated.push(id.clone());
+            items.push(WorkItem {
+                id,
+                stage: Stage::Evaluate,
+                group: cell.pvr.clone(),
+                needs: vec![train_id(cell)],
+                inputs: vec![self.run_dir(cell)],
+                outputs: vec![self.eval_dir().join(evaluation::LOG_FILE)],
+                work: Work::Evaluate(evaluation(vec![self.run_dir(cell)], false)),
+            });
+        }
+        let all_runs: Vec<PathBuf> = cells.iter().map(|cell| self.run_dir(cell)).collect();
+        items.push(WorkItem {
+            id: "evaluate/tables".into(),
+            stage: Stage::Evaluate,
+            group: "tables".into(),
+            needs: evaluated,
+            inputs: vec![self.eval_dir().join(evaluation::LOG_FILE)],
+            outputs: vec![
+                self.eval_dir().join(evaluation::EPISODES_FILE),
+                self.eval_dir().join(evaluation::SUMMARY_FILE),
+                self.eval_dir().join(evaluation::SUMMARY_MARKDOWN_FILE),
+            ],
+            work: Work::EvaluationTables(evaluation(all_runs, true)),
+        });
+
+        let mut before_report: Vec<String> = items
+            .iter()
+            .filter(|item| matches!(item.stage, Stage::Metrics | Stage::Probe))
+            .map(|item| item.id.clone())
+            .collect();
+        before_report.push("evaluate/tables".into());
+        let report_dir = self.report_dir();
+        items.push(WorkItem {
+            id: "report".into(),
+            stage: Stage::Report,
+            group: crate::report::MARKDOWN_FILE.into(),
+            needs: before_report,
+            inputs: vec![
+                self.eval_dir(),
+                self.out.join("metrics"),
+                self.out.join("probe"),
+            ],
+            outputs: vec![
+                report_dir.join(crate::report::MARKDOWN_FILE),
+                report_dir.join(crate::report::HTML_FILE),
+            ],
+            work: Work::Report(ReportRequest {
+                results: self.out.clone(),
+                out: report_dir,
+                options: Default::default(),
+            }),
+        });
+
+        let caches: Vec<PathBuf> = self.pvrs.iter().map(|p| self.cache_dir(&p.id)).collect();
+        let all_encoded: Vec<String> = self.pvrs.iter().map(|p| format!("encode/{}", p.id)).collect();
+        for (episode, file) in self.inspect_files() {
+            items.push(WorkItem {
+                id: format!("inspect/{episode}"),
+                stage: Stage::Inspect,
+                group: "rerun".into(),
+                needs: all_encoded.clone(),
+                inputs: caches.clone(),
+                outputs: vec![file.clone()],
+                work: Work::Inspect(InspectRequest {
+                    archive: archive.clone(),
+                    caches: caches.clone(),
+                    episodes: vec![episode],
+                    out: file,
+                }),
+            });
+        }
+        items
+    }
+
+    /// Every stage's progress, per status row (stage and group), read from
+    /// the output directory alone through the items' done-checks.
+    pub fn status(&self) -> Result<Vec<StageStatus>> {
+        let disk = DiskState::default();
+        let mut rows: Vec<StageStatus> = Vec::new();
+        for item in self.work_items(None) {
+            let progress = item.progress(&disk)?;
+            match rows
+                .iter_mut()
+                .find(|row| row.stage == item.stage && row.item == item.group)
+            {
+                Some(row) => {
+                    row.done += progress.done;
+                    row.total += progress.total;
+                }
+                None => rows.push(StageStatus {
+                    stage: item.stage,
+                    item: item.group.clone(),
+                    done: progress.done,
+                    total: progress.total,
+                    unit: progress.unit,
+                }),
+            }
+        }
+        Ok(rows)
+    }
+}
+
+fn train_id(cell: &super::TrainCell) -> String {
+    format!(
+        "train/{}/{}/{}/seed{}",
+        cell.pvr, cell.task, cell.augmentation, cell.seed
+    )
+}
+
+/// How far one status row (a stage's items of one group) has come.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct StageStatus {
+    pub stage: Stage,
+    pub item: String,
+    pub done: usize,
+    pub total: usize,
+    /// What the counts are of (episodes, runs, files).
+    pub unit: &'static str,
+}
+
+impl StageStatus {
+    pub fn finished(&self) -> bool {
+        self.done >= self.total
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> Study {
+        Study::parse(super::super::tests::SMALL, Path::new("studies/small.toml")).unwrap()
+    }
+
+    #[test]
+    fn a_study_expands_into_items_in_dependency_order() {
+        let items = small().work_items(None);
+        let count = |stage: Stage| items.iter().filter(|i| i.stage == stage).count();
+        // 2 tasks, 2 PVRs, 2 augmentations, 2 seeds.
+        assert_eq!(count(Stage::Record), 2);
+        assert_eq!(count(Stage::Encode), 2);
+        assert_eq!(count(Stage::Metrics) + count(Stage::Probe), 4);
+        assert_eq!(count(Stage::Train), 16);
+        assert_eq!(count(Stage::Evaluate), 16 + 1, "one per run and the tables");
+        assert_eq!(count(Stage::Report) + count(Stage::Inspect), 2);
+        let mut seen = HashSet::new();
+        for item in &items {
+            for need in &item.needs {
+                assert!(seen.contains(need), "{} needs {need}, listed later", item.id);
+            }
+            assert!(seen.insert(item.id.clone()), "{} twice", item.id);
+        }
+        let train = items
+            .iter()
+            .find(|i| i.id == "train/r3m/button-press-wall/te/seed1")
+            .expect("a train item per cell");
+        assert_eq!(train.needs, ["encode/r3m"]);
+        assert_eq!(
+            train.outputs,
+            [Path::new("studies/out/small/runs/r3m/button-press-wall/te/seed1")]
+        );
+        let Work::Evaluate(evaluate) = &items
+            .iter()
+            .find(|i| i.id == "evaluate/r3m/button-press-wall/te/seed1")
+            .expect("an evaluate item per run")
+            .work
+        else {
+            panic!("not an evaluation")
+        };
+        assert_eq!(evaluate.runs, train.outputs);
+        assert!(!evaluate.tables, "the tables are written once, by their own item");
+        assert_eq!(
+            evaluate.weights.get("r3m").map(PathBuf::as_path),
+            Some(Path::new("studies/weights/r3m.pt"))
+        );
+    }
+
+    #[test]
+    fn seeds_of_one_condition_fold_together_and_other_conditions_do_not() {
+        let items = small().work_items(None);
+        let work = |id: &str| items.iter().find(|i| i.id == id).unwrap().work.clone();
+        let mut seed0 = work("train/pixels/drawer-open/none/seed0");
+        assert!(seed0.absorb(&work("train/pixels/drawer-open/none/seed1")));
+        let Work::Train { request, .. } = &seed0 else {
+            panic!()
+        };
+        assert_eq!(request.seeds, [0, 1]);
+        assert!(!seed0.absorb(&work("train/pixels/drawer-open/te/seed0")));
+        assert!(!seed0.absorb(&work("train/r3m/drawer-open/none/seed0")));
+        assert!(!seed0.absorb(&work("evaluate/pixels/drawer-open/none/seed0")));
+
+        let mut evaluate = work("evaluate/pixels/drawer-open/none/seed0");
+        assert!(evaluate.absorb(&work("evaluate/r3m/button-press-wall/te/seed1")));
+        let Work::Evaluate(request) = &evaluate else {
+            panic!()
+        };
+        assert_eq!(request.runs.len(), 2);
+        assert!(!evaluate.absorb(&work("evaluate/tables")));
+    }
+
+    #[test]
+    fn done_checks_read_the_outputs_on_disk() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("s");
+        let text = super::super::tests::SMALL.replace(
+            "name = \"small\"",
+            &format!("name = \"small\"\nout = {:?}", out.display().to_string()),
+        );
+        let study = Study::parse(&text, &dir.path().join("s.toml")).unwrap();
+        let disk = DiskState::default();
+        let items = study.work_items(None);
+        let progress = |id: &str| {
+            items
+                .iter()
+                .find(|i| i.id == id)
+                .unwrap()
+                .progress(&disk)
+                .unwrap()
+        };
+        assert_eq!(
+            progress("record/drawer-open"),
+            Progress {
+                done: 0,
+                total: 3,
+                unit: "episodes"
+            }
+        );
+        assert_eq!(
+            progress("encode/pixels").total,
+            6,
+            "before there is an archive: the episodes it will hold"
+        );
+        assert!(!progress("metrics/pixels").finished());
+        // A metrics file newer than its cache is done; the cache changing
+        // after it makes it stale again.
+        let cache = study.cache_dir("pixels");
+        std::fs::create_dir_all(&cache).unwrap();
+        std::fs::write(cache.join("x"), "").unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        std::fs::create_dir_all(study.metrics_file("pixels").parent().unwrap()).unwrap();
+        std::fs::write(study.metrics_file("pixels"), "{}").unwrap();
+        assert!(progress("metrics/pixels").finished());
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        std::fs::write(cache.join("y"), "").unwrap();
+        assert!(!progress("metrics/pixels").finished());
+        assert_eq!(
+            progress("train/pixels/drawer-open/none/seed0"),
+            Progress {
+                done: 0,
+                total: 1,
+                unit: "runs"
+            }
+        );
+        assert_eq!(progress("evaluate/pixels/drawer-open/none/seed0").total, 50);
+    }
+}
