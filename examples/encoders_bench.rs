@@ -22,7 +22,7 @@ fn main() -> anyhow::Result<()> {
         other => anyhow::bail!("unknown model {other} (resnet50 | vitb16)"),
     };
     let entry = encoders::entry(id)?;
-    let weights = closed_form::state_dict(&entry.arch.expected())?;
+    let weights = closed_form::state_dict(&entry.arch.family().expected())?;
     let net = Bench::new(&entry, &weights)?;
     let x = Tensor::randn(0f32, 1f32, (batch, 3, 224, 224), &Device::Cpu)?;
     net.forward(&x)?; // warm-up

@@ -75,7 +75,7 @@ fn tiny_entry(id: &str) -> Entry {
             tiny_vit(false, 4)
         }),
         Arch::Clip(_) => Arch::Clip(tiny_clip()),
-        Arch::Pixels => Arch::Pixels,
+        Arch::Pixels(c) => Arch::Pixels(c.clone()),
     };
     Entry { arch, ..entry }
 }
@@ -89,7 +89,7 @@ fn check_layout(id: &str, name: &str) -> BTreeMap<String, Tensor> {
     let entry = tiny_entry(id);
     let tensors = encoders::read_weights(&entry, &file(name))
         .unwrap_or_else(|e| panic!("{id} from {name}: {e}"));
-    assert_eq!(tensors.len(), entry.arch.expected().len(), "{id}");
+    assert_eq!(tensors.len(), entry.arch.family().expected().len(), "{id}");
     for (key, t) in &tensors {
         assert_eq!(
             values(t),

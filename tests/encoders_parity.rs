@@ -12,9 +12,9 @@ use pvrkit::encoders::checkpoint;
 use pvrkit::encoders::clip::ClipConfig;
 use pvrkit::encoders::closed_form;
 use pvrkit::encoders::preprocess::{self, InputRange, Interpolation, Preprocess};
-use pvrkit::encoders::registry;
 use pvrkit::encoders::resnet::{ResNet, ResNetConfig};
 use pvrkit::encoders::vit::{self, VitConfig};
+use pvrkit::encoders::{registry, Family};
 use pvrkit::image::RgbImage;
 
 fn fixture_path(name: &str) -> PathBuf {

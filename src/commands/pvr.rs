@@ -96,7 +96,7 @@ fn list(dir: Option<&Path>, json: bool) -> anyhow::Result<ExitCode> {
                 serde_json::json!({
                     "id": e.id,
                     "method": e.method,
-                    "feature_dim": e.arch.feature_dim(),
+                    "feature_dim": e.arch.family().feature_dim(),
                     "weights_status": status,
                     "weights_path": found,
                     "entry": e,
@@ -125,8 +125,8 @@ fn list(dir: Option<&Path>, json: bool) -> anyhow::Result<ExitCode> {
         println!(
             "{:<18} {:>5}  {:<26} {:<48} {status}",
             e.id,
-            e.arch.feature_dim(),
-            e.arch.describe(),
+            e.arch.family().feature_dim(),
+            e.arch.family().describe(),
             e.method
         );
     }
@@ -254,7 +254,7 @@ fn synth(id: &str, out: &Path) -> anyhow::Result<ExitCode> {
     if !matches!(entry.weights, Weights::File { .. }) {
         bail!("PVR {id} is built in and takes no weights");
     }
-    let expected = entry.arch.expected();
+    let expected = entry.arch.family().expected();
     let tensors: BTreeMap<String, candle_core::Tensor> = closed_form::state_dict(&expected)?;
     let map: std::collections::HashMap<String, candle_core::Tensor> = tensors.into_iter().collect();
     let tmp = out.with_extension("safetensors.tmp");

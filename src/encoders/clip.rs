@@ -10,7 +10,9 @@ use std::collections::BTreeMap;
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 
+use super::preprocess::Preprocess;
 use super::vit::{get, Activation, Block, LayerNorm, Linear, Parts, VisionTransformer};
+use super::{model_error, network, Encoder, Family};
 
 /// CLIP's LayerNorm epsilon (torch's default).
 const EPS: f64 = 1e-5;
@@ -43,37 +45,6 @@ impl ClipConfig {
     fn tokens(&self) -> usize {
         let g = self.image / self.patch;
         g * g + 1
-    }
-
-    pub fn expected(&self) -> Vec<(String, Vec<usize>)> {
-        let (d, m, p) = (self.dim, self.mlp, self.patch);
-        let mut v = vec![
-            ("conv1.weight".to_string(), vec![d, 3, p, p]),
-            ("class_embedding".to_string(), vec![d]),
-            ("positional_embedding".to_string(), vec![self.tokens(), d]),
-            ("ln_pre.weight".to_string(), vec![d]),
-            ("ln_pre.bias".to_string(), vec![d]),
-        ];
-        for i in 0..self.depth {
-            let b = format!("transformer.resblocks.{i}");
-            let mut add = |n: &str, s: Vec<usize>| v.push((format!("{b}.{n}"), s));
-            add("ln_1.weight", vec![d]);
-            add("ln_1.bias", vec![d]);
-            add("attn.in_proj_weight", vec![3 * d, d]);
-            add("attn.in_proj_bias", vec![3 * d]);
-            add("attn.out_proj.weight", vec![d, d]);
-            add("attn.out_proj.bias", vec![d]);
-            add("ln_2.weight", vec![d]);
-            add("ln_2.bias", vec![d]);
-            add("mlp.c_fc.weight", vec![m, d]);
-            add("mlp.c_fc.bias", vec![m]);
-            add("mlp.c_proj.weight", vec![d, m]);
-            add("mlp.c_proj.bias", vec![d]);
-        }
-        v.push(("ln_post.weight".to_string(), vec![d]));
-        v.push(("ln_post.bias".to_string(), vec![d]));
-        v.push(("proj".to_string(), vec![d, self.proj_dim]));
-        v
     }
 
     pub fn build(
@@ -126,5 +97,65 @@ impl ClipConfig {
             },
             device,
         )
+    }
+}
+
+impl Family for ClipConfig {
+    fn feature_dim(&self) -> usize {
+        self.proj_dim
+    }
+
+    fn expected(&self) -> Vec<(String, Vec<usize>)> {
+        let (d, m, p) = (self.dim, self.mlp, self.patch);
+        let mut v = vec![
+            ("conv1.weight".to_string(), vec![d, 3, p, p]),
+            ("class_embedding".to_string(), vec![d]),
+            ("positional_embedding".to_string(), vec![self.tokens(), d]),
+            ("ln_pre.weight".to_string(), vec![d]),
+            ("ln_pre.bias".to_string(), vec![d]),
+        ];
+        for i in 0..self.depth {
+            let b = format!("transformer.resblocks.{i}");
+            let mut add = |n: &str, s: Vec<usize>| v.push((format!("{b}.{n}"), s));
+            add("ln_1.weight", vec![d]);
+            add("ln_1.bias", vec![d]);
+            add("attn.in_proj_weight", vec![3 * d, d]);
+            add("attn.in_proj_bias", vec![3 * d]);
+            add("attn.out_proj.weight", vec![d, d]);
+            add("attn.out_proj.bias", vec![d]);
+            add("ln_2.weight", vec![d]);
+            add("ln_2.bias", vec![d]);
+            add("mlp.c_fc.weight", vec![m, d]);
+            add("mlp.c_fc.bias", vec![m]);
+            add("mlp.c_proj.weight", vec![d, m]);
+            add("mlp.c_proj.bias", vec![d]);
+        }
+        v.push(("ln_post.weight".to_string(), vec![d]));
+        v.push(("ln_post.bias".to_string(), vec![d]));
+        v.push(("proj".to_string(), vec![d, self.proj_dim]));
+        v
+    }
+
+    fn describe(&self) -> String {
+        format!("CLIP ViT-B/{} + proj {}", self.patch, self.proj_dim)
+    }
+
+    fn output(&self) -> &'static str {
+        "ln_post(class token) @ proj"
+    }
+
+    fn encoder(
+        &self,
+        id: &str,
+        tensors: &BTreeMap<String, Tensor>,
+        preprocess: Option<&Preprocess>,
+        device: &Device,
+    ) -> crate::Result<Box<dyn Encoder>> {
+        let model = self
+            .build(tensors, device)
+            .map_err(|e| model_error(id, "building CLIP", e))?;
+        network(id, preprocess, self.proj_dim, device, move |x| {
+            model.forward(x)
+        })
     }
 }

@@ -3,7 +3,8 @@
 //! `load(id, weights, device)` gives a ready [`Encoder`] for any id of
 //! [`ids()`]: the registry (registry.rs) says which architecture, which
 //! preprocessing and which checkpoint layout; checkpoint.rs reads the file and
-//! normalises its keys; resnet.rs / vit.rs / clip.rs / pixels.rs run the batch.
+//! normalises its keys; the entry's model [`Family`] (resnet.rs / vit.rs /
+//! clip.rs / pixels.rs, one file each) builds the encoder that runs the batch.
 
 pub mod checkpoint;
 pub mod clip;
@@ -25,7 +26,8 @@ use candle_core::{DType, Device, Tensor};
 
 pub use crate::image::RgbImage;
 use crate::{Error, Result};
-use registry::{Arch, Entry, Weights};
+use preprocess::Preprocess;
+use registry::{Entry, Weights};
 
 /// A frozen encoder: one feature per step, computed from a window of the
 /// step's frame and the ones before it (one frame for image PVRs, a frame
@@ -42,6 +44,45 @@ pub trait Encoder: Send + Sync {
     /// windows one after the other, `window()` frames each. Returns row-major
     /// `windows × feature_dim` values.
     fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>>;
+}
+
+/// A model family (ResNet, ViT, CLIP, the pixels baseline): what its
+/// configuration expects of a checkpoint and how it becomes an [`Encoder`].
+/// Each family implements it in its own file on its config type; the
+/// registry's [`registry::Arch`] lists the families, its entries their configs.
+pub trait Family {
+    /// Length of one feature.
+    fn feature_dim(&self) -> usize;
+
+    /// Canonical names and shapes of the tensors the model needs (none for
+    /// models without weights).
+    fn expected(&self) -> Vec<(String, Vec<usize>)>;
+
+    /// The architecture in words, for `pvr list` (e.g. "ResNet-50 + fc 2048→1024").
+    fn describe(&self) -> String;
+
+    /// What the feature is, as `encoders::describe` records it for the cache
+    /// key (e.g. "global average pool").
+    fn output(&self) -> &'static str;
+
+    /// Entry `id`'s encoder from canonical, checked `tensors`, behind the
+    /// entry's `preprocess` (a network's encoder: `encoders::network`).
+    fn encoder(
+        &self,
+        id: &str,
+        tensors: &BTreeMap<String, Tensor>,
+        preprocess: Option<&Preprocess>,
+        device: &Device,
+    ) -> Result<Box<dyn Encoder>>;
+
+    /// The tensors of a [`Weights::Seeded`] entry `id`, from the project's
+    /// seeded RNG. Families without a seeded initialisation refuse.
+    fn seeded(&self, id: &str, _seed: u64) -> Result<BTreeMap<String, Tensor>> {
+        Err(Error::InvalidArgument(format!(
+            "PVR {id}: {} has no seeded initialisation",
+            self.describe()
+        )))
+    }
 }
 
 /// The frames of the windows ending at each step of `steps`, one window after
@@ -152,10 +193,8 @@ pub fn load(id: &str, weights: Option<&Path>, device: &Device) -> Result<LoadedP
                     w.display()
                 )));
             }
-            let tensors = match (&entry.weights, &entry.arch) {
-                (Weights::Seeded { seed }, Arch::Resnet(c)) => {
-                    resnet::seeded_init(c, *seed).map_err(|e| model_error(id, "seeded init", e))?
-                }
+            let tensors = match entry.weights {
+                Weights::Seeded { seed } => entry.arch.family().seeded(id, seed)?,
                 _ => BTreeMap::new(),
             };
             (tensors, None)
@@ -199,7 +238,7 @@ pub fn read_weights(entry: &Entry, path: &Path) -> Result<BTreeMap<String, Tenso
         Error::InvalidArgument(format!("PVR {} is built in and takes no weights", entry.id))
     })?;
     let checkpoint = checkpoint::Checkpoint::open(path)?;
-    let expected = entry.arch.expected();
+    let expected = entry.arch.family().expected();
     let published = checkpoint.load(layout.nesting).and_then(|(nesting, raw)| {
         let (tensors, _) = layout.normalise(nesting, raw)?;
         checkpoint::check(entry.id, path, &expected, &tensors)?;
@@ -224,55 +263,27 @@ pub fn build(
     tensors: &BTreeMap<String, Tensor>,
     device: &Device,
 ) -> Result<Box<dyn Encoder>> {
-    let id = entry.id;
-    let net = match &entry.arch {
-        Arch::Pixels => return Ok(Box::new(pixels::Pixels)),
-        Arch::Resnet(c) => Net::Resnet(
-            resnet::ResNet::new(c, tensors, device)
-                .map_err(|e| model_error(id, "building ResNet", e))?,
-        ),
-        Arch::Vit(c) => Net::Vit(
-            c.build(tensors, device)
-                .map_err(|e| model_error(id, "building ViT", e))?,
-        ),
-        Arch::Clip(c) => Net::Vit(
-            c.build(tensors, device)
-                .map_err(|e| model_error(id, "building CLIP", e))?,
-        ),
-    };
-    let preprocess = entry
-        .preprocess
-        .clone()
-        .ok_or_else(|| Error::InvalidArgument(format!("PVR {id} has no preprocessing")))?;
-    Ok(Box::new(Network {
-        id: id.to_string(),
-        preprocess,
-        net,
-        device: device.clone(),
-        dim: entry.arch.feature_dim(),
-    }))
+    entry
+        .arch
+        .family()
+        .encoder(entry.id, tensors, entry.preprocess.as_ref(), device)
 }
 
 /// What identifies an entry's outputs besides its weights.
 pub fn describe(entry: &Entry) -> serde_json::Value {
-    let output = match &entry.arch {
-        Arch::Pixels => "32x32 area-averaged RGB, (y, x, c), /255",
-        Arch::Resnet(c) if c.fc.is_some() => "fc(global average pool)",
-        Arch::Resnet(_) => "global average pool",
-        Arch::Vit(_) => "class token after the final norm",
-        Arch::Clip(_) => "ln_post(class token) @ proj",
-    };
+    let family = entry.arch.family();
     serde_json::json!({
         "pvr": entry.id,
         "arch": entry.arch,
         "preprocess": entry.preprocess,
         "weights": entry.weights,
-        "output": output,
-        "feature_dim": entry.arch.feature_dim(),
+        "output": family.output(),
+        "feature_dim": family.feature_dim(),
     })
 }
 
-fn model_error(id: &str, context: &str, source: candle_core::Error) -> Error {
+/// A candle error of PVR `id` while `context` ("building ResNet", "forward pass").
+pub(crate) fn model_error(id: &str, context: &str, source: candle_core::Error) -> Error {
     Error::Model {
         id: id.to_string(),
         context: context.to_string(),
@@ -280,27 +291,37 @@ fn model_error(id: &str, context: &str, source: candle_core::Error) -> Error {
     }
 }
 
-enum Net {
-    Resnet(resnet::ResNet),
-    Vit(vit::VisionTransformer),
+/// A neural encoder: entry `id`'s `preprocess`, then `forward`, one batched
+/// pass of the family's network from normalised `[N, 3, H, W]` images to
+/// `[N, dim]` features. Refuses an entry without preprocessing.
+pub(crate) fn network(
+    id: &str,
+    preprocess: Option<&Preprocess>,
+    dim: usize,
+    device: &Device,
+    forward: impl Fn(&Tensor) -> candle_core::Result<Tensor> + Send + Sync + 'static,
+) -> Result<Box<dyn Encoder>> {
+    let preprocess = preprocess
+        .cloned()
+        .ok_or_else(|| Error::InvalidArgument(format!("PVR {id} has no preprocessing")))?;
+    Ok(Box::new(Network {
+        id: id.to_string(),
+        preprocess,
+        forward: Box::new(forward),
+        device: device.clone(),
+        dim,
+    }))
 }
+
+type Forward = Box<dyn Fn(&Tensor) -> candle_core::Result<Tensor> + Send + Sync>;
 
 /// A neural PVR: preprocessing, then one batched forward pass.
 struct Network {
     id: String,
-    preprocess: preprocess::Preprocess,
-    net: Net,
+    preprocess: Preprocess,
+    forward: Forward,
     device: Device,
     dim: usize,
-}
-
-impl Network {
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        match &self.net {
-            Net::Resnet(m) => m.forward(x),
-            Net::Vit(m) => m.forward(x),
-        }
-    }
 }
 
 impl Encoder for Network {
@@ -319,7 +340,7 @@ impl Encoder for Network {
                 (frames.len(), 3, h as usize, w as usize),
                 &self.device,
             )?;
-            let y = self.forward(&x)?;
+            let y = (self.forward)(&x)?;
             y.to_dtype(DType::F32)?.flatten_all()?.to_vec1()
         };
         run().map_err(|e| model_error(&self.id, "forward pass", e))
@@ -351,6 +372,34 @@ mod tests {
         assert_eq!(values(1, 0..4), [0, 1, 2, 3]);
         assert_eq!(values(3, 0..4), [0, 0, 0, 0, 0, 1, 0, 1, 2, 1, 2, 3]);
         assert_eq!(values(2, 2..3), [1, 2]);
+    }
+
+    #[test]
+    fn arch_serialises_as_the_family_kind_then_its_config() {
+        // Part of every cache key: a change here invalidates existing caches.
+        let json = |id: &str| serde_json::to_string(&entry(id).unwrap().arch).unwrap();
+        assert_eq!(json("pixels"), r#"{"kind":"pixels"}"#);
+        assert_eq!(
+            json("random-resnet18"),
+            r#"{"kind":"resnet","bottleneck":false,"blocks":[2,2,2,2],"stem":64,"planes":[64,128,256,512],"fc":null}"#
+        );
+        assert_eq!(
+            json("clip-vitb16"),
+            r#"{"kind":"clip","image":224,"patch":16,"dim":768,"depth":12,"heads":12,"mlp":3072,"proj_dim":512}"#
+        );
+        assert!(json("dinov2-vitb14").starts_with(r#"{"kind":"vit","image":224,"patch":14,"#));
+    }
+
+    #[test]
+    fn a_family_without_seeded_weights_refuses_naming_the_entry() {
+        let msg = pixels::PixelsConfig
+            .seeded("pixels", 0)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("pixels") && msg.contains("no seeded"), "{msg}");
+        let resnet = registry::entry("random-resnet18").unwrap();
+        let tensors = resnet.arch.family().seeded(resnet.id, 0).unwrap();
+        assert_eq!(tensors.len(), resnet.arch.family().expected().len());
     }
 
     /// An encoder of 2-frame windows that returns one value too few.

@@ -6,14 +6,53 @@
 //! weighted by their covered fraction (OpenCV's INTER_AREA, PIL's BOX), so any
 //! frame size works and a 128 x 128 frame averages exact 4 x 4 blocks.
 
+use std::collections::BTreeMap;
+
+use candle_core::{Device, Tensor};
+use serde::Serialize;
+
 use crate::image::RgbImage;
 use crate::Result;
 
-use super::preprocess::check_image;
-use super::Encoder;
+use super::preprocess::{check_image, Preprocess};
+use super::{Encoder, Family};
 
 pub const SIDE: usize = 32;
+const DIM: usize = SIDE * SIDE * 3;
 
+/// The baseline's family: no parameters, no weights, no preprocessing.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PixelsConfig;
+
+impl Family for PixelsConfig {
+    fn feature_dim(&self) -> usize {
+        DIM
+    }
+
+    fn expected(&self) -> Vec<(String, Vec<usize>)> {
+        vec![]
+    }
+
+    fn describe(&self) -> String {
+        "32x32 area average".to_string()
+    }
+
+    fn output(&self) -> &'static str {
+        "32x32 area-averaged RGB, (y, x, c), /255"
+    }
+
+    fn encoder(
+        &self,
+        _id: &str,
+        _tensors: &BTreeMap<String, Tensor>,
+        _preprocess: Option<&Preprocess>,
+        _device: &Device,
+    ) -> Result<Box<dyn Encoder>> {
+        Ok(Box::new(Pixels))
+    }
+}
+
+/// The encoder: area averaging on the CPU, whatever the device.
 pub struct Pixels;
 
 /// The box-filter weights of output sample `o` over `n` inputs: (index, weight) pairs summing to 1.
@@ -58,7 +97,7 @@ impl Pixels {
 
 impl Encoder for Pixels {
     fn feature_dim(&self) -> usize {
-        SIDE * SIDE * 3
+        DIM
     }
 
     fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>> {
@@ -66,9 +105,8 @@ impl Encoder for Pixels {
         for f in frames {
             check_image(f)?;
         }
-        let dim = self.feature_dim();
-        let mut out = vec![0f32; frames.len() * dim];
-        out.par_chunks_mut(dim)
+        let mut out = vec![0f32; frames.len() * DIM];
+        out.par_chunks_mut(DIM)
             .zip(frames.par_iter())
             .for_each(|(o, f)| Pixels::encode_one(f, o));
         Ok(out)

@@ -7,63 +7,36 @@ use serde::Serialize;
 
 use super::checkpoint::{Layout, Rename};
 use super::clip::ClipConfig;
+use super::pixels::PixelsConfig;
 use super::preprocess::{
     InputRange, Interpolation, Preprocess, CLIP_MEAN, CLIP_STD, HALF, IMAGENET_MEAN, IMAGENET_STD,
     SWAV_STD,
 };
 use super::resnet::ResNetConfig;
 use super::vit::VitConfig;
+use super::Family;
 
+/// The model families, one variant each: an entry's `arch` is its family's
+/// config. Serialised (in `pvr list --json`, and in [`super::describe`], hence
+/// the cache key) as the config's fields with the family's name under `kind`.
+/// A new family is one variant here and its arm in [`Arch::family`].
 #[derive(Clone, Debug, PartialEq, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Arch {
-    /// 32 x 32 area-averaged RGB in [0, 1] (pixels.rs).
-    Pixels,
+    Pixels(PixelsConfig),
     Resnet(ResNetConfig),
     Vit(VitConfig),
     Clip(ClipConfig),
 }
 
 impl Arch {
-    pub fn feature_dim(&self) -> usize {
+    /// The family, with everything the rest of the crate asks of an architecture.
+    pub fn family(&self) -> &dyn Family {
         match self {
-            Arch::Pixels => super::pixels::SIDE * super::pixels::SIDE * 3,
-            Arch::Resnet(c) => c.feature_dim(),
-            Arch::Vit(c) => c.dim,
-            Arch::Clip(c) => c.proj_dim,
-        }
-    }
-
-    /// Canonical names and shapes of the tensors the architecture needs.
-    pub fn expected(&self) -> Vec<(String, Vec<usize>)> {
-        match self {
-            Arch::Pixels => vec![],
-            Arch::Resnet(c) => c.expected(),
-            Arch::Vit(c) => c.expected(),
-            Arch::Clip(c) => c.expected(),
-        }
-    }
-
-    pub fn describe(&self) -> String {
-        match self {
-            Arch::Pixels => "32x32 area average".to_string(),
-            Arch::Resnet(c) => {
-                let depth = if c.bottleneck {
-                    3 * c.blocks.iter().sum::<usize>() + 2
-                } else {
-                    2 * c.blocks.iter().sum::<usize>() + 2
-                };
-                match c.fc {
-                    Some(fc) => format!("ResNet-{depth} + fc {}→{fc}", c.pooled_dim()),
-                    None => format!("ResNet-{depth}"),
-                }
-            }
-            Arch::Vit(c) => format!(
-                "ViT-B/{}{}",
-                c.patch,
-                if c.layer_scale { " LayerScale" } else { "" }
-            ),
-            Arch::Clip(c) => format!("CLIP ViT-B/{} + proj {}", c.patch, c.proj_dim),
+            Arch::Pixels(c) => c,
+            Arch::Resnet(c) => c,
+            Arch::Vit(c) => c,
+            Arch::Clip(c) => c,
         }
     }
 }
@@ -134,7 +107,7 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "pixels",
             method: "downsampled frames (baseline)",
-            arch: Arch::Pixels,
+            arch: Arch::Pixels(PixelsConfig),
             preprocess: None,
             layout: None,
             weights: Weights::None,

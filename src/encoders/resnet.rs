@@ -10,7 +10,8 @@ use candle_core::{DType, Device, Module, Tensor};
 use serde::Serialize;
 
 use super::fast_resnet::{FastBlock, FastConv, FastResNet};
-use super::ops;
+use super::preprocess::Preprocess;
+use super::{model_error, network, ops, Encoder, Family};
 
 /// torchvision's BatchNorm epsilon.
 const BN_EPS: f64 = 1e-5;
@@ -67,10 +68,6 @@ impl ResNetConfig {
     /// Channels of the average-pooled features.
     pub fn pooled_dim(&self) -> usize {
         self.planes[3] * self.expansion()
-    }
-
-    pub fn feature_dim(&self) -> usize {
-        self.fc.unwrap_or_else(|| self.pooled_dim())
     }
 
     /// The convolutions as (name prefix, [out, in, k, k], stride, padding, bn name prefix).
@@ -148,9 +145,15 @@ impl ResNetConfig {
         }
         v
     }
+}
+
+impl Family for ResNetConfig {
+    fn feature_dim(&self) -> usize {
+        self.fc.unwrap_or_else(|| self.pooled_dim())
+    }
 
     /// Canonical (torchvision) names and shapes of the float tensors this model needs.
-    pub fn expected(&self) -> Vec<(String, Vec<usize>)> {
+    fn expected(&self) -> Vec<(String, Vec<usize>)> {
         let mut names = Vec::new();
         for c in self.convs() {
             names.push((format!("{}.weight", c.conv), vec![c.out, c.cin, c.k, c.k]));
@@ -163,6 +166,41 @@ impl ResNetConfig {
             names.push(("fc.bias".into(), vec![fc]));
         }
         names
+    }
+
+    fn describe(&self) -> String {
+        let per_block = if self.bottleneck { 3 } else { 2 };
+        let depth = per_block * self.blocks.iter().sum::<usize>() + 2;
+        match self.fc {
+            Some(fc) => format!("ResNet-{depth} + fc {}→{fc}", self.pooled_dim()),
+            None => format!("ResNet-{depth}"),
+        }
+    }
+
+    fn output(&self) -> &'static str {
+        if self.fc.is_some() {
+            "fc(global average pool)"
+        } else {
+            "global average pool"
+        }
+    }
+
+    fn encoder(
+        &self,
+        id: &str,
+        tensors: &BTreeMap<String, Tensor>,
+        preprocess: Option<&Preprocess>,
+        device: &Device,
+    ) -> crate::Result<Box<dyn Encoder>> {
+        let model = ResNet::new(self, tensors, device)
+            .map_err(|e| model_error(id, "building ResNet", e))?;
+        network(id, preprocess, self.feature_dim(), device, move |x| {
+            model.forward(x)
+        })
+    }
+
+    fn seeded(&self, id: &str, seed: u64) -> crate::Result<BTreeMap<String, Tensor>> {
+        seeded_init(self, seed).map_err(|e| model_error(id, "seeded init", e))
     }
 }
 

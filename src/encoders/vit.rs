@@ -9,7 +9,8 @@ use std::collections::BTreeMap;
 use candle_core::{Device, IndexOp, Tensor};
 use serde::Serialize;
 
-use super::preprocess::{antialias_taps, Interpolation};
+use super::preprocess::{antialias_taps, Interpolation, Preprocess};
+use super::{model_error, network, Encoder, Family};
 
 /// How a checkpoint's position embedding is brought to the model's grid.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -69,42 +70,6 @@ impl VitConfig {
 
     pub fn grid(&self) -> usize {
         self.image / self.patch
-    }
-
-    pub fn expected(&self) -> Vec<(String, Vec<usize>)> {
-        let (d, m, p) = (self.dim, self.mlp, self.patch);
-        let mut v = vec![
-            ("cls_token".to_string(), vec![1, 1, d]),
-            (
-                "pos_embed".to_string(),
-                vec![1, self.pos_grid * self.pos_grid + 1, d],
-            ),
-            ("patch_embed.proj.weight".to_string(), vec![d, 3, p, p]),
-            ("patch_embed.proj.bias".to_string(), vec![d]),
-        ];
-        for i in 0..self.depth {
-            let b = format!("blocks.{i}");
-            let mut add = |n: &str, s: Vec<usize>| v.push((format!("{b}.{n}"), s));
-            add("norm1.weight", vec![d]);
-            add("norm1.bias", vec![d]);
-            add("attn.qkv.weight", vec![3 * d, d]);
-            add("attn.qkv.bias", vec![3 * d]);
-            add("attn.proj.weight", vec![d, d]);
-            add("attn.proj.bias", vec![d]);
-            add("norm2.weight", vec![d]);
-            add("norm2.bias", vec![d]);
-            add("mlp.fc1.weight", vec![m, d]);
-            add("mlp.fc1.bias", vec![m]);
-            add("mlp.fc2.weight", vec![d, m]);
-            add("mlp.fc2.bias", vec![d]);
-            if self.layer_scale {
-                add("ls1.gamma", vec![d]);
-                add("ls2.gamma", vec![d]);
-            }
-        }
-        v.push(("norm.weight".to_string(), vec![d]));
-        v.push(("norm.bias".to_string(), vec![d]));
-        v
     }
 
     /// Builds the model from canonical (timm) tensors.
@@ -168,6 +133,70 @@ impl VitConfig {
             },
             device,
         )
+    }
+}
+
+impl Family for VitConfig {
+    fn feature_dim(&self) -> usize {
+        self.dim
+    }
+
+    fn expected(&self) -> Vec<(String, Vec<usize>)> {
+        let (d, m, p) = (self.dim, self.mlp, self.patch);
+        let mut v = vec![
+            ("cls_token".to_string(), vec![1, 1, d]),
+            (
+                "pos_embed".to_string(),
+                vec![1, self.pos_grid * self.pos_grid + 1, d],
+            ),
+            ("patch_embed.proj.weight".to_string(), vec![d, 3, p, p]),
+            ("patch_embed.proj.bias".to_string(), vec![d]),
+        ];
+        for i in 0..self.depth {
+            let b = format!("blocks.{i}");
+            let mut add = |n: &str, s: Vec<usize>| v.push((format!("{b}.{n}"), s));
+            add("norm1.weight", vec![d]);
+            add("norm1.bias", vec![d]);
+            add("attn.qkv.weight", vec![3 * d, d]);
+            add("attn.qkv.bias", vec![3 * d]);
+            add("attn.proj.weight", vec![d, d]);
+            add("attn.proj.bias", vec![d]);
+            add("norm2.weight", vec![d]);
+            add("norm2.bias", vec![d]);
+            add("mlp.fc1.weight", vec![m, d]);
+            add("mlp.fc1.bias", vec![m]);
+            add("mlp.fc2.weight", vec![d, m]);
+            add("mlp.fc2.bias", vec![d]);
+            if self.layer_scale {
+                add("ls1.gamma", vec![d]);
+                add("ls2.gamma", vec![d]);
+            }
+        }
+        v.push(("norm.weight".to_string(), vec![d]));
+        v.push(("norm.bias".to_string(), vec![d]));
+        v
+    }
+
+    fn describe(&self) -> String {
+        let layer_scale = if self.layer_scale { " LayerScale" } else { "" };
+        format!("ViT-B/{}{layer_scale}", self.patch)
+    }
+
+    fn output(&self) -> &'static str {
+        "class token after the final norm"
+    }
+
+    fn encoder(
+        &self,
+        id: &str,
+        tensors: &BTreeMap<String, Tensor>,
+        preprocess: Option<&Preprocess>,
+        device: &Device,
+    ) -> crate::Result<Box<dyn Encoder>> {
+        let model = self
+            .build(tensors, device)
+            .map_err(|e| model_error(id, "building ViT", e))?;
+        network(id, preprocess, self.dim, device, move |x| model.forward(x))
     }
 }
 
