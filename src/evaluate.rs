@@ -78,10 +78,7 @@ pub fn plan(request: EvaluateRequest) -> Result<Plan> {
         ));
     }
     let seeds = crate::archive::split_seeds(&request.split, request.episodes).ok_or_else(|| {
-        Error::InvalidArgument(format!(
-            "--split {}: expected test or train",
-            request.split
-        ))
+        Error::InvalidArgument(format!("--split {}: expected test or train", request.split))
     })?;
     let run_dirs = evaluation::find_runs(&request.runs)?;
     let mut specs = Vec::new();

@@ -392,7 +392,6 @@ fn pvr_spec(open: &OpenCache, rows: &EpisodeRows) -> Result<PvrSpec> {
     })
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -96,7 +96,11 @@ pub fn coverage(request: &RecordRequest) -> Result<(usize, usize)> {
     };
     let mut done = 0;
     for task in &request.tasks {
-        let of_task: Vec<_> = archive.episodes.iter().filter(|e| &e.task == task).collect();
+        let of_task: Vec<_> = archive
+            .episodes
+            .iter()
+            .filter(|e| &e.task == task)
+            .collect();
         let count = |split: &str| of_task.iter().filter(|e| e.split == split).count();
         done += count("train").min(request.train_episodes as usize)
             + count("test").min(request.test_episodes as usize);
@@ -134,7 +138,11 @@ impl RecordRequest {
             format!("{}x{}", meta.image_width, meta.image_height),
             format!("{0}x{0}", self.image_size),
         );
-        compare("max_steps", meta.max_steps.to_string(), self.max_steps.to_string());
+        compare(
+            "max_steps",
+            meta.max_steps.to_string(),
+            self.max_steps.to_string(),
+        );
         compare(
             "post_success_steps",
             meta.post_success_steps.to_string(),

@@ -190,7 +190,10 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
         "evaluate tables: up to date, skipped",
         "report report.md: up to date, skipped",
     ] {
-        assert!(stderr.contains(skipped), "{skipped:?} missing from\n{stderr}");
+        assert!(
+            stderr.contains(skipped),
+            "{skipped:?} missing from\n{stderr}"
+        );
     }
     assert!(stderr.contains("0 item(s) ran"), "{stderr}");
     assert!(

@@ -64,7 +64,6 @@ pub struct StudyStatusArgs {
     pub study: PathBuf,
 }
 
-
 pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
     match command {
         StudyCommand::Run(args) => run_study(args),
@@ -102,9 +101,8 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
         .execute(&items, &InProcess, &mut progress);
     progress.flush_skipped();
     let _ = std::fs::remove_file(out.join(STAGE_FILE));
-    let summary = outcome.context(
-        "the study stopped; fix what it reported and run the study again to resume",
-    )?;
+    let summary = outcome
+        .context("the study stopped; fix what it reported and run the study again to resume")?;
     eprintln!(
         "\n{} item(s) ran, {} were done already",
         summary.ran, summary.skipped
@@ -124,8 +122,9 @@ impl Runner for InProcess {
         let result = match work {
             Work::Record(request) => super::record::run_request(request),
             Work::Encode { request, .. } => super::encode::run_request(request.clone()),
-            Work::Metrics { request, out } => create_parent(out)
-                .and_then(|()| super::metrics::run_request(request, Some(out))),
+            Work::Metrics { request, out } => {
+                create_parent(out).and_then(|()| super::metrics::run_request(request, Some(out)))
+            }
             Work::Probe { request, out } => {
                 create_parent(out).and_then(|()| super::probe::run_request(request, Some(out)))
             }
@@ -153,7 +152,10 @@ fn evaluation_tables(request: &EvaluateRequest) -> anyhow::Result<ExitCode> {
             println!("{}", pvrkit::evaluate::summary_markdown(&summary));
             eprintln!(
                 "wrote {rows} episodes to {}",
-                request.out.join(pvrkit::evaluation::EPISODES_FILE).display()
+                request
+                    .out
+                    .join(pvrkit::evaluation::EPISODES_FILE)
+                    .display()
             );
         }
         None => eprintln!("no evaluated episode yet: no tables written"),

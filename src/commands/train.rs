@@ -118,7 +118,10 @@ pub fn run_request(cache_dir: &Path, request: &BcRequest) -> anyhow::Result<Exit
         plan.finished.len()
     );
 
-    let bar = progress::bar((request.hyperparameters.steps * pending.len()) as u64, "steps");
+    let bar = progress::bar(
+        (request.hyperparameters.steps * pending.len()) as u64,
+        "steps",
+    );
     bar.set_prefix(format!("train {} {}", request.task, request.augmentation));
     // Per pending seed: steps done and the latest loss.
     let state = Mutex::new(vec![(0usize, f32::NAN); pending.len()]);

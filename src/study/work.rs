@@ -25,9 +25,7 @@ use crate::report::ReportRequest;
 use crate::{evaluation, Result};
 
 /// The stages of a study, in data-flow order.
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, clap::ValueEnum,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Stage {
     Record,
@@ -284,10 +282,7 @@ impl WorkItem {
                 let log = request.out.join(evaluation::LOG_FILE);
                 Progress::file(
                     up_to_date(&request.out.join(evaluation::EPISODES_FILE), &[log.clone()])
-                        && up_to_date(
-                            &request.out.join(evaluation::SUMMARY_MARKDOWN_FILE),
-                            &[log],
-                        ),
+                        && up_to_date(&request.out.join(evaluation::SUMMARY_MARKDOWN_FILE), &[log]),
                 )
             }
             Work::Report(_) | Work::Inspect(_) => {
@@ -363,8 +358,8 @@ impl Study {
                 }),
             });
         }
-        let expected = settings.tasks.len()
-            * (settings.train_episodes + settings.test_episodes) as usize;
+        let expected =
+            settings.tasks.len() * (settings.train_episodes + settings.test_episodes) as usize;
 
         for pvr in &self.pvrs {
             items.push(WorkItem {
@@ -515,7 +510,11 @@ impl Study {
         });
 
         let caches: Vec<PathBuf> = self.pvrs.iter().map(|p| self.cache_dir(&p.id)).collect();
-        let all_encoded: Vec<String> = self.pvrs.iter().map(|p| format!("encode/{}", p.id)).collect();
+        let all_encoded: Vec<String> = self
+            .pvrs
+            .iter()
+            .map(|p| format!("encode/{}", p.id))
+            .collect();
         for (episode, file) in self.inspect_files() {
             items.push(WorkItem {
                 id: format!("inspect/{episode}"),
@@ -609,7 +608,11 @@ mod tests {
         let mut seen = HashSet::new();
         for item in &items {
             for need in &item.needs {
-                assert!(seen.contains(need), "{} needs {need}, listed later", item.id);
+                assert!(
+                    seen.contains(need),
+                    "{} needs {need}, listed later",
+                    item.id
+                );
             }
             assert!(seen.insert(item.id.clone()), "{} twice", item.id);
         }
@@ -620,7 +623,9 @@ mod tests {
         assert_eq!(train.needs, ["encode/r3m"]);
         assert_eq!(
             train.outputs,
-            [Path::new("studies/out/small/runs/r3m/button-press-wall/te/seed1")]
+            [Path::new(
+                "studies/out/small/runs/r3m/button-press-wall/te/seed1"
+            )]
         );
         let Work::Evaluate(evaluate) = &items
             .iter()
@@ -631,7 +636,10 @@ mod tests {
             panic!("not an evaluation")
         };
         assert_eq!(evaluate.runs, train.outputs);
-        assert!(!evaluate.tables, "the tables are written once, by their own item");
+        assert!(
+            !evaluate.tables,
+            "the tables are written once, by their own item"
+        );
         assert_eq!(
             evaluate.weights.get("r3m").map(PathBuf::as_path),
             Some(Path::new("studies/weights/r3m.pt"))
