@@ -261,8 +261,16 @@ fn status(args: StudyStatusArgs) -> anyhow::Result<ExitCode> {
             vec![
                 s.stage.to_string(),
                 s.item.clone(),
-                format!("{}/{} {}", s.done, s.total, s.unit),
-                if s.finished() { "done" } else { "left" }.to_string(),
+                format!(
+                    "{}/{} {}",
+                    s.progress.done, s.progress.total, s.progress.unit
+                ),
+                if s.progress.finished() {
+                    "done"
+                } else {
+                    "left"
+                }
+                .to_string(),
             ]
         })
         .collect();
@@ -285,7 +293,7 @@ fn status(args: StudyStatusArgs) -> anyhow::Result<ExitCode> {
             );
         }
         None => {
-            let left = stages.iter().filter(|s| !s.finished()).count();
+            let left = stages.iter().filter(|s| !s.progress.finished()).count();
             if left == 0 {
                 println!("\nfinished");
             } else {

@@ -546,15 +546,13 @@ impl Study {
                 .find(|row| row.stage == item.stage && row.item == item.group)
             {
                 Some(row) => {
-                    row.done += progress.done;
-                    row.total += progress.total;
+                    row.progress.done += progress.done;
+                    row.progress.total += progress.total;
                 }
                 None => rows.push(StageStatus {
                     stage: item.stage,
                     item: item.group.clone(),
-                    done: progress.done,
-                    total: progress.total,
-                    unit: progress.unit,
+                    progress,
                 }),
             }
         }
@@ -573,17 +571,10 @@ fn train_id(cell: &super::TrainCell) -> String {
 #[derive(Clone, Debug, PartialEq, Eq, Serialize)]
 pub struct StageStatus {
     pub stage: Stage,
+    /// The items' group: `archive`, a PVR id, `tables`, …
     pub item: String,
-    pub done: usize,
-    pub total: usize,
-    /// What the counts are of (episodes, runs, files).
-    pub unit: &'static str,
-}
-
-impl StageStatus {
-    pub fn finished(&self) -> bool {
-        self.done >= self.total
-    }
+    /// The sum over its items.
+    pub progress: Progress,
 }
 
 #[cfg(test)]
