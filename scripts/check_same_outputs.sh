@@ -10,7 +10,8 @@
 # checkout's compiled dependencies), and runs the study with its own binary,
 # its own pvrkit module and its own Python collector, on this checkout's venv.
 # Exits 1 and lists the files that differ; files that hold wall-clock times or
-# random ids by design are listed in SKIP below and compared by presence only.
+# random ids by design are listed in SKIP below and compared by presence only,
+# and JSON files are compared with each worktree's path replaced.
 set -euo pipefail
 [ $# -ge 2 ] || { sed -n 2,13p "$0"; exit 2; }
 old=$1 new=$2 study=${3:-studies/demo.toml}
@@ -28,7 +29,11 @@ SKIP='(/timing\.json|\.rrd|/episodes\.jsonl|/\.study-stage|/\.study\.lock)$'
 run_at() { # label rev
     local label=$1 rev=$2 dir=$work/$1
     echo "== $label: $rev ($(git -C "$root" rev-parse --short "$rev"))" >&2
-    git -C "$root" worktree add --force --detach "$dir" "$rev" >/dev/null
+    if [ -d "$dir" ]; then
+        git -C "$dir" checkout --quiet --detach "$rev"
+    else
+        git -C "$root" worktree add --force --detach "$dir" "$rev" >/dev/null
+    fi
     [ -d "$dir/target" ] || cp -a "$root/target" "$dir/target"
     (
         cd "$dir"
@@ -43,9 +48,13 @@ run_at() { # label rev
         echo "   study ran in $((SECONDS - started)) s (log: $work/$label.log)" >&2
         out=$(target/release/pvrkit study status "$study" | sed -n '1s/.* -> //p')
         cd "$out"
+        # JSON files name absolute paths (a run's cache): compared with the
+        # worktree's own path written as <worktree>.
         find . -type f | LC_ALL=C sort | while read -r file; do
             if [[ $file =~ $SKIP ]]; then
                 echo "present  $file"
+            elif [[ $file == *.json ]]; then
+                echo "$(sed "s|$dir|<worktree>|g" "$file" | sha256sum | cut -d' ' -f1)  $file"
             else
                 sha256sum "$file"
             fi

@@ -41,6 +41,8 @@ pub struct EncodeRequest {
     pub skip_damaged: bool,
     /// Run the encoder on the first CUDA GPU.
     pub cuda: bool,
+    /// Wait while another process writes the cache, instead of refusing.
+    pub wait_for_lock: bool,
     pub cache: PathBuf,
 }
 
@@ -160,6 +162,7 @@ impl EncodeRequest {
             tasks: Vec::new(),
             skip_damaged: false,
             cuda: false,
+            wait_for_lock: false,
             cache,
         }
     }
@@ -237,13 +240,19 @@ pub fn plan(request: EncodeRequest) -> Result<Plan> {
         image_size: rendering.image_size,
         render_quality: rendering.render_quality,
     };
+    let archive_id = crate::archive::identity::read(&archive.root)?.map(|identity| identity.id);
     let cache = Cache::open_or_create(
         &request.cache,
         &key,
         pvr.encoder.feature_dim(),
         &archive.root,
+        archive_id.as_deref(),
     )?;
-    let lock = WriterLock::acquire(&cache.dir)?;
+    let lock = if request.wait_for_lock {
+        WriterLock::acquire_waiting(&cache.dir)?
+    } else {
+        WriterLock::acquire(&cache.dir)?
+    };
     let total_steps = episodes.iter().map(Planned::steps).sum();
     Ok(Plan {
         camera: key.camera,

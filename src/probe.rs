@@ -41,6 +41,8 @@ pub struct ProbeRequest {
     pub cache: std::path::PathBuf,
     pub train_split: String,
     pub test_split: String,
+    /// Tasks to probe; empty: every task of the cache.
+    pub tasks: Vec<String>,
     pub config: ProbeConfig,
 }
 
@@ -51,6 +53,7 @@ impl ProbeRequest {
             cache,
             train_split: crate::defaults::PROBE_TRAIN_SPLIT.into(),
             test_split: crate::defaults::PROBE_TEST_SPLIT.into(),
+            tasks: Vec::new(),
             config: ProbeConfig::default(),
         }
     }
@@ -79,8 +82,12 @@ pub fn run(
 ) -> Result<ProbeReport> {
     use crate::cache::{Cache, Selection};
     let cache = Cache::open(&request.cache)?;
-    let train = cache.load(&Selection::split(&request.train_split))?;
-    let test = cache.load(&Selection::split(&request.test_split))?;
+    let selection = |split: &str| Selection {
+        splits: Some(vec![split.to_string()]),
+        tasks: (!request.tasks.is_empty()).then(|| request.tasks.clone()),
+    };
+    let train = cache.load(&selection(&request.train_split))?;
+    let test = cache.load(&selection(&request.test_split))?;
     for (split, features) in [(&request.train_split, &train), (&request.test_split, &test)] {
         if features.episodes.is_empty() {
             return Err(Error::BadCache {

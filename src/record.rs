@@ -122,6 +122,33 @@ pub fn coverage(request: &RecordRequest) -> Result<(usize, usize)> {
     Ok((done, total))
 }
 
+/// Refuses unless the archive holds every episode the request asks for:
+/// what a study with `record = false` checks instead of recording.
+pub fn require(request: &RecordRequest) -> Result<()> {
+    let mut missing = Vec::new();
+    for task in &request.tasks {
+        let one = RecordRequest {
+            tasks: vec![task.clone()],
+            ..request.clone()
+        };
+        let (done, total) = coverage(&one)?;
+        if done < total {
+            missing.push(format!("{task} ({done} of {total} episodes)"));
+        }
+    }
+    if missing.is_empty() {
+        return Ok(());
+    }
+    Err(Error::NotAnArchive {
+        path: request.out.clone(),
+        reason: format!(
+            "it lacks episodes of {}, and the study says record = false (set record = true \
+             to record them into it)",
+            missing.join(", ")
+        ),
+    })
+}
+
 impl RecordRequest {
     /// The recording settings in which an episode's metadata differs from
     /// the request, as `name: episode's (requested)`.
@@ -155,6 +182,8 @@ impl RecordRequest {
 
 /// Runs the recorder (its progress on the inherited terminal); returns its exit code.
 pub fn run(request: &RecordRequest) -> Result<u8> {
+    // Every archive pvrkit records into has an identity, which its caches name.
+    crate::archive::identity::ensure(&request.out)?;
     let descriptor_file = crate::proto::descriptor_set_file()?;
     let status = crate::python::run_collect(&request.collect_args(descriptor_file.path()), &[])?;
     crate::python::exit_code(status, "the Python recorder")

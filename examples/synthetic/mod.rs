@@ -49,7 +49,7 @@ pub fn make_cache(
     frames: usize,
     dim: usize,
 ) -> anyhow::Result<()> {
-    let cache = Cache::open_or_create(dir, &key(dim), dim, Path::new("synthetic"))?;
+    let cache = Cache::open_or_create(dir, &key(dim), dim, Path::new("synthetic"), None)?;
     for task in 0..tasks {
         for seed in 0..episodes as u64 {
             let source = Source {

@@ -6,6 +6,7 @@
 //! [`Episode::read`] every step with its frames.
 
 mod episode;
+pub mod identity;
 mod meta;
 mod scan;
 pub mod validate;

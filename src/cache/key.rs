@@ -1,6 +1,8 @@
 //! The cache key: everything that determines a feature, hashed. Two caches
 //! with the same key hold interchangeable features; anything else is refused.
 
+use std::path::{Path, PathBuf};
+
 use sha2::{Digest, Sha256};
 
 use crate::archive::EpisodeMeta;
@@ -32,6 +34,21 @@ impl CacheKey {
         let digest = Sha256::digest(canonical.as_bytes());
         hex::encode(&digest[..8])
     }
+}
+
+/// A cache's directory in a cache store: `<root>/<pvr>-<id>`, the id 12 hex
+/// digits of a hash of the key and the identity of the archive the features
+/// come from. `None`: the archive has no identity yet, so nothing was encoded
+/// from it (the directory does not exist).
+pub fn store_dir(root: &Path, key: &CacheKey, archive_id: Option<&str>) -> PathBuf {
+    let id = match archive_id {
+        Some(archive) => {
+            let digest = Sha256::digest(format!("{}@{archive}", key.hash()).as_bytes());
+            hex::encode(&digest[..6])
+        }
+        None => "unrecorded".to_string(),
+    };
+    root.join(format!("{}-{id}", key.pvr))
 }
 
 /// The frames a cache's features were computed from: one camera, one frame size,

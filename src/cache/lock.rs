@@ -92,6 +92,30 @@ impl WriterLock {
     }
 }
 
+impl WriterLock {
+    /// The cache directory's lock, waiting for as long as a live process
+    /// holds it (saying so once on stderr): how two studies sharing a cache
+    /// store take turns, the second finding the first one's work done.
+    pub fn acquire_waiting(dir: &Path) -> Result<Self> {
+        let mut said = false;
+        loop {
+            match WriterLock::acquire(dir) {
+                Err(Error::CacheLocked { path, holder }) => {
+                    if !said {
+                        eprintln!(
+                            "{} is held by {holder}; waiting for it to finish",
+                            path.display()
+                        );
+                        said = true;
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(500));
+                }
+                other => return other,
+            }
+        }
+    }
+}
+
 /// The holder of the lock file at `path`, if a running process holds it.
 pub fn live_holder(path: &Path) -> Option<String> {
     let holder = std::fs::read_to_string(path).ok()?;

@@ -11,6 +11,7 @@
 
 mod key;
 mod lock;
+pub mod store;
 mod table;
 
 use std::collections::HashMap;
@@ -28,7 +29,7 @@ use parquet::schema::types::ColumnPath;
 use rayon::prelude::*;
 
 pub use crate::digest::file_sha256;
-pub use key::{CacheKey, Rendering};
+pub use key::{store_dir, CacheKey, Rendering};
 pub use lock::{live_holder, WriterLock, LOCK_FILE};
 pub use table::{schema, EpisodeRows, ACTION_DIM, PROPRIO_DIM};
 
@@ -43,6 +44,10 @@ pub const MANIFEST_FILE: &str = "_cache.json";
 pub struct Provenance {
     pub cache: PathBuf,
     pub key_hash: String,
+    /// The identity of the archive the features come from (absent for
+    /// caches of archives without one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub archive_id: Option<String>,
     pub pvr: String,
     pub pvrkit_version: String,
 }
@@ -52,6 +57,7 @@ impl Provenance {
         Provenance {
             cache: cache.dir.clone(),
             key_hash: cache.manifest.key_hash.clone(),
+            archive_id: cache.manifest.source_archive_id.clone(),
             pvr: cache.manifest.key.pvr.clone(),
             pvrkit_version: crate::VERSION.to_string(),
         }
@@ -75,6 +81,10 @@ pub struct Manifest {
     pub key_hash: String,
     pub feature_dim: usize,
     pub source_archive: PathBuf,
+    /// The source archive's identity (`archive::identity`); absent for
+    /// caches of archives without one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source_archive_id: Option<String>,
     pub pvrkit_version: String,
 }
 
@@ -217,6 +227,7 @@ impl Cache {
         key: &CacheKey,
         feature_dim: usize,
         source_archive: &Path,
+        source_archive_id: Option<&str>,
     ) -> Result<Self> {
         std::fs::create_dir_all(dir).map_err(|source| Error::io(dir, source))?;
         if dir.join(MANIFEST_FILE).exists() {
@@ -228,6 +239,21 @@ impl Cache {
                     wanted: format!("{} {}", key.pvr, key.hash()),
                 });
             }
+            if let (Some(found), Some(wanted)) =
+                (&cache.manifest.source_archive_id, source_archive_id)
+            {
+                if found != wanted {
+                    return Err(bad_cache(
+                        dir,
+                        format!(
+                            "holds features of archive {found} ({}), not of archive {wanted} \
+                             ({}); use another --cache directory",
+                            cache.manifest.source_archive.display(),
+                            source_archive.display()
+                        ),
+                    ));
+                }
+            }
             return Ok(cache);
         }
         let manifest = Manifest {
@@ -235,6 +261,7 @@ impl Cache {
             key_hash: key.hash(),
             feature_dim,
             source_archive: source_archive.to_path_buf(),
+            source_archive_id: source_archive_id.map(str::to_string),
             pvrkit_version: crate::VERSION.to_string(),
         };
         let text = serde_json::to_string_pretty(&manifest)
@@ -596,7 +623,8 @@ mod tests {
     #[test]
     fn episodes_round_trip_and_load_in_order() {
         let dir = tempfile::tempdir().unwrap();
-        let cache = Cache::open_or_create(dir.path(), &key(), 5, Path::new("archive")).unwrap();
+        let cache =
+            Cache::open_or_create(dir.path(), &key(), 5, Path::new("archive"), None).unwrap();
         let written = [
             rows("b", "train", 2, 7, 5),
             rows("a", "test", 9, 3, 5),
@@ -623,7 +651,7 @@ mod tests {
     #[test]
     fn rows_stored_out_of_order_load_in_step_order() {
         let dir = tempfile::tempdir().unwrap();
-        let cache = Cache::open_or_create(dir.path(), &key(), 4, Path::new("a")).unwrap();
+        let cache = Cache::open_or_create(dir.path(), &key(), 4, Path::new("a"), None).unwrap();
         let episode = rows("t", "train", 3, 6, 4);
         cache.write_episode(&episode, &source()).unwrap();
         // Rewrite the file with its rows reversed, as another tool might.
@@ -646,17 +674,50 @@ mod tests {
     #[test]
     fn a_cache_of_another_key_is_refused() {
         let dir = tempfile::tempdir().unwrap();
-        Cache::open_or_create(dir.path(), &key(), 5, Path::new("a")).unwrap();
+        Cache::open_or_create(dir.path(), &key(), 5, Path::new("a"), None).unwrap();
         let mut other = key();
         other.pvr = "random-resnet18".into();
-        let error = Cache::open_or_create(dir.path(), &other, 512, Path::new("a")).unwrap_err();
+        let error =
+            Cache::open_or_create(dir.path(), &other, 512, Path::new("a"), None).unwrap_err();
         assert!(matches!(error, Error::CacheKeyMismatch { .. }), "{error}");
+    }
+
+    #[test]
+    fn a_cache_of_another_archive_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let archive = |id| Some(id);
+        Cache::open_or_create(
+            dir.path(),
+            &key(),
+            5,
+            Path::new("a"),
+            archive("0123456789abcdef"),
+        )
+        .unwrap();
+        let again = Cache::open_or_create(
+            dir.path(),
+            &key(),
+            5,
+            Path::new("b"),
+            archive("0123456789abcdef"),
+        );
+        assert!(again.is_ok(), "the same archive, moved");
+        let error = Cache::open_or_create(
+            dir.path(),
+            &key(),
+            5,
+            Path::new("c"),
+            archive("fedcba9876543210"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(error.contains("not of archive fedcba9876543210"), "{error}");
     }
 
     #[test]
     fn non_finite_features_are_an_error_naming_episode_and_step() {
         let dir = tempfile::tempdir().unwrap();
-        let cache = Cache::open_or_create(dir.path(), &key(), 3, Path::new("a")).unwrap();
+        let cache = Cache::open_or_create(dir.path(), &key(), 3, Path::new("a"), None).unwrap();
         let mut episode = rows("t", "train", 0, 4, 3);
         episode.features[2 * 3 + 1] = f32::NAN;
         cache.write_episode(&episode, &source()).unwrap();

@@ -1,11 +1,12 @@
-//! `pvrkit cache info`: what a feature cache holds.
+//! `pvrkit cache info|ls|gc`: what a feature cache holds; the caches of a
+//! cache store and which studies use them; removing those none uses.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Subcommand;
-use pvrkit::cache::Cache;
+use pvrkit::cache::{store, Cache};
 
 use super::markdown_table;
 
@@ -17,12 +18,141 @@ pub enum CacheCommand {
         /// The cache directory (`pvrkit encode --cache`).
         cache: PathBuf,
     },
+    /// The caches of a cache store (a study's `[cache] root`, default
+    /// OUT/cache): key, PVR, source archive, episodes, size, the studies
+    /// that use it and when they last ran.
+    Ls {
+        /// The cache store directory.
+        root: PathBuf,
+    },
+    /// Remove the caches of a store that none of the named studies uses.
+    /// A dry run unless --delete: it lists what would go.
+    Gc {
+        /// The cache store directory.
+        root: PathBuf,
+        /// Study files whose caches stay (repeatable).
+        #[arg(long = "keep-used-by", value_name = "STUDY", required = true, num_args = 1..)]
+        keep_used_by: Vec<PathBuf>,
+        /// Delete them (default: only list them).
+        #[arg(long)]
+        delete: bool,
+    },
 }
 
 pub fn run(command: CacheCommand) -> anyhow::Result<ExitCode> {
     match command {
         CacheCommand::Info { cache } => info(&cache),
+        CacheCommand::Ls { root } => ls(&root),
+        CacheCommand::Gc {
+            root,
+            keep_used_by,
+            delete,
+        } => gc(&root, &keep_used_by, delete),
     }
+}
+
+fn megabytes(bytes: u64) -> String {
+    format!("{:.2}", bytes as f64 / 1e6)
+}
+
+fn ls(root: &Path) -> anyhow::Result<ExitCode> {
+    let (caches, skipped) = store::list(root)?;
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let rows: Vec<Vec<String>> = caches
+        .iter()
+        .map(|stored| {
+            let manifest = &stored.cache.manifest;
+            let archive = match &manifest.source_archive_id {
+                Some(id) => format!("{} ({id})", manifest.source_archive.display()),
+                None => manifest.source_archive.display().to_string(),
+            };
+            let users: Vec<&str> = stored.uses.iter().map(|u| u.study.as_str()).collect();
+            vec![
+                stored
+                    .cache
+                    .dir
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
+                manifest.key.pvr.clone(),
+                manifest.key_hash.clone(),
+                archive,
+                stored.episodes.to_string(),
+                megabytes(stored.bytes),
+                if users.is_empty() {
+                    "-".into()
+                } else {
+                    users.join(", ")
+                },
+                stored
+                    .last_use()
+                    .map_or("-".into(), |at| ago(now.saturating_sub(at))),
+            ]
+        })
+        .collect();
+    println!(
+        "cache store {}: {} cache(s)\n",
+        root.display(),
+        caches.len()
+    );
+    print!(
+        "{}",
+        markdown_table(
+            &["cache", "pvr", "key", "archive", "episodes", "MB", "used by", "last use"],
+            &rows
+        )
+    );
+    for line in skipped {
+        println!("skipped: {line}");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// "3 h ago", for the last-use column.
+fn ago(seconds: u64) -> String {
+    match seconds {
+        s if s < 120 => format!("{s} s ago"),
+        s if s < 7200 => format!("{} min ago", s / 60),
+        s if s < 172_800 => format!("{} h ago", s / 3600),
+        s => format!("{} days ago", s / 86_400),
+    }
+}
+
+fn gc(root: &Path, studies: &[PathBuf], delete: bool) -> anyhow::Result<ExitCode> {
+    let mut keep = Vec::new();
+    for file in studies {
+        let study = pvrkit::study::Study::load(file)?;
+        keep.extend(study.locate(false)?.caches.into_values());
+    }
+    let unused = store::unused(root, &keep)?;
+    let bytes: u64 = unused.iter().map(|s| s.bytes).sum();
+    for stored in &unused {
+        if delete {
+            store::remove(stored)?;
+        }
+        println!(
+            "{} {}  ({} {}, {} episodes, {} MB)",
+            if delete { "removed" } else { "would remove" },
+            stored.cache.dir.display(),
+            stored.cache.manifest.key.pvr,
+            stored.cache.manifest.key_hash,
+            stored.episodes,
+            megabytes(stored.bytes)
+        );
+    }
+    match (unused.is_empty(), delete) {
+        (true, _) => println!("nothing to remove: every cache in {} is used", root.display()),
+        (false, true) => println!("removed {} cache(s), {} MB", unused.len(), megabytes(bytes)),
+        (false, false) => println!(
+            "{} cache(s), {} MB, unused by the {} study file(s); run again with --delete to remove them",
+            unused.len(),
+            megabytes(bytes),
+            studies.len()
+        ),
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn info(dir: &std::path::Path) -> anyhow::Result<ExitCode> {

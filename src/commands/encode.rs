@@ -80,6 +80,7 @@ impl From<EncodeArgs> for EncodeRequest {
             tasks: args.tasks,
             skip_damaged: args.skip_damaged,
             cuda: args.cuda,
+            wait_for_lock: false,
             cache: args.cache,
         }
     }

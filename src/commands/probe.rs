@@ -22,6 +22,9 @@ pub struct ProbeArgs {
     /// Split the loss is measured on (held-out seeds).
     #[arg(long, default_value = defaults::PROBE_TEST_SPLIT)]
     pub test_split: String,
+    /// Comma-separated tasks [default: every task of the cache].
+    #[arg(long, value_delimiter = ',')]
+    pub tasks: Vec<String>,
     /// Number of seeds (0, 1, ..., N-1); the loss is reported as mean and
     /// spread over them.
     #[arg(long, default_value_t = defaults::PROBE_SEEDS)]
@@ -49,6 +52,7 @@ impl From<&ProbeArgs> for ProbeRequest {
             cache: args.cache.clone(),
             train_split: args.train_split.clone(),
             test_split: args.test_split.clone(),
+            tasks: args.tasks.clone(),
             config: ProbeConfig {
                 hidden: args.hidden.clone(),
                 steps: args.steps,

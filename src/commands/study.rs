@@ -16,7 +16,7 @@ use clap::{Args, Subcommand};
 use pvrkit::cache::{live_holder, WriterLock};
 use pvrkit::evaluate::EvaluateRequest;
 use pvrkit::executor::{ExecutorKind, Observer, Runner};
-use pvrkit::study::{Stage, Study, Work, WorkItem, LOCK_FILE, STAGE_FILE};
+use pvrkit::study::{Stage, Study, StudyRecord, Work, WorkItem, LOCK_FILE, STAGE_FILE};
 
 use super::markdown_table;
 
@@ -77,10 +77,15 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
     std::fs::create_dir_all(&out)
         .with_context(|| format!("creating the study directory {}", out.display()))?;
     let _lock = WriterLock::acquire_file(out.join(LOCK_FILE))?;
-    super::write_json(&out.join("study.json"), &study)?;
+    let located = study.locate(true)?;
+    super::write_json(
+        &out.join(pvrkit::study::STUDY_FILE),
+        &StudyRecord::new(&study, &located),
+    )?;
+    note_uses(&study, &located);
     let until = args.until.unwrap_or(Stage::Inspect);
     let items: Vec<WorkItem> = study
-        .work_items(args.workers)
+        .work_items(&located, args.workers)
         .into_iter()
         .filter(|item| item.stage <= until)
         .collect();
@@ -100,6 +105,7 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
         .executor()
         .execute(&items, &InProcess, &mut progress);
     progress.flush_skipped();
+    note_uses(&study, &located);
     let _ = std::fs::remove_file(out.join(STAGE_FILE));
     let summary = outcome
         .context("the study stopped; fix what it reported and run the study again to resume")?;
@@ -108,9 +114,21 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
         summary.ran, summary.skipped
     );
     if until == Stage::Inspect {
-        print_outputs(&study);
+        print_outputs(&study, &located);
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Notes in each of the study's caches that exist that this study uses it
+/// (what `pvrkit cache ls` shows).
+fn note_uses(study: &Study, located: &pvrkit::study::Located) {
+    for dir in located.caches.values() {
+        if dir.join(pvrkit::cache::MANIFEST_FILE).is_file() {
+            if let Err(error) = pvrkit::cache::store::record_use(dir, &study.name, &study.file) {
+                eprintln!("warning: {error}");
+            }
+        }
+    }
 }
 
 /// Runs a work item's stage in this process, with the progress and printing
@@ -121,6 +139,9 @@ impl Runner for InProcess {
     fn run(&self, items: &[&WorkItem], work: &Work) -> pvrkit::Result<()> {
         let result = match work {
             Work::Record(request) => super::record::run_request(request),
+            Work::RequireEpisodes(request) => pvrkit::record::require(request)
+                .map(|()| ExitCode::SUCCESS)
+                .map_err(Into::into),
             Work::Encode { request, .. } => super::encode::run_request(request.clone()),
             Work::Metrics { request, out } => {
                 create_parent(out).and_then(|()| super::metrics::run_request(request, Some(out)))
@@ -218,17 +239,16 @@ fn create_parent(file: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn print_outputs(study: &Study) {
+fn print_outputs(study: &Study, located: &pvrkit::study::Located) {
     let report = study.report_dir();
     println!("\nstudy {} finished; its outputs:", study.name);
     println!(
         "  archive   {}  (MCAP; open a file with: rerun FILE.mcap)",
         study.archive_dir().display()
     );
-    println!(
-        "  caches    {}/<pvr>  (Parquet)",
-        study.out.join("cache").display()
-    );
+    for (pvr, dir) in &located.caches {
+        println!("  cache     {}  ({pvr}; Parquet)", dir.display());
+    }
     println!(
         "  metrics   {}  probe  {}",
         study.out.join("metrics").display(),
@@ -265,10 +285,10 @@ fn status(args: StudyStatusArgs) -> anyhow::Result<ExitCode> {
                     "{}/{} {}",
                     s.progress.done, s.progress.total, s.progress.unit
                 ),
-                if s.progress.finished() {
-                    "done"
-                } else {
-                    "left"
+                match (s.progress.finished(), s.shared) {
+                    (true, true) => "reused",
+                    (true, false) => "done",
+                    (false, _) => "left",
                 }
                 .to_string(),
             ]

@@ -181,42 +181,69 @@ pub fn find_weights(id: &str, dir: Option<&Path>) -> Option<PathBuf> {
     weight_candidates(id, dir).into_iter().find(|p| p.is_file())
 }
 
+/// What identifies a PVR's outputs besides the frames: what `load` records
+/// in [`LoadedPvr`] and the cache key holds, without building the network.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PvrIdentity {
+    pub weights_path: Option<PathBuf>,
+    pub weights_sha256: Option<String>,
+    pub preprocessing: serde_json::Value,
+}
+
+/// The identity of PVR `id` with `weights` (as [`load`] finds them): hashes
+/// the weights file, builds nothing.
+pub fn identify(id: &str, weights: Option<&Path>) -> Result<PvrIdentity> {
+    let entry = entry(id)?;
+    let weights_path = weights_file(&entry, weights)?;
+    Ok(PvrIdentity {
+        weights_sha256: weights_path
+            .as_deref()
+            .map(crate::digest::file_sha256)
+            .transpose()?,
+        weights_path,
+        preprocessing: describe(&entry),
+    })
+}
+
+/// The weights file of `entry`: `weights`, else `$PVRKIT_WEIGHTS/<id>.{safetensors,pth,pt}`;
+/// `None` for built-in PVRs (which refuse one).
+fn weights_file(entry: &Entry, weights: Option<&Path>) -> Result<Option<PathBuf>> {
+    let id = entry.id;
+    match &entry.weights {
+        Weights::None | Weights::Seeded { .. } => match weights {
+            Some(w) => Err(Error::InvalidArgument(format!(
+                "PVR {id} is built in and takes no weights (got {})",
+                w.display()
+            ))),
+            None => Ok(None),
+        },
+        Weights::File { published } => match weights {
+            Some(p) => Ok(Some(p.to_path_buf())),
+            None => find_weights(id, None).map(Some).ok_or_else(|| {
+                let looked = weight_candidates(id, None);
+                Error::WeightsNotFound {
+                    id: id.to_string(),
+                    looked: if looked.is_empty() {
+                        format!("no --weights FILE given and ${WEIGHTS_ENV} is not set")
+                    } else {
+                        looked.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+                    },
+                    hint: format!("the authors publish the weights at {published}; pass --weights FILE or put the file at ${WEIGHTS_ENV}/{id}.pth"),
+                }
+            }),
+        },
+    }
+}
+
 /// Loads PVR `id` onto `device`, with weights from `weights` or else
 /// `$PVRKIT_WEIGHTS/<id>.{safetensors,pth,pt}`.
 pub fn load(id: &str, weights: Option<&Path>, device: &Device) -> Result<LoadedPvr> {
     let entry = entry(id)?;
-    let (tensors, path) = match &entry.weights {
-        Weights::None | Weights::Seeded { .. } => {
-            if let Some(w) = weights {
-                return Err(Error::InvalidArgument(format!(
-                    "PVR {id} is built in and takes no weights (got {})",
-                    w.display()
-                )));
-            }
-            let tensors = match entry.weights {
-                Weights::Seeded { seed } => entry.arch.family().seeded(id, seed)?,
-                _ => BTreeMap::new(),
-            };
-            (tensors, None)
-        }
-        Weights::File { published } => {
-            let path = match weights {
-                Some(p) => p.to_path_buf(),
-                None => find_weights(id, None).ok_or_else(|| {
-                    let looked = weight_candidates(id, None);
-                    Error::WeightsNotFound {
-                        id: id.to_string(),
-                        looked: if looked.is_empty() {
-                            format!("no --weights FILE given and ${WEIGHTS_ENV} is not set")
-                        } else {
-                            looked.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
-                        },
-                        hint: format!("the authors publish the weights at {published}; pass --weights FILE or put the file at ${WEIGHTS_ENV}/{id}.pth"),
-                    }
-                })?,
-            };
-            (read_weights(&entry, &path)?, Some(path))
-        }
+    let path = weights_file(&entry, weights)?;
+    let tensors = match (&path, &entry.weights) {
+        (Some(path), _) => read_weights(&entry, path)?,
+        (None, Weights::Seeded { seed }) => entry.arch.family().seeded(id, *seed)?,
+        (None, _) => BTreeMap::new(),
     };
     let encoder = build(&entry, &tensors, device)?;
     let weights_sha256 = path

@@ -113,6 +113,9 @@ pub struct CacheRef {
     pub dir: PathBuf,
     pub key: CacheKey,
     pub key_hash: String,
+    /// The identity of the archive the features come from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub archive_id: Option<String>,
 }
 
 /// `run.json`.
@@ -490,6 +493,7 @@ pub fn plan(cache: &Cache, request: &BcRequest) -> Result<Plan> {
                     .unwrap_or_else(|_| cache.dir.clone()),
                 key: cache.manifest.key.clone(),
                 key_hash: cache.manifest.key_hash.clone(),
+                archive_id: cache.manifest.source_archive_id.clone(),
             },
             task: request.task.clone(),
             augmentation: request.augmentation,

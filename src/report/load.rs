@@ -54,8 +54,10 @@ pub struct Run {
 /// Everything found in a results directory.
 pub struct Results {
     pub dir: PathBuf,
-    /// `archive/`, if present.
+    /// The study's archive (`study.json`'s, else `archive/`), if present.
     pub archive: Option<PathBuf>,
+    /// Its identity (`_archive.json`), if it has one.
+    pub archive_id: Option<String>,
     /// `eval/episodes.parquet`, if present.
     pub eval: Option<Vec<EpisodeRow>>,
     /// By PVR id.
@@ -83,7 +85,9 @@ impl Results {
 
     /// `path` relative to the results directory where it lies inside it.
     pub fn show(&self, path: &Path) -> String {
+        let absolute_dir = std::path::absolute(&self.dir).unwrap_or_default();
         path.strip_prefix(&self.dir)
+            .or_else(|_| path.strip_prefix(&absolute_dir))
             .unwrap_or(path)
             .display()
             .to_string()
@@ -108,7 +112,8 @@ pub fn load(dir: &Path) -> Result<Results> {
     }
     let mut results = Results {
         dir: dir.to_path_buf(),
-        archive: Some(dir.join("archive")).filter(|a| a.is_dir()),
+        archive: None,
+        archive_id: None,
         eval: None,
         metrics: BTreeMap::new(),
         probe: BTreeMap::new(),
@@ -116,6 +121,18 @@ pub fn load(dir: &Path) -> Result<Results> {
         runs: Vec::new(),
         notes: Vec::new(),
     };
+    // A study's archive may lie outside its directory (a shared one).
+    let inside = dir.join("archive");
+    let archive = match crate::study::StudyRecord::read(dir)? {
+        Some(record) if std::path::absolute(&inside).ok() != Some(record.archive.clone()) => {
+            record.archive
+        }
+        _ => inside,
+    };
+    results.archive = Some(archive).filter(|a| a.is_dir());
+    if let Some(archive) = &results.archive {
+        results.archive_id = crate::archive::identity::read(archive)?.map(|i| i.id);
+    }
     let eval = dir.join(EVAL_FILE);
     if eval.is_file() {
         results.eval = Some(crate::evaluation::read_episodes(&eval)?);
@@ -211,6 +228,18 @@ fn sorted_entries(dir: &Path) -> Result<Vec<PathBuf>> {
 }
 
 fn read_caches(results: &mut Results) -> Result<()> {
+    // A study names its caches (they may lie in a store it shares).
+    if let Some(record) = crate::study::StudyRecord::read(&results.dir)? {
+        for (pvr, dir) in &record.caches {
+            match Cache::open(dir) {
+                Ok(cache) => {
+                    results.caches.insert(cache.manifest.key.pvr.clone(), cache);
+                }
+                Err(error) => results.notes.push(format!("{pvr}: skipped {error}")),
+            }
+        }
+        return Ok(());
+    }
     let dir = results.dir.join("cache");
     if !dir.is_dir() {
         results.notes.push(

@@ -337,7 +337,10 @@ impl Report {
             format!("pvrkit version: {}", crate::VERSION),
             format!("results directory: `{}`", results.dir.display()),
             match &results.archive {
-                Some(archive) => format!("archive: `{}`", results.show(archive)),
+                Some(archive) => match &results.archive_id {
+                    Some(id) => format!("archive: `{}` (identity {id})", results.show(archive)),
+                    None => format!("archive: `{}`", results.show(archive)),
+                },
                 None => "archive: none in the results directory".into(),
             },
             format!(
@@ -360,7 +363,10 @@ impl Report {
                     or_dash(cache.map(|c| c.manifest.key_hash.clone())),
                     or_dash(cache.map(|c| format!("`{}`", results.show(&c.dir)))),
                     or_dash(cache.map(|c| c.manifest.feature_dim.to_string())),
-                    or_dash(cache.map(|c| c.manifest.source_archive.display().to_string())),
+                    or_dash(cache.map(|c| match &c.manifest.source_archive_id {
+                        Some(id) => format!("{} ({id})", c.manifest.source_archive.display()),
+                        None => c.manifest.source_archive.display().to_string(),
+                    })),
                     or_dash(cache.map(|c| c.manifest.pvrkit_version.clone())),
                     or_dash(results.metrics.get(pvr).map(|(_, m)| m.key_hash.clone())),
                     or_dash(results.probe.get(pvr).map(|(_, p)| p.key_hash.clone())),

@@ -5,14 +5,15 @@
 //! reads back what is done, and `pvrkit report` reads the same layout.
 //!
 //! ```text
-//! OUT/archive/                                  pvrkit record
-//! OUT/cache/<pvr>/                              pvrkit encode
+//! OUT/archive/ (or [archive] path)              pvrkit record
+//! OUT/cache/<pvr>-<id>/ (or [cache] root)       pvrkit encode
 //! OUT/metrics/<pvr>.json, OUT/probe/<pvr>.json  pvrkit metrics, pvrkit probe
 //! OUT/runs/<pvr>/<task>/<augmentation>/seed<k>/ pvrkit train
 //! OUT/eval/                                     pvrkit evaluate
 //! OUT/report/, OUT/inspect/                     pvrkit report, pvrkit inspect
 //! ```
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -35,6 +36,7 @@ pub struct Study {
     pub out: PathBuf,
     pub workers: Option<u32>,
     pub archive: ArchiveSettings,
+    pub cache: CacheSettings,
     pub pvrs: Vec<PvrSettings>,
     pub train: TrainSettings,
     pub probe: ProbeSettings,
@@ -59,6 +61,21 @@ pub struct ArchiveSettings {
     /// `default` (MetaWorld's own rendering) or `fast`.
     #[serde(default = "default_render")]
     pub render: String,
+    /// An archive to use (and extend) instead of `OUT/archive`, relative to
+    /// the study file; other studies may share it.
+    pub path: Option<PathBuf>,
+    /// Record the episodes the archive lacks; `false`: their absence is an error.
+    #[serde(default = "default_record")]
+    pub record: bool,
+}
+
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct CacheSettings {
+    /// The cache store (default `OUT/cache`), relative to the study file; each
+    /// cache lies in it at a directory named by its key and its archive, so
+    /// studies that share a store share the caches they have in common.
+    pub root: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]
@@ -129,6 +146,9 @@ fn default_max_steps() -> u32 {
 fn default_render() -> String {
     defaults::RENDER.into()
 }
+fn default_record() -> bool {
+    true
+}
 fn default_augmentations() -> Vec<Augmentation> {
     vec![Augmentation::None, Augmentation::Flare, Augmentation::Te]
 }
@@ -160,6 +180,7 @@ fn default_eval_episodes() -> u32 {
 struct StudyFile {
     study: Header,
     archive: ArchiveSettings,
+    cache: Option<CacheSettings>,
     pvr: Vec<PvrSettings>,
     train: Option<TrainSettings>,
     probe: Option<ProbeSettings>,
@@ -206,7 +227,10 @@ impl Study {
             Some(out) => resolve(out),
             None => normalize(&base.join("out").join(&name)),
         };
-        let archive = parsed.archive;
+        let mut archive = parsed.archive;
+        archive.path = archive.path.as_deref().map(resolve);
+        let mut cache = parsed.cache.unwrap_or_default();
+        cache.root = cache.root.as_deref().map(resolve);
         if archive.tasks.is_empty() {
             return Err(bad("[archive] tasks is empty".into()));
         }
@@ -248,6 +272,7 @@ impl Study {
             out,
             workers: parsed.study.workers,
             archive,
+            cache,
             pvrs,
             train,
             probe: parsed
@@ -260,12 +285,75 @@ impl Study {
         })
     }
 
+    /// `[archive] path`, else `OUT/archive`.
     pub fn archive_dir(&self) -> PathBuf {
-        self.out.join("archive")
+        self.archive
+            .path
+            .clone()
+            .unwrap_or_else(|| self.out.join("archive"))
     }
 
-    pub fn cache_dir(&self, pvr: &str) -> PathBuf {
-        self.out.join("cache").join(pvr)
+    /// `[cache] root`, else `OUT/cache`.
+    pub fn cache_root(&self) -> PathBuf {
+        self.cache
+            .root
+            .clone()
+            .unwrap_or_else(|| self.out.join("cache"))
+    }
+
+    /// Finds the archive's identity and each PVR's cache directory in the
+    /// cache root: named by the cache key the study's settings give (PVR,
+    /// weights, preprocessing, camera, frame size, render) and the archive's
+    /// identity. `make_identity`: give the archive one if it has none (with
+    /// its directory); otherwise an archive without one (none recorded yet)
+    /// has no caches either, and its caches' directories do not exist.
+    pub fn locate(&self, make_identity: bool) -> Result<Located> {
+        let archive = self.archive_dir();
+        let identity = if make_identity {
+            if !self.archive.record && !archive.is_dir() {
+                return Err(Error::BadStudy {
+                    path: self.file.clone(),
+                    reason: format!(
+                        "[archive] path {} does not exist, and record = false",
+                        archive.display()
+                    ),
+                });
+            }
+            Some(crate::archive::identity::ensure(&archive)?)
+        } else if archive.is_dir() {
+            // A study over an archive recorded before pvrkit kept identities
+            // gives it one on first sight; a read-only one stays without.
+            crate::archive::identity::ensure(&archive)
+                .ok()
+                .or(crate::archive::identity::read(&archive)?)
+        } else {
+            None
+        };
+        let archive_id = identity.map(|identity| identity.id);
+        let mut caches = BTreeMap::new();
+        for pvr in &self.pvrs {
+            let key = self.cache_key(pvr)?;
+            caches.insert(
+                pvr.id.clone(),
+                crate::cache::store_dir(&self.cache_root(), &key, archive_id.as_deref()),
+            );
+        }
+        Ok(Located { archive_id, caches })
+    }
+
+    /// The key of the features `encode` will make for `pvr` from this
+    /// study's archive (it checks the archive's episodes against the same
+    /// camera, size and render).
+    pub fn cache_key(&self, pvr: &PvrSettings) -> Result<crate::cache::CacheKey> {
+        let identity = crate::encoders::identify(&pvr.id, pvr.weights.as_deref())?;
+        Ok(crate::cache::CacheKey {
+            pvr: pvr.id.clone(),
+            weights_sha256: identity.weights_sha256,
+            preprocessing: identity.preprocessing,
+            camera: self.archive.camera.clone(),
+            image_size: (self.archive.image_size, self.archive.image_size),
+            render_quality: self.archive.render.clone(),
+        })
     }
 
     pub fn metrics_file(&self, pvr: &str) -> PathBuf {
@@ -323,6 +411,72 @@ impl Study {
     }
 }
 
+/// Where a study's archive and caches are (`Study::locate`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Located {
+    /// The archive's identity; `None` before it is made.
+    pub archive_id: Option<String>,
+    /// Each PVR's cache directory.
+    pub caches: BTreeMap<String, PathBuf>,
+}
+
+impl Located {
+    pub fn cache_dir(&self, pvr: &str) -> PathBuf {
+        self.caches.get(pvr).cloned().unwrap_or_default()
+    }
+}
+
+/// `OUT/study.json`: the study as `study run` last ran it, with where its
+/// archive and caches are (the report reads them from it).
+pub const STUDY_FILE: &str = "study.json";
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct StudyRecord {
+    pub name: String,
+    pub file: PathBuf,
+    pub archive: PathBuf,
+    pub archive_id: Option<String>,
+    pub caches: BTreeMap<String, PathBuf>,
+    /// The study file's settings, every default filled in.
+    pub settings: serde_json::Value,
+}
+
+impl StudyRecord {
+    pub fn new(study: &Study, located: &Located) -> Self {
+        // Absolute, so that a reader in another directory finds them.
+        let absolute =
+            |path: &Path| std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+        StudyRecord {
+            name: study.name.clone(),
+            file: absolute(&study.file),
+            archive: absolute(&study.archive_dir()),
+            archive_id: located.archive_id.clone(),
+            caches: located
+                .caches
+                .iter()
+                .map(|(pvr, dir)| (pvr.clone(), absolute(dir)))
+                .collect(),
+            settings: serde_json::to_value(study).unwrap_or_default(),
+        }
+    }
+
+    /// `dir/study.json`, if there is one.
+    pub fn read(dir: &Path) -> Result<Option<StudyRecord>> {
+        let path = dir.join(STUDY_FILE);
+        let text = match std::fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(error) if error.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(error) => return Err(Error::io(&path, error)),
+        };
+        serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|error| Error::BadStudy {
+                path,
+                reason: format!("not a pvrkit study record: {error}"),
+            })
+    }
+}
+
 /// `a/b/../c` as `a/c`, without touching the file system (the paths a study
 /// prints stay readable; symbolic links are not a concern for its layout).
 fn normalize(path: &Path) -> PathBuf {
@@ -350,13 +504,19 @@ fn normalize(path: &Path) -> PathBuf {
 pub const LOCK_FILE: &str = ".study.lock";
 pub const STAGE_FILE: &str = ".study-stage";
 
-/// The newest modification time of the files under `dir` (None: no files).
+/// The newest modification time of the files under `dir` (None: no files),
+/// leaving out what records use rather than content (a cache's lock and use
+/// records).
 pub fn newest_file(dir: &Path) -> Option<std::time::SystemTime> {
     let mut newest = None;
     let mut pending = vec![dir.to_path_buf()];
     while let Some(dir) = pending.pop() {
         for entry in std::fs::read_dir(&dir).ok()?.flatten() {
             let path = entry.path();
+            let name = entry.file_name();
+            if name == crate::cache::store::USES_DIR || name == crate::cache::LOCK_FILE {
+                continue;
+            }
             if path.is_dir() {
                 pending.push(path);
             } else if let Ok(modified) = entry.metadata().and_then(|m| m.modified()) {
@@ -457,6 +617,58 @@ mod tests {
         assert_eq!(
             study.run_dir(&cells[1]),
             Path::new("studies/out/small/runs/pixels/drawer-open/none/seed1")
+        );
+    }
+
+    #[test]
+    fn a_study_locates_its_caches_by_key_and_archive_identity() {
+        let dir = tempfile::tempdir().unwrap();
+        let study_text = |extra: &str| {
+            format!(
+                "[study]\nname = \"s\"\n[archive]\ntasks = [\"drawer-open\"]\npath = \"shared/archive\"\n{extra}\n\
+                 [cache]\nroot = \"shared/caches\"\n[[pvr]]\nid = \"pixels\"\n[[pvr]]\nid = \"random-resnet18\"\n"
+            )
+        };
+        let file = dir.path().join("s.toml");
+        let study = Study::parse(&study_text(""), &file).unwrap();
+        assert_eq!(study.archive_dir(), dir.path().join("shared/archive"));
+        assert_eq!(study.cache_root(), dir.path().join("shared/caches"));
+
+        // Before any recording: no identity, and no cache can exist.
+        let before = study.locate(false).unwrap();
+        assert_eq!(before.archive_id, None);
+        assert!(before.cache_dir("pixels").ends_with("pixels-unrecorded"));
+
+        let located = study.locate(true).unwrap();
+        let id = located.archive_id.clone().unwrap();
+        let pixels = located.cache_dir("pixels");
+        let name = pixels.file_name().unwrap().to_str().unwrap();
+        assert!(
+            name.starts_with("pixels-") && name.len() == "pixels-".len() + 12,
+            "{name}"
+        );
+        assert_eq!(pixels.parent().unwrap(), study.cache_root());
+        assert_eq!(study.locate(false).unwrap(), located, "the same every time");
+
+        // Another study over the same archive and settings finds the same
+        // caches; other frames (another image size) give other caches.
+        let twin = Study::parse(&study_text(""), &dir.path().join("twin.toml")).unwrap();
+        assert_eq!(twin.locate(true).unwrap().cache_dir("pixels"), pixels);
+        let smaller = Study::parse(&study_text("image_size = 64"), &file).unwrap();
+        let smaller = smaller.locate(true).unwrap();
+        assert_eq!(smaller.archive_id.as_deref(), Some(id.as_str()));
+        assert_ne!(smaller.cache_dir("pixels"), pixels);
+
+        // record = false needs the archive to be there.
+        let elsewhere = study_text("record = false").replace("shared/archive", "missing");
+        let error = Study::parse(&elsewhere, &file)
+            .unwrap()
+            .locate(true)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            error.contains("does not exist, and record = false"),
+            "{error}"
         );
     }
 

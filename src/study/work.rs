@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::{up_to_date, Study};
+use super::{up_to_date, Located, Study};
 use crate::encode::EncodeRequest;
 use crate::evaluate::EvaluateRequest;
 use crate::inspect::InspectRequest;
@@ -58,6 +58,9 @@ impl std::fmt::Display for Stage {
 #[derive(Clone, Debug)]
 pub enum Work {
     Record(RecordRequest),
+    /// The episodes a study with `record = false` needs: never recorded,
+    /// their absence is an error naming them.
+    RequireEpisodes(RecordRequest),
     /// `expected`: the episodes the study's archive will hold (the total
     /// shown before there is an archive to count).
     Encode {
@@ -218,7 +221,7 @@ impl WorkItem {
     /// finding that no run can fix (an archive recorded with other settings).
     pub fn progress(&self, disk: &DiskState) -> Result<Progress> {
         Ok(match &self.work {
-            Work::Record(request) => {
+            Work::Record(request) | Work::RequireEpisodes(request) => {
                 let (done, total) = crate::record::coverage(request)?;
                 Progress {
                     done,
@@ -326,10 +329,12 @@ impl BcRequest {
 }
 
 impl Study {
-    /// Every item of the study, in dependency order. `workers`: processes
-    /// for recording and evaluation (`None`: the study file's, else one per core).
-    pub fn work_items(&self, workers: Option<u32>) -> Vec<WorkItem> {
+    /// Every item of the study, in dependency order, with its archive and
+    /// caches where `located` found them. `workers`: processes for recording
+    /// and evaluation (`None`: the study file's, else one per core).
+    pub fn work_items(&self, located: &Located, workers: Option<u32>) -> Vec<WorkItem> {
         let workers = workers.or(self.workers);
+        let cache_dir = |pvr: &str| located.cache_dir(pvr);
         let settings = &self.archive;
         let archive = self.archive_dir();
         let mut items = Vec::new();
@@ -345,7 +350,11 @@ impl Study {
                 needs: Vec::new(),
                 inputs: Vec::new(),
                 outputs: vec![archive.join(task)],
-                work: Work::Record(RecordRequest {
+                work: (if settings.record {
+                    Work::Record
+                } else {
+                    Work::RequireEpisodes
+                })(RecordRequest {
                     tasks: vec![task.clone()],
                     train_episodes: settings.train_episodes,
                     test_episodes: settings.test_episodes,
@@ -368,12 +377,14 @@ impl Study {
                 group: pvr.id.clone(),
                 needs: recorded.clone(),
                 inputs: vec![archive.clone()],
-                outputs: vec![self.cache_dir(&pvr.id)],
+                outputs: vec![cache_dir(&pvr.id)],
                 work: Work::Encode {
                     request: EncodeRequest {
                         weights: pvr.weights.clone(),
                         camera: Some(settings.camera.clone()),
-                        ..EncodeRequest::new(archive.clone(), &pvr.id, self.cache_dir(&pvr.id))
+                        tasks: settings.tasks.clone(),
+                        wait_for_lock: true,
+                        ..EncodeRequest::new(archive.clone(), &pvr.id, cache_dir(&pvr.id))
                     },
                     expected,
                 },
@@ -388,25 +399,29 @@ impl Study {
                 stage: Stage::Metrics,
                 group: pvr.id.clone(),
                 needs: encoded(&pvr.id),
-                inputs: vec![self.cache_dir(&pvr.id)],
+                inputs: vec![cache_dir(&pvr.id)],
                 outputs: vec![out.clone()],
                 work: Work::Metrics {
-                    request: MetricsRequest::new(self.cache_dir(&pvr.id)),
+                    request: MetricsRequest {
+                        tasks: settings.tasks.clone(),
+                        ..MetricsRequest::new(cache_dir(&pvr.id))
+                    },
                     out,
                 },
             });
         }
         for pvr in &self.pvrs {
             let out = self.probe_file(&pvr.id);
-            let mut request = ProbeRequest::new(self.cache_dir(&pvr.id));
+            let mut request = ProbeRequest::new(cache_dir(&pvr.id));
             request.config.seeds = (0..self.probe.seeds).collect();
             request.config.steps = self.probe.steps;
+            request.tasks = settings.tasks.clone();
             items.push(WorkItem {
                 id: format!("probe/{}", pvr.id),
                 stage: Stage::Probe,
                 group: pvr.id.clone(),
                 needs: encoded(&pvr.id),
-                inputs: vec![self.cache_dir(&pvr.id)],
+                inputs: vec![cache_dir(&pvr.id)],
                 outputs: vec![out.clone()],
                 work: Work::Probe { request, out },
             });
@@ -430,11 +445,11 @@ impl Study {
                 stage: Stage::Train,
                 group: cell.pvr.clone(),
                 needs: encoded(&cell.pvr),
-                inputs: vec![self.cache_dir(&cell.pvr)],
+                inputs: vec![cache_dir(&cell.pvr)],
                 outputs: vec![self.run_dir(cell)],
                 work: Work::Train {
                     pvr: cell.pvr.clone(),
-                    cache: self.cache_dir(&cell.pvr),
+                    cache: cache_dir(&cell.pvr),
                     request,
                 },
             });
@@ -509,7 +524,7 @@ impl Study {
             }),
         });
 
-        let caches: Vec<PathBuf> = self.pvrs.iter().map(|p| self.cache_dir(&p.id)).collect();
+        let caches: Vec<PathBuf> = self.pvrs.iter().map(|p| cache_dir(&p.id)).collect();
         let all_encoded: Vec<String> = self
             .pvrs
             .iter()
@@ -539,8 +554,12 @@ impl Study {
     pub fn status(&self) -> Result<Vec<StageStatus>> {
         let disk = DiskState::default();
         let mut rows: Vec<StageStatus> = Vec::new();
-        for item in self.work_items(None) {
+        for item in self.work_items(&self.locate(false)?, None) {
             let progress = item.progress(&disk)?;
+            let shared = item
+                .outputs
+                .iter()
+                .any(|output| !output.starts_with(&self.out));
             match rows
                 .iter_mut()
                 .find(|row| row.stage == item.stage && row.item == item.group)
@@ -548,11 +567,13 @@ impl Study {
                 Some(row) => {
                     row.progress.done += progress.done;
                     row.progress.total += progress.total;
+                    row.shared |= shared;
                 }
                 None => rows.push(StageStatus {
                     stage: item.stage,
                     item: item.group.clone(),
                     progress,
+                    shared,
                 }),
             }
         }
@@ -575,6 +596,9 @@ pub struct StageStatus {
     pub item: String,
     /// The sum over its items.
     pub progress: Progress,
+    /// Its outputs lie outside the study's directory, in an archive or a
+    /// cache store other studies share: `study status` says "reused" when done.
+    pub shared: bool,
 }
 
 #[cfg(test)]
@@ -585,9 +609,22 @@ mod tests {
         Study::parse(super::super::tests::SMALL, Path::new("studies/small.toml")).unwrap()
     }
 
+    /// Where `locate` would find the caches, without hashing weights files.
+    fn located(study: &Study) -> Located {
+        Located {
+            archive_id: None,
+            caches: study
+                .pvrs
+                .iter()
+                .map(|p| (p.id.clone(), study.cache_root().join(&p.id)))
+                .collect(),
+        }
+    }
+
     #[test]
     fn a_study_expands_into_items_in_dependency_order() {
-        let items = small().work_items(None);
+        let study = small();
+        let items = study.work_items(&located(&study), None);
         let count = |stage: Stage| items.iter().filter(|i| i.stage == stage).count();
         // 2 tasks, 2 PVRs, 2 augmentations, 2 seeds.
         assert_eq!(count(Stage::Record), 2);
@@ -639,7 +676,8 @@ mod tests {
 
     #[test]
     fn seeds_of_one_condition_fold_together_and_other_conditions_do_not() {
-        let items = small().work_items(None);
+        let study = small();
+        let items = study.work_items(&located(&study), None);
         let work = |id: &str| items.iter().find(|i| i.id == id).unwrap().work.clone();
         let mut seed0 = work("train/pixels/drawer-open/none/seed0");
         assert!(seed0.absorb(&work("train/pixels/drawer-open/none/seed1")));
@@ -670,7 +708,7 @@ mod tests {
         );
         let study = Study::parse(&text, &dir.path().join("s.toml")).unwrap();
         let disk = DiskState::default();
-        let items = study.work_items(None);
+        let items = study.work_items(&located(&study), None);
         let progress = |id: &str| {
             items
                 .iter()
@@ -695,7 +733,7 @@ mod tests {
         assert!(!progress("metrics/pixels").finished());
         // A metrics file newer than its cache is done; the cache changing
         // after it makes it stale again.
-        let cache = study.cache_dir("pixels");
+        let cache = located(&study).cache_dir("pixels");
         std::fs::create_dir_all(&cache).unwrap();
         std::fs::write(cache.join("x"), "").unwrap();
         std::thread::sleep(std::time::Duration::from_millis(20));
