@@ -248,10 +248,8 @@ pub struct EpisodeRow {
 /// The rows of the log (a cut-off last line is ignored: it is rewritten by
 /// the next run).
 pub fn read_log(path: &Path) -> Result<Vec<EpisodeRow>> {
-    let text = match std::fs::read_to_string(path) {
-        Ok(text) => text,
-        Err(error) if error.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
-        Err(error) => return Err(Error::io(path, error)),
+    let Some(text) = crate::atomic::read_if_exists(path)? else {
+        return Ok(Vec::new());
     };
     let complete = &text[..text.rfind('\n').map_or(0, |end| end + 1)];
     complete

@@ -24,10 +24,8 @@ pub struct Identity {
 /// The archive's identity, `None` if it has none yet.
 pub fn read(root: &Path) -> Result<Option<Identity>> {
     let path = root.join(IDENTITY_FILE);
-    let text = match std::fs::read_to_string(&path) {
-        Ok(text) => text,
-        Err(error) if error.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(error) => return Err(Error::io(&path, error)),
+    let Some(text) = crate::atomic::read_if_exists(&path)? else {
+        return Ok(None);
     };
     let identity: Identity = serde_json::from_str(&text).map_err(|error| Error::NotAnArchive {
         path: path.clone(),

@@ -463,10 +463,8 @@ impl StudyRecord {
     /// `dir/study.json`, if there is one.
     pub fn read(dir: &Path) -> Result<Option<StudyRecord>> {
         let path = dir.join(STUDY_FILE);
-        let text = match std::fs::read_to_string(&path) {
-            Ok(text) => text,
-            Err(error) if error.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(error) => return Err(Error::io(&path, error)),
+        let Some(text) = crate::atomic::read_if_exists(&path)? else {
+            return Ok(None);
         };
         serde_json::from_str(&text)
             .map(Some)
