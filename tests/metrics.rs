@@ -62,6 +62,22 @@ fn augmentations_come_out_of_the_same_command() {
 }
 
 #[test]
+fn flare_alone_leaves_out_its_zero_first_step_and_says_so() {
+    let (table, flare_alone) = metrics(&["--augment", "flare", "--only-augmentation"]);
+    assert_eq!(flare_alone["dim"], 2 * 3072);
+    // Both differences are zero at step 0 of each of the 4 train episodes.
+    assert_eq!(flare_alone["undefined_frames"], 4);
+    let (_, plain) = metrics(&[]);
+    assert_eq!((plain["undefined_frames"].as_u64(), plain["undefined_pairs"].as_u64()), (Some(0), Some(0)));
+    let long = flare_alone["long_range"].as_f64().unwrap();
+    assert!(long.is_finite() && long < plain["long_range"].as_f64().unwrap(), "{long}");
+    assert!(
+        table.contains("left out (zero vectors") && table.contains("4 frame(s) of the long-range mean"),
+        "{table}"
+    );
+}
+
+#[test]
 fn bad_selections_are_clear_errors() {
     let cache = pixels_cache().display().to_string();
     let failing = |args: &[&str]| {

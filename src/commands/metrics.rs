@@ -23,8 +23,9 @@ pub struct MetricsArgs {
     /// Comma-separated tasks [default: every task in the split].
     #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<String>,
-    /// Measure the features with this augmentation appended, exactly as the
-    /// trainer builds its inputs ("PVR+TE", "PVR+FLARE").
+    /// Measure the features with this augmentation appended as the trainer
+    /// appends it ("PVR+TE", "PVR+FLARE"): the same vectors as the policy's
+    /// input without its 4 proprio values.
     #[arg(long, value_enum, default_value_t = Augmentation::None)]
     pub augment: Augmentation,
     /// Measure the augmentation vector alone (the TE encoding, or FLARE's two
@@ -98,6 +99,13 @@ pub fn run_request(request: &MetricsRequest, json: Option<&Path>) -> anyhow::Res
             &rows
         )
     );
+    if result.undefined_pairs + result.undefined_frames > 0 {
+        println!(
+            "\nleft out (zero vectors, whose cosine is undefined): {} consecutive pair(s) of \
+             the short-range mean, {} frame(s) of the long-range mean",
+            result.undefined_pairs, result.undefined_frames
+        );
+    }
     if let Some(path) = json {
         write_json(path, &report)?;
     }

@@ -100,6 +100,11 @@ pub struct TaskEntanglement {
     pub frames: usize,
     pub short_range: f64,
     pub long_range: f64,
+    /// Consecutive pairs left out of the short-range mean because a
+    /// task-centred vector of the pair is zero (its cosine is undefined).
+    pub undefined_pairs: usize,
+    /// Frames left out of the long-range mean because their vector is zero.
+    pub undefined_frames: usize,
 }
 
 /// Entanglement of every task and the average over tasks.
@@ -110,6 +115,9 @@ pub struct Entanglement {
     pub long_range: f64,
     pub episodes: usize,
     pub frames: usize,
+    /// Summed over tasks (see [`TaskEntanglement`]).
+    pub undefined_pairs: usize,
+    pub undefined_frames: usize,
     /// Width of the vectors measured (after augmentation).
     pub dim: usize,
 }
@@ -150,9 +158,9 @@ fn dot<T: Copy + Into<f64>>(a: &[f32], b: &[T]) -> f64 {
     sum.iter().sum::<f64>() + tail
 }
 
-fn zero_norm(episode: &str, step: usize, what: &str) -> Error {
+fn nothing_defined(episode: &str, what: &str) -> Error {
     Error::InvalidArgument(format!(
-        "episode {episode}, step {step}: the {what} feature vector has norm 0, so its cosine similarity is undefined"
+        "episode {episode}: every {what} vector has norm 0, so no cosine similarity is defined"
     ))
 }
 
@@ -225,7 +233,7 @@ pub fn entanglement(features: &Features, measured: Measured) -> Result<Entanglem
         }
         let mean: Vec<f64> = mean.iter().map(|m| m / frames as f64).collect();
 
-        let per_episode: Vec<(f64, f64)> = episodes
+        let per_episode: Vec<EpisodeEntanglement> = episodes
             .par_iter()
             .zip(&vectors)
             .map(|(episode, vectors)| episode_entanglement(&episode.id, vectors, dim, &mean))
@@ -235,8 +243,10 @@ pub fn entanglement(features: &Features, measured: Measured) -> Result<Entanglem
             task: task.clone(),
             episodes: episodes.len(),
             frames,
-            short_range: per_episode.iter().map(|p| p.0).sum::<f64>() / count,
-            long_range: per_episode.iter().map(|p| p.1).sum::<f64>() / count,
+            short_range: per_episode.iter().map(|p| p.short_range).sum::<f64>() / count,
+            long_range: per_episode.iter().map(|p| p.long_range).sum::<f64>() / count,
+            undefined_pairs: per_episode.iter().map(|p| p.undefined_pairs).sum(),
+            undefined_frames: per_episode.iter().map(|p| p.undefined_frames).sum(),
         });
     }
     let count = tasks.len() as f64;
@@ -245,19 +255,34 @@ pub fn entanglement(features: &Features, measured: Measured) -> Result<Entanglem
         long_range: tasks.iter().map(|t| t.long_range).sum::<f64>() / count,
         episodes: tasks.iter().map(|t| t.episodes).sum(),
         frames: tasks.iter().map(|t| t.frames).sum(),
+        undefined_pairs: tasks.iter().map(|t| t.undefined_pairs).sum(),
+        undefined_frames: tasks.iter().map(|t| t.undefined_frames).sum(),
         tasks,
         dim,
     })
 }
 
-/// (short-range, long-range) of one episode's `rows × dim` vectors, from
-/// per-row dot products only (no centred copies): (a−μ)·(b−μ) = a·b − a·μ − b·μ + μ·μ.
+/// One episode's entanglement and what was left out of it.
+struct EpisodeEntanglement {
+    short_range: f64,
+    long_range: f64,
+    undefined_pairs: usize,
+    undefined_frames: usize,
+}
+
+/// Short- and long-range entanglement of one episode's `rows × dim` vectors,
+/// from per-row dot products only (no centred copies): (a−μ)·(b−μ) = a·b − a·μ − b·μ + μ·μ.
+///
+/// A zero vector has no direction, so a cosine with it is undefined: it is
+/// left out and counted, the means are over the defined cosines. (FLARE's
+/// differences are exactly zero at step 0, where the history repeats the
+/// first frame.) An episode with no defined cosine at all is an error.
 fn episode_entanglement(
     id: &str,
     vectors: &[f32],
     dim: usize,
     task_mean: &[f64],
-) -> Result<(f64, f64)> {
+) -> Result<EpisodeEntanglement> {
     let rows: Vec<&[f32]> = vectors.chunks_exact(dim).collect();
     let mean_squared: f64 = task_mean.iter().map(|m| m * m).sum();
     let squared: Vec<f64> = rows.iter().map(|row| dot(row, row)).collect();
@@ -265,34 +290,45 @@ fn episode_entanglement(
     // Below this, a centred vector is zero up to rounding.
     let tiny = |n: usize| 1e-12 * squared[n].max(mean_squared);
     let centred_squared = |n: usize| squared[n] - 2.0 * with_mean[n] + mean_squared;
-    let mut short = 0.0;
+    let (mut short, mut pairs, mut undefined_pairs) = (0.0, 0usize, 0usize);
     for n in 0..rows.len() - 1 {
         let (a, b) = (centred_squared(n), centred_squared(n + 1));
         if a <= tiny(n) || b <= tiny(n + 1) {
-            return Err(zero_norm(
-                id,
-                if a <= tiny(n) { n } else { n + 1 },
-                "task-centred",
-            ));
+            undefined_pairs += 1;
+            continue;
         }
         let centred_dot =
             dot(rows[n], rows[n + 1]) - with_mean[n] - with_mean[n + 1] + mean_squared;
         short += centred_dot / (a * b).sqrt();
+        pairs += 1;
+    }
+    if pairs == 0 {
+        return Err(nothing_defined(id, "task-centred"));
     }
     let mut unit_sum = vec![0f64; dim];
+    let mut defined = 0usize;
     for (n, row) in rows.iter().enumerate() {
         if squared[n] == 0.0 {
-            return Err(zero_norm(id, n, "raw"));
+            continue;
         }
+        defined += 1;
         let inverse_norm = 1.0 / squared[n].sqrt();
         for (s, v) in unit_sum.iter_mut().zip(row.iter()) {
             *s += f64::from(*v) * inverse_norm;
         }
     }
-    let count = rows.len() as f64;
+    if defined < 2 {
+        return Err(nothing_defined(id, "raw"));
+    }
+    // The mean cosine over all ordered pairs of defined frames.
+    let count = defined as f64;
     let sum_squared: f64 = unit_sum.iter().map(|s| s * s).sum();
-    let long = (sum_squared - count) / (count * (count - 1.0));
-    Ok((short / (count - 1.0), long))
+    Ok(EpisodeEntanglement {
+        short_range: short / pairs as f64,
+        long_range: (sum_squared - count) / (count * (count - 1.0)),
+        undefined_pairs,
+        undefined_frames: rows.len() - defined,
+    })
 }
 
 #[cfg(test)]
@@ -404,6 +440,52 @@ mod tests {
         let result = entanglement(&f, PLAIN).unwrap();
         assert!((result.long_range - 1.0).abs() < 1e-12);
         assert!((result.short_range - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn zero_vectors_are_left_out_and_counted() {
+        // FLARE alone: its differences are zero at step 0 of every episode.
+        let ramp = |offset: f32| -> Vec<Vec<f32>> {
+            (0..6)
+                .map(|n| vec![offset + n as f32, (n * n) as f32, 1.0])
+                .collect()
+        };
+        let ramps = features(&[("t", ramp(0.0)), ("t", ramp(3.0))]);
+        let flare_alone = Measured {
+            augmentation: Augmentation::Flare,
+            only_augmentation: true,
+        };
+        let result = entanglement(&ramps, flare_alone).unwrap();
+        assert_eq!(result.undefined_frames, 2, "step 0 of both episodes");
+        assert!(result.short_range.is_finite() && result.long_range.is_finite());
+        let plain = entanglement(&ramps, PLAIN).unwrap();
+        assert_eq!((plain.undefined_pairs, plain.undefined_frames), (0, 0));
+
+        // A row of zeros among plain features: its pairs and frame are left out.
+        let mut rows = ramp(1.0);
+        rows[2] = vec![0.0; 3];
+        let with_zero = features(&[("t", rows.clone()), ("t", ramp(5.0))]);
+        let result = entanglement(&with_zero, PLAIN).unwrap();
+        assert_eq!(result.undefined_frames, 1);
+        let dropped: Vec<Vec<f32>> = rows
+            .iter()
+            .enumerate()
+            .filter(|(n, _)| *n != 2)
+            .map(|(_, r)| r.clone())
+            .collect();
+        let long_without = {
+            let f = features(&[("t", dropped), ("t", ramp(5.0))]);
+            entanglement(&f, PLAIN).unwrap().tasks[0].long_range
+        };
+        // The long-range mean over the defined frames equals that of the
+        // episode without the zero frame (the task mean differs, long range
+        // does not use it).
+        assert!((result.tasks[0].long_range - long_without).abs() < 1e-12);
+
+        // Nothing defined at all is an error naming the episode.
+        let zeros = features(&[("t", vec![vec![0.0; 3]; 3]), ("t", vec![vec![0.0; 3]; 3])]);
+        let error = entanglement(&zeros, PLAIN).unwrap_err().to_string();
+        assert!(error.contains("t/train/0") && error.contains("no cosine"), "{error}");
     }
 
     #[test]

@@ -6,7 +6,9 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use crate::augment::Augmentation;
 use crate::cache::read_episode_file;
-use crate::stats::{compare_paired, pearson, BootstrapConfig, CorrelationResult, PairedComparison};
+use crate::stats::{
+    compare_paired, pearson, spearman, BootstrapConfig, CorrelationResult, PairedComparison,
+};
 use crate::{Error, Result};
 
 use super::load::Results;
@@ -172,10 +174,31 @@ pub const COMPARISONS: [(Augmentation, Augmentation); 3] = [
     (Augmentation::Flare, Augmentation::None),
 ];
 
-/// A paired test over the (PVR, task) cells that have both augmentations.
+/// What one pair of a paired comparison is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PairUnit {
+    /// One trained policy: the success rate of (PVR, task, seed) with a and
+    /// with b, seeds paired by number. The default: n = PVRs × tasks × seeds,
+    /// the only unit at which the paper's p-values (below 1e-24) are possible.
+    Seed,
+    /// One (PVR, task) cell: its IQM over seeds with a and with b.
+    Cell,
+}
+
+impl PairUnit {
+    pub fn label(self) -> &'static str {
+        match self {
+            PairUnit::Seed => "(PVR, task, seed)",
+            PairUnit::Cell => "(PVR, task) IQM",
+        }
+    }
+}
+
+/// A paired test of two augmentations at one unit.
 pub struct Comparison {
     pub a: Augmentation,
     pub b: Augmentation,
+    pub unit: PairUnit,
     pub result: PairedComparison,
 }
 
@@ -200,35 +223,58 @@ pub fn comparisons(success: &Success, notes: &mut Vec<String>) -> Result<Vec<Com
             ));
             continue;
         }
-        let mut xs = Vec::new();
-        let mut ys = Vec::new();
-        for pvr in &success.pvrs {
-            for task in &success.tasks {
-                if let (Some(x), Some(y)) = (success.cell(pvr, task, a), success.cell(pvr, task, b))
-                {
+        for unit in [PairUnit::Seed, PairUnit::Cell] {
+            let (xs, ys) = pairs(success, a, b, unit);
+            if xs.is_empty() {
+                notes.push(format!(
+                    "{a} vs {b}: not tested per {}, no pair was evaluated with both",
+                    unit.label()
+                ));
+                continue;
+            }
+            let result = compare_paired(&xs, &ys, None, &bootstrap())?;
+            for (test, outcome) in [
+                ("Wilcoxon", result.wilcoxon.as_ref().err()),
+                ("t-test", result.ttest.as_ref().err()),
+            ] {
+                if let Some(error) = outcome {
+                    notes.push(format!(
+                        "{a} vs {b} per {}, {test}: n/a ({error})",
+                        unit.label()
+                    ));
+                }
+            }
+            out.push(Comparison { a, b, unit, result });
+        }
+    }
+    Ok(out)
+}
+
+/// The paired values of `a` and `b` at `unit`, in (PVR, task, seed) order.
+fn pairs(success: &Success, a: Augmentation, b: Augmentation, unit: PairUnit) -> (Vec<f64>, Vec<f64>) {
+    let (mut xs, mut ys) = (Vec::new(), Vec::new());
+    for pvr in &success.pvrs {
+        for task in &success.tasks {
+            let (Some(x), Some(y)) = (success.cell(pvr, task, a), success.cell(pvr, task, b)) else {
+                continue;
+            };
+            match unit {
+                PairUnit::Cell => {
                     xs.push(x.iqm);
                     ys.push(y.iqm);
                 }
+                PairUnit::Seed => {
+                    for (seed, rate, _) in &x.seeds {
+                        if let Some((_, other, _)) = y.seeds.iter().find(|s| s.0 == *seed) {
+                            xs.push(*rate);
+                            ys.push(*other);
+                        }
+                    }
+                }
             }
         }
-        if xs.is_empty() {
-            notes.push(format!(
-                "{a} vs {b}: not tested, no (PVR, task) cell was evaluated with both"
-            ));
-            continue;
-        }
-        let result = compare_paired(&xs, &ys, None, &bootstrap())?;
-        for (test, outcome) in [
-            ("Wilcoxon", result.wilcoxon.as_ref().err()),
-            ("t-test", result.ttest.as_ref().err()),
-        ] {
-            if let Some(error) = outcome {
-                notes.push(format!("{a} vs {b}, {test}: n/a ({error})"));
-            }
-        }
-        out.push(Comparison { a, b, result });
     }
-    Ok(out)
+    (xs, ys)
 }
 
 /// One PVR's measures next to its average success.
@@ -308,6 +354,8 @@ pub struct Correlation {
     pub points: Vec<(String, f64, f64)>,
     /// Pearson's r and p, or why there is none.
     pub pearson: std::result::Result<CorrelationResult, String>,
+    /// Spearman's rank correlation, beside it.
+    pub spearman: std::result::Result<CorrelationResult, String>,
     /// Least-squares line success = intercept + slope · measure, with r.
     pub line: Option<(f64, f64)>,
 }
@@ -331,10 +379,12 @@ pub fn correlations(measures: &[Measures], notes: &mut Vec<String>) -> Vec<Corre
                 ));
             }
             let line = pearson.as_ref().ok().map(|_| least_squares(&x, &y));
+            let spearman = spearman(&x, &y).map_err(|error| error.to_string());
             Correlation {
                 measure,
                 points,
                 pearson,
+                spearman,
                 line,
             }
         })
@@ -412,4 +462,46 @@ pub fn pca(
         });
     }
     Ok(panels)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Success of 2 PVRs × 1 task × 3 seeds with none and TE.
+    fn grid() -> Success {
+        let mut cells = BTreeMap::new();
+        for (p, pvr) in ["a", "b"].into_iter().enumerate() {
+            for (augmentation, lift) in [(Augmentation::None, 0.0), (Augmentation::Te, 0.3)] {
+                let seeds: Vec<(u64, f64, usize)> = (0..3)
+                    .map(|s| (s, 0.1 * (s as f64 + p as f64) + lift * (1.0 + s as f64 / 10.0), 10))
+                    .collect();
+                let iqm = seeds.iter().map(|s| s.1).sum::<f64>() / 3.0;
+                cells.insert((pvr.to_string(), "t".to_string(), augmentation), Cell { seeds, iqm });
+            }
+        }
+        Success {
+            cells,
+            pvrs: vec!["a".into(), "b".into()],
+            tasks: vec!["t".into()],
+            augmentations: vec![Augmentation::None, Augmentation::Te],
+        }
+    }
+
+    #[test]
+    fn comparisons_pair_seeds_by_default_and_cells_second() {
+        let mut notes = Vec::new();
+        let found = comparisons(&grid(), &mut notes).unwrap();
+        let te_none: Vec<&Comparison> = found
+            .iter()
+            .filter(|c| (c.a, c.b) == (Augmentation::Te, Augmentation::None))
+            .collect();
+        assert_eq!(te_none.len(), 2);
+        assert_eq!(te_none[0].unit, PairUnit::Seed, "the default comes first");
+        assert_eq!(te_none[0].result.n, 2 * 3, "PVRs × tasks × seeds");
+        assert_eq!(te_none[1].unit, PairUnit::Cell);
+        assert_eq!(te_none[1].result.n, 2);
+        // FLARE was not evaluated: its comparisons are notes.
+        assert!(notes.iter().any(|n| n.contains("flare")), "{notes:?}");
+    }
 }

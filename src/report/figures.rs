@@ -177,14 +177,22 @@ impl Report {
                 line: correlation
                     .line
                     .map(|(intercept, slope)| Line { intercept, slope }),
-                annotation: match &correlation.pearson {
-                    Ok(r) => format!(
+                annotation: match (&correlation.pearson, &correlation.spearman) {
+                    (Ok(r), Ok(rho)) => format!(
+                        "Pearson r = {:.3}, p = {}; Spearman ρ = {:.3}, p = {}; n = {}",
+                        r.statistic,
+                        p_text(r.pvalue),
+                        rho.statistic,
+                        p_text(rho.pvalue),
+                        r.n
+                    ),
+                    (Ok(r), Err(_)) => format!(
                         "Pearson r = {:.3}, p = {}, n = {}",
                         r.statistic,
                         p_text(r.pvalue),
                         r.n
                     ),
-                    Err(_) => format!("n = {}: no correlation", correlation.points.len()),
+                    (Err(_), _) => format!("n = {}: no correlation", correlation.points.len()),
                 },
             })
         };

@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 
 use crate::augment::Augmentation;
-use crate::stats::Interval;
+use crate::stats::{CorrelationResult, Interval};
 
 use super::analysis::{bootstrap, SummaryRow};
 use super::document::Document;
@@ -147,10 +147,12 @@ impl Report {
         doc.heading(3, "Paired tests");
         let config = bootstrap();
         doc.paragraph(format!(
-            "Each pair is one (PVR, task) cell: its IQM success with augmentation a and with \
-             augmentation b; n is the number of cells evaluated with both. Differences are a − b; \
-             Wilcoxon signed-rank test and paired t-test, two-sided. The IQM difference's \
-             interval is a {:.0}% percentile bootstrap over pairs ({} resamples, seed {}).",
+            "Each comparison is tested at two units. Per (PVR, task, seed), the default: a pair is \
+             one trained policy's success rate with augmentation a and with augmentation b, seeds \
+             paired by number. Per (PVR, task) IQM: a pair is one cell's IQM over seeds. n is the \
+             number of pairs evaluated with both. Differences are a − b; Wilcoxon signed-rank \
+             test and paired t-test, two-sided. The IQM difference's interval is a {:.0}% \
+             percentile bootstrap over pairs ({} resamples, seed {}).",
             config.confidence * 100.0,
             config.resamples,
             config.seed
@@ -178,6 +180,7 @@ impl Report {
                 };
                 vec![
                     format!("{} vs {}", name(c.a), name(c.b)),
+                    c.unit.label().to_string(),
                     r.n.to_string(),
                     rate(r.mean_a),
                     rate(r.mean_b),
@@ -194,6 +197,7 @@ impl Report {
         doc.table(
             &[
                 "a vs b",
+                "unit",
                 "n",
                 "mean a",
                 "mean b",
@@ -218,7 +222,10 @@ impl Report {
             "Average success of a PVR is the mean over tasks of its IQM success with \
              augmentation none (the number of tasks in brackets). Short- and long-range \
              entanglement are from `metrics/<pvr>.json`, the task-progression loss is the \
-             probe's test MSE (mean over its seeds) from `probe/<pvr>.json`.",
+             probe's test MSE (mean over its seeds) from `probe/<pvr>.json`. Each correlation \
+             is over PVRs, Pearson's r beside Spearman's rank ρ, both p-values as scipy.stats \
+             computes them (Spearman's from the t approximation: 0 for a perfect rank order, \
+             and unreliable below about 10 PVRs).",
         );
         let rows = self
             .measures
@@ -247,15 +254,20 @@ impl Report {
             .correlations
             .iter()
             .map(|c| {
-                let (r, p) = match &c.pearson {
+                let statistic = |result: &std::result::Result<CorrelationResult, String>| match result
+                {
                     Ok(result) => (format!("{:.4}", result.statistic), p_value(result.pvalue)),
                     Err(_) => ("n/a".into(), "n/a".into()),
                 };
+                let (r, p) = statistic(&c.pearson);
+                let (rho, p_rho) = statistic(&c.spearman);
                 vec![
                     format!("{} vs average success", c.measure.label()),
                     c.points.len().to_string(),
                     r,
                     p,
+                    rho,
+                    p_rho,
                     or_dash(
                         c.line
                             .map(|(intercept, slope)| format!("{intercept:.4} {slope:+.4} · x")),
@@ -268,7 +280,9 @@ impl Report {
                 "correlation",
                 "n PVRs",
                 "Pearson r",
-                "p",
+                "p (Pearson)",
+                "Spearman ρ",
+                "p (Spearman)",
                 "least-squares line",
             ],
             rows,
