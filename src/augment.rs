@@ -86,6 +86,11 @@ impl Augmentation {
         }
     }
 
+    /// TE in either form (a vector that depends only on the timestep).
+    pub fn is_timestep_encoding(self) -> bool {
+        matches!(self, Augmentation::Te | Augmentation::TePaperEq)
+    }
+
     /// Width of the augmented features: `dim + extra_dim(dim)`.
     pub fn output_dim(self, dim: usize) -> usize {
         dim + self.extra_dim(dim)

@@ -68,11 +68,21 @@ fn flare_alone_leaves_out_its_zero_first_step_and_says_so() {
     // Both differences are zero at step 0 of each of the 4 train episodes.
     assert_eq!(flare_alone["undefined_frames"], 4);
     let (_, plain) = metrics(&[]);
-    assert_eq!((plain["undefined_frames"].as_u64(), plain["undefined_pairs"].as_u64()), (Some(0), Some(0)));
+    assert_eq!(
+        (
+            plain["undefined_frames"].as_u64(),
+            plain["undefined_pairs"].as_u64()
+        ),
+        (Some(0), Some(0))
+    );
     let long = flare_alone["long_range"].as_f64().unwrap();
-    assert!(long.is_finite() && long < plain["long_range"].as_f64().unwrap(), "{long}");
     assert!(
-        table.contains("left out (zero vectors") && table.contains("4 frame(s) of the long-range mean"),
+        long.is_finite() && long < plain["long_range"].as_f64().unwrap(),
+        "{long}"
+    );
+    assert!(
+        table.contains("left out (zero vectors")
+            && table.contains("4 frame(s) of the long-range mean"),
         "{table}"
     );
 }

@@ -197,8 +197,15 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     }
     assert!(stderr.contains("0 item(s) ran"), "{stderr}");
     assert!(
-        stderr.contains("metrics pixels: up to date, skipped"),
-        "{stderr}"
+        stderr.contains("metrics pixels: 3 items up to date, skipped")
+            && stderr.contains("metrics te-alone: up to date, skipped"),
+        "the features, with FLARE and with TE; TE alone once:\n{stderr}"
+    );
+    let report = std::fs::read_to_string(out.join("report/report.md")).unwrap();
+    assert!(
+        report.contains("Entanglement with the augmentations (§V-B)")
+            && report.contains("| PVR+FLARE | pixels"),
+        "{report}"
     );
     assert_eq!(finished_runs(&out.join("runs")), after);
 }

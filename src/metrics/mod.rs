@@ -485,7 +485,10 @@ mod tests {
         // Nothing defined at all is an error naming the episode.
         let zeros = features(&[("t", vec![vec![0.0; 3]; 3]), ("t", vec![vec![0.0; 3]; 3])]);
         let error = entanglement(&zeros, PLAIN).unwrap_err().to_string();
-        assert!(error.contains("t/train/0") && error.contains("no cosine"), "{error}");
+        assert!(
+            error.contains("t/train/0") && error.contains("no cosine"),
+            "{error}"
+        );
     }
 
     #[test]

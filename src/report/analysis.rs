@@ -251,11 +251,17 @@ pub fn comparisons(success: &Success, notes: &mut Vec<String>) -> Result<Vec<Com
 }
 
 /// The paired values of `a` and `b` at `unit`, in (PVR, task, seed) order.
-fn pairs(success: &Success, a: Augmentation, b: Augmentation, unit: PairUnit) -> (Vec<f64>, Vec<f64>) {
+fn pairs(
+    success: &Success,
+    a: Augmentation,
+    b: Augmentation,
+    unit: PairUnit,
+) -> (Vec<f64>, Vec<f64>) {
     let (mut xs, mut ys) = (Vec::new(), Vec::new());
     for pvr in &success.pvrs {
         for task in &success.tasks {
-            let (Some(x), Some(y)) = (success.cell(pvr, task, a), success.cell(pvr, task, b)) else {
+            let (Some(x), Some(y)) = (success.cell(pvr, task, a), success.cell(pvr, task, b))
+            else {
                 continue;
             };
             match unit {
@@ -474,10 +480,19 @@ mod tests {
         for (p, pvr) in ["a", "b"].into_iter().enumerate() {
             for (augmentation, lift) in [(Augmentation::None, 0.0), (Augmentation::Te, 0.3)] {
                 let seeds: Vec<(u64, f64, usize)> = (0..3)
-                    .map(|s| (s, 0.1 * (s as f64 + p as f64) + lift * (1.0 + s as f64 / 10.0), 10))
+                    .map(|s| {
+                        (
+                            s,
+                            0.1 * (s as f64 + p as f64) + lift * (1.0 + s as f64 / 10.0),
+                            10,
+                        )
+                    })
                     .collect();
                 let iqm = seeds.iter().map(|s| s.1).sum::<f64>() / 3.0;
-                cells.insert((pvr.to_string(), "t".to_string(), augmentation), Cell { seeds, iqm });
+                cells.insert(
+                    (pvr.to_string(), "t".to_string(), augmentation),
+                    Cell { seeds, iqm },
+                );
             }
         }
         Success {

@@ -60,8 +60,11 @@ pub struct Results {
     pub archive_id: Option<String>,
     /// `eval/episodes.parquet`, if present.
     pub eval: Option<Vec<EpisodeRow>>,
-    /// By PVR id.
+    /// By PVR id: the metrics of its own features.
     pub metrics: BTreeMap<String, (PathBuf, MetricsFile)>,
+    /// The metrics with an augmentation appended, or of an augmentation
+    /// alone (`<pvr>+<augmentation>.json`, `<augmentation>-alone.json`).
+    pub augmented_metrics: Vec<(PathBuf, MetricsFile)>,
     pub probe: BTreeMap<String, (PathBuf, ProbeFile)>,
     pub caches: BTreeMap<String, Cache>,
     pub runs: Vec<Run>,
@@ -116,6 +119,7 @@ pub fn load(dir: &Path) -> Result<Results> {
         archive_id: None,
         eval: None,
         metrics: BTreeMap::new(),
+        augmented_metrics: Vec::new(),
         probe: BTreeMap::new(),
         caches: BTreeMap::new(),
         runs: Vec::new(),
@@ -141,35 +145,26 @@ pub fn load(dir: &Path) -> Result<Results> {
             "no {EVAL_FILE} (run `pvrkit evaluate`): success, gains, tests and correlations are left out"
         ));
     }
-    results.metrics = read_json_dir(&dir.join("metrics"), "metrics", &mut results.notes)?;
-    results.probe = read_json_dir(&dir.join("probe"), "probe", &mut results.notes)?;
-    for (path, metrics) in results.metrics.values() {
-        if metrics.augment != Augmentation::None || metrics.only_augmentation {
-            results.notes.push(format!(
-                "{} measures {} with augmentation {}{}, not the plain features",
-                results.show(path),
-                metrics.pvr,
-                metrics.augment,
-                if metrics.only_augmentation {
-                    " alone"
-                } else {
-                    ""
-                }
-            ));
-        }
-    }
+    let (plain, augmented): (Vec<_>, Vec<_>) =
+        read_json_dir::<MetricsFile>(&dir.join("metrics"), "metrics", &mut results.notes)?
+            .into_iter()
+            .partition(|(_, m)| m.augment == Augmentation::None && !m.only_augmentation);
+    results.metrics = by_pvr(plain, "metrics", &mut results.notes);
+    results.augmented_metrics = augmented;
+    let probe = read_json_dir(&dir.join("probe"), "probe", &mut results.notes)?;
+    results.probe = by_pvr(probe, "probe", &mut results.notes);
     read_caches(&mut results)?;
     read_runs(&mut results)?;
     Ok(results)
 }
 
-/// `<dir>/<pvr>.json` files of one kind, by the PVR they name.
-fn read_json_dir<T: serde::de::DeserializeOwned + HasPvr>(
+/// `<dir>/*.json` files of one kind, in name order.
+fn read_json_dir<T: serde::de::DeserializeOwned>(
     dir: &Path,
     what: &str,
     notes: &mut Vec<String>,
-) -> Result<BTreeMap<String, (PathBuf, T)>> {
-    let mut found = BTreeMap::new();
+) -> Result<Vec<(PathBuf, T)>> {
+    let mut found = Vec::new();
     if !dir.is_dir() {
         notes.push(format!(
             "no {what}/ directory (run `pvrkit {what} --json {what}/<pvr>.json`)"
@@ -185,6 +180,19 @@ fn read_json_dir<T: serde::de::DeserializeOwned + HasPvr>(
             path: path.clone(),
             reason: format!("not a `pvrkit {what} --json` report: {error}"),
         })?;
+        found.push((path, value));
+    }
+    Ok(found)
+}
+
+/// `<pvr>.json` files by the PVR they name (a file named otherwise is noted).
+fn by_pvr<T: HasPvr>(
+    files: Vec<(PathBuf, T)>,
+    what: &str,
+    notes: &mut Vec<String>,
+) -> BTreeMap<String, (PathBuf, T)> {
+    let mut found = BTreeMap::new();
+    for (path, value) in files {
         let pvr = value.pvr().to_string();
         let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
         if stem != pvr {
@@ -194,7 +202,7 @@ fn read_json_dir<T: serde::de::DeserializeOwned + HasPvr>(
         }
         found.insert(pvr, (path, value));
     }
-    Ok(found)
+    found
 }
 
 trait HasPvr {

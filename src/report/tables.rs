@@ -131,6 +131,7 @@ impl Report {
         }
 
         self.measures_section(&mut doc, &figure);
+        self.augmented_entanglement(&mut doc);
         self.pca_section(&mut doc, &figure);
         self.provenance(&mut doc);
 
@@ -254,11 +255,11 @@ impl Report {
             .correlations
             .iter()
             .map(|c| {
-                let statistic = |result: &std::result::Result<CorrelationResult, String>| match result
-                {
-                    Ok(result) => (format!("{:.4}", result.statistic), p_value(result.pvalue)),
-                    Err(_) => ("n/a".into(), "n/a".into()),
-                };
+                let statistic =
+                    |result: &std::result::Result<CorrelationResult, String>| match result {
+                        Ok(result) => (format!("{:.4}", result.statistic), p_value(result.pvalue)),
+                        Err(_) => ("n/a".into(), "n/a".into()),
+                    };
                 let (r, p) = statistic(&c.pearson);
                 let (rho, p_rho) = statistic(&c.spearman);
                 vec![
@@ -289,6 +290,101 @@ impl Report {
         );
         figure(doc, super::figures::ENTANGLEMENT_FIGURE);
         figure(doc, super::figures::PROGRESSION_FIGURE);
+    }
+
+    /// §V-B: entanglement of the policy's inputs with each augmentation.
+    fn augmented_entanglement(&self, doc: &mut Document) {
+        let augmented = &self.results.augmented_metrics;
+        if augmented.is_empty() {
+            return;
+        }
+        doc.heading(3, "Entanglement with the augmentations (§V-B)");
+        doc.paragraph(
+            "Short- and long-range entanglement of what the policy is given (without its 4 \
+             proprio values): a PVR's features (PVR), the features with FLARE's two latest \
+             differences appended (PVR+FLARE: [z_t, z_t − z_{t−1}, z_{t−1} − z_{t−2}]), the \
+             features with the 64-d timestep encoding appended (PVR+TE), and the encoding \
+             alone (TE alone, the same for every PVR). Rows of the first table are means over \
+             the PVRs that have each, beside the paper's numbers (its averages, §V-B); cosines \
+             with a zero vector (FLARE's differences at step 0) are left out and counted.",
+        );
+        // (label, definition) of each kind of input, in the paper's order.
+        let kind = |m: &load::MetricsFile| -> (String, &'static str) {
+            match (m.augment, m.only_augmentation) {
+                (Augmentation::None, _) => ("PVR".into(), "features"),
+                (a, false) => (
+                    format!("PVR+{}", name(a)),
+                    if a == Augmentation::Flare {
+                        "features ⊕ FLARE differences"
+                    } else {
+                        "features ⊕ timestep encoding"
+                    },
+                ),
+                (a, true) => (format!("{} alone", name(a)), "the augmentation vector only"),
+            }
+        };
+        let paper = |label: &str| match label {
+            "PVR" => ("0.9686", "0.9426"),
+            "PVR+FLARE" => ("0.8904", "0.9377"),
+            "PVR+TE" => ("0.9334", "0.1520"),
+            _ => ("–", "–"),
+        };
+        let mut groups: Vec<(String, &'static str, Vec<&load::MetricsFile>)> = Vec::new();
+        let plain = self.results.metrics.values().map(|(_, m)| m);
+        for m in plain.chain(augmented.iter().map(|(_, m)| m)) {
+            let (label, definition) = kind(m);
+            match groups.iter_mut().find(|g| g.0 == label) {
+                Some(group) => group.2.push(m),
+                None => groups.push((label, definition, vec![m])),
+            }
+        }
+        let mean = |values: &[&load::MetricsFile], f: fn(&load::MetricsFile) -> f64| {
+            values.iter().map(|m| f(m)).sum::<f64>() / values.len() as f64
+        };
+        let rows = groups
+            .iter()
+            .map(|(label, definition, values)| {
+                let (paper_short, paper_long) = paper(label);
+                vec![
+                    label.clone(),
+                    definition.to_string(),
+                    values.len().to_string(),
+                    rate(mean(values, |m| m.short_range)),
+                    rate(mean(values, |m| m.long_range)),
+                    paper_short.into(),
+                    paper_long.into(),
+                ]
+            })
+            .collect();
+        doc.table(
+            &[
+                "input",
+                "definition",
+                "PVRs",
+                "short-range",
+                "long-range",
+                "paper short-range",
+                "paper long-range",
+            ],
+            rows,
+        );
+        let rows = augmented
+            .iter()
+            .map(|(path, m)| {
+                vec![
+                    kind(m).0,
+                    if m.only_augmentation {
+                        "–".into()
+                    } else {
+                        m.pvr.clone()
+                    },
+                    rate(m.short_range),
+                    rate(m.long_range),
+                    format!("`{}`", self.results.show(path)),
+                ]
+            })
+            .collect();
+        doc.table(&["input", "PVR", "short-range", "long-range", "file"], rows);
     }
 
     fn pca_section(&self, doc: &mut Document, figure: &dyn Fn(&mut Document, &str)) {

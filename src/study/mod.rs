@@ -356,6 +356,7 @@ impl Study {
         })
     }
 
+    /// The metrics of the PVR's own features.
     pub fn metrics_file(&self, pvr: &str) -> PathBuf {
         self.out.join("metrics").join(format!("{pvr}.json"))
     }
@@ -408,6 +409,17 @@ impl Study {
             cell.augmentation,
             cell.seed,
         )
+    }
+}
+
+/// The name of a metrics file under `OUT/metrics/`: `<pvr>` for the plain
+/// features, `<pvr>+<augmentation>` with one appended, `<augmentation>-alone`
+/// for the augmentation vector alone.
+pub fn metrics_name(pvr: &str, measured: crate::metrics::Measured) -> String {
+    match (measured.augmentation, measured.only_augmentation) {
+        (Augmentation::None, _) => pvr.to_string(),
+        (augmentation, false) => format!("{pvr}+{augmentation}"),
+        (augmentation, true) => format!("{augmentation}-alone"),
     }
 }
 

@@ -14,10 +14,11 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use super::{up_to_date, Located, Study};
+use crate::augment::Augmentation;
 use crate::encode::EncodeRequest;
 use crate::evaluate::EvaluateRequest;
 use crate::inspect::InspectRequest;
-use crate::metrics::MetricsRequest;
+use crate::metrics::{Measured, MetricsRequest};
 use crate::policy::train::{read_run, BcRequest, Hyperparameters};
 use crate::probe::ProbeRequest;
 use crate::record::RecordRequest;
@@ -392,23 +393,42 @@ impl Study {
         }
         let encoded = |pvr: &str| vec![format!("encode/{pvr}")];
 
+        // Each PVR's features, and (§V-B) the policy's inputs with each
+        // augmentation; a timestep encoding alone (it depends on the episode lengths
+        // only, so the first PVR's cache serves).
+        let augmented = self
+            .train
+            .augmentations
+            .iter()
+            .copied()
+            .filter(|a| *a != Augmentation::None);
         for pvr in &self.pvrs {
-            let out = self.metrics_file(&pvr.id);
-            items.push(WorkItem {
-                id: format!("metrics/{}", pvr.id),
-                stage: Stage::Metrics,
-                group: pvr.id.clone(),
-                needs: encoded(&pvr.id),
-                inputs: vec![cache_dir(&pvr.id)],
-                outputs: vec![out.clone()],
-                work: Work::Metrics {
-                    request: MetricsRequest {
-                        tasks: settings.tasks.clone(),
-                        ..MetricsRequest::new(cache_dir(&pvr.id))
-                    },
-                    out,
-                },
-            });
+            for augmentation in std::iter::once(Augmentation::None).chain(augmented.clone()) {
+                let measured = Measured {
+                    augmentation,
+                    only_augmentation: false,
+                };
+                items.push(self.metrics_item(
+                    &pvr.id,
+                    &cache_dir(&pvr.id),
+                    measured,
+                    &settings.tasks,
+                ));
+            }
+        }
+        if let Some(first) = self.pvrs.first() {
+            for augmentation in augmented.filter(|a| a.is_timestep_encoding()) {
+                let measured = Measured {
+                    augmentation,
+                    only_augmentation: true,
+                };
+                items.push(self.metrics_item(
+                    &first.id,
+                    &cache_dir(&first.id),
+                    measured,
+                    &settings.tasks,
+                ));
+            }
         }
         for pvr in &self.pvrs {
             let out = self.probe_file(&pvr.id);
@@ -549,6 +569,38 @@ impl Study {
         items
     }
 
+    /// The metrics of `pvr`'s cache with an augmentation (or of it alone).
+    fn metrics_item(
+        &self,
+        pvr: &str,
+        cache: &Path,
+        measured: Measured,
+        tasks: &[String],
+    ) -> WorkItem {
+        let name = super::metrics_name(pvr, measured);
+        let out = self.out.join("metrics").join(format!("{name}.json"));
+        WorkItem {
+            id: format!("metrics/{name}"),
+            stage: Stage::Metrics,
+            group: if measured.only_augmentation {
+                name.clone()
+            } else {
+                pvr.to_string()
+            },
+            needs: vec![format!("encode/{pvr}")],
+            inputs: vec![cache.to_path_buf()],
+            outputs: vec![out.clone()],
+            work: Work::Metrics {
+                request: MetricsRequest {
+                    tasks: tasks.to_vec(),
+                    measured,
+                    ..MetricsRequest::new(cache.to_path_buf())
+                },
+                out,
+            },
+        }
+    }
+
     /// Every stage's progress, per status row (stage and group), read from
     /// the output directory alone through the items' done-checks.
     pub fn status(&self) -> Result<Vec<StageStatus>> {
@@ -629,7 +681,11 @@ mod tests {
         // 2 tasks, 2 PVRs, 2 augmentations, 2 seeds.
         assert_eq!(count(Stage::Record), 2);
         assert_eq!(count(Stage::Encode), 2);
-        assert_eq!(count(Stage::Metrics) + count(Stage::Probe), 4);
+        // Per PVR its features and with TE; TE alone once; a probe per PVR.
+        assert_eq!(count(Stage::Metrics), 2 * 2 + 1);
+        assert_eq!(count(Stage::Probe), 2);
+        assert!(items.iter().any(|i| i.id == "metrics/r3m+te"));
+        assert!(items.iter().any(|i| i.id == "metrics/te-alone"));
         assert_eq!(count(Stage::Train), 16);
         assert_eq!(count(Stage::Evaluate), 16 + 1, "one per run and the tables");
         assert_eq!(count(Stage::Report) + count(Stage::Inspect), 2);
