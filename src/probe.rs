@@ -43,6 +43,9 @@ pub struct ProbeRequest {
     pub test_split: String,
     /// Tasks to probe; empty: every task of the cache.
     pub tasks: Vec<String>,
+    /// Keep episodes whose expert failed (by default they are left out:
+    /// their progress labels reach 1 without the task being done).
+    pub include_failed: bool,
     pub config: ProbeConfig,
 }
 
@@ -54,6 +57,7 @@ impl ProbeRequest {
             train_split: crate::defaults::PROBE_TRAIN_SPLIT.into(),
             test_split: crate::defaults::PROBE_TEST_SPLIT.into(),
             tasks: Vec::new(),
+            include_failed: false,
             config: ProbeConfig::default(),
         }
     }
@@ -67,6 +71,10 @@ pub struct ProbeReport {
     pub train_split: String,
     pub test_split: String,
     pub config: ProbeConfig,
+    /// Whether episodes whose expert failed were kept.
+    pub include_failed: bool,
+    /// Episodes left out because their expert failed.
+    pub failed_left_out: usize,
     #[serde(flatten)]
     pub result: ProbeResult,
     /// Width of the features probed.
@@ -86,8 +94,17 @@ pub fn run(
         splits: Some(vec![split.to_string()]),
         tasks: (!request.tasks.is_empty()).then(|| request.tasks.clone()),
     };
-    let train = cache.load(&selection(&request.train_split))?;
-    let test = cache.load(&selection(&request.test_split))?;
+    let mut train = cache.load(&selection(&request.train_split))?;
+    let mut test = cache.load(&selection(&request.test_split))?;
+    let mut failed_left_out = 0;
+    if !request.include_failed {
+        let (kept, left_out) = train.successful_only();
+        train = kept;
+        failed_left_out += left_out;
+        let (kept, left_out) = test.successful_only();
+        test = kept;
+        failed_left_out += left_out;
+    }
     for (split, features) in [(&request.train_split, &train), (&request.test_split, &test)] {
         if features.episodes.is_empty() {
             return Err(Error::BadCache {
@@ -102,6 +119,8 @@ pub fn run(
         train_split: request.train_split.clone(),
         test_split: request.test_split.clone(),
         config: request.config.clone(),
+        include_failed: request.include_failed,
+        failed_left_out,
         result,
         dim: train.dim,
     })

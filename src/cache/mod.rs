@@ -167,6 +167,38 @@ impl Features {
         &self.values[row * self.dim..(row + 1) * self.dim]
     }
 
+    /// The episodes whose expert succeeded at some step, and how many were
+    /// left out (a failed demo's progress label reaches 1 without the task
+    /// being done).
+    pub fn successful_only(self) -> (Features, usize) {
+        let mut kept = Features {
+            dim: self.dim,
+            ..Default::default()
+        };
+        let mut left_out = 0;
+        for episode in &self.episodes {
+            let rows = episode.rows.clone();
+            if !self.success[rows.clone()].iter().any(|&s| s) {
+                left_out += 1;
+                continue;
+            }
+            let start = kept.rows();
+            kept.values
+                .extend_from_slice(&self.values[rows.start * self.dim..rows.end * self.dim]);
+            kept.step.extend_from_slice(&self.step[rows.clone()]);
+            kept.progress
+                .extend_from_slice(&self.progress[rows.clone()]);
+            kept.proprio.extend_from_slice(&self.proprio[rows.clone()]);
+            kept.action.extend_from_slice(&self.action[rows.clone()]);
+            kept.success.extend_from_slice(&self.success[rows]);
+            kept.episodes.push(EpisodeSpan {
+                rows: start..kept.rows(),
+                ..episode.clone()
+            });
+        }
+        (kept, left_out)
+    }
+
     /// Distinct task names in order.
     pub fn tasks(&self) -> Vec<String> {
         let mut tasks: Vec<String> = self.episodes.iter().map(|e| e.task.clone()).collect();
@@ -680,6 +712,46 @@ mod tests {
         let error =
             Cache::open_or_create(dir.path(), &other, 512, Path::new("a"), None).unwrap_err();
         assert!(matches!(error, Error::CacheKeyMismatch { .. }), "{error}");
+    }
+
+    #[test]
+    fn only_episodes_whose_expert_succeeded_are_kept() {
+        let mut features = Features {
+            dim: 2,
+            ..Default::default()
+        };
+        for (index, success) in [
+            [false, false, false],
+            [false, true, true],
+            [false, false, false],
+        ]
+        .iter()
+        .enumerate()
+        {
+            let start = features.rows();
+            for (n, &s) in success.iter().enumerate() {
+                features.values.extend([index as f32, n as f32]);
+                features.step.push(n as u32);
+                features.progress.push(n as f32 / 2.0);
+                features.proprio.push([0.0; PROPRIO_DIM]);
+                features.action.push([0.0; ACTION_DIM]);
+                features.success.push(s);
+            }
+            features.episodes.push(EpisodeSpan {
+                id: format!("t/test/{index}"),
+                task: "t".into(),
+                split: "test".into(),
+                seed: index as u64,
+                rows: start..features.rows(),
+            });
+        }
+        let (kept, left_out) = features.successful_only();
+        assert_eq!(left_out, 2);
+        assert_eq!(kept.episodes.len(), 1);
+        assert_eq!(kept.episodes[0].id, "t/test/1");
+        assert_eq!(kept.episodes[0].rows, 0..3);
+        assert_eq!(kept.values, [1.0, 0.0, 1.0, 1.0, 1.0, 2.0]);
+        assert_eq!(kept.success, [false, true, true]);
     }
 
     #[test]

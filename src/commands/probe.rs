@@ -25,6 +25,10 @@ pub struct ProbeArgs {
     /// Comma-separated tasks [default: every task of the cache].
     #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<String>,
+    /// Keep episodes whose expert failed (left out by default: their
+    /// progress labels reach 1 without the task being done).
+    #[arg(long)]
+    pub include_failed: bool,
     /// Number of seeds (0, 1, ..., N-1); the loss is reported as mean and
     /// spread over them.
     #[arg(long, default_value_t = defaults::PROBE_SEEDS)]
@@ -53,6 +57,7 @@ impl From<&ProbeArgs> for ProbeRequest {
             train_split: args.train_split.clone(),
             test_split: args.test_split.clone(),
             tasks: args.tasks.clone(),
+            include_failed: args.include_failed,
             config: ProbeConfig {
                 hidden: args.hidden.clone(),
                 steps: args.steps,
@@ -143,6 +148,12 @@ pub fn run_request(request: &ProbeRequest, json: Option<&Path>) -> anyhow::Resul
             &rows
         )
     );
+    if report.failed_left_out > 0 {
+        println!(
+            "\nleft out: {} episode(s) whose expert failed (--include-failed keeps them)",
+            report.failed_left_out
+        );
+    }
     if let Some(path) = json {
         write_json(path, &report)?;
     }

@@ -223,7 +223,9 @@ impl Report {
             "Average success of a PVR is the mean over tasks of its IQM success with \
              augmentation none (the number of tasks in brackets). Short- and long-range \
              entanglement are from `metrics/<pvr>.json`, the task-progression loss is the \
-             probe's test MSE (mean over its seeds) from `probe/<pvr>.json`. Each correlation \
+             probe's test MSE (mean over its seeds) from `probe/<pvr>.json`, on the episodes \
+             whose expert succeeded (a failed demo's progress label reaches 1 without the task \
+             being done; `pvrkit probe --include-failed` keeps them). Each correlation \
              is over PVRs, Pearson's r beside Spearman's rank ρ, both p-values as scipy.stats \
              computes them (Spearman's from the t approximation: 0 for a perfect rank order, \
              and unreliable below about 10 PVRs).",
