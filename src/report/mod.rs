@@ -4,9 +4,10 @@
 //! The input is a study's output directory:
 //!
 //! ```text
-//! RESULTS/archive/                  the MCAP archive (optional)
-//! RESULTS/cache/<pvr>/              feature caches
-//! RESULTS/metrics/<pvr>.json        `pvrkit metrics --json`
+//! RESULTS/study.json                where the archive and the caches are (`study run`)
+//! RESULTS/archive/                  the MCAP archive (optional; else study.json's)
+//! RESULTS/cache/*/                  feature caches (without study.json)
+//! RESULTS/metrics/<pvr>.json        `pvrkit metrics --json`, also <pvr>+<aug>.json
 //! RESULTS/probe/<pvr>.json          `pvrkit probe --json`
 //! RESULTS/runs/<pvr>/<task>/<augmentation>/seed<k>/run.json
 //! RESULTS/eval/episodes.parquet     one row per evaluation episode
