@@ -77,27 +77,40 @@ pub fn plan(request: EvaluateRequest) -> Result<Plan> {
             "--episodes must be at least 1".into(),
         ));
     }
-    let seeds = crate::archive::split_seeds(&request.split, request.episodes).ok_or_else(|| {
+    let seeds = seeds(&request)?;
+    let specs = prepare(&request, true)?;
+    Ok(Plan {
+        request,
+        specs,
+        seeds,
+    })
+}
+
+/// The episode seeds the request asks for.
+fn seeds(request: &EvaluateRequest) -> Result<Vec<u64>> {
+    crate::archive::split_seeds(&request.split, request.episodes).ok_or_else(|| {
         Error::InvalidArgument(format!("--split {}: expected test or train", request.split))
-    })?;
-    let run_dirs = evaluation::find_runs(&request.runs)?;
+    })
+}
+
+/// Every run of the request, ready to roll out; with `check_encoders`, each
+/// PVR's encoder (once per cache key) is loaded and checked against the key.
+fn prepare(request: &EvaluateRequest, check_encoders: bool) -> Result<Vec<RunSpec>> {
     let mut specs = Vec::new();
     let mut checked_encoders = HashSet::new();
     let mut preparer = evaluation::RunPreparer::default();
-    for dir in &run_dirs {
+    for dir in &evaluation::find_runs(&request.runs)? {
         let (info, spec) = preparer.prepare(dir, &request.weights)?;
-        if checked_encoders.insert((info.pvr.clone(), info.cache.key_hash.clone())) {
+        if check_encoders
+            && checked_encoders.insert((info.pvr.clone(), info.cache.key_hash.clone()))
+        {
             let file = request.weights.get(&info.pvr).map(PathBuf::as_path);
             let encoder = crate::encoders::load(&info.pvr, file, &candle_core::Device::Cpu)?;
             crate::policy::act::check_encoder(dir, &info.cache.key, &encoder)?;
         }
         specs.push(spec);
     }
-    Ok(Plan {
-        request,
-        specs,
-        seeds,
-    })
+    Ok(specs)
 }
 
 /// Runs the rollouts still missing from the log (progress on the inherited
@@ -158,15 +171,7 @@ pub fn execute(plan: &Plan) -> Result<Outcome> {
 /// writes them once at the end. Returns the rows' count and the summary, or
 /// `None` when the log holds none of them.
 pub fn tables(request: &EvaluateRequest) -> Result<Option<(usize, Summary)>> {
-    let seeds = crate::archive::split_seeds(&request.split, request.episodes).ok_or_else(|| {
-        Error::InvalidArgument(format!("--split {}: expected test or train", request.split))
-    })?;
-    let mut preparer = evaluation::RunPreparer::default();
-    let specs = evaluation::find_runs(&request.runs)?
-        .iter()
-        .map(|dir| Ok(preparer.prepare(dir, &request.weights)?.1))
-        .collect::<Result<Vec<RunSpec>>>()?;
-    let rows = rows_asked_for(&request.out, &specs, &seeds)?;
+    let rows = rows_asked_for(&request.out, &prepare(request, false)?, &seeds(request)?)?;
     if rows.is_empty() {
         return Ok(None);
     }

@@ -4,7 +4,6 @@
 //! name starting with `_`), which `pvrkit cache ls` shows; `pvrkit cache gc`
 //! removes the caches that no study named on its command line uses.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -143,17 +142,6 @@ fn directory_bytes(dir: &Path) -> u64 {
     total
 }
 
-/// Per study name, how many of `caches` it uses (for summaries).
-pub fn users(caches: &[StoredCache]) -> BTreeMap<String, usize> {
-    let mut users = BTreeMap::new();
-    for stored in caches {
-        for used in &stored.uses {
-            *users.entry(used.study.clone()).or_default() += 1;
-        }
-    }
-    users
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -200,7 +188,8 @@ mod tests {
         assert_eq!(caches[0].cache.dir, a);
         assert_eq!(caches[0].uses.len(), 2, "one record per study file");
         assert!(caches[0].last_use().is_some() && caches[1].last_use().is_none());
-        assert_eq!(users(&caches).get("demo"), Some(&1));
+        let studies: Vec<&str> = caches[0].uses.iter().map(|u| u.study.as_str()).collect();
+        assert_eq!(studies, ["demo", "other"]);
 
         let unused = unused(root.path(), std::slice::from_ref(&a)).unwrap();
         assert_eq!(unused.len(), 1);

@@ -82,7 +82,6 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
         &out.join(pvrkit::study::STUDY_FILE),
         &StudyRecord::new(&study, &located),
     )?;
-    note_uses(&study, &located);
     let until = args.until.unwrap_or(Stage::Inspect);
     let items: Vec<WorkItem> = study
         .work_items(&located, args.workers)
@@ -120,7 +119,8 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
 }
 
 /// Notes in each of the study's caches that exist that this study uses it
-/// (what `pvrkit cache ls` shows).
+/// (what `pvrkit cache ls` shows); after the run, stopped or not, so that
+/// caches it made count too.
 fn note_uses(study: &Study, located: &pvrkit::study::Located) {
     for dir in located.caches.values() {
         if dir.join(pvrkit::cache::MANIFEST_FILE).is_file() {
