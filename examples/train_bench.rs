@@ -55,6 +55,7 @@ fn main() -> anyhow::Result<()> {
             seed,
             sampling: Sampling::Uniform,
             log_every: WARMUP,
+            transformer: None,
         })
         .collect();
     // The clock of each seed starts at its first loss point (after WARMUP steps).

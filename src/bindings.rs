@@ -24,6 +24,7 @@ use pyo3::types::PyDict;
 use crate::cache::{Cache, Selection, ACTION_DIM, PROPRIO_DIM};
 use crate::image::RgbImage;
 use crate::policy::act::ImagePolicy;
+use crate::policy::ChunkExecution;
 use crate::Error;
 
 fn to_py(error: Error) -> PyErr {
@@ -43,16 +44,44 @@ struct Policy {
 impl Policy {
     /// Loads a run directory (`pvrkit train --out`); `weights` is the PVR's
     /// weights file for PVRs that have one [default: as `pvrkit encode` finds it].
+    /// `chunk_execution`: how a causal transformer executes its action chunks
+    /// (`receding`, `open-loop`, `temporal-ensemble`; ignored by the MLP).
     #[staticmethod]
-    #[pyo3(signature = (run_dir, weights = None))]
-    fn load(run_dir: PathBuf, weights: Option<PathBuf>) -> PyResult<Self> {
-        let inner = ImagePolicy::load(&run_dir, weights.as_deref()).map_err(to_py)?;
+    #[pyo3(signature = (run_dir, weights = None, chunk_execution = None))]
+    fn load(
+        run_dir: PathBuf,
+        weights: Option<PathBuf>,
+        chunk_execution: Option<String>,
+    ) -> PyResult<Self> {
+        let mut inner = ImagePolicy::load(&run_dir, weights.as_deref()).map_err(to_py)?;
+        if let Some(mode) = chunk_execution {
+            let mode =
+                <ChunkExecution as clap::ValueEnum>::from_str(&mode, false).map_err(|_| {
+                    PyValueError::new_err(format!(
+                    "chunk_execution {mode:?}: expected receding, open-loop or temporal-ensemble"
+                ))
+                })?;
+            inner.policy.run.policy.set_chunk_execution(mode);
+        }
         Ok(Policy { inner })
     }
 
-    /// Forgets the episode's history (FLARE): call before every episode.
-    fn reset(&mut self) {
-        self.inner.reset();
+    /// Forgets the episode's history (FLARE's, the transformer's window and
+    /// chunks): call before every episode, with its task (which a policy
+    /// trained with a one-hot of its task needs).
+    #[pyo3(signature = (task = None))]
+    fn reset(&mut self, task: Option<String>) -> PyResult<()> {
+        self.inner.reset(task.as_deref()).map_err(to_py)
+    }
+
+    /// How the policy executes its action chunks (None: one action per step).
+    fn chunk_execution(&self) -> Option<String> {
+        self.inner
+            .policy
+            .run
+            .policy
+            .chunk_execution()
+            .map(|mode| mode.to_string())
     }
 
     /// The action (4 float32) at step `step` of the episode.

@@ -71,6 +71,22 @@ pub const PROBE_HIDDEN: &[usize] = &[256];
 /// `--hidden` of `pvrkit probe` spelled as it parses (the same as `PROBE_HIDDEN`).
 pub const PROBE_HIDDEN_ARG: &str = "256";
 
+/// Causal transformer (CT): steps per window (the paper: 12).
+pub const CT_CONTEXT: usize = 12;
+/// CT: actions predicted per position (the paper: 12).
+pub const CT_CHUNK: usize = 12;
+/// CT: token width (the paper does not say; docs/DEVIATIONS.md).
+pub const CT_WIDTH: usize = 256;
+/// CT: attention heads (the paper does not say).
+pub const CT_HEADS: usize = 4;
+/// CT: hidden width of the block's MLP over the token width (the paper does not say).
+pub const CT_MLP_RATIO: usize = 4;
+/// CT: dropout on the residual branches (the paper does not say).
+pub const CT_DROPOUT: f32 = 0.0;
+/// CT: Adam steps per seed (the paper: 0.8M).
+pub const CT_STEPS: usize = 800_000;
+/// CT, temporal ensembling: the weight m of exp(−m·i) over overlapping chunks (ACT).
+pub const CT_ENSEMBLE_WEIGHT: f32 = 0.01;
 /// Closed-loop evaluation: episodes per run, on the test seeds.
 pub const EVAL_EPISODES: u32 = 50;
 

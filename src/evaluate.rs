@@ -14,6 +14,7 @@ use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use crate::evaluation::{self, EpisodeRow, RunSpec, Summary};
+use crate::policy::ChunkExecution;
 use crate::{defaults, Error, Result};
 
 /// Which runs to roll out, on which seeds, into which evaluation directory.
@@ -35,6 +36,8 @@ pub struct EvaluateRequest {
     /// Write `episodes.parquet` and the summary of the runs asked for. A study
     /// that evaluates run by run writes them once, over all its runs.
     pub tables: bool,
+    /// How transformer policies execute their action chunks (the MLP has none).
+    pub chunk_execution: ChunkExecution,
 }
 
 impl EvaluateRequest {
@@ -49,6 +52,7 @@ impl EvaluateRequest {
             record: None,
             out,
             tables: true,
+            chunk_execution: ChunkExecution::default(),
         }
     }
 }
@@ -100,7 +104,7 @@ fn prepare(request: &EvaluateRequest, check_encoders: bool) -> Result<Vec<RunSpe
     let mut checked_encoders = HashSet::new();
     let mut preparer = evaluation::RunPreparer::default();
     for dir in &evaluation::find_runs(&request.runs)? {
-        let (info, spec) = preparer.prepare(dir, &request.weights)?;
+        let (info, run_specs) = preparer.prepare(dir, &request.weights, request.chunk_execution)?;
         if check_encoders
             && checked_encoders.insert((info.pvr.clone(), info.cache.key_hash.clone()))
         {
@@ -108,7 +112,7 @@ fn prepare(request: &EvaluateRequest, check_encoders: bool) -> Result<Vec<RunSpe
             let encoder = crate::encoders::load(&info.pvr, file, &candle_core::Device::Cpu)?;
             crate::policy::act::check_encoder(dir, &info.cache.key, &encoder)?;
         }
-        specs.push(spec);
+        specs.extend(run_specs);
     }
     Ok(specs)
 }
@@ -178,20 +182,38 @@ pub fn tables(request: &EvaluateRequest) -> Result<Option<(usize, Summary)>> {
     Ok(Some((rows.len(), write_tables(&request.out, &rows)?)))
 }
 
-/// The log's rows for these runs (at their current weights) and seeds, one
-/// per (run, seed), in run then seed order.
+/// The log's rows for these runs (at their current weights), tasks, chunk
+/// executions and seeds, one per (run, task, chunk execution, seed), in that order.
 pub fn rows_asked_for(out: &Path, specs: &[RunSpec], seeds: &[u64]) -> Result<Vec<EpisodeRow>> {
-    let wanted: HashSet<(&str, &str)> = specs
+    let wanted: HashSet<(&str, &str, &str, Option<&str>)> = specs
         .iter()
-        .map(|s| (s.run.as_str(), s.policy_sha256.as_str()))
+        .map(|s| {
+            (
+                s.run.as_str(),
+                s.policy_sha256.as_str(),
+                s.task.as_str(),
+                s.chunk_execution.as_deref(),
+            )
+        })
         .collect();
     let seeds: HashSet<u64> = seeds.iter().copied().collect();
-    let mut rows: BTreeMap<(String, u64), EpisodeRow> = BTreeMap::new();
+    type Key = (String, String, Option<String>, u64);
+    let mut rows: BTreeMap<Key, EpisodeRow> = BTreeMap::new();
     for row in evaluation::read_log(&out.join(evaluation::LOG_FILE))? {
-        if wanted.contains(&(row.run.as_str(), row.policy_sha256.as_str()))
-            && seeds.contains(&row.episode_seed)
-        {
-            rows.insert((row.run.clone(), row.episode_seed), row);
+        let key = (
+            row.run.as_str(),
+            row.policy_sha256.as_str(),
+            row.task.as_str(),
+            row.chunk_execution.as_deref(),
+        );
+        if wanted.contains(&key) && seeds.contains(&row.episode_seed) {
+            let key = (
+                row.run.clone(),
+                row.task.clone(),
+                row.chunk_execution.clone(),
+                row.episode_seed,
+            );
+            rows.insert(key, row);
         }
     }
     Ok(rows.into_values().collect())
@@ -227,6 +249,7 @@ pub fn summary_markdown(summary: &Summary) -> String {
             vec![
                 c.pvr.clone(),
                 c.task.clone(),
+                policy_label(&c.policy, c.chunk_execution.as_deref()),
                 c.augmentation.clone(),
                 c.seeds.to_string(),
                 format!("{:.3}", c.iqm_success),
@@ -241,6 +264,7 @@ pub fn summary_markdown(summary: &Summary) -> String {
         .map(|r| {
             vec![
                 r.run.clone(),
+                r.task.clone(),
                 r.episodes.to_string(),
                 r.successes.to_string(),
                 format!("{:.3}", r.success_rate),
@@ -248,11 +272,12 @@ pub fn summary_markdown(summary: &Summary) -> String {
         })
         .collect();
     format!(
-        "## Success per condition (IQM over seeds)\n\n{}\n## Success per run\n\n{}",
+        "## Success per condition (IQM over seeds)\n\n{}\n{}## Success per run\n\n{}",
         markdown_table(
             &[
                 "pvr",
                 "task",
+                "policy",
                 "augmentation",
                 "seeds",
                 "IQM success",
@@ -261,6 +286,61 @@ pub fn summary_markdown(summary: &Summary) -> String {
             ],
             &conditions
         ),
-        markdown_table(&["run", "episodes", "successes", "success rate"], &runs)
+        task_averages(summary),
+        markdown_table(
+            &["run", "task", "episodes", "successes", "success rate"],
+            &runs
+        )
+    )
+}
+
+/// `mlp`, or `ct (receding)`: the policy and how it executed its chunks.
+pub fn policy_label(policy: &str, chunk_execution: Option<&str>) -> String {
+    match chunk_execution {
+        Some(mode) => format!("{policy} ({mode})"),
+        None => policy.to_string(),
+    }
+}
+
+/// For runs rolled out on several tasks (multi-task policies): the mean
+/// over their tasks of each condition's IQM success; empty when there are none.
+fn task_averages(summary: &evaluation::Summary) -> String {
+    use crate::report::markdown_table;
+    let mut tasks_of_run: BTreeMap<&str, HashSet<&str>> = BTreeMap::new();
+    for run in &summary.runs {
+        tasks_of_run.entry(&run.run).or_default().insert(&run.task);
+    }
+    if tasks_of_run.values().all(|tasks| tasks.len() < 2) {
+        return String::new();
+    }
+    type Condition = (String, String, String, Option<String>);
+    let mut by_condition: BTreeMap<Condition, Vec<f64>> = BTreeMap::new();
+    for c in &summary.conditions {
+        let key = (
+            c.pvr.clone(),
+            c.policy.clone(),
+            c.augmentation.clone(),
+            c.chunk_execution.clone(),
+        );
+        by_condition.entry(key).or_default().push(c.iqm_success);
+    }
+    let rows: Vec<Vec<String>> = by_condition
+        .into_iter()
+        .map(|((pvr, policy, augmentation, chunk), iqms)| {
+            vec![
+                pvr,
+                policy_label(&policy, chunk.as_deref()),
+                augmentation,
+                iqms.len().to_string(),
+                format!("{:.3}", iqms.iter().sum::<f64>() / iqms.len() as f64),
+            ]
+        })
+        .collect();
+    format!(
+        "## Success averaged over tasks (mean of the tasks' IQM)\n\n{}\n",
+        markdown_table(
+            &["pvr", "policy", "augmentation", "tasks", "mean IQM success"],
+            &rows
+        )
     )
 }

@@ -28,6 +28,7 @@ use crate::atomic::write_atomically;
 use crate::augment::Augmentation;
 use crate::cache::Cache;
 use crate::policy::train::{read_run, RunInfo, RUN_FILE};
+use crate::policy::{ChunkExecution, PolicyKind};
 use crate::{Error, Result};
 
 /// The episode log the rollouts append to, one JSON row per line.
@@ -45,9 +46,16 @@ pub struct RunSpec {
     /// The PVR's weights file (None: the PVR has none, or as `encode` finds it).
     pub weights: Option<String>,
     pub pvr: String,
+    /// The task rolled out (one of the run's tasks).
     pub task: String,
+    /// The run's task, or its task set's name (where its rollouts are recorded).
+    pub task_set: String,
     pub augmentation: String,
     pub seed: u64,
+    /// The policy type (`mlp`, `ct`).
+    pub policy: String,
+    /// How a transformer executes its chunks (`None`: the MLP has none).
+    pub chunk_execution: Option<String>,
     pub cache_key_hash: String,
     pub camera: String,
     pub image_size: u32,
@@ -118,18 +126,49 @@ pub struct RunPreparer {
 }
 
 impl RunPreparer {
-    /// `weights` maps PVR ids to their weights files, for PVRs that have one.
+    /// `weights` maps PVR ids to their weights files, for PVRs that have one;
+    /// a transformer executes its chunks as `chunk_execution` says. One spec
+    /// per task of the run (a multi-task policy is rolled out on each).
     pub fn prepare(
         &mut self,
         run_dir: &Path,
         weights: &BTreeMap<String, PathBuf>,
-    ) -> Result<(RunInfo, RunSpec)> {
+        chunk_execution: ChunkExecution,
+    ) -> Result<(RunInfo, Vec<RunSpec>)> {
         let info = read_run(run_dir)?;
-        let slot = (info.cache.dir.clone(), info.task.clone());
+        let policy_sha256 = crate::digest::file_sha256(&run_dir.join(&info.weights))?;
+        let mut specs = Vec::new();
+        for task in info.task_list() {
+            let rendering = self.rendering(run_dir, &info, &task)?;
+            specs.push(RunSpec {
+                run: run_dir.display().to_string(),
+                policy_sha256: policy_sha256.clone(),
+                weights: weights.get(&info.pvr).map(|w| w.display().to_string()),
+                pvr: info.pvr.clone(),
+                task,
+                task_set: info.task.clone(),
+                augmentation: info.augmentation.to_string(),
+                seed: info.seed,
+                policy: info.policy.to_string(),
+                chunk_execution: (info.policy == PolicyKind::Ct)
+                    .then(|| chunk_execution.to_string()),
+                cache_key_hash: info.cache.key_hash.clone(),
+                camera: rendering.camera,
+                image_size: rendering.image_size,
+                render: rendering.render,
+                max_steps: rendering.max_steps,
+            });
+        }
+        Ok((info, specs))
+    }
+
+    /// The rendering of `task`'s episodes in the archive of the run's cache.
+    fn rendering(&mut self, run_dir: &Path, info: &RunInfo, task: &str) -> Result<Rendering> {
+        let slot = (info.cache.dir.clone(), task.to_string());
         let rendering = match self.renderings.get(&slot) {
             Some(rendering) => rendering.clone(),
             None => {
-                let rendering = rendering_of(run_dir, &info)?;
+                let rendering = rendering_of(run_dir, info, task)?;
                 self.renderings.insert(slot, rendering.clone());
                 rendering
             }
@@ -145,21 +184,7 @@ impl RunPreparer {
                 ),
             });
         }
-        let spec = RunSpec {
-            run: run_dir.display().to_string(),
-            policy_sha256: crate::digest::file_sha256(&run_dir.join(&info.weights))?,
-            weights: weights.get(&info.pvr).map(|w| w.display().to_string()),
-            pvr: info.pvr.clone(),
-            task: info.task.clone(),
-            augmentation: info.augmentation.to_string(),
-            seed: info.seed,
-            cache_key_hash: info.cache.key_hash.clone(),
-            camera: rendering.camera,
-            image_size: rendering.image_size,
-            render: rendering.render,
-            max_steps: rendering.max_steps,
-        };
-        Ok((info, spec))
+        Ok(rendering)
     }
 }
 
@@ -168,7 +193,7 @@ impl RunPreparer {
 /// The cache key records camera, size and render quality too; any
 /// disagreement between the two is refused (the archive was re-recorded
 /// under the cache's feet).
-fn rendering_of(run_dir: &Path, info: &RunInfo) -> Result<Rendering> {
+fn rendering_of(run_dir: &Path, info: &RunInfo, task: &str) -> Result<Rendering> {
     let bad = |reason: String| Error::BadEvaluation {
         path: run_dir.to_path_buf(),
         reason,
@@ -189,12 +214,11 @@ fn rendering_of(run_dir: &Path, info: &RunInfo) -> Result<Rendering> {
     let first = archive
         .episodes
         .iter()
-        .find(|episode| episode.task == info.task)
+        .find(|episode| episode.task == task)
         .ok_or_else(|| {
             bad(format!(
-                "the archive {} has no episode of task {}",
+                "the archive {} has no episode of task {task}",
                 archive_dir.display(),
-                info.task
             ))
         })?;
     let meta = EpisodeSummary::read(&first.path)?.meta;
@@ -235,6 +259,12 @@ pub struct EpisodeRow {
     pub task: String,
     pub augmentation: String,
     pub seed: u64,
+    /// The policy type (`mlp` in logs and tables older than the column).
+    #[serde(default = "mlp")]
+    pub policy: String,
+    /// How a transformer executed its chunks (empty for the MLP).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chunk_execution: Option<String>,
     pub episode_seed: u64,
     pub success: bool,
     pub steps: u32,
@@ -243,6 +273,10 @@ pub struct EpisodeRow {
     /// Wall time per concern (setup, render, act, physics), for benchmarks.
     #[serde(default)]
     pub seconds: BTreeMap<String, f64>,
+}
+
+fn mlp() -> String {
+    PolicyKind::Mlp.to_string()
 }
 
 /// The rows of the log (a cut-off last line is ignored: it is rewritten by
@@ -284,6 +318,15 @@ pub fn write_episodes(rows: &[EpisodeRow], path: &Path) -> Result<()> {
             DataType::UInt64,
             false,
             Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.seed))),
+        ),
+        ("policy", DataType::Utf8, false, text(|r| &r.policy)),
+        (
+            "chunk_execution",
+            DataType::Utf8,
+            true,
+            Arc::new(StringArray::from_iter(
+                rows.iter().map(|r| r.chunk_execution.as_deref()),
+            )),
         ),
         (
             "episode_seed",
@@ -394,6 +437,9 @@ struct EvalColumns {
     first_success_step: ArrayRef,
     cache_key_hash: ArrayRef,
     policy_sha256: ArrayRef,
+    /// Absent from tables older than the columns (MLP rows).
+    policy: Option<ArrayRef>,
+    chunk_execution: Option<ArrayRef>,
 }
 
 impl EvalColumns {
@@ -422,6 +468,14 @@ impl EvalColumns {
             first_success_step: get("first_success_step", DataType::UInt32)?,
             cache_key_hash: get("cache_key_hash", DataType::Utf8)?,
             policy_sha256: get("policy_sha256", DataType::Utf8)?,
+            policy: batch
+                .column_by_name("policy")
+                .map(|_| get("policy", DataType::Utf8))
+                .transpose()?,
+            chunk_execution: batch
+                .column_by_name("chunk_execution")
+                .map(|_| get("chunk_execution", DataType::Utf8))
+                .transpose()?,
         })
     }
 
@@ -470,6 +524,15 @@ impl EvalColumns {
             first_success_step: (!first.is_null(row)).then(|| first.value(row)),
             cache_key_hash: text("cache_key_hash", &self.cache_key_hash)?,
             policy_sha256: text("policy_sha256", &self.policy_sha256)?,
+            policy: match &self.policy {
+                Some(policy) => text("policy", policy)?,
+                None => mlp(),
+            },
+            chunk_execution: self
+                .chunk_execution
+                .as_ref()
+                .filter(|array| !array.is_null(row))
+                .map(|array| array.as_string::<i32>().value(row).to_string()),
             seconds: BTreeMap::new(),
         })
     }
@@ -482,18 +545,24 @@ pub struct RunSuccess {
     pub pvr: String,
     pub task: String,
     pub augmentation: String,
+    pub policy: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub chunk_execution: Option<String>,
     pub seed: u64,
     pub episodes: usize,
     pub successes: usize,
     pub success_rate: f64,
 }
 
-/// A condition (PVR, task, augmentation) over its seeds.
+/// A condition (PVR, task, policy, augmentation, chunk execution) over its seeds.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct ConditionSuccess {
     pub pvr: String,
     pub task: String,
     pub augmentation: String,
+    pub policy: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub chunk_execution: Option<String>,
     pub seeds: usize,
     /// Interquartile mean of the seeds' success rates (the paper's figure).
     pub iqm_success: f64,
@@ -509,9 +578,14 @@ pub struct Summary {
 }
 
 pub fn summarize(rows: &[EpisodeRow]) -> Result<Summary> {
-    let mut by_run: BTreeMap<&str, Vec<&EpisodeRow>> = BTreeMap::new();
+    // A multi-task run is rolled out on each of its tasks, a transformer
+    // perhaps with several chunk executions: each is a run's result of its own.
+    let mut by_run: BTreeMap<(&str, &str, Option<&str>), Vec<&EpisodeRow>> = BTreeMap::new();
     for row in rows {
-        by_run.entry(&row.run).or_default().push(row);
+        by_run
+            .entry((&row.run, &row.task, row.chunk_execution.as_deref()))
+            .or_default()
+            .push(row);
     }
     let runs: Vec<RunSuccess> = by_run
         .values()
@@ -523,6 +597,8 @@ pub fn summarize(rows: &[EpisodeRow]) -> Result<Summary> {
                 pvr: first.pvr.clone(),
                 task: first.task.clone(),
                 augmentation: first.augmentation.clone(),
+                policy: first.policy.clone(),
+                chunk_execution: first.chunk_execution.clone(),
                 seed: first.seed,
                 episodes: episodes.len(),
                 successes,
@@ -530,27 +606,39 @@ pub fn summarize(rows: &[EpisodeRow]) -> Result<Summary> {
             }
         })
         .collect();
-    let mut by_condition: BTreeMap<(&str, &str, &str), Vec<f64>> = BTreeMap::new();
+    type Condition<'a> = (&'a str, &'a str, &'a str, &'a str, Option<&'a str>);
+    let mut by_condition: BTreeMap<Condition, Vec<f64>> = BTreeMap::new();
     for run in &runs {
+        let condition = (
+            run.pvr.as_str(),
+            run.task.as_str(),
+            run.policy.as_str(),
+            run.augmentation.as_str(),
+            run.chunk_execution.as_deref(),
+        );
         by_condition
-            .entry((&run.pvr, &run.task, &run.augmentation))
+            .entry(condition)
             .or_default()
             .push(run.success_rate);
     }
     let conditions = by_condition
         .into_iter()
-        .map(|((pvr, task, augmentation), rates)| {
-            Ok(ConditionSuccess {
-                pvr: pvr.into(),
-                task: task.into(),
-                augmentation: augmentation.into(),
-                seeds: rates.len(),
-                iqm_success: crate::stats::iqm(&rates)?,
-                mean_success: rates.iter().sum::<f64>() / rates.len() as f64,
-                min_success: rates.iter().copied().fold(f64::INFINITY, f64::min),
-                max_success: rates.iter().copied().fold(f64::NEG_INFINITY, f64::max),
-            })
-        })
+        .map(
+            |((pvr, task, policy, augmentation, chunk_execution), rates)| {
+                Ok(ConditionSuccess {
+                    pvr: pvr.into(),
+                    task: task.into(),
+                    augmentation: augmentation.into(),
+                    policy: policy.into(),
+                    chunk_execution: chunk_execution.map(str::to_string),
+                    seeds: rates.len(),
+                    iqm_success: crate::stats::iqm(&rates)?,
+                    mean_success: rates.iter().sum::<f64>() / rates.len() as f64,
+                    min_success: rates.iter().copied().fold(f64::INFINITY, f64::min),
+                    max_success: rates.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                })
+            },
+        )
         .collect::<Result<_>>()?;
     Ok(Summary { runs, conditions })
 }
@@ -572,6 +660,8 @@ mod tests {
             steps: if success { 40 } else { 175 },
             first_success_step: success.then_some(39),
             cache_key_hash: "k".into(),
+            policy: mlp(),
+            chunk_execution: None,
             seconds: BTreeMap::new(),
         }
     }

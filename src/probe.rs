@@ -210,6 +210,7 @@ pub fn progression_probe(
             seed,
             sampling: Sampling::Uniform,
             log_every: (config.steps / 50).max(1),
+            transformer: None,
         })
         .collect();
     let trained = train_many(&data, &configs, observer)?;

@@ -7,7 +7,10 @@ use common::{pixels_cache, pvrkit, run_ok, scratch};
 fn metrics(extra: &[&str]) -> (String, serde_json::Value) {
     // Tests run in parallel and several ask for the same options: the test's own
     // name keeps their scratch directories apart.
-    let test = std::thread::current().name().unwrap_or("metrics").replace("::", "-");
+    let test = std::thread::current()
+        .name()
+        .unwrap_or("metrics")
+        .replace("::", "-");
     let json = scratch(&format!("metrics-{test}-{}", extra.join("-"))).join("m.json");
     let cache = pixels_cache().display().to_string();
     let json_arg = json.display().to_string();

@@ -27,6 +27,7 @@ fn smallest_demo(out: &Path) -> PathBuf {
         ("image_size = 128", "image_size = 64".into()),
         ("steps = 1000             #", "steps = 100 #".into()),
         ("steps = 1000\n", "steps = 100\n".into()),
+        ("steps = 300              #", "steps = 50 #".into()),
         ("episodes = 2 ", "episodes = 1 ".into()),
     ] {
         assert!(
@@ -110,7 +111,7 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     child.wait().unwrap();
     let before = finished_runs(&out.join("runs"));
     assert!(
-        !before.is_empty() && before.len() < 24,
+        !before.is_empty() && before.len() < 26,
         "{} runs",
         before.len()
     );
@@ -148,8 +149,8 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     let after = finished_runs(&out.join("runs"));
     assert_eq!(
         after.len(),
-        2 * 2 * 3 * 2,
-        "every (PVR, task, augmentation, seed)"
+        2 * 2 * 3 * 2 + 2,
+        "every (PVR, task, augmentation, seed) of the MLP, and the two multi-task transformers"
     );
     for (path, modified) in &before {
         let now = after
@@ -176,7 +177,11 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
         assert!(out.join(file).is_file(), "{file} missing");
     }
     let log = std::fs::read_to_string(out.join("eval/episodes.jsonl")).unwrap();
-    assert_eq!(log.lines().count(), 24, "one episode per run");
+    assert_eq!(
+        log.lines().count(),
+        24 + 2 * 2,
+        "one episode per run, a transformer's on each of its two tasks"
+    );
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(stdout.contains("report/report.html"), "{stdout}");
 
@@ -186,7 +191,7 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     for skipped in [
         "record archive: 2 items up to date, skipped",
         "train pixels: 12 items up to date, skipped",
-        "evaluate random-resnet18: 12 items up to date, skipped",
+        "evaluate random-resnet18: 14 items up to date, skipped",
         "evaluate tables: up to date, skipped",
         "report report.md: up to date, skipped",
     ] {
@@ -205,6 +210,11 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     assert!(
         report.contains("Entanglement with the augmentations (§V-B)")
             && report.contains("| PVR+FLARE | pixels"),
+        "{report}"
+    );
+    assert!(
+        report.contains("## Causal transformer (Table II)")
+            && report.contains("| random-resnet18 | CT + TE (receding) |"),
         "{report}"
     );
     assert_eq!(finished_runs(&out.join("runs")), after);
@@ -243,7 +253,10 @@ fn the_readme_describes_the_demo_study_as_it_is() {
     let size = number("archive", "image_size");
     let pvrs = study["pvr"].as_array().unwrap().len();
     let augmentations = study["train"]["augmentations"].as_array().unwrap().len();
-    let runs = pvrs * augmentations * number("train", "seeds") as usize * tasks;
+    let ct_runs = study["ct"]["pvrs"].as_array().unwrap().len()
+        * study["ct"]["augmentations"].as_array().unwrap().len()
+        * number("ct", "seeds") as usize;
+    let runs = pvrs * augmentations * number("train", "seeds") as usize * tasks + ct_runs;
     for quoted in [
         format!(
             "{tasks}\ntasks, {} train + {} test episodes, {size}×{size}",

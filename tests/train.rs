@@ -128,7 +128,13 @@ fn the_checkpoint_round_trips_and_acts_as_it_was_trained() {
 
     // The trained weights fit the training data better than the first batches did.
     let cache = Cache::open(pixels_cache()).unwrap();
-    let data = train::load_bc_data(&cache, TASK, Augmentation::Flare).unwrap();
+    let data = train::load_bc_data(
+        &cache,
+        &[TASK.to_string()],
+        Augmentation::Flare,
+        Default::default(),
+    )
+    .unwrap();
     let predicted = reloaded.predict(&data.inputs).unwrap();
     let mse = predicted
         .iter()
@@ -149,7 +155,7 @@ fn the_checkpoint_round_trips_and_acts_as_it_was_trained() {
     let mut policy = FeaturePolicy::new(run);
     let mut row = 0;
     for episode in features.episodes.iter().filter(|e| e.task == TASK) {
-        policy.reset();
+        policy.reset(Some(TASK)).unwrap();
         for (n, r) in episode.rows.clone().enumerate() {
             let action = policy
                 .act(n as u32, features.row(r), &features.proprio[r])
@@ -311,8 +317,8 @@ fn acting_from_frames_reproduces_the_cache_and_the_feature_policy() {
         .unwrap();
     assert_eq!(span.rows.len(), episode.steps.len());
     for round in 0..2 {
-        from_frames.reset();
-        from_features.reset();
+        from_frames.reset(None).unwrap();
+        from_features.reset(None).unwrap();
         for (n, (record, row)) in episode.steps.iter().zip(span.rows.clone()).enumerate() {
             let frame = &record.frames[0];
             let encoded = from_frames.encode(frame).unwrap();
@@ -400,17 +406,14 @@ fn candle_on_the_cpu_trains_the_run_the_fused_path_trains() {
     let mut dirs = Vec::new();
     for (engine, name) in [(Engine::FusedCpu, "fused"), (Engine::CandleCpu, "candle")] {
         let request = BcRequest {
-            task: TASK.into(),
-            augmentation: Augmentation::Te,
             seeds: vec![0],
             hyperparameters: Hyperparameters {
                 steps: 40,
                 log_every: 10,
                 ..Hyperparameters::paper()
             },
-            out: out.join(name),
-            overwrite: false,
             engine,
+            ..BcRequest::new(TASK, Augmentation::Te, out.join(name))
         };
         let plan = train::plan(&cache, &request).unwrap();
         train::execute(plan, &|_, _, _| {}).unwrap();

@@ -8,6 +8,7 @@ use clap::Args;
 use pvrkit::defaults;
 use pvrkit::evaluate::{self, EvaluateRequest};
 use pvrkit::evaluation;
+use pvrkit::policy::ChunkExecution;
 
 #[derive(Args)]
 #[command(after_long_help = "\
@@ -15,8 +16,12 @@ Outputs in --out:
   episodes.jsonl    the log the rollouts append to, one JSON row per finished episode
                     (an interrupted evaluation resumes from it; delete it to start over)
   episodes.parquet  one row per episode of the runs asked for (data/README.md)
-  summary.json      success per run, and per (PVR, task, augmentation) the IQM over seeds
-  summary.md        the same as Markdown tables
+  summary.json      success per run and task, and per (PVR, task, policy, augmentation,
+                    chunk execution) the IQM over seeds
+  summary.md        the same as Markdown tables, and for multi-task policies the mean
+                    over their tasks
+
+A multi-task policy (`pvrkit train --task a,b`) is rolled out on each of its tasks.
 
 Example:
   pvrkit evaluate --runs runs/ --episodes 50 --out eval/")]
@@ -43,6 +48,13 @@ pub struct EvaluateArgs {
     /// archive per run: RECORD/<pvr>/<task>/<augmentation>/seed<k>/<task>/test/<seed>.mcap.
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// How causal-transformer policies execute their action chunks: re-plan
+    /// every step and take the newest chunk's first action (`receding`), run a
+    /// whole chunk then re-plan (`open-loop`), or average the overlapping
+    /// chunks with ACT's weights exp(−0.01·i) (`temporal-ensemble`). Recorded
+    /// in every row; MLP policies have no chunks.
+    #[arg(long, value_enum, default_value_t = ChunkExecution::Receding)]
+    pub chunk_execution: ChunkExecution,
     /// Evaluation directory.
     #[arg(long)]
     pub out: PathBuf,
@@ -64,6 +76,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<ExitCode> {
         workers: args.workers,
         weights: args.weights.into_iter().collect(),
         record: args.record,
+        chunk_execution: args.chunk_execution,
         ..EvaluateRequest::new(args.runs, args.out)
     })
 }
@@ -72,7 +85,7 @@ pub fn run_request(request: EvaluateRequest) -> anyhow::Result<ExitCode> {
     let out = request.out.clone();
     let plan = evaluate::plan(request)?;
     eprintln!(
-        "evaluating {} runs x {} episodes ({} seeds {}..={})",
+        "evaluating {} (run, task) pairs x {} episodes ({} seeds {}..={})",
         plan.specs.len(),
         plan.seeds.len(),
         plan.request.split,

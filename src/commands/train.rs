@@ -1,5 +1,6 @@
-//! `pvrkit train`: behaviour cloning of the paper's MLP policy from a
-//! feature cache, one run directory per seed (see `pvrkit::policy::train`).
+//! `pvrkit train`: behaviour cloning of the paper's MLP or causal transformer
+//! policy from a feature cache, one run directory per seed (see
+//! `pvrkit::policy::train`).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -9,29 +10,46 @@ use clap::Args;
 use pvrkit::augment::Augmentation;
 use pvrkit::cache::Cache;
 use pvrkit::defaults;
-use pvrkit::policy::train::{self, BcRequest, Hyperparameters, SeedOutcome};
-use pvrkit::policy::{DeviceRequest, Engine};
+use pvrkit::policy::train::{self, BcRequest, Hyperparameters, SeedOutcome, TaskConditioning};
+use pvrkit::policy::{DeviceRequest, Engine, PolicyKind, TransformerShape};
 
 use super::progress;
 
 #[derive(Args)]
+#[command(after_long_help = "\
+Examples:
+  pvrkit train --cache cache/r3m --task drawer-open --augment te --out runs
+      the paper's MLP, seeds 0..5, 80 000 steps each
+  pvrkit train --cache cache/r3m --policy ct --augment te --out runs \\
+      --task peg-insert-side,bin-picking,disassemble,coffee-pull
+      one causal transformer per seed on the union of four tasks' demos (Table II), 800 000 steps")]
 pub struct TrainArgs {
     /// The feature cache to train from (`pvrkit encode --cache`).
     #[arg(long)]
     pub cache: PathBuf,
-    /// The task whose train-split episodes to clone.
-    #[arg(long)]
-    pub task: String,
+    /// The task whose train-split episodes to clone; several (`a,b` or `--task a
+    /// --task b`) train one multi-task policy on the union of their demos.
+    #[arg(long, required = true, num_args = 1.., value_delimiter = ',')]
+    pub task: Vec<String>,
+    /// The policy: the paper's MLP on single steps, or the causal transformer
+    /// over windows of steps predicting action chunks (Table II).
+    #[arg(long, value_enum, default_value_t = PolicyKind::Mlp)]
+    pub policy: PolicyKind,
+    /// Whether a multi-task policy is told its task: `none` (the paper) or a
+    /// one-hot of the task appended to every input.
+    #[arg(long, value_enum, default_value_t = TaskConditioning::None)]
+    pub task_conditioning: TaskConditioning,
     /// Temporal augmentation of the features.
     #[arg(long, value_enum, default_value_t = Augmentation::None)]
     pub augment: Augmentation,
     /// Seeds: a range `0..5` (end excluded), `0..=4`, a list `0,3,4`, or one number.
     #[arg(long, default_value = defaults::TRAIN_SEEDS_ARG, value_parser = parse_seeds)]
     pub seeds: Seeds,
-    /// Adam steps per seed.
-    #[arg(long, default_value_t = defaults::TRAIN_STEPS)]
-    pub steps: usize,
-    /// Frames per batch, drawn uniformly (with replacement) from the train split.
+    /// Adam steps per seed [default: 80000 for the MLP, 800000 for the CT (the paper's)].
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Frames per batch (the CT: windows, each ending at a frame), drawn
+    /// uniformly (with replacement) from the train split.
     #[arg(long, default_value_t = defaults::TRAIN_BATCH)]
     pub batch: usize,
     /// Adam learning rate.
@@ -43,13 +61,58 @@ pub struct TrainArgs {
     /// Retrain seeds whose run directory holds a finished run with other settings.
     #[arg(long)]
     pub overwrite: bool,
-    /// Runs directory: each seed goes to OUT/<pvr>/<task>/<augment>/seed<k>/.
+    /// Runs directory: each seed goes to OUT/<pvr>/<task>/<augment>/seed<k>/ (the
+    /// CT: OUT/<pvr>/<task1+task2…>/ct-<augment>/seed<k>/).
     #[arg(long)]
     pub out: PathBuf,
     /// Where to train: the CPU (the fused fast path, bit for bit the same for a
-    /// seed) or a CUDA GPU (candle; agrees with the CPU to rounding).
+    /// seed) or a CUDA GPU (candle; agrees with the CPU to rounding). The CT
+    /// trains with candle on either.
     #[arg(long, value_enum, default_value_t = DeviceRequest::Auto)]
     pub device: DeviceRequest,
+    #[command(flatten)]
+    pub transformer: TransformerArgs,
+}
+
+/// The causal transformer's sizes. The paper states context and chunk (12);
+/// width, heads, MLP ratio and dropout it leaves open: these defaults are
+/// pvrkit's (docs/DEVIATIONS.md).
+#[derive(Args)]
+#[command(next_help_heading = "Causal transformer (--policy ct)")]
+pub struct TransformerArgs {
+    #[arg(long, value_name = "STEPS", help = format!("Steps per window: the current one and the ones before it [default: {}, the paper's]", defaults::CT_CONTEXT))]
+    pub context: Option<usize>,
+    #[arg(long, value_name = "ACTIONS", help = format!("Actions predicted at every position, the step's own first [default: {}, the paper's]", defaults::CT_CHUNK))]
+    pub chunk: Option<usize>,
+    #[arg(long, help = format!("Token width [default: {}; the paper does not say]", defaults::CT_WIDTH))]
+    pub width: Option<usize>,
+    #[arg(long, help = format!("Attention heads [default: {}; the paper does not say]", defaults::CT_HEADS))]
+    pub heads: Option<usize>,
+    #[arg(long, help = format!("Hidden width of the block's MLP over the token width [default: {}; the paper does not say]", defaults::CT_MLP_RATIO))]
+    pub mlp_ratio: Option<usize>,
+    #[arg(long, help = format!("Dropout on the residual branches while training [default: {}; the paper does not say]", defaults::CT_DROPOUT))]
+    pub dropout: Option<f32>,
+}
+
+impl TransformerArgs {
+    /// The shape asked for (`None`: no transformer option given).
+    fn shape(&self) -> Option<TransformerShape> {
+        let given = self.context.is_some()
+            || self.chunk.is_some()
+            || self.width.is_some()
+            || self.heads.is_some()
+            || self.mlp_ratio.is_some()
+            || self.dropout.is_some();
+        let paper = TransformerShape::paper();
+        given.then(|| TransformerShape {
+            context: self.context.unwrap_or(paper.context),
+            chunk: self.chunk.unwrap_or(paper.chunk),
+            width: self.width.unwrap_or(paper.width),
+            heads: self.heads.unwrap_or(paper.heads),
+            mlp_ratio: self.mlp_ratio.unwrap_or(paper.mlp_ratio),
+            dropout: self.dropout.unwrap_or(paper.dropout),
+        })
+    }
 }
 
 /// A set of seeds, in the order given, without repeats.
@@ -84,18 +147,37 @@ fn parse_seeds(text: &str) -> Result<Seeds, String> {
 }
 
 pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
+    let defaults = Hyperparameters::for_policy(args.policy);
+    let transformer = match (args.policy, args.transformer.shape()) {
+        // The MLP refuses a shape (BcRequest::check says which options are the CT's).
+        (_, Some(shape)) => Some(shape),
+        (_, None) => defaults.transformer,
+    };
+    let engine = match (args.policy, args.device) {
+        // The fused fast path is the MLP's; the CT trains with candle on the CPU.
+        (PolicyKind::Ct, DeviceRequest::Cpu) => Engine::CandleCpu,
+        (PolicyKind::Ct, device) => match Engine::for_device(device)? {
+            Engine::FusedCpu => Engine::CandleCpu,
+            engine => engine,
+        },
+        (PolicyKind::Mlp, device) => Engine::for_device(device)?,
+    };
     let request = BcRequest {
+        tasks: args.task,
+        policy: args.policy,
+        task_conditioning: args.task_conditioning,
         seeds: args.seeds.0,
         hyperparameters: Hyperparameters {
-            steps: args.steps,
+            steps: args.steps.unwrap_or(defaults.steps),
             batch: args.batch,
             lr: args.lr,
             log_every: args.log_every,
-            ..Hyperparameters::paper()
+            transformer,
+            ..defaults
         },
         overwrite: args.overwrite,
-        engine: Engine::for_device(args.device)?,
-        ..BcRequest::new(&args.task, args.augment, args.out)
+        engine,
+        ..BcRequest::new("", args.augment, args.out)
     };
     run_request(&args.cache, &request)
 }
@@ -106,10 +188,12 @@ pub fn run_request(cache_dir: &Path, request: &BcRequest) -> anyhow::Result<Exit
     let cache = Cache::open(cache_dir)?;
     let plan = train::plan(&cache, request)?;
     let pending: Vec<u64> = plan.pending.iter().map(|(_, info)| info.seed).collect();
+    let tasks = train::task_set_name(&request.task_set());
     eprintln!(
-        "{} / {} / {}: {} train frames from {} episode(s), input {}-d; {} seed(s) to train, {} already done",
+        "{} / {} / {} {}: {} train frames from {} episode(s), input {}-d; {} seed(s) to train, {} already done",
         cache.manifest.key.pvr,
-        request.task,
+        tasks,
+        request.policy,
         request.augmentation,
         plan.data.rows(),
         plan.data.episodes.len(),
@@ -122,7 +206,7 @@ pub fn run_request(cache_dir: &Path, request: &BcRequest) -> anyhow::Result<Exit
         (request.hyperparameters.steps * pending.len()) as u64,
         "steps",
     );
-    bar.set_prefix(format!("train {} {}", request.task, request.augmentation));
+    bar.set_prefix(format!("train {tasks} {}", request.augmentation));
     // Per pending seed: steps done and the latest loss.
     let state = Mutex::new(vec![(0usize, f32::NAN); pending.len()]);
     let observer = |index: usize, step: usize, loss: f32| {

@@ -62,9 +62,10 @@ impl ImagePolicy {
         })
     }
 
-    /// Call before every episode.
-    pub fn reset(&mut self) {
-        self.policy.reset();
+    /// Call before every episode, with the episode's task (which a policy
+    /// trained with a one-hot of its task needs).
+    pub fn reset(&mut self, task: Option<&str>) -> Result<()> {
+        self.policy.reset(task)
     }
 
     /// The PVR features of one frame.

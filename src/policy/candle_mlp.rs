@@ -230,6 +230,7 @@ mod tests {
             seed: 5,
             sampling: Sampling::Uniform,
             log_every: 1,
+            transformer: None,
         }
     }
 

@@ -123,6 +123,9 @@ pub struct TrainConfig {
     pub sampling: Sampling,
     /// A loss-curve point every this many steps.
     pub log_every: usize,
+    /// The causal transformer's shape (`None` for the MLP, which `hidden` describes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transformer: Option<super::TransformerShape>,
 }
 
 impl TrainConfig {
@@ -489,6 +492,7 @@ mod tests {
             seed,
             sampling,
             log_every: 100,
+            transformer: None,
         }
     }
 

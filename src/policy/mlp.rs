@@ -282,9 +282,14 @@ impl Mlp {
         let (_, header) = SafeTensors::read_metadata(&file).map_err(|e| bad_weights(path, e))?;
         let mut metadata = header.metadata().clone().unwrap_or_default();
         let config_text = metadata.remove(CONFIG_METADATA_KEY).ok_or_else(|| {
+            let holds = if metadata.contains_key(super::transformer::CONFIG_METADATA_KEY) {
+                ": it holds a ct (causal transformer) policy, not an MLP"
+            } else {
+                ""
+            };
             bad_weights(
                 path,
-                format!("no {CONFIG_METADATA_KEY} entry in the header"),
+                format!("no {CONFIG_METADATA_KEY} entry in the header{holds}"),
             )
         })?;
         let config: MlpConfig = serde_json::from_str(&config_text)
@@ -326,7 +331,7 @@ impl Mlp {
 /// order, so the same weights gave different bytes on every save (and a retrained
 /// seed a new `policy_sha256`). The header is rewritten as JSON with its keys
 /// sorted, padded to 8 bytes as the format asks; readers find tensors by offsets.
-fn with_sorted_header(file: Vec<u8>) -> std::result::Result<Vec<u8>, String> {
+pub(super) fn with_sorted_header(file: Vec<u8>) -> std::result::Result<Vec<u8>, String> {
     let length_bytes: [u8; 8] = file
         .get(..8)
         .and_then(|bytes| bytes.try_into().ok())
@@ -348,7 +353,7 @@ fn with_sorted_header(file: Vec<u8>) -> std::result::Result<Vec<u8>, String> {
     Ok(out)
 }
 
-fn bad_weights(path: &Path, reason: impl std::fmt::Display) -> Error {
+pub(super) fn bad_weights(path: &Path, reason: impl std::fmt::Display) -> Error {
     Error::BadCheckpoint {
         path: path.to_path_buf(),
         reason: reason.to_string(),

@@ -12,6 +12,8 @@
 //! - [`engine`]: training on an in-memory regression dataset, rows or
 //!   windows of consecutive steps, one seed or several side by side,
 //!   deterministic for a seed.
+//! - [`transformer`]: the causal transformer (CT) over windows of steps,
+//!   predicting action chunks, in candle; acting with a rolling window.
 //! - [`act`]: a trained policy acting from camera frames (encoder included).
 //! - [`train`]: behaviour cloning from the feature cache (`pvrkit train`):
 //!   the policy inputs, run directories, `run.json`, and a trained policy
@@ -22,6 +24,7 @@ pub mod candle_mlp;
 pub mod engine;
 pub mod mlp;
 pub mod train;
+pub mod transformer;
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -35,6 +38,7 @@ pub use engine::{
 };
 pub use mlp::{Mlp, MlpConfig, OutputActivation, Trainer};
 pub use train::{check_cache, FeaturePolicy, Run, RunInfo};
+pub use transformer::{CausalTransformer, ChunkExecution, TransformerShape};
 
 /// A trained policy: what a run directory's weights file holds, and what acts
 /// in an episode. Its inputs are the rows `[features, proprio, augmentation]`
@@ -54,6 +58,12 @@ pub trait Policy: Send + Sync + std::fmt::Debug {
     fn reset(&mut self);
     /// The action at the next step of the episode, given that step's input row.
     fn act(&mut self, input: &[f32]) -> Result<[f32; ACTION_DIM]>;
+    /// How the policy executes its action chunks (`None`: it predicts one action per step).
+    fn chunk_execution(&self) -> Option<ChunkExecution> {
+        None
+    }
+    /// Chooses how action chunks are executed; a policy without chunks ignores it.
+    fn set_chunk_execution(&mut self, _execution: ChunkExecution) {}
     /// A copy behind a new box (so runs and acting policies stay `Clone`).
     fn clone_box(&self) -> Box<dyn Policy>;
     /// For callers that need the concrete network (tests, benchmarks).
@@ -81,12 +91,33 @@ pub trait Learner {
 /// The policy types, as `run.json` names them. Every type is registered here,
 /// in [`PolicyKind::train_each`] and [`PolicyKind::load`]; a run.json without
 /// the field predates it and holds the MLP.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum PolicyKind {
     /// The paper's MLP (LayerNorm → 512 → 256 → 128 → tanh) on single steps.
     #[default]
     Mlp,
+    /// The causal transformer over windows of steps, predicting action chunks (Table II).
+    Ct,
+}
+
+impl std::fmt::Display for PolicyKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            PolicyKind::Mlp => "mlp",
+            PolicyKind::Ct => "ct",
+        })
+    }
 }
 
 impl PolicyKind {
@@ -113,6 +144,13 @@ impl PolicyKind {
                     TrainedPolicy::new(policy, trained.curve, trained.seconds),
                 )
             }),
+            PolicyKind::Ct => {
+                let shape = configs
+                    .first()
+                    .and_then(|config| config.transformer)
+                    .unwrap_or_else(TransformerShape::paper);
+                transformer::train_each(data, configs, shape, engine, observer, finish)
+            }
         }
     }
 
@@ -120,6 +158,7 @@ impl PolicyKind {
     pub fn load(self, path: &Path) -> Result<Box<dyn Policy>> {
         match self {
             PolicyKind::Mlp => Ok(Box::new(Mlp::load(path)?.0)),
+            PolicyKind::Ct => Ok(Box::new(CausalTransformer::load(path)?.0)),
         }
     }
 }
@@ -133,7 +172,7 @@ pub struct TrainedPolicy {
 }
 
 impl TrainedPolicy {
-    fn new(policy: Box<dyn Policy>, curve: Vec<LossPoint>, seconds: f64) -> Self {
+    pub(crate) fn new(policy: Box<dyn Policy>, curve: Vec<LossPoint>, seconds: f64) -> Self {
         TrainedPolicy {
             policy,
             curve,

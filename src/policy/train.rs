@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 
 use super::engine::{Dataset, LossPoint, Observer, Sampling, TrainConfig};
 use super::mlp::{Mlp, OutputActivation};
+use super::transformer::TransformerShape;
 use super::{Engine, Policy, PolicyKind, TrainedPolicy};
 use crate::augment::{Augmentation, OnlineAugmenter};
 use crate::cache::{Cache, CacheKey, Selection, ACTION_DIM, PROPRIO_DIM};
@@ -41,6 +42,9 @@ pub struct Hyperparameters {
     pub loss: String,
     pub init: String,
     pub log_every: usize,
+    /// The causal transformer's shape; absent for the MLP (`hidden` is its shape).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transformer: Option<TransformerShape>,
 }
 
 impl Hyperparameters {
@@ -60,6 +64,31 @@ impl Hyperparameters {
             loss: "mse (fixed-std Gaussian, sigma 0.1: the NLL is the MSE up to constants)".into(),
             init: "orthogonal weights, zero biases, LayerNorm 1/0 (PVM-Robotics)".into(),
             log_every: crate::defaults::TRAIN_LOG_EVERY,
+            transformer: None,
+        }
+    }
+
+    /// The paper's causal transformer (§V-C): Adam 1e-4, batch 128 windows,
+    /// 0.8M steps, context and chunk 12; the sizes it leaves open are pvrkit's
+    /// (`TransformerShape::paper`).
+    pub fn transformer() -> Self {
+        Hyperparameters {
+            steps: crate::defaults::CT_STEPS,
+            hidden: Vec::new(),
+            loss: "mse over every real position and every chunk element inside the episode".into(),
+            init: "xavier-uniform matrices, zero biases, LayerNorm 1/0, positions uniform \
+                   (std 0.02)"
+                .into(),
+            transformer: Some(TransformerShape::paper()),
+            ..Hyperparameters::paper()
+        }
+    }
+
+    /// The defaults of a policy type.
+    pub fn for_policy(policy: PolicyKind) -> Self {
+        match policy {
+            PolicyKind::Mlp => Hyperparameters::paper(),
+            PolicyKind::Ct => Hyperparameters::transformer(),
         }
     }
 
@@ -81,6 +110,7 @@ impl Hyperparameters {
             seed,
             sampling: self.sampling,
             log_every: self.log_every.min(self.steps).max(1),
+            transformer: self.transformer,
         }
     }
 }
@@ -92,19 +122,66 @@ pub struct InputLayout {
     pub proprio_dim: usize,
     /// The augmentation vector (TE 64, FLARE 2 × feature_dim, none 0).
     pub extra_dim: usize,
+    /// A one-hot of the task, after the augmentation (`--task-conditioning
+    /// onehot`); absent (0) otherwise.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub task_dim: usize,
     pub input_dim: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl InputLayout {
     pub fn new(feature_dim: usize, augmentation: Augmentation) -> Self {
+        Self::with_tasks(feature_dim, augmentation, 0)
+    }
+
+    /// The layout with a one-hot of `task_dim` tasks at the end.
+    pub fn with_tasks(feature_dim: usize, augmentation: Augmentation, task_dim: usize) -> Self {
         let extra_dim = augmentation.extra_dim(feature_dim);
         InputLayout {
             feature_dim,
             proprio_dim: PROPRIO_DIM,
             extra_dim,
-            input_dim: feature_dim + PROPRIO_DIM + extra_dim,
+            task_dim,
+            input_dim: feature_dim + PROPRIO_DIM + extra_dim + task_dim,
         }
     }
+}
+
+/// Whether a multi-task policy is told which task it acts on.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum TaskConditioning {
+    /// Not at all: the task is to be read from the observation (what the paper describes).
+    #[default]
+    None,
+    /// A one-hot of the task (in the sorted task set) at the end of every input row.
+    Onehot,
+}
+
+impl TaskConditioning {
+    pub fn is_none(&self) -> bool {
+        *self == TaskConditioning::None
+    }
+}
+
+/// The name of a set of tasks, as run directories and `run.json`'s `task` spell
+/// it: the sorted tasks joined by `+` (one task: its own name).
+pub fn task_set_name(tasks: &[String]) -> String {
+    tasks.join("+")
 }
 
 /// The cache a run was trained on.
@@ -124,7 +201,13 @@ pub struct RunInfo {
     pub pvrkit_version: String,
     pub pvr: String,
     pub cache: CacheRef,
+    /// The task, or the name of the task set of a multi-task policy ([`task_set_name`]).
     pub task: String,
+    /// The tasks of a multi-task policy, sorted; absent for one task.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tasks: Vec<String>,
+    #[serde(default, skip_serializing_if = "TaskConditioning::is_none")]
+    pub task_conditioning: TaskConditioning,
     pub augmentation: Augmentation,
     pub seed: u64,
     /// The policy type. Written only for types other than the MLP, so an MLP
@@ -152,10 +235,21 @@ pub struct RunInfo {
 }
 
 impl RunInfo {
+    /// The tasks the policy was trained on (and is evaluated on).
+    pub fn task_list(&self) -> Vec<String> {
+        if self.tasks.is_empty() {
+            vec![self.task.clone()]
+        } else {
+            self.tasks.clone()
+        }
+    }
+
     /// Whether `other` is the same training (everything but results and timing).
     fn same_training(&self, other: &RunInfo) -> bool {
         self.cache.key_hash == other.cache.key_hash
             && self.task == other.task
+            && self.tasks == other.tasks
+            && self.task_conditioning == other.task_conditioning
             && self.augmentation == other.augmentation
             && self.seed == other.seed
             && self.policy == other.policy
@@ -165,7 +259,9 @@ impl RunInfo {
     }
 }
 
-/// `<out>/<pvr>/<task>/<augmentation>/seed<k>`.
+/// `<out>/<pvr>/<task>/<augmentation>/seed<k>` for the MLP. Other policy
+/// types name themselves before the augmentation (`ct-te`), and a one-hot
+/// task conditioning after it (`ct-te-onehot`); `task` is a task set's name.
 pub fn run_dir(
     out: &Path,
     pvr: &str,
@@ -173,27 +269,60 @@ pub fn run_dir(
     augmentation: Augmentation,
     seed: u64,
 ) -> PathBuf {
+    policy_run_dir(
+        out,
+        pvr,
+        task,
+        PolicyKind::Mlp,
+        augmentation,
+        TaskConditioning::None,
+        seed,
+    )
+}
+
+/// [`run_dir`] for any policy type and task conditioning.
+pub fn policy_run_dir(
+    out: &Path,
+    pvr: &str,
+    task: &str,
+    policy: PolicyKind,
+    augmentation: Augmentation,
+    conditioning: TaskConditioning,
+    seed: u64,
+) -> PathBuf {
+    let mut condition = match policy {
+        PolicyKind::Mlp => augmentation.to_string(),
+        PolicyKind::Ct => format!("ct-{augmentation}"),
+    };
+    if conditioning == TaskConditioning::Onehot {
+        condition.push_str("-onehot");
+    }
     out.join(pvr)
         .join(task)
-        .join(augmentation.to_string())
+        .join(condition)
         .join(format!("seed{seed}"))
 }
 
-/// Appends one policy input row: `[features, proprio, extra]`. The trainer
-/// and the acting policy both build their inputs here.
+/// Appends one policy input row: `[features, proprio, extra, task one-hot]`
+/// (`task`: the task's index and the number of tasks, with a one-hot
+/// conditioning). The trainer and the acting policy both build their inputs here.
 pub fn push_input(
     features: &[f32],
     proprio: &[f32; PROPRIO_DIM],
     extra: &[f32],
+    task: Option<(usize, usize)>,
     out: &mut Vec<f32>,
 ) {
     out.extend_from_slice(features);
     out.extend_from_slice(proprio);
     out.extend_from_slice(extra);
+    if let Some((index, count)) = task {
+        out.extend((0..count).map(|k| if k == index { 1.0 } else { 0.0 }));
+    }
 }
 
-/// The training set of one task: inputs and expert actions of every frame
-/// of its train-split episodes, augmented per episode.
+/// The training set of a set of tasks: inputs and expert actions of every
+/// frame of their train-split episodes, augmented per episode.
 #[derive(Clone, Debug)]
 pub struct BcData {
     pub layout: InputLayout,
@@ -233,18 +362,21 @@ pub fn tasks_in(cache: &Cache, split: &str) -> Result<Vec<String>> {
     Ok(tasks)
 }
 
-/// Loads `task`'s train split and builds the policy inputs.
-pub fn load_bc_data(cache: &Cache, task: &str, augmentation: Augmentation) -> Result<BcData> {
-    let selection = Selection {
-        splits: Some(vec![TRAIN_SPLIT.to_string()]),
-        tasks: Some(vec![task.to_string()]),
-    };
-    let features = cache.load(&selection)?;
-    if features.rows() == 0 {
-        let valid = tasks_in(cache, TRAIN_SPLIT)?;
+/// Loads the train split of `tasks` (sorted, without repeats) and builds the policy inputs.
+pub fn load_bc_data(
+    cache: &Cache,
+    tasks: &[String],
+    augmentation: Augmentation,
+    conditioning: TaskConditioning,
+) -> Result<BcData> {
+    if tasks.is_empty() {
+        return Err(Error::InvalidArgument("no task to train on".into()));
+    }
+    let valid = tasks_in(cache, TRAIN_SPLIT)?;
+    if let Some(missing) = tasks.iter().find(|task| !valid.contains(task)) {
         return Err(Error::UnknownTask {
             path: cache.dir.clone(),
-            task: task.to_string(),
+            task: missing.clone(),
             split: TRAIN_SPLIT.to_string(),
             valid: if valid.is_empty() {
                 "none".into()
@@ -253,7 +385,16 @@ pub fn load_bc_data(cache: &Cache, task: &str, augmentation: Augmentation) -> Re
             },
         });
     }
-    let layout = InputLayout::new(features.dim, augmentation);
+    let selection = Selection {
+        splits: Some(vec![TRAIN_SPLIT.to_string()]),
+        tasks: Some(tasks.to_vec()),
+    };
+    let features = cache.load(&selection)?;
+    let task_dim = match conditioning {
+        TaskConditioning::None => 0,
+        TaskConditioning::Onehot => tasks.len(),
+    };
+    let layout = InputLayout::with_tasks(features.dim, augmentation, task_dim);
     let mut inputs = Vec::with_capacity(features.rows() * layout.input_dim);
     let mut targets = Vec::with_capacity(features.rows() * ACTION_DIM);
     let mut episode_rows = Vec::with_capacity(features.episodes.len());
@@ -264,12 +405,18 @@ pub fn load_bc_data(cache: &Cache, task: &str, augmentation: Augmentation) -> Re
         let values = &features.values[rows.start * features.dim..rows.end * features.dim];
         // FLARE's history and TE's step index both live within the episode.
         let extra = augmentation.apply_episode(values, features.dim, true);
+        let task = tasks
+            .iter()
+            .position(|task| *task == episode.task)
+            .filter(|_| task_dim > 0)
+            .map(|index| (index, task_dim));
         for (n, row) in rows.enumerate() {
             let e = layout.extra_dim;
             push_input(
                 features.row(row),
                 &features.proprio[row],
                 &extra[n * e..(n + 1) * e],
+                task,
                 &mut inputs,
             );
             targets.extend_from_slice(&features.action[row]);
@@ -363,6 +510,9 @@ pub struct FeaturePolicy {
     pub run: Run,
     augmenter: OnlineAugmenter,
     input: Vec<f32>,
+    /// The task acted on, as its index in the run's tasks and their number,
+    /// when the policy takes a one-hot of it.
+    task: Option<(usize, usize)>,
 }
 
 impl FeaturePolicy {
@@ -370,14 +520,41 @@ impl FeaturePolicy {
         FeaturePolicy {
             augmenter: OnlineAugmenter::new(run.info.augmentation),
             input: Vec::with_capacity(run.info.input.input_dim),
+            task: None,
             run,
         }
     }
 
-    /// Forgets the episode's history: call before every episode.
-    pub fn reset(&mut self) {
+    /// Forgets the episode's history: call before every episode. `task`: the
+    /// task of the episode, which a policy trained with a one-hot of its task
+    /// needs (and any other must have been trained on).
+    pub fn reset(&mut self, task: Option<&str>) -> Result<()> {
         self.augmenter.reset();
         self.run.policy.reset();
+        let tasks = self.run.info.task_list();
+        let index = match task {
+            Some(task) => Some(tasks.iter().position(|t| t == task).ok_or_else(|| {
+                Error::InvalidArgument(format!(
+                    "{}: the policy was trained on {}, not on {task}",
+                    self.run.dir.display(),
+                    tasks.join(", ")
+                ))
+            })?),
+            None => None,
+        };
+        self.task = match (self.run.info.task_conditioning, index) {
+            (TaskConditioning::None, _) => None,
+            (TaskConditioning::Onehot, Some(index)) => Some((index, tasks.len())),
+            (TaskConditioning::Onehot, None) if tasks.len() == 1 => Some((0, 1)),
+            (TaskConditioning::Onehot, None) => {
+                return Err(Error::InvalidArgument(format!(
+                    "{}: the policy takes a one-hot of its task; say which of {} it acts on",
+                    self.run.dir.display(),
+                    tasks.join(", ")
+                )))
+            }
+        };
+        Ok(())
     }
 
     /// The action at step `step` of an episode, given the frame's features.
@@ -402,6 +579,7 @@ impl FeaturePolicy {
             features,
             proprio,
             &augmented[layout.feature_dim..],
+            self.task,
             &mut self.input,
         );
         self.run.policy.act(&self.input)
@@ -420,7 +598,10 @@ pub enum SeedOutcome {
 /// What to train.
 #[derive(Clone, Debug)]
 pub struct BcRequest {
-    pub task: String,
+    /// One task, or several for one multi-task policy (sorted by `plan`).
+    pub tasks: Vec<String>,
+    pub policy: PolicyKind,
+    pub task_conditioning: TaskConditioning,
     pub augmentation: Augmentation,
     pub seeds: Vec<u64>,
     pub hyperparameters: Hyperparameters,
@@ -443,7 +624,9 @@ impl BcRequest {
     /// The paper's recipe (src/defaults.rs) for `task`, seeds 0..5, on the CPU fast path.
     pub fn new(task: &str, augmentation: Augmentation, out: PathBuf) -> Self {
         BcRequest {
-            task: task.to_string(),
+            tasks: vec![task.to_string()],
+            policy: PolicyKind::Mlp,
+            task_conditioning: TaskConditioning::None,
             augmentation,
             seeds: (0..crate::defaults::TRAIN_SEEDS).collect(),
             hyperparameters: Hyperparameters::paper(),
@@ -469,7 +652,50 @@ impl BcRequest {
         if self.seeds.is_empty() {
             return Err(Error::InvalidArgument("no seed to train".into()));
         }
+        if self.tasks.is_empty() || self.tasks.iter().any(String::is_empty) {
+            return Err(Error::InvalidArgument(format!(
+                "--task {:?}: no task to train on, or an empty task name",
+                self.tasks.join(",")
+            )));
+        }
+        match (self.policy, &h.transformer) {
+            (PolicyKind::Ct, Some(shape)) => shape.check()?,
+            (PolicyKind::Ct, None) => {
+                return Err(Error::InvalidArgument(
+                    "a transformer policy needs its shape (Hyperparameters::transformer)".into(),
+                ))
+            }
+            (PolicyKind::Mlp, Some(_)) => {
+                return Err(Error::InvalidArgument(
+                    "the MLP has no transformer shape; --context, --chunk, --width, --heads, \
+                     --mlp-ratio and --dropout are for --policy ct"
+                        .into(),
+                ))
+            }
+            (PolicyKind::Mlp, None) => {}
+        }
         Ok(())
+    }
+
+    /// The run directory of `seed` on the PVR `pvr`.
+    pub fn run_dir(&self, pvr: &str, seed: u64) -> PathBuf {
+        policy_run_dir(
+            &self.out,
+            pvr,
+            &task_set_name(&self.task_set()),
+            self.policy,
+            self.augmentation,
+            self.task_conditioning,
+            seed,
+        )
+    }
+
+    /// The tasks, sorted and without repeats: the task set's canonical order.
+    pub fn task_set(&self) -> Vec<String> {
+        let mut tasks = self.tasks.clone();
+        tasks.sort();
+        tasks.dedup();
+        tasks
     }
 }
 
@@ -477,12 +703,22 @@ impl BcRequest {
 /// train or skip.
 pub fn plan(cache: &Cache, request: &BcRequest) -> Result<Plan> {
     request.check()?;
-    let data = load_bc_data(cache, &request.task, request.augmentation)?;
+    let tasks = request.task_set();
+    let task = task_set_name(&tasks);
+    let data = load_bc_data(
+        cache,
+        &tasks,
+        request.augmentation,
+        request.task_conditioning,
+    )?;
+    if let Some(shape) = &request.hyperparameters.transformer {
+        check_chunk(cache, &data, shape)?;
+    }
     let mut pending = Vec::new();
     let mut finished = Vec::new();
     for &seed in &request.seeds {
         let pvr = &cache.manifest.key.pvr;
-        let dir = run_dir(&request.out, pvr, &request.task, request.augmentation, seed);
+        let dir = request.run_dir(pvr, seed);
         let info = RunInfo {
             pvrkit_version: crate::VERSION.to_string(),
             pvr: pvr.clone(),
@@ -495,10 +731,16 @@ pub fn plan(cache: &Cache, request: &BcRequest) -> Result<Plan> {
                 key_hash: cache.manifest.key_hash.clone(),
                 archive_id: cache.manifest.source_archive_id.clone(),
             },
-            task: request.task.clone(),
+            task: task.clone(),
+            tasks: if tasks.len() > 1 {
+                tasks.clone()
+            } else {
+                Vec::new()
+            },
+            task_conditioning: request.task_conditioning,
             augmentation: request.augmentation,
             seed,
-            policy: PolicyKind::Mlp,
+            policy: request.policy,
             hyperparameters: request.hyperparameters.clone(),
             input: data.layout,
             train_episodes: data.episodes.clone(),
@@ -531,6 +773,23 @@ pub fn plan(cache: &Cache, request: &BcRequest) -> Result<Plan> {
         pending,
         finished,
     })
+}
+
+/// Refuses a chunk or context longer than every demonstration: no
+/// training window or target could be filled, so the step budget of the
+/// episodes they come from is too short for it.
+fn check_chunk(cache: &Cache, data: &BcData, shape: &TransformerShape) -> Result<()> {
+    let longest = data.episode_rows.iter().map(|r| r.len()).max().unwrap_or(0);
+    for (what, length) in [("--chunk", shape.chunk), ("--context", shape.context)] {
+        if length > longest {
+            return Err(Error::InvalidArgument(format!(
+                "{what} {length} is longer than every demonstration in {} (the longest has \
+                 {longest} steps)",
+                cache.dir.display()
+            )));
+        }
+    }
+    Ok(())
 }
 
 fn describe_difference(existing: &RunInfo, wanted: &RunInfo) -> String {

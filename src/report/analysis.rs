@@ -91,6 +91,96 @@ pub fn success(eval: &[EpisodeRow]) -> Result<Success> {
     })
 }
 
+/// Success over seeds: the mean and the sample standard deviation (0 for one seed).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Spread {
+    pub mean: f64,
+    pub std: f64,
+    pub seeds: usize,
+}
+
+impl Spread {
+    fn of(rates: &[f64]) -> Spread {
+        let mean = crate::stats::mean(rates);
+        let std = if rates.len() > 1 {
+            let squares: f64 = rates.iter().map(|r| (r - mean).powi(2)).sum();
+            (squares / (rates.len() - 1) as f64).sqrt()
+        } else {
+            0.0
+        };
+        Spread {
+            mean,
+            std,
+            seeds: rates.len(),
+        }
+    }
+}
+
+/// Table II: one causal-transformer condition (PVR, augmentation, chunk
+/// execution), its success per task and averaged over tasks, over seeds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TransformerRow {
+    pub pvr: String,
+    pub augmentation: Augmentation,
+    pub chunk_execution: Option<String>,
+    pub per_task: BTreeMap<String, Spread>,
+    /// Per seed, the mean over the tasks it was evaluated on; then over seeds.
+    pub average: Spread,
+}
+
+/// Table II from the evaluation rows of the causal-transformer runs.
+pub fn transformer_table(eval: &[EpisodeRow]) -> Result<Vec<TransformerRow>> {
+    let rows: Vec<EpisodeRow> = eval.iter().filter(|r| r.policy == "ct").cloned().collect();
+    let summary = crate::evaluation::summarize(&rows)?;
+    type Condition = (String, String, Option<String>);
+    // Per condition, per seed: task → success rate.
+    let mut conditions: BTreeMap<Condition, BTreeMap<u64, BTreeMap<String, f64>>> = BTreeMap::new();
+    for run in &summary.runs {
+        let key = (
+            run.pvr.clone(),
+            run.augmentation.clone(),
+            run.chunk_execution.clone(),
+        );
+        conditions
+            .entry(key)
+            .or_default()
+            .entry(run.seed)
+            .or_default()
+            .insert(run.task.clone(), run.success_rate);
+    }
+    conditions
+        .into_iter()
+        .map(|((pvr, augmentation, chunk_execution), seeds)| {
+            let tasks: BTreeSet<&String> = seeds.values().flat_map(|t| t.keys()).collect();
+            let per_task = tasks
+                .into_iter()
+                .map(|task| {
+                    let rates: Vec<f64> = seeds
+                        .values()
+                        .filter_map(|t| t.get(task))
+                        .copied()
+                        .collect();
+                    (task.clone(), Spread::of(&rates))
+                })
+                .collect();
+            let averages: Vec<f64> = seeds
+                .values()
+                .map(|tasks| crate::stats::mean(&tasks.values().copied().collect::<Vec<_>>()))
+                .collect();
+            Ok(TransformerRow {
+                pvr,
+                augmentation: <Augmentation as clap::ValueEnum>::from_str(&augmentation, false)
+                    .map_err(|_| {
+                        Error::InvalidArgument(format!("unknown augmentation {augmentation:?}"))
+                    })?,
+                chunk_execution,
+                per_task,
+                average: Spread::of(&averages),
+            })
+        })
+        .collect()
+}
+
 /// One row of a Fig. 5 summary: a task (over PVRs) or a PVR (over tasks).
 #[derive(Clone, Debug)]
 pub struct SummaryRow {
@@ -473,6 +563,62 @@ pub fn pca(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// One evaluation episode of a transformer run on `task`.
+    fn ct_row(
+        augmentation: &str,
+        seed: u64,
+        task: &str,
+        episode_seed: u64,
+        success: bool,
+    ) -> EpisodeRow {
+        EpisodeRow {
+            run: format!("runs/r3m/a+b/ct-{augmentation}/seed{seed}"),
+            policy_sha256: format!("sha{seed}{augmentation}"),
+            pvr: "r3m".into(),
+            task: task.into(),
+            augmentation: augmentation.into(),
+            seed,
+            policy: "ct".into(),
+            chunk_execution: Some("receding".into()),
+            episode_seed,
+            success,
+            steps: 10,
+            first_success_step: success.then_some(9),
+            cache_key_hash: "k".into(),
+            seconds: BTreeMap::new(),
+        }
+    }
+
+    #[test]
+    fn table_ii_is_the_mean_over_seeds_per_task_and_of_the_per_seed_task_means() {
+        // Seed 0: task a 2/2, task b 0/2; seed 1: a 1/2, b 1/2 (TE); MLP rows are left out.
+        let mut rows = Vec::new();
+        for (seed, a, b) in [
+            (0, [true, true], [false, false]),
+            (1, [true, false], [true, false]),
+        ] {
+            for (k, (sa, sb)) in a.iter().zip(b).enumerate() {
+                rows.push(ct_row("te", seed, "a", k as u64, *sa));
+                rows.push(ct_row("te", seed, "b", k as u64, sb));
+            }
+        }
+        let mut mlp = ct_row("none", 0, "a", 0, true);
+        (mlp.policy, mlp.chunk_execution) = ("mlp".into(), None);
+        rows.push(mlp);
+        let table = transformer_table(&rows).unwrap();
+        assert_eq!(table.len(), 1);
+        let row = &table[0];
+        assert_eq!(row.augmentation, Augmentation::Te);
+        assert_eq!(row.per_task["a"].mean, 0.75);
+        assert_eq!(row.per_task["b"].mean, 0.25);
+        assert!((row.per_task["a"].std - 0.5f64.sqrt() * 0.5).abs() < 1e-12);
+        // Per seed: (1 + 0) / 2 and (0.5 + 0.5) / 2, so the average is 0.5 with no spread.
+        assert_eq!(
+            (row.average.mean, row.average.std, row.average.seeds),
+            (0.5, 0.0, 2)
+        );
+    }
 
     /// Success of 2 PVRs × 1 task × 3 seeds with none and TE.
     fn grid() -> Success {

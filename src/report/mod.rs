@@ -26,6 +26,8 @@ mod tables;
 use std::path::{Path, PathBuf};
 
 use crate::augment::Augmentation;
+use crate::evaluation::EpisodeRow;
+use crate::policy::PolicyKind;
 use crate::{Error, Result};
 
 pub use analysis::{Comparison, Correlation, Measure, Measures, PcaPanel, Success, SummaryRow};
@@ -88,6 +90,8 @@ pub struct Report {
     pub correlations: Vec<Correlation>,
     pub pca: Vec<PcaPanel>,
     pub pca_episode: Option<EpisodeRef>,
+    /// Table II: the causal-transformer runs (empty when the study has none).
+    pub transformer: Vec<analysis::TransformerRow>,
     /// What is missing or could not be computed, in the order found.
     pub notes: Vec<String>,
 }
@@ -96,11 +100,20 @@ pub struct Report {
 pub fn build(dir: &Path, options: &Options) -> Result<Report> {
     let results = load::load(dir)?;
     let mut notes = results.notes.clone();
-    let success = match &results.eval {
-        Some(eval) if eval.is_empty() => {
+    // The paper's main analyses are of the MLP; the transformer has Table II.
+    let mlp_rows: Option<Vec<EpisodeRow>> = results.eval.as_ref().map(|eval| {
+        eval.iter()
+            .filter(|row| row.policy == PolicyKind::Mlp.to_string())
+            .cloned()
+            .collect()
+    });
+    let transformer = analysis::transformer_table(results.eval.as_deref().unwrap_or(&[]))?;
+    let success = match &mlp_rows {
+        Some(eval) if eval.is_empty() && transformer.is_empty() => {
             notes.push(format!("{} holds no episode", load::EVAL_FILE));
             None
         }
+        Some(eval) if eval.is_empty() => None,
         Some(eval) => Some(analysis::success(eval)?),
         None => None,
     };
@@ -150,6 +163,7 @@ pub fn build(dir: &Path, options: &Options) -> Result<Report> {
         correlations,
         pca,
         pca_episode: options.pca_episode.clone(),
+        transformer,
         notes,
     })
 }

@@ -37,6 +37,14 @@ fn interval(estimate: f64, interval: &Interval) -> String {
     )
 }
 
+/// The paper's Table II: (task, CT, CT + TE) success in percent.
+const PAPER_TABLE_II: [(&str, f64, f64); 4] = [
+    ("peg-insert-side", 42.0, 62.0),
+    ("bin-picking", 80.0, 90.0),
+    ("disassemble", 54.0, 93.0),
+    ("coffee-pull", 96.0, 100.0),
+];
+
 /// Augmentation names as the paper writes them.
 fn name(augmentation: Augmentation) -> String {
     match augmentation {
@@ -63,13 +71,20 @@ impl Report {
         doc.heading(1, "pvrkit report");
         doc.paragraph(format!(
             "Results directory `{}`, reported by pvrkit {}. Provenance and notes on what is \
-             missing are at the end.",
+             missing are at the end. Every place where pvrkit fills in what the paper leaves \
+             open or differs from it (MetaWorld v3, camera, success rule, statistics unit, the \
+             transformer's sizes, …) is listed, with the reason, in `docs/DEVIATIONS.md` of \
+             pvrkit's source tree.",
             self.results.dir.display(),
             crate::VERSION
         ));
 
         doc.heading(2, "Success");
         match &self.success {
+            None if !self.transformer.is_empty() => doc.paragraph(
+                "No MLP run was evaluated, so no success per cell, gains or tests; the causal \
+                 transformer's success is in its own section (Table II).",
+            ),
             None => doc.paragraph(format!(
                 "No evaluation episodes ({} is missing or empty), so no success, gains or \
                  tests.",
@@ -130,6 +145,7 @@ impl Report {
             }
         }
 
+        self.transformer_section(&mut doc);
         self.measures_section(&mut doc, &figure);
         self.augmented_entanglement(&mut doc);
         self.pca_section(&mut doc, &figure);
@@ -142,6 +158,81 @@ impl Report {
             doc.list(self.notes.clone());
         }
         doc
+    }
+
+    /// Table II: the multi-task causal transformer with and without TE.
+    fn transformer_section(&self, doc: &mut Document) {
+        if self.transformer.is_empty() {
+            return;
+        }
+        doc.heading(2, "Causal transformer (Table II)");
+        doc.paragraph(
+            "One causal-transformer policy per (PVR, augmentation, seed), trained on the union \
+             of its tasks' demonstrations and rolled out on each task. A cell is the mean \
+             success over seeds ± its standard deviation, with the number of seeds in \
+             brackets; the average is, per seed, the mean over tasks, then over seeds. The \
+             paper (R3M, four tasks): CT 68.0 %, CT + TE 86.3 % on average.",
+        );
+        let tasks: std::collections::BTreeSet<&String> = self
+            .transformer
+            .iter()
+            .flat_map(|row| row.per_task.keys())
+            .collect();
+        let mut header: Vec<String> = vec!["PVR".into(), "policy".into()];
+        header.extend(tasks.iter().map(|t| t.to_string()));
+        header.push("average".into());
+        let spread = |s: &super::analysis::Spread| {
+            format!(
+                "{:.1} ± {:.1} % ({})",
+                100.0 * s.mean,
+                100.0 * s.std,
+                s.seeds
+            )
+        };
+        let mut rows: Vec<Vec<String>> = self
+            .transformer
+            .iter()
+            .map(|row| {
+                let mut policy = match row.augmentation {
+                    Augmentation::None => "CT".to_string(),
+                    other => format!("CT + {}", name(other)),
+                };
+                if let Some(mode) = &row.chunk_execution {
+                    policy.push_str(&format!(" ({mode})"));
+                }
+                let mut cells = vec![row.pvr.clone(), policy];
+                cells.extend(
+                    tasks
+                        .iter()
+                        .map(|task| or_dash(row.per_task.get(*task).map(spread))),
+                );
+                cells.push(spread(&row.average));
+                cells
+            })
+            .collect();
+        // The paper's Table II, on the tasks it names.
+        let four: Vec<&str> = PAPER_TABLE_II.iter().map(|(task, _, _)| *task).collect();
+        let same_tasks =
+            tasks.len() == four.len() && tasks.iter().all(|t| four.contains(&t.as_str()));
+        for (label, column, average) in [("CT", 0, 68.0), ("CT + TE", 1, 86.3)] {
+            let mut cells = vec!["the paper (R3M)".to_string(), label.to_string()];
+            cells.extend(tasks.iter().map(|task| {
+                or_dash(
+                    PAPER_TABLE_II
+                        .iter()
+                        .find(|(t, _, _)| t == task)
+                        .map(|row| format!("{:.0} %", [row.1, row.2][column])),
+                )
+            }));
+            cells.push(if same_tasks {
+                format!("{average:.1} %")
+            } else {
+                "–".into()
+            });
+            rows.push(cells);
+        }
+        let header: Vec<&str> = header.iter().map(String::as_str).collect();
+        doc.table(&header, rows);
     }
 
     fn tests(&self, doc: &mut Document) {

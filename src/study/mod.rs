@@ -8,7 +8,8 @@
 //! OUT/archive/ (or [archive] path)              pvrkit record
 //! OUT/cache/<pvr>-<id>/ (or [cache] root)       pvrkit encode
 //! OUT/metrics/<pvr>.json, OUT/probe/<pvr>.json  pvrkit metrics, pvrkit probe
-//! OUT/runs/<pvr>/<task>/<augmentation>/seed<k>/ pvrkit train
+//! OUT/runs/<pvr>/<task>/<augmentation>/seed<k>/ pvrkit train (the MLP)
+//! OUT/runs/<pvr>/<t1+t2…>/ct-<augmentation>/seed<k>/  pvrkit train --policy ct ([ct])
 //! OUT/eval/                                     pvrkit evaluate
 //! OUT/report/, OUT/inspect/                     pvrkit report, pvrkit inspect
 //! ```
@@ -24,6 +25,8 @@ pub use work::{DiskState, Progress, Stage, StageStatus, Work, WorkItem};
 
 use crate::augment::Augmentation;
 use crate::defaults;
+use crate::policy::train::{task_set_name, BcRequest, Hyperparameters, TaskConditioning};
+use crate::policy::{ChunkExecution, PolicyKind, TransformerShape};
 use crate::{Error, Result};
 
 /// A parsed study file; relative paths in it are resolved against the
@@ -39,6 +42,8 @@ pub struct Study {
     pub cache: CacheSettings,
     pub pvrs: Vec<PvrSettings>,
     pub train: TrainSettings,
+    /// The causal-transformer runs (Table II), if any.
+    pub ct: Option<TransformerSettings>,
     pub probe: ProbeSettings,
     pub evaluate: EvaluateSettings,
     pub inspect: InspectSettings,
@@ -102,6 +107,52 @@ pub struct TrainSettings {
     pub lr: f32,
 }
 
+/// `[ct]`: one multi-task causal transformer per (PVR, augmentation, seed),
+/// trained on the union of the task set's demos and evaluated on each task.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TransformerSettings {
+    /// The PVRs (ids of `[[pvr]]` entries) [default: all of them].
+    pub pvrs: Option<Vec<String>>,
+    /// The task set [default: the archive's tasks].
+    pub tasks: Option<Vec<String>>,
+    #[serde(default = "default_ct_augmentations")]
+    pub augmentations: Vec<Augmentation>,
+    #[serde(default = "default_seeds")]
+    pub seeds: u64,
+    #[serde(default = "default_ct_steps")]
+    pub steps: usize,
+    #[serde(default = "default_batch")]
+    pub batch: usize,
+    #[serde(default = "default_lr")]
+    pub lr: f32,
+    #[serde(default)]
+    pub task_conditioning: TaskConditioning,
+    #[serde(default)]
+    pub chunk_execution: ChunkExecution,
+    /// The network's sizes [default: TransformerShape::paper()].
+    pub context: Option<usize>,
+    pub chunk: Option<usize>,
+    pub width: Option<usize>,
+    pub heads: Option<usize>,
+    pub mlp_ratio: Option<usize>,
+    pub dropout: Option<f32>,
+}
+
+impl TransformerSettings {
+    pub fn shape(&self) -> TransformerShape {
+        let paper = TransformerShape::paper();
+        TransformerShape {
+            context: self.context.unwrap_or(paper.context),
+            chunk: self.chunk.unwrap_or(paper.chunk),
+            width: self.width.unwrap_or(paper.width),
+            heads: self.heads.unwrap_or(paper.heads),
+            mlp_ratio: self.mlp_ratio.unwrap_or(paper.mlp_ratio),
+            dropout: self.dropout.unwrap_or(paper.dropout),
+        }
+    }
+}
+
 #[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ProbeSettings {
@@ -128,6 +179,12 @@ pub struct InspectSettings {
 }
 
 // The study file's defaults are the subcommands' (crate::defaults).
+fn default_ct_augmentations() -> Vec<Augmentation> {
+    vec![Augmentation::None, Augmentation::Te]
+}
+fn default_ct_steps() -> usize {
+    defaults::CT_STEPS
+}
 fn default_train_episodes() -> u32 {
     defaults::TRAIN_EPISODES
 }
@@ -183,6 +240,7 @@ struct StudyFile {
     cache: Option<CacheSettings>,
     pvr: Vec<PvrSettings>,
     train: Option<TrainSettings>,
+    ct: Option<TransformerSettings>,
     probe: Option<ProbeSettings>,
     evaluate: Option<EvaluateSettings>,
     inspect: Option<InspectSettings>,
@@ -261,9 +319,30 @@ impl Study {
         let train = parsed
             .train
             .unwrap_or_else(|| toml::from_str("").expect("every [train] field has a default"));
-        if train.seeds == 0 || train.augmentations.is_empty() {
+        if train.seeds == 0 {
+            return Err(bad("[train] needs at least one seed".into()));
+        }
+        if let Some(ct) = &parsed.ct {
+            let tasks = ct.tasks.as_ref().unwrap_or(&archive.tasks);
+            if let Some(task) = tasks.iter().find(|t| !archive.tasks.contains(t)) {
+                return Err(bad(format!(
+                    "[ct] task {task:?} is not among [archive] tasks ({})",
+                    archive.tasks.join(", ")
+                )));
+            }
+            if let Some(pvr) = ct.pvrs.iter().flatten().find(|id| !seen.contains(*id)) {
+                return Err(bad(format!("[ct] PVR {pvr:?} has no [[pvr]] entry")));
+            }
+            if ct.seeds == 0 || ct.augmentations.is_empty() || tasks.is_empty() {
+                return Err(bad(
+                    "[ct] needs at least one seed, one augmentation and one task".into(),
+                ));
+            }
+            ct.shape().check().map_err(|e| bad(format!("[ct] {e}")))?;
+        }
+        if train.augmentations.is_empty() && parsed.ct.is_none() {
             return Err(bad(
-                "[train] needs at least one seed and one augmentation".into()
+                "[train] augmentations is empty and there is no [ct]: nothing to train".into(),
             ));
         }
         Ok(Study {
@@ -275,6 +354,7 @@ impl Study {
             cache,
             pvrs,
             train,
+            ct: parsed.ct,
             probe: parsed
                 .probe
                 .unwrap_or_else(|| toml::from_str("").expect("defaults")),
@@ -381,7 +461,8 @@ impl Study {
         self.out.join("inspect")
     }
 
-    /// Every training cell: (PVR, task, augmentation, seed).
+    /// Every training cell: (PVR, task, augmentation, seed) of the MLP, then
+    /// (PVR, task set, augmentation, seed) of the causal transformer.
     pub fn train_cells(&self) -> Vec<TrainCell> {
         let mut cells = Vec::new();
         for pvr in &self.pvrs {
@@ -393,6 +474,25 @@ impl Study {
                             task: task.clone(),
                             augmentation,
                             seed,
+                            policy: PolicyKind::Mlp,
+                        });
+                    }
+                }
+            }
+        }
+        if let Some(ct) = &self.ct {
+            for pvr in &self.pvrs {
+                if ct.pvrs.as_ref().is_some_and(|ids| !ids.contains(&pvr.id)) {
+                    continue;
+                }
+                for &augmentation in &ct.augmentations {
+                    for seed in 0..ct.seeds {
+                        cells.push(TrainCell {
+                            pvr: pvr.id.clone(),
+                            task: task_set_name(&self.ct_tasks()),
+                            augmentation,
+                            seed,
+                            policy: PolicyKind::Ct,
                         });
                     }
                 }
@@ -401,14 +501,68 @@ impl Study {
         cells
     }
 
+    /// The task set of the `[ct]` runs, sorted.
+    fn ct_tasks(&self) -> Vec<String> {
+        let mut tasks = self
+            .ct
+            .as_ref()
+            .and_then(|ct| ct.tasks.clone())
+            .unwrap_or_else(|| self.archive.tasks.clone());
+        tasks.sort();
+        tasks.dedup();
+        tasks
+    }
+
+    /// What `pvrkit train` is asked for to make the cell's run.
+    pub fn train_request(&self, cell: &TrainCell) -> BcRequest {
+        let (tasks, hyperparameters, conditioning) = match (cell.policy, &self.ct) {
+            (PolicyKind::Ct, Some(ct)) => (
+                self.ct_tasks(),
+                Hyperparameters {
+                    steps: ct.steps,
+                    batch: ct.batch,
+                    lr: ct.lr,
+                    transformer: Some(ct.shape()),
+                    ..Hyperparameters::transformer()
+                },
+                ct.task_conditioning,
+            ),
+            _ => (
+                vec![cell.task.clone()],
+                Hyperparameters {
+                    steps: self.train.steps,
+                    batch: self.train.batch,
+                    lr: self.train.lr,
+                    ..Hyperparameters::paper()
+                },
+                TaskConditioning::None,
+            ),
+        };
+        BcRequest {
+            tasks,
+            policy: cell.policy,
+            task_conditioning: conditioning,
+            seeds: vec![cell.seed],
+            hyperparameters,
+            // The CT trains with candle (on the CPU here); the MLP on its fused path.
+            engine: match cell.policy {
+                PolicyKind::Mlp => crate::policy::Engine::FusedCpu,
+                PolicyKind::Ct => crate::policy::Engine::CandleCpu,
+            },
+            ..BcRequest::new(&cell.task, cell.augmentation, self.runs_dir())
+        }
+    }
+
+    /// How the cell's runs execute their action chunks when evaluated.
+    pub fn chunk_execution(&self) -> ChunkExecution {
+        self.ct
+            .as_ref()
+            .map(|ct| ct.chunk_execution)
+            .unwrap_or_default()
+    }
+
     pub fn run_dir(&self, cell: &TrainCell) -> PathBuf {
-        crate::policy::train::run_dir(
-            &self.runs_dir(),
-            &cell.pvr,
-            &cell.task,
-            cell.augmentation,
-            cell.seed,
-        )
+        self.train_request(cell).run_dir(&cell.pvr, cell.seed)
     }
 }
 
@@ -577,9 +731,11 @@ impl Study {
 #[derive(Clone, Debug, PartialEq, Eq, Serialize)]
 pub struct TrainCell {
     pub pvr: String,
+    /// The task, or a multi-task policy's task set (`a+b`).
     pub task: String,
     pub augmentation: Augmentation,
     pub seed: u64,
+    pub policy: PolicyKind,
 }
 
 #[cfg(test)]
@@ -627,6 +783,69 @@ mod tests {
         assert_eq!(
             study.run_dir(&cells[1]),
             Path::new("studies/out/small/runs/pixels/drawer-open/none/seed1")
+        );
+    }
+
+    #[test]
+    fn a_ct_section_adds_one_multi_task_transformer_per_pvr_augmentation_and_seed() {
+        // Without r3m, whose weights file (and so cache key) does not exist here.
+        let pixels_only = SMALL
+            .replace("[[pvr]]\n        id = \"r3m\"", "")
+            .replace("weights = \"weights/r3m.pt\"", "");
+        let text = format!(
+            "{pixels_only}\n[ct]\npvrs = [\"pixels\"]\nseeds = 2\nsteps = 50\nwidth = 32\n\
+             chunk_execution = \"open-loop\"\n"
+        );
+        let study = Study::parse(&text, Path::new("studies/small.toml")).unwrap();
+        let cells: Vec<TrainCell> = study
+            .train_cells()
+            .into_iter()
+            .filter(|c| c.policy == PolicyKind::Ct)
+            .collect();
+        // pixels × (none, te) × 2 seeds, each on both tasks at once.
+        assert_eq!(cells.len(), 4);
+        assert!(cells
+            .iter()
+            .all(|c| c.task == "button-press-wall+drawer-open"));
+        assert_eq!(
+            study.run_dir(&cells[3]),
+            Path::new("studies/out/small/runs/pixels/button-press-wall+drawer-open/ct-te/seed1")
+        );
+        let request = study.train_request(&cells[0]);
+        assert_eq!(request.tasks, ["button-press-wall", "drawer-open"]);
+        assert_eq!(request.hyperparameters.steps, 50);
+        assert_eq!(
+            request.hyperparameters.transformer.map(|s| s.width),
+            Some(32)
+        );
+        assert_eq!(study.chunk_execution(), ChunkExecution::OpenLoop);
+        let ids: Vec<String> = study
+            .work_items(&study.locate(false).unwrap(), None)
+            .into_iter()
+            .map(|item| item.id)
+            .filter(|id| id.contains("ct-"))
+            .collect();
+        assert!(
+            ids.contains(&"train/pixels/button-press-wall+drawer-open/ct-none/seed0".to_string())
+        );
+        assert!(
+            ids.contains(&"evaluate/pixels/button-press-wall+drawer-open/ct-te/seed1".to_string())
+        );
+
+        let unknown = text.replace("pvrs = [\"pixels\"]", "pvrs = [\"vip\"]");
+        let error = Study::parse(&unknown, Path::new("s.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("[ct] PVR \"vip\""), "{error}");
+        let task = format!("{text}tasks = [\"shelf-place\"]\n");
+        let error = Study::parse(&task, Path::new("s.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("shelf-place"), "{error}");
+        let none = SMALL.replace("augmentations = [\"none\", \"te\"]", "augmentations = []");
+        assert!(
+            Study::parse(&none, Path::new("s.toml")).is_err(),
+            "nothing to train"
         );
     }
 

@@ -19,7 +19,7 @@ use crate::encode::EncodeRequest;
 use crate::evaluate::EvaluateRequest;
 use crate::inspect::InspectRequest;
 use crate::metrics::{Measured, MetricsRequest};
-use crate::policy::train::{read_run, BcRequest, Hyperparameters};
+use crate::policy::train::{read_run, BcRequest};
 use crate::probe::ProbeRequest;
 use crate::record::RecordRequest;
 use crate::report::ReportRequest;
@@ -174,23 +174,26 @@ pub struct DiskState {
 
 type LogIndex = (
     (u64, Option<std::time::SystemTime>),
-    HashMap<(String, String), HashSet<u64>>,
+    HashMap<(String, String), HashSet<Logged>>,
 );
 
+/// An evaluated episode of a run: its task, chunk execution and episode seed.
+type Logged = (String, Option<String>, u64);
+
 impl DiskState {
-    fn logged_seeds(&self, log: &Path, run: &str, sha256: &str) -> HashSet<u64> {
+    fn logged(&self, log: &Path, run: &str, sha256: &str) -> HashSet<Logged> {
         let stamp = std::fs::metadata(log)
             .map(|m| (m.len(), m.modified().ok()))
             .unwrap_or((0, None));
         let mut logs = self.logs.borrow_mut();
         let stale = logs.get(log).is_none_or(|(seen, _)| *seen != stamp);
         if stale {
-            let mut index: HashMap<(String, String), HashSet<u64>> = HashMap::new();
+            let mut index: HashMap<(String, String), HashSet<Logged>> = HashMap::new();
             for row in evaluation::read_log(log).unwrap_or_default() {
                 index
                     .entry((row.run, row.policy_sha256))
                     .or_default()
-                    .insert(row.episode_seed);
+                    .insert((row.task, row.chunk_execution, row.episode_seed));
             }
             logs.insert(log.to_path_buf(), (stamp, index));
         }
@@ -250,13 +253,7 @@ impl WorkItem {
                 request,
             } => {
                 let done = request.seeds.iter().filter(|&&seed| {
-                    let dir = crate::policy::train::run_dir(
-                        &request.out,
-                        pvr,
-                        &request.task,
-                        request.augmentation,
-                        seed,
-                    );
+                    let dir = request.run_dir(pvr, seed);
                     run_is_current(&dir, cache, request, disk)
                 });
                 Progress {
@@ -269,16 +266,32 @@ impl WorkItem {
                 let seeds = crate::archive::split_seeds(&request.split, request.episodes)
                     .unwrap_or_default();
                 let log = request.out.join(evaluation::LOG_FILE);
-                let mut done = 0;
+                let (mut done, mut total) = (0, 0);
                 for run in &request.runs {
-                    if let Some(sha256) = policy_sha256(run) {
-                        let logged = disk.logged_seeds(&log, &run.display().to_string(), &sha256);
-                        done += seeds.iter().filter(|s| logged.contains(s)).count();
+                    let Some((info, sha256)) = finished_run(run) else {
+                        // Not trained yet: its tasks are in its directory's name (a+b).
+                        let tasks = run
+                            .parent()
+                            .and_then(Path::parent)
+                            .and_then(Path::file_name)
+                            .map_or(1, |name| name.to_string_lossy().split('+').count());
+                        total += tasks * seeds.len();
+                        continue;
+                    };
+                    let logged = disk.logged(&log, &run.display().to_string(), &sha256);
+                    let chunk = (info.policy == crate::policy::PolicyKind::Ct)
+                        .then(|| request.chunk_execution.to_string());
+                    for task in info.task_list() {
+                        total += seeds.len();
+                        done += seeds
+                            .iter()
+                            .filter(|&&seed| logged.contains(&(task.clone(), chunk.clone(), seed)))
+                            .count();
                     }
                 }
                 Progress {
                     done,
-                    total: request.runs.len() * seeds.len(),
+                    total,
                     unit: "episodes",
                 }
             }
@@ -305,22 +318,27 @@ fn run_is_current(dir: &Path, cache: &Path, request: &BcRequest, disk: &DiskStat
         return false;
     };
     dir.join(&info.weights).is_file()
-        && info.task == request.task
+        && info.task == crate::policy::train::task_set_name(&request.task_set())
+        && info.policy == request.policy
+        && info.task_conditioning == request.task_conditioning
         && info.augmentation == request.augmentation
         && info.hyperparameters.without_logging() == request.hyperparameters.without_logging()
         && disk.key_hash(cache).as_deref() == Some(info.cache.key_hash.as_str())
 }
 
-/// The SHA-256 of a run's policy weights (`None`: no finished run there).
-fn policy_sha256(run: &Path) -> Option<String> {
+/// A finished run's description and the SHA-256 of its policy weights.
+fn finished_run(run: &Path) -> Option<(crate::policy::RunInfo, String)> {
     let info = read_run(run).ok()?;
-    crate::digest::file_sha256(&run.join(&info.weights)).ok()
+    let sha256 = crate::digest::file_sha256(&run.join(&info.weights)).ok()?;
+    Some((info, sha256))
 }
 
 impl BcRequest {
     /// Whether `other` is this request with other seeds.
     fn same_but_seeds(&self, other: &BcRequest) -> bool {
-        self.task == other.task
+        self.task_set() == other.task_set()
+            && self.policy == other.policy
+            && self.task_conditioning == other.task_conditioning
             && self.augmentation == other.augmentation
             && self.hyperparameters == other.hyperparameters
             && self.out == other.out
@@ -447,21 +465,11 @@ impl Study {
             });
         }
 
-        let hyperparameters = Hyperparameters {
-            steps: self.train.steps,
-            batch: self.train.batch,
-            lr: self.train.lr,
-            ..Hyperparameters::paper()
-        };
         let cells = self.train_cells();
         for cell in &cells {
-            let request = BcRequest {
-                seeds: vec![cell.seed],
-                hyperparameters: hyperparameters.clone(),
-                ..BcRequest::new(&cell.task, cell.augmentation, self.runs_dir())
-            };
+            let request = self.train_request(cell);
             items.push(WorkItem {
-                id: train_id(cell),
+                id: self.train_id(cell),
                 stage: Stage::Train,
                 group: cell.pvr.clone(),
                 needs: encoded(&cell.pvr),
@@ -485,17 +493,19 @@ impl Study {
             workers,
             weights: weights.clone(),
             tables,
+            chunk_execution: self.chunk_execution(),
             ..EvaluateRequest::new(runs, self.eval_dir())
         };
         let mut evaluated = Vec::new();
         for cell in &cells {
-            let id = format!("evaluate/{}", train_id(cell).trim_start_matches("train/"));
+            let train_id = self.train_id(cell);
+            let id = format!("evaluate/{}", train_id.trim_start_matches("train/"));
             evaluated.push(id.clone());
             items.push(WorkItem {
                 id,
                 stage: Stage::Evaluate,
                 group: cell.pvr.clone(),
-                needs: vec![train_id(cell)],
+                needs: vec![train_id],
                 inputs: vec![self.run_dir(cell)],
                 outputs: vec![self.eval_dir().join(evaluation::LOG_FILE)],
                 work: Work::Evaluate(evaluation(vec![self.run_dir(cell)], false)),
@@ -633,11 +643,17 @@ impl Study {
     }
 }
 
-fn train_id(cell: &super::TrainCell) -> String {
-    format!(
-        "train/{}/{}/{}/seed{}",
-        cell.pvr, cell.task, cell.augmentation, cell.seed
-    )
+impl Study {
+    /// `train/<the run directory under OUT/runs>`, e.g. `train/pixels/drawer-open/te/seed0`.
+    fn train_id(&self, cell: &super::TrainCell) -> String {
+        let dir = self.run_dir(cell);
+        let relative = dir.strip_prefix(self.runs_dir()).unwrap_or(&dir);
+        let parts: Vec<String> = relative
+            .components()
+            .map(|c| c.as_os_str().to_string_lossy().into_owned())
+            .collect();
+        format!("train/{}", parts.join("/"))
+    }
 }
 
 /// How far one status row (a stage's items of one group) has come.

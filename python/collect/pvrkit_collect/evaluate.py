@@ -65,9 +65,15 @@ class RunSpec:
     policy_sha256: str
     weights: str | None
     pvr: str
+    #: The task rolled out (a multi-task run has one spec per task).
     task: str
+    #: The run's task, or its task set's name (a+b).
+    task_set: str
     augmentation: str
     seed: int
+    #: The policy type (mlp, ct) and how a transformer executes its chunks (None: the MLP).
+    policy: str
+    chunk_execution: str | None
     cache_key_hash: str
     camera: str
     image_size: int
@@ -84,12 +90,17 @@ class EpisodeJob:
 
     def describe(self) -> str:
         """How the pool's messages name the job."""
-        return f"{self.run.run} on episode seed {self.episode_seed}"
+        return f"{self.run.run} on {self.run.task}, episode seed {self.episode_seed}"
 
 
-def read_log(path: Path) -> set[tuple[str, str, int]]:
-    """The (run, policy_sha256, episode_seed) already evaluated. A last line cut
-    off by a crash is dropped from the file, so appends continue cleanly."""
+def done_key(run: str, policy_sha256: str, task: str, chunk_execution: str | None, episode_seed: int) -> tuple:
+    """What identifies an evaluated episode in the log."""
+    return (run, policy_sha256, task, chunk_execution, int(episode_seed))
+
+
+def read_log(path: Path) -> set[tuple]:
+    """The episodes already evaluated (`done_key`). A last line cut off by a
+    crash is dropped from the file, so appends continue cleanly."""
     if not path.exists():
         return set()
     text = path.read_bytes()
@@ -101,7 +112,7 @@ def read_log(path: Path) -> set[tuple[str, str, int]]:
     for number, line in enumerate(complete.decode().splitlines(), start=1):
         try:
             row = json.loads(line)
-            done.add((row["run"], row["policy_sha256"], int(row["episode_seed"])))
+            done.add(done_key(row["run"], row["policy_sha256"], row["task"], row.get("chunk_execution"), row["episode_seed"]))
         except (ValueError, KeyError) as error:
             raise UsageError(f"{path}: line {number} is not an evaluation row ({error}); move the file away to start over") from None
     return done
@@ -135,7 +146,7 @@ def run(args) -> int:
         EpisodeJob(run, seed, rollout_path(args.record, run, seed) if args.record else None)
         for run in runs
         for seed in seeds
-        if (run.run, run.policy_sha256, seed) not in done
+        if done_key(run.run, run.policy_sha256, run.task, run.chunk_execution, seed) not in done
     ]
     skipped = len(runs) * len(seeds) - len(jobs)
     if skipped:
@@ -195,8 +206,10 @@ def evaluation_environment(workers: int) -> dict[str, str]:
 
 def rollout_path(record: Path, run: RunSpec, seed: int) -> Path:
     """Each run's rollouts form an archive of their own (data/README.md):
-    `<record>/<pvr>/<task>/<augmentation>/seed<k>/<task>/test/<episode seed>.mcap`."""
-    root = record / run.pvr / run.task / run.augmentation / f"seed{run.seed}"
+    `<record>/<pvr>/<task or task set>/<augmentation>/seed<k>/<task>/test/<episode seed>.mcap`
+    (a transformer's: `.../ct-<augmentation>-<chunk execution>/...`)."""
+    condition = run.augmentation if run.policy == "mlp" else f"{run.policy}-{run.augmentation}-{run.chunk_execution}"
+    root = record / run.pvr / run.task_set / condition / f"seed{run.seed}"
     return episode_path(root, run.task, "test", seed)
 
 
@@ -220,12 +233,13 @@ def worker_teardown(state: WorkerState) -> None:
 def policy_for(state: WorkerState, spec: RunSpec):
     import pvrkit
 
-    policy = state.policies.get(spec.run)
+    key = (spec.run, spec.chunk_execution)
+    policy = state.policies.get(key)
     if policy is None:
         if len(state.policies) >= POLICIES_KEPT:
             state.policies.pop(next(iter(state.policies)))
-        policy = pvrkit.Policy.load(spec.run, spec.weights)
-        state.policies[spec.run] = policy
+        policy = pvrkit.Policy.load(spec.run, spec.weights, spec.chunk_execution)
+        state.policies[key] = policy
     return policy
 
 
@@ -242,7 +256,7 @@ def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
         rig = CameraRig(env, [spec.camera], viewer)
         encoder = StepEncoder(state.schemas, spec.image_size) if job.record_path else None
         recorded: list[tuple[int, list[bytes], bytes]] = []  # as the recorder keeps them
-        policy.reset()
+        policy.reset(spec.task)
         now = time.perf_counter()
         timings["setup"] += now - clock
         clock = now
@@ -293,6 +307,8 @@ def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
         "task": spec.task,
         "augmentation": spec.augmentation,
         "seed": spec.seed,
+        "policy": spec.policy,
+        "chunk_execution": spec.chunk_execution,
         "episode_seed": job.episode_seed,
         "success": first_success is not None,
         "steps": steps,
