@@ -1,6 +1,7 @@
 //! The Rust side of bench/ct_bench.py: training windows/s of the causal
 //! transformer policy at the paper's sizes (context 12, chunk 12, width 256,
-//! 4 heads, batch 128 windows) through pvrkit's own training loop, and the
+//! 4 heads, batch 128 windows) through pvrkit's own training loop (the CPU
+//! fast path, `transformer_fused`), and the
 //! latency of one `act` (a full window, no encoder).
 //!
 //! ct_bench --inputs INPUTS.f32 --actions ACTIONS.f32 --episode-length N --steps S --threads T
@@ -13,7 +14,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use pvrkit::policy::engine::run_steps;
-use pvrkit::policy::transformer::{chunk_targets, TransformerConfig, TransformerLearner};
+use pvrkit::policy::transformer::{chunk_targets, FusedLearner, TransformerConfig};
 use pvrkit::policy::{
     CausalTransformer, Dataset, OutputActivation, Policy, Sampling, TrainConfig, TransformerShape,
 };
@@ -58,8 +59,10 @@ fn main() -> anyhow::Result<()> {
         .collect();
     let shape = TransformerShape::paper();
     let targets = chunk_targets(&actions, 4, &episodes, shape.chunk);
-    let data =
-        Dataset::new(&inputs, input_dim, &targets, shape.chunk * 5)?.with_episodes(&episodes)?;
+    // As `pvrkit train` does once per run, before its steps.
+    let standardised = pvrkit::policy::transformer_fused::standardise(&inputs, input_dim);
+    let data = Dataset::new(&standardised, input_dim, &targets, shape.chunk * 5)?
+        .with_episodes(&episodes)?;
     let config = TransformerConfig {
         input_dim,
         action_dim: 4,
@@ -77,7 +80,7 @@ fn main() -> anyhow::Result<()> {
         transformer: Some(shape),
     };
     let initial = CausalTransformer::seeded(config, 0)?;
-    let learner = TransformerLearner::new(&initial, train.lr, 0, &candle_core::Device::Cpu)?;
+    let learner = FusedLearner::new(&initial, train.lr, 0, threads).on_standardised_inputs();
     let started = Mutex::new(None);
     let observer = |_: usize, step: usize, _: f32| {
         if step == WARMUP {

@@ -87,7 +87,11 @@ fn a_multi_task_transformer_trains_into_its_own_run_directory_deterministically(
         ),
         (Some(32), Some(6), Some(4))
     );
-    assert_eq!(info["engine"], "candle-cpu");
+    assert!(
+        info.get("engine").is_none(),
+        "the fused CPU path: {}",
+        info["engine"]
+    );
     // 3072 pixels + 4 proprio + 64 TE.
     assert_eq!(info["input"]["input_dim"], 3072 + 4 + 64);
     assert_eq!(

@@ -66,8 +66,8 @@ pub struct TrainArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Where to train: the CPU (the fused fast path, bit for bit the same for a
-    /// seed) or a CUDA GPU (candle; agrees with the CPU to rounding). The CT
-    /// trains with candle on either.
+    /// seed) or a CUDA GPU (candle; agrees with the CPU to rounding). Both
+    /// policy types have a fused CPU path and a candle one.
     #[arg(long, value_enum, default_value_t = DeviceRequest::Auto)]
     pub device: DeviceRequest,
     #[command(flatten)]
@@ -153,15 +153,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
         (_, Some(shape)) => Some(shape),
         (_, None) => defaults.transformer,
     };
-    let engine = match (args.policy, args.device) {
-        // The fused fast path is the MLP's; the CT trains with candle on the CPU.
-        (PolicyKind::Ct, DeviceRequest::Cpu) => Engine::CandleCpu,
-        (PolicyKind::Ct, device) => match Engine::for_device(device)? {
-            Engine::FusedCpu => Engine::CandleCpu,
-            engine => engine,
-        },
-        (PolicyKind::Mlp, device) => Engine::for_device(device)?,
-    };
+    let engine = Engine::for_device(args.device)?;
     let request = BcRequest {
         tasks: args.task,
         policy: args.policy,

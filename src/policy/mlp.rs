@@ -405,7 +405,7 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
 /// `dst[m×n] (+)= op(a)[m×k] · op(b)[k×n]`, every buffer row-major; `a_t`
 /// means `a` is stored `k×m` (use its transpose), `b_t` that `b` is `n×k`.
 #[allow(clippy::too_many_arguments)]
-fn matmul(
+pub(super) fn matmul(
     m: usize,
     n: usize,
     k: usize,
@@ -575,7 +575,7 @@ impl Adam {
         }
     }
 
-    fn update(&mut self, params: &mut [f32], grads: &[f32], threads: usize) {
+    pub(super) fn update(&mut self, params: &mut [f32], grads: &[f32], threads: usize) {
         self.step += 1;
         let bias1 = 1.0 - self.beta1.powi(self.step);
         let bias2_sqrt = (1.0 - self.beta2.powi(self.step)).sqrt();
@@ -918,7 +918,7 @@ fn first_layer_block(
 /// element-wise code and fixed-order sums run here (no contraction into FMA,
 /// no reassociation), so the bits are the same on every CPU.
 #[inline(always)]
-fn simd<R>(kernel: impl FnOnce() -> R) -> R {
+pub(super) fn simd<R>(kernel: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f,avx512vl,avx2")]
@@ -938,7 +938,7 @@ fn simd<R>(kernel: impl FnOnce() -> R) -> R {
 /// A sum in 16 interleaved lanes, then the lanes in order: a fixed order
 /// (deterministic) that vectorises, unlike a plain left-to-right sum.
 #[inline(always)]
-fn lane_sum(values: impl Iterator<Item = f32>) -> f32 {
+pub(super) fn lane_sum(values: impl Iterator<Item = f32>) -> f32 {
     let mut lanes = [0.0f32; 16];
     for (i, v) in values.enumerate() {
         lanes[i % 16] += v;

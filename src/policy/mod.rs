@@ -13,7 +13,10 @@
 //!   windows of consecutive steps, one seed or several side by side,
 //!   deterministic for a seed.
 //! - [`transformer`]: the causal transformer (CT) over windows of steps,
-//!   predicting action chunks, in candle; acting with a rolling window.
+//!   predicting action chunks; acting with a rolling window.
+//! - [`transformer_fused`]: its forward and backward passes on flat buffers,
+//!   the CPU fast path; [`candle_transformer`]: the same network on candle's
+//!   autograd (the GPU path).
 //! - [`act`]: a trained policy acting from camera frames (encoder included).
 //! - [`train`]: behaviour cloning from the feature cache (`pvrkit train`):
 //!   the policy inputs, run directories, `run.json`, and a trained policy
@@ -21,10 +24,12 @@
 
 pub mod act;
 pub mod candle_mlp;
+pub mod candle_transformer;
 pub mod engine;
 pub mod mlp;
 pub mod train;
 pub mod transformer;
+pub mod transformer_fused;
 
 use std::collections::HashMap;
 use std::path::Path;

@@ -39,23 +39,23 @@ use std::ops::Range;
 use std::path::Path;
 use std::time::Instant;
 
-use candle_core::{Device, Module, Tensor, Var, D};
-use candle_nn::{Linear, Optimizer, ParamsAdamW};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
+use super::candle_transformer::CandleTransformer;
 use super::engine::{run_steps, Batch, Dataset, Observer, TrainConfig};
-use super::mlp::{bad_weights, with_sorted_header, LAYER_NORM_EPS};
+use super::mlp::{bad_weights, with_sorted_header};
+use super::transformer_fused::{
+    self, Activations, DropoutMasks, Folded, FusedTrainer, Inputs, Offsets,
+};
 use super::{Engine, Learner, Policy, PolicyKind, TrainedPolicy};
 use crate::cache::ACTION_DIM;
 use crate::{defaults, Error, Result};
 
 /// The header entry of a weights file that holds the architecture.
 pub const CONFIG_METADATA_KEY: &str = "pvrkit.transformer";
-
-/// An additive attention bias that no real score overcomes (exp underflows to 0).
-const MASKED: f32 = -1e9;
 
 /// What the paper leaves unstated about the CT, with pvrkit's choices as
 /// defaults (src/defaults.rs; docs/DEVIATIONS.md).
@@ -134,7 +134,7 @@ impl TransformerConfig {
         self.shape.check()
     }
 
-    fn head_outputs(&self) -> usize {
+    pub(super) fn head_outputs(&self) -> usize {
         self.shape.chunk * self.action_dim
     }
 
@@ -211,8 +211,11 @@ impl std::fmt::Display for ChunkExecution {
 #[derive(Clone, Debug)]
 pub struct CausalTransformer {
     config: TransformerConfig,
-    /// Every parameter (CPU), in `parameter_shapes` order.
-    parameters: Vec<(String, Tensor)>,
+    offsets: Offsets,
+    /// Every parameter, flat, in `parameter_shapes` order.
+    params: Vec<f32>,
+    /// The embedding as the forward pass uses it (computed once: acting does not change it).
+    folded: Folded,
     execution: ChunkExecution,
     acting: ActingState,
 }
@@ -228,6 +231,8 @@ struct ActingState {
     /// first, each with the step it was predicted at.
     chunks: VecDeque<(usize, Vec<f32>)>,
     step: usize,
+    /// The forward pass's buffers, kept from step to step.
+    scratch: Activations,
 }
 
 impl CausalTransformer {
@@ -270,7 +275,7 @@ impl CausalTransformer {
             .into_iter()
             .map(|(name, shape, values)| (name, (shape, values)))
             .collect();
-        let mut parameters = Vec::new();
+        let mut params = Vec::new();
         for (name, shape) in config.parameter_shapes() {
             let (got, values) = given.remove(&name).ok_or_else(|| {
                 Error::InvalidArgument(format!("the transformer's {name} is missing"))
@@ -281,37 +286,50 @@ impl CausalTransformer {
                     values.len()
                 )));
             }
-            let tensor = Tensor::from_vec(values, shape.as_slice(), &Device::Cpu)
-                .map_err(|e| model_error(&format!("building {name}"), e))?;
-            parameters.push((name, tensor));
+            params.extend(values);
         }
         if let Some(extra) = given.keys().next() {
             return Err(Error::InvalidArgument(format!(
                 "the transformer has no parameter {extra}"
             )));
         }
-        Ok(CausalTransformer {
+        Ok(Self::from_flat(config, params))
+    }
+
+    /// A network of flat parameters in `parameter_shapes` order (checked length).
+    pub(super) fn from_flat(config: TransformerConfig, params: Vec<f32>) -> Self {
+        let offsets = Offsets::new(&config);
+        debug_assert_eq!(params.len(), offsets.total);
+        CausalTransformer {
+            folded: Folded::new(&config, &offsets, &params),
             config,
-            parameters,
+            offsets,
+            params,
             execution: ChunkExecution::default(),
             acting: ActingState::default(),
-        })
+        }
+    }
+
+    /// The flat parameters, in `parameter_shapes` order.
+    pub fn params(&self) -> &[f32] {
+        &self.params
     }
 
     pub fn config(&self) -> &TransformerConfig {
         &self.config
     }
 
-    /// Every parameter's name and values.
-    pub fn parameter_values(&self) -> Result<Vec<(String, Vec<f32>)>> {
-        self.parameters
-            .iter()
-            .map(|(name, tensor)| {
-                let values = tensor
-                    .flatten_all()
-                    .and_then(|t| t.to_vec1::<f32>())
-                    .map_err(|e| model_error(&format!("reading {name}"), e))?;
-                Ok((name.clone(), values))
+    /// Every parameter's name, shape and values.
+    pub fn parameter_values(&self) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        let mut next = 0;
+        self.config
+            .parameter_shapes()
+            .into_iter()
+            .map(|(name, shape)| {
+                let n: usize = shape.iter().product();
+                next += n;
+                let values = self.params[next - n..next].to_vec();
+                (name, shape, values)
             })
             .collect()
     }
@@ -320,16 +338,25 @@ impl CausalTransformer {
     /// inputs (`samples × context × input_dim`) and their step mask
     /// (`samples × context`, padding first), without dropout.
     pub fn predict(&self, inputs: &[f32], mask: &[f32]) -> Result<Vec<f32>> {
-        let samples = window_count(&self.config, inputs, mask)?;
-        (|| {
-            let x = windows_tensor(&self.config, inputs, samples, &Device::Cpu)?;
-            let bias = attention_bias(mask, samples, self.config.shape.context, &Device::Cpu)?;
-            let lookup = |name: &str| lookup(&self.parameters, name);
-            forward(&self.config, &lookup, &x, &bias, None)?
-                .flatten_all()?
-                .to_vec1::<f32>()
-        })()
-        .map_err(|e| model_error("forward pass", e))
+        let mut scratch = Activations::default();
+        self.predict_into(inputs, mask, &mut scratch)?;
+        Ok(scratch.output)
+    }
+
+    fn predict_into(&self, inputs: &[f32], mask: &[f32], scratch: &mut Activations) -> Result<()> {
+        window_count(&self.config, inputs, mask)?;
+        transformer_fused::forward(
+            &self.config,
+            &self.offsets,
+            &self.params,
+            &self.folded,
+            Inputs::Raw(inputs),
+            mask,
+            None,
+            scratch,
+            1,
+        );
+        Ok(())
     }
 
     /// Writes the weights as safetensors (the state-dict names), the
@@ -339,13 +366,12 @@ impl CausalTransformer {
         let config = serde_json::to_string(&self.config)
             .map_err(|e| Error::InvalidArgument(e.to_string()))?;
         info.insert(CONFIG_METADATA_KEY.to_string(), config);
-        let values = self.parameter_values()?;
-        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = values
+        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = self
+            .parameter_values()
             .into_iter()
-            .zip(&self.parameters)
-            .map(|((name, values), (_, tensor))| {
+            .map(|(name, shape, values)| {
                 let bytes = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-                (name, tensor.dims().to_vec(), bytes)
+                (name, shape, bytes)
             })
             .collect();
         let views = bytes
@@ -404,7 +430,7 @@ impl CausalTransformer {
     }
 
     /// The chunk (`chunk × action_dim`) predicted at the newest step of the window.
-    fn plan_chunk(&self) -> Result<Vec<f32>> {
+    fn plan_chunk(&mut self) -> Result<Vec<f32>> {
         let (w, d) = (self.config.shape.context, self.config.input_dim);
         let pad = w - self.acting.window.len();
         let mut inputs = vec![0.0f32; w * d];
@@ -413,9 +439,12 @@ impl CausalTransformer {
             inputs[(pad + slot) * d..(pad + slot + 1) * d].copy_from_slice(row);
             mask[pad + slot] = 1.0;
         }
-        let out = self.predict(&inputs, &mask)?;
+        let mut scratch = std::mem::take(&mut self.acting.scratch);
+        let outcome = self.predict_into(&inputs, &mask, &mut scratch);
         let per_position = self.config.head_outputs();
-        Ok(out[(w - 1) * per_position..].to_vec())
+        let chunk = scratch.output[(w - 1) * per_position..].to_vec();
+        self.acting.scratch = scratch;
+        outcome.map(|()| chunk)
     }
 
     fn action_of(chunk: &[f32], k: usize) -> [f32; ACTION_DIM] {
@@ -443,7 +472,11 @@ impl Policy for CausalTransformer {
     }
 
     fn reset(&mut self) {
-        self.acting = ActingState::default();
+        let scratch = std::mem::take(&mut self.acting.scratch);
+        self.acting = ActingState {
+            scratch,
+            ..ActingState::default()
+        };
     }
 
     fn chunk_execution(&self) -> Option<ChunkExecution> {
@@ -520,87 +553,32 @@ impl Policy for CausalTransformer {
     }
 }
 
-/// The forward pass shared by acting and training: `x` is `samples × context ×
-/// input_dim`, `bias` the additive attention mask (`samples × 1 × context ×
-/// context`); returns `samples × context × (chunk · action_dim)`. `dropout`:
-/// a mask for each residual branch (training only).
-fn forward(
-    config: &TransformerConfig,
-    p: &dyn Fn(&str) -> candle_core::Result<Tensor>,
-    x: &Tensor,
-    bias: &Tensor,
-    dropout: Option<(&Tensor, &Tensor)>,
-) -> candle_core::Result<Tensor> {
-    let linear = |name: &str| -> candle_core::Result<Linear> {
-        Ok(Linear::new(
-            p(&format!("{name}.weight"))?,
-            Some(p(&format!("{name}.bias"))?),
-        ))
-    };
-    let norm = |name: &str, h: &Tensor| {
-        // Not candle_nn::LayerNorm: its fused op has no backward pass.
-        candle_nn::ops::layer_norm_slow(
-            h,
-            &p(&format!("{name}.weight"))?,
-            &p(&format!("{name}.bias"))?,
-            LAYER_NORM_EPS,
-        )
-    };
-    let (samples, window, _) = x.dims3()?;
-    let (e, heads) = (config.shape.width, config.shape.heads);
-    let head_dim = e / heads;
-
-    let tokens = linear("embed")?
-        .forward(&norm("input_norm", x)?)?
-        .broadcast_add(&p("position")?)?;
-
-    // Causal self-attention, heads split as PyTorch's MultiheadAttention splits them.
-    let qkv = Linear::new(
-        p("block.self_attn.in_proj_weight")?,
-        Some(p("block.self_attn.in_proj_bias")?),
-    )
-    .forward(&norm("block.norm1", &tokens)?)?;
-    let split = |part: usize| {
-        qkv.narrow(2, part * e, e)?
-            .reshape((samples, window, heads, head_dim))?
-            .transpose(1, 2)?
-            .contiguous()
-    };
-    let (q, k, v) = (split(0)?, split(1)?, split(2)?);
-    let scores = (q.matmul(&k.t()?.contiguous()?)? / (head_dim as f64).sqrt())?;
-    let weights = candle_nn::ops::softmax(&scores.broadcast_add(bias)?, D::Minus1)?;
-    let attended = weights
-        .matmul(&v)?
-        .transpose(1, 2)?
-        .contiguous()?
-        .reshape((samples, window, e))?;
-    let mut branch = linear("block.self_attn.out_proj")?.forward(&attended)?;
-    if let Some((mask, _)) = dropout {
-        branch = branch.mul(mask)?;
-    }
-    let h = (tokens + branch)?;
-
-    let hidden = linear("block.linear1")?
-        .forward(&norm("block.norm2", &h)?)?
-        .gelu_erf()?;
-    let mut branch = linear("block.linear2")?.forward(&hidden)?;
-    if let Some((_, mask)) = dropout {
-        branch = branch.mul(mask)?;
-    }
-    let h = (h + branch)?;
-    linear("head")?.forward(&norm("final_norm", &h)?)?.tanh()
-}
-
-fn lookup(parameters: &[(String, Tensor)], name: &str) -> candle_core::Result<Tensor> {
-    parameters
-        .iter()
-        .find(|(n, _)| n == name)
-        .map(|(_, t)| t.clone())
-        .ok_or_else(|| candle_core::Error::Msg(format!("no parameter {name}")))
-}
-
 /// Samples in `inputs` and `mask`, checked against the config.
-fn window_count(config: &TransformerConfig, inputs: &[f32], mask: &[f32]) -> Result<usize> {
+/// [`window_count`], and targets laid out as [`chunk_targets`] makes them for every step.
+pub(super) fn check_windows(
+    config: &TransformerConfig,
+    inputs: &[f32],
+    targets: &[f32],
+    mask: &[f32],
+) -> Result<usize> {
+    let samples = window_count(config, inputs, mask)?;
+    let (w, c, a) = (config.shape.context, config.shape.chunk, config.action_dim);
+    if targets.len() != samples * w * c * (a + 1) {
+        return Err(Error::InvalidArgument(format!(
+            "{} target values for {samples} windows of {w} steps; expected {} \
+             (a chunk of {c} actions and their {c} flags per step)",
+            targets.len(),
+            samples * w * c * (a + 1)
+        )));
+    }
+    Ok(samples)
+}
+
+pub(super) fn window_count(
+    config: &TransformerConfig,
+    inputs: &[f32],
+    mask: &[f32],
+) -> Result<usize> {
     let (w, d) = (config.shape.context, config.input_dim);
     let samples = mask.len() / w;
     if samples == 0 || mask.len() % w != 0 || inputs.len() != samples * w * d {
@@ -612,40 +590,6 @@ fn window_count(config: &TransformerConfig, inputs: &[f32], mask: &[f32]) -> Res
         )));
     }
     Ok(samples)
-}
-
-fn windows_tensor(
-    config: &TransformerConfig,
-    inputs: &[f32],
-    samples: usize,
-    device: &Device,
-) -> candle_core::Result<Tensor> {
-    Tensor::from_slice(
-        inputs,
-        (samples, config.shape.context, config.input_dim),
-        device,
-    )
-}
-
-/// `samples × 1 × w × w`: 0 where query q may attend key k (k ≤ q and k a
-/// real step, or k = q), [`MASKED`] elsewhere.
-fn attention_bias(
-    mask: &[f32],
-    samples: usize,
-    w: usize,
-    device: &Device,
-) -> candle_core::Result<Tensor> {
-    let mut bias = vec![MASKED; samples * w * w];
-    for s in 0..samples {
-        for q in 0..w {
-            for k in 0..=q {
-                if k == q || mask[s * w + k] > 0.0 {
-                    bias[(s * w + q) * w + k] = 0.0;
-                }
-            }
-        }
-    }
-    Tensor::from_vec(bias, (samples, 1, w, w), device)
 }
 
 /// The training targets of every row: the actions of the next `chunk` steps
@@ -676,168 +620,6 @@ pub fn chunk_targets(
     out
 }
 
-/// A transformer being trained with candle on `device`.
-pub struct TransformerLearner {
-    config: TransformerConfig,
-    device: Device,
-    parameters: Vec<(String, Var)>,
-    optimiser: candle_nn::AdamW,
-    /// Dropout masks (stream 2 of the seed), so a seed fixes the result.
-    dropout_rng: ChaCha8Rng,
-}
-
-impl TransformerLearner {
-    /// `initial`'s parameters on `device`, with Adam (β 0.9/0.999, ε 1e-8) at `lr`.
-    pub fn new(initial: &CausalTransformer, lr: f32, seed: u64, device: &Device) -> Result<Self> {
-        let parameters = initial
-            .parameters
-            .iter()
-            .map(|(name, tensor)| {
-                let var = Var::from_tensor(&tensor.to_device(device)?)?;
-                Ok((name.clone(), var))
-            })
-            .collect::<candle_core::Result<Vec<_>>>()
-            .map_err(|e| model_error("copying the parameters to the device", e))?;
-        let adam = ParamsAdamW {
-            lr: f64::from(lr),
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.0,
-        };
-        let vars = parameters.iter().map(|(_, v)| v.clone()).collect();
-        let optimiser =
-            candle_nn::AdamW::new(vars, adam).map_err(|e| model_error("creating Adam", e))?;
-        let mut dropout_rng = ChaCha8Rng::seed_from_u64(seed);
-        dropout_rng.set_stream(2);
-        Ok(TransformerLearner {
-            config: initial.config,
-            device: device.clone(),
-            parameters,
-            optimiser,
-            dropout_rng,
-        })
-    }
-
-    /// Dropout keep-scales for `n` values: 0 with probability p, else 1/(1 − p).
-    fn dropout_values(&mut self, n: usize) -> Vec<f32> {
-        let p = self.config.shape.dropout;
-        let keep = 1.0 / (1.0 - p);
-        (0..n)
-            .map(|_| {
-                if self.dropout_rng.random::<f32>() < p {
-                    0.0
-                } else {
-                    keep
-                }
-            })
-            .collect()
-    }
-
-    /// One Adam step on windows (`samples × context` steps of inputs, their
-    /// chunk targets as [`chunk_targets`] lays them out, and the step mask);
-    /// the masked loss before the update.
-    pub fn step_on(&mut self, inputs: &[f32], targets: &[f32], mask: &[f32]) -> Result<f32> {
-        let samples = window_count(&self.config, inputs, mask)?;
-        let (w, c, a) = (
-            self.config.shape.context,
-            self.config.shape.chunk,
-            self.config.action_dim,
-        );
-        if targets.len() != samples * w * c * (a + 1) {
-            return Err(Error::InvalidArgument(format!(
-                "{} target values for {samples} windows of {w} steps; expected {} \
-                 (a chunk of {c} actions and their {c} flags per step)",
-                targets.len(),
-                samples * w * c * (a + 1)
-            )));
-        }
-        let branch_shape = (samples, w, self.config.shape.width);
-        let dropout = (self.config.shape.dropout > 0.0).then(|| {
-            let n = samples * w * self.config.shape.width;
-            (self.dropout_values(n), self.dropout_values(n))
-        });
-        let loss = (|| {
-            let device = &self.device;
-            let x = windows_tensor(&self.config, inputs, samples, device)?;
-            let bias = attention_bias(mask, samples, w, device)?;
-            let targets = Tensor::from_slice(targets, (samples, w, c * (a + 1)), device)?;
-            let actions = targets.narrow(2, 0, c * a)?.reshape((samples, w, c, a))?;
-            let valid = targets.narrow(2, c * a, c)?;
-            let steps = Tensor::from_slice(mask, (samples, w, 1), device)?;
-            let weight = valid.broadcast_mul(&steps)?.unsqueeze(3)?;
-            let masks = match dropout {
-                Some((first, second)) => Some((
-                    Tensor::from_vec(first, branch_shape, device)?,
-                    Tensor::from_vec(second, branch_shape, device)?,
-                )),
-                None => None,
-            };
-            let parameters = &self.parameters;
-            let lookup = |name: &str| {
-                parameters
-                    .iter()
-                    .find(|(n, _)| n == name)
-                    .map(|(_, v)| v.as_tensor().clone())
-                    .ok_or_else(|| candle_core::Error::Msg(format!("no parameter {name}")))
-            };
-            let out = forward(
-                &self.config,
-                &lookup,
-                &x,
-                &bias,
-                masks.as_ref().map(|(a, b)| (a, b)),
-            )?
-            .reshape((samples, w, c, a))?;
-            let squared = out
-                .sub(&actions)?
-                .sqr()?
-                .broadcast_mul(&weight)?
-                .sum_all()?;
-            let count = (weight.sum_all()? * a as f64)?;
-            let loss = squared.div(&count)?;
-            self.optimiser.backward_step(&loss)?;
-            loss.to_scalar::<f32>()
-        })()
-        .map_err(|e| model_error("training step", e))?;
-        Ok(loss)
-    }
-
-    /// The current weights, on the CPU.
-    pub fn to_network(&self) -> Result<CausalTransformer> {
-        let values = self
-            .parameters
-            .iter()
-            .map(|(name, var)| {
-                let tensor = var.as_tensor();
-                let shape = tensor.dims().to_vec();
-                let values = tensor
-                    .flatten_all()
-                    .and_then(|t| t.to_vec1::<f32>())
-                    .map_err(|e| model_error(&format!("reading {name}"), e))?;
-                Ok((name.clone(), shape, values))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        CausalTransformer::from_values(self.config, values)
-    }
-}
-
-impl Learner for TransformerLearner {
-    type Trained = CausalTransformer;
-
-    fn window(&self) -> usize {
-        self.config.shape.context
-    }
-
-    fn step(&mut self, batch: &Batch) -> Result<f32> {
-        self.step_on(&batch.inputs, &batch.targets, &batch.mask)
-    }
-
-    fn finish(self) -> Result<CausalTransformer> {
-        self.to_network()
-    }
-}
-
 /// Trains one transformer per config (typically one per seed) on rows of
 /// policy inputs and their actions (`data`, with its episodes), one after the
 /// other with every core, handing each to `finish` as soon as it is trained.
@@ -852,10 +634,20 @@ pub fn train_each<T: Send>(
     finish: &(dyn Fn(usize, TrainedPolicy) -> Result<T> + Sync),
 ) -> Result<Vec<T>> {
     shape.check()?;
-    let device = engine.candle_device()?.unwrap_or(Device::Cpu);
+    let device = engine.candle_device()?;
     let targets = chunk_targets(data.targets, data.output_dim, data.episodes, shape.chunk);
+    // The fused path standardises every row once (the input LayerNorm's
+    // parameter-free part); candle takes the rows as they are.
+    let standardised;
+    let inputs = match device {
+        None => {
+            standardised = transformer_fused::standardise(data.inputs, data.input_dim);
+            &standardised[..]
+        }
+        Some(_) => data.inputs,
+    };
     let chunked = Dataset::new(
-        data.inputs,
+        inputs,
         data.input_dim,
         &targets,
         shape.chunk * (data.output_dim + 1),
@@ -866,29 +658,142 @@ pub fn train_each<T: Send>(
         action_dim: data.output_dim,
         shape,
     };
-    configs
-        .iter()
-        .enumerate()
-        .map(|(index, train)| {
-            let started = Instant::now();
-            let initial = CausalTransformer::seeded(config, train.seed)?;
-            let learner = TransformerLearner::new(&initial, train.lr, train.seed, &device)?;
-            let mut sample_rng = ChaCha8Rng::seed_from_u64(train.seed);
-            sample_rng.set_stream(1);
-            let (network, curve) =
-                run_steps(learner, &chunked, train, &mut sample_rng, index, observer)?;
-            let trained =
-                TrainedPolicy::new(Box::new(network), curve, started.elapsed().as_secs_f64());
-            finish(index, trained)
-        })
-        .collect()
+    let one = |index: usize, train: &TrainConfig, threads: usize| {
+        let started = Instant::now();
+        let initial = CausalTransformer::seeded(config, train.seed)?;
+        let mut sample_rng = ChaCha8Rng::seed_from_u64(train.seed);
+        sample_rng.set_stream(1);
+        let (network, curve) = match &device {
+            None => {
+                let learner = FusedLearner::new(&initial, train.lr, train.seed, threads)
+                    .on_standardised_inputs();
+                run_steps(learner, &chunked, train, &mut sample_rng, index, observer)?
+            }
+            Some(device) => {
+                let learner = CandleTransformer::new(&initial, train.lr, train.seed, device)?;
+                run_steps(learner, &chunked, train, &mut sample_rng, index, observer)?
+            }
+        };
+        let trained = TrainedPolicy::new(Box::new(network), curve, started.elapsed().as_secs_f64());
+        finish(index, trained)
+    };
+    // As the MLP's engine: with at least as many seeds as cores, the fused path
+    // trains them side by side, one core each (the same bits as one after the
+    // other: nothing it sums depends on the thread count); candle, one after the other.
+    let cores = rayon::current_num_threads();
+    if device.is_none() && configs.len() >= 2 && configs.len() >= cores {
+        configs
+            .par_iter()
+            .enumerate()
+            .with_max_len(1)
+            .map(|(index, train)| one(index, train, 1))
+            .collect()
+    } else {
+        configs
+            .iter()
+            .enumerate()
+            .map(|(index, train)| one(index, train, cores))
+            .collect()
+    }
 }
 
-fn model_error(context: &str, source: candle_core::Error) -> Error {
-    Error::PolicyModel {
-        policy: "ct".into(),
-        context: context.into(),
-        source,
+/// Dropout keep-scales from stream 2 of a seed, the same for every learner:
+/// per step, the attention branch's then the MLP branch's (`rows × width` each).
+pub(super) struct DropoutDraws {
+    p: f32,
+    rng: ChaCha8Rng,
+}
+
+impl DropoutDraws {
+    pub(super) fn new(p: f32, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(2);
+        DropoutDraws { p, rng }
+    }
+
+    /// 0 with probability p, else 1/(1 − p); `None` without dropout.
+    pub(super) fn draw(&mut self, n: usize) -> Option<(Vec<f32>, Vec<f32>)> {
+        if self.p <= 0.0 {
+            return None;
+        }
+        let keep = 1.0 / (1.0 - self.p);
+        let mut one = || -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    if self.rng.random::<f32>() < self.p {
+                        0.0
+                    } else {
+                        keep
+                    }
+                })
+                .collect()
+        };
+        let attention = one();
+        Some((attention, one()))
+    }
+}
+
+/// The transformer trained on the CPU with the hand-fused passes
+/// (`transformer_fused`): the `fused-cpu` engine.
+pub struct FusedLearner {
+    trainer: FusedTrainer,
+    dropout: DropoutDraws,
+    /// The windows' inputs come standardised ([`transformer_fused::standardise`]).
+    standardised: bool,
+}
+
+impl FusedLearner {
+    pub fn new(initial: &CausalTransformer, lr: f32, seed: u64, threads: usize) -> Self {
+        FusedLearner {
+            trainer: FusedTrainer::new(initial.config, initial.params.clone(), lr, threads),
+            dropout: DropoutDraws::new(initial.config.shape.dropout, seed),
+            standardised: false,
+        }
+    }
+
+    /// The learner of windows whose rows were standardised beforehand.
+    pub fn on_standardised_inputs(self) -> Self {
+        FusedLearner {
+            standardised: true,
+            ..self
+        }
+    }
+
+    /// One Adam step on windows (inputs, `chunk_targets` rows, step mask).
+    pub fn step_on(&mut self, inputs: &[f32], targets: &[f32], mask: &[f32]) -> Result<f32> {
+        let config = self.trainer.config;
+        let samples = check_windows(&config, inputs, targets, mask)?;
+        let w = config.shape.context;
+        let masks = self.dropout.draw(samples * w * config.shape.width);
+        let dropout = masks
+            .as_ref()
+            .map(|(attention, mlp)| DropoutMasks { attention, mlp });
+        let inputs = if self.standardised {
+            Inputs::Standardised(inputs)
+        } else {
+            Inputs::Raw(inputs)
+        };
+        Ok(self.trainer.step(inputs, targets, mask, dropout.as_ref()))
+    }
+
+    pub fn to_network(&self) -> CausalTransformer {
+        CausalTransformer::from_flat(self.trainer.config, self.trainer.params.clone())
+    }
+}
+
+impl Learner for FusedLearner {
+    type Trained = CausalTransformer;
+
+    fn window(&self) -> usize {
+        self.trainer.config.shape.context
+    }
+
+    fn step(&mut self, batch: &Batch) -> Result<f32> {
+        self.step_on(&batch.inputs, &batch.targets, &batch.mask)
+    }
+
+    fn finish(self) -> Result<CausalTransformer> {
+        Ok(self.to_network())
     }
 }
 
@@ -1002,18 +907,33 @@ mod tests {
         let forward_gap = max_difference(&output, &fixture.tensors["output"].1);
         assert!(forward_gap <= 1e-5, "forward differs by {forward_gap}");
 
-        let mut learner = TransformerLearner::new(&network, fixture.lr, 0, &Device::Cpu).unwrap();
-        let loss = learner
-            .step_on(input, &fixture_targets(&fixture), mask)
-            .unwrap();
+        let targets = fixture_targets(&fixture);
+        let mut fused = FusedLearner::new(&network, fixture.lr, 0, 2);
+        let mut candle =
+            CandleTransformer::new(&network, fixture.lr, 0, &candle_core::Device::Cpu).unwrap();
+        let steps = [
+            (
+                fused.step_on(input, &targets, mask).unwrap(),
+                fused.to_network(),
+            ),
+            (
+                candle.step_on(input, &targets, mask).unwrap(),
+                candle.to_network().unwrap(),
+            ),
+        ];
+        for (engine, (loss, after)) in ["fused", "candle"].iter().zip(steps) {
+            check_one_adam_step(&fixture, engine, loss, &after);
+        }
+    }
+
+    fn check_one_adam_step(fixture: &Fixture, engine: &str, loss: f32, after: &CausalTransformer) {
         let expected_loss = fixture.tensors["loss"].1[0];
         assert!(
             (loss - expected_loss).abs() <= 1e-5,
-            "loss {loss} vs {expected_loss}"
+            "{engine}: loss {loss} vs {expected_loss}"
         );
-        let after = learner.to_network().unwrap();
         let width = fixture.config.shape.width;
-        for (name, values) in after.parameter_values().unwrap() {
+        for (name, _, values) in after.parameter_values() {
             let expected = &fixture.tensors[&format!("after.{name}")].1;
             if name == "block.self_attn.in_proj_bias" {
                 // The key bias's gradient is 0 in exact arithmetic (softmax ignores
@@ -1021,14 +941,17 @@ mod tests {
                 // set by rounding noise: only within lr of PyTorch's.
                 let keys = width..2 * width;
                 let gap = max_difference(&values[keys.clone()], &expected[keys.clone()]);
-                assert!(gap <= 1.1 * fixture.lr, "{name} (keys): {gap}");
+                assert!(gap <= 1.1 * fixture.lr, "{engine}: {name} (keys): {gap}");
                 let others: Vec<usize> = (0..values.len()).filter(|i| !keys.contains(i)).collect();
                 let pick = |v: &[f32]| others.iter().map(|&i| v[i]).collect::<Vec<_>>();
                 let gap = max_difference(&pick(&values), &pick(expected));
-                assert!(gap <= 1e-5, "{name}: {gap}");
+                assert!(gap <= 1e-5, "{engine}: {name}: {gap}");
             } else {
                 let gap = max_difference(&values, expected);
-                assert!(gap <= 1e-5, "{name} after one Adam step differs by {gap}");
+                assert!(
+                    gap <= 1e-5,
+                    "{engine}: {name} after one Adam step differs by {gap}"
+                );
             }
         }
     }
@@ -1113,6 +1036,15 @@ mod tests {
     }
 
     fn train(seeds: &[u64], steps: usize) -> Vec<TrainedPolicy> {
+        train_on(seeds, steps, small(6).shape, Engine::FusedCpu)
+    }
+
+    fn train_on(
+        seeds: &[u64],
+        steps: usize,
+        shape: TransformerShape,
+        engine: Engine,
+    ) -> Vec<TrainedPolicy> {
         let (inputs, actions, episodes) = episodes();
         let data = Dataset::new(&inputs, 6, &actions, ACTION_DIM)
             .unwrap()
@@ -1122,22 +1054,22 @@ mod tests {
         train_each(
             &data,
             &configs,
-            small(6).shape,
-            Engine::CandleCpu,
+            shape,
+            engine,
             &|_, _, _| {},
             &|_, trained| Ok(trained),
         )
         .unwrap()
     }
 
-    fn weights(trained: &TrainedPolicy) -> Vec<(String, Vec<f32>)> {
+    fn weights(trained: &TrainedPolicy) -> Vec<f32> {
         trained
             .policy
             .as_any()
             .downcast_ref::<CausalTransformer>()
             .unwrap()
-            .parameter_values()
-            .unwrap()
+            .params()
+            .to_vec()
     }
 
     #[test]
@@ -1149,6 +1081,42 @@ mod tests {
         assert!(last < 0.5 * first, "loss {first} → {last}");
         assert_eq!(weights(&runs[0]), weights(&runs[2]));
         assert_ne!(weights(&runs[0]), weights(&runs[1]));
+        // Three seeds trained side by side on one core each; alone, on every core: the same bits.
+        let alone = train(&[1], 300);
+        assert_eq!(weights(&runs[0]), weights(&alone[0]));
+    }
+
+    #[test]
+    fn the_fused_path_and_candle_agree_after_training_with_dropout() {
+        let mut shape = small(6).shape;
+        shape.dropout = 0.2;
+        let fused = train_on(&[3], 60, shape, Engine::FusedCpu);
+        let candle = train_on(&[3], 60, shape, Engine::CandleCpu);
+        let initial = CausalTransformer::seeded(small(6), 3).unwrap();
+        let moved = max_difference(&weights(&fused[0]), initial.params());
+        assert!(moved > 1e-2, "training moved the weights by {moved}");
+        // Not the weights themselves: the key bias gets no gradient in exact
+        // arithmetic, so Adam walks it by ±lr on rounding noise, differently in
+        // each engine — without changing the function.
+        let (inputs, _, _) = episodes();
+        let windows = &inputs[..4 * 6];
+        let mask = [1.0f32; 4];
+        let outputs = |trained: &TrainedPolicy| {
+            let network = trained
+                .policy
+                .as_any()
+                .downcast_ref::<CausalTransformer>()
+                .unwrap();
+            network.predict(windows, &mask).unwrap()
+        };
+        let gap = max_difference(&outputs(&fused[0]), &outputs(&candle[0]));
+        assert!(gap <= 1e-4, "fused vs candle outputs after 60 steps: {gap}");
+        for (x, y) in fused[0].curve.iter().zip(&candle[0].curve) {
+            assert!(
+                (x.loss - y.loss).abs() <= 1e-4 * x.loss.max(1e-3),
+                "{x:?} vs {y:?}"
+            );
+        }
     }
 
     #[test]
@@ -1240,10 +1208,7 @@ mod tests {
         network.save(&path, &metadata).unwrap();
         let (read, read_metadata) = CausalTransformer::load(&path).unwrap();
         assert_eq!(read.config, network.config);
-        assert_eq!(
-            read.parameter_values().unwrap(),
-            network.parameter_values().unwrap()
-        );
+        assert_eq!(read.params(), network.params());
         assert_eq!(read_metadata, metadata);
         let first = std::fs::read(&path).unwrap();
         network.save(&path, &metadata).unwrap();

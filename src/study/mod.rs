@@ -544,11 +544,6 @@ impl Study {
             task_conditioning: conditioning,
             seeds: vec![cell.seed],
             hyperparameters,
-            // The CT trains with candle (on the CPU here); the MLP on its fused path.
-            engine: match cell.policy {
-                PolicyKind::Mlp => crate::policy::Engine::FusedCpu,
-                PolicyKind::Ct => crate::policy::Engine::CandleCpu,
-            },
             ..BcRequest::new(&cell.task, cell.augmentation, self.runs_dir())
         }
     }
