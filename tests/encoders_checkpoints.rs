@@ -387,7 +387,7 @@ fn baselines_need_no_files_and_are_deterministic() {
 #[test]
 fn every_table_entry_says_where_its_weights_are_published() {
     let ids = encoders::ids();
-    assert_eq!(ids.len(), 16);
+    assert_eq!(ids.len(), 17);
     for entry in registry::entries() {
         match entry.weights {
             registry::Weights::File { published } => {
@@ -398,7 +398,7 @@ fn every_table_entry_says_where_its_weights_are_published() {
                     entry.id
                 );
             }
-            _ => assert!(["pixels", "random-resnet18"].contains(&entry.id)),
+            _ => assert!(["pixels", "pixels16", "random-resnet18"].contains(&entry.id)),
         }
     }
     assert!(matches!(

@@ -83,7 +83,11 @@ fn the_report_of_the_fixture() {
         let inline = base64::engine::general_purpose::STANDARD.encode(bytes);
         assert!(html.contains(&inline), "{file} is not inline");
     }
-    assert!(!html.contains("http://") && !html.contains("https://"));
+    // Self-contained: nothing is fetched (Table I names where checkpoints are published, as text).
+    for fetched in ["src=\"http", "href=\"http", "url(http"] {
+        assert!(!html.contains(fetched), "the HTML fetches {fetched}");
+    }
+    assert!(html.contains("The PVRs (Table I)") && html.contains("LVD-142M"));
     assert_eq!(html.matches("src=").count(), FIGURES.len());
     assert!(!html.contains("<link") && !html.contains("<script"));
     assert!(html.contains("<td>TE vs none</td>"));

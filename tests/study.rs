@@ -111,7 +111,7 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     child.wait().unwrap();
     let before = finished_runs(&out.join("runs"));
     assert!(
-        !before.is_empty() && before.len() < 26,
+        !before.is_empty() && before.len() < 38,
         "{} runs",
         before.len()
     );
@@ -149,7 +149,7 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     let after = finished_runs(&out.join("runs"));
     assert_eq!(
         after.len(),
-        2 * 2 * 3 * 2 + 2,
+        3 * 2 * 3 * 2 + 2,
         "every (PVR, task, augmentation, seed) of the MLP, and the two multi-task transformers"
     );
     for (path, modified) in &before {
@@ -179,7 +179,7 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     let log = std::fs::read_to_string(out.join("eval/episodes.jsonl")).unwrap();
     assert_eq!(
         log.lines().count(),
-        24 + 2 * 2,
+        36 + 2 * 2,
         "one episode per run, a transformer's on each of its two tasks"
     );
     let stdout = String::from_utf8_lossy(&output.stdout);

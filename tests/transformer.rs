@@ -169,19 +169,22 @@ fn a_multi_task_run_is_evaluated_on_each_task_with_its_chunk_execution() {
     let output = train(&runs, &[]);
     assert!(output.status.success(), "{output:?}");
     let out = dir.join("eval");
-    run_ok(pvrkit().args([
-        "evaluate",
-        "--runs",
-        &runs.display().to_string(),
-        "--episodes",
-        "1",
-        "--workers",
-        "2",
-        "--chunk-execution",
-        "temporal-ensemble",
-        "--out",
-        &out.display().to_string(),
-    ]));
+    let evaluate = |extra: &[&str]| {
+        let (runs, out) = (runs.display().to_string(), out.display().to_string());
+        let mut args = vec![
+            "evaluate",
+            "--runs",
+            &runs,
+            "--episodes",
+            "1",
+            "--workers",
+            "2",
+        ];
+        args.extend_from_slice(extra);
+        args.extend(["--out", &out]);
+        run_ok(pvrkit().args(&args));
+    };
+    evaluate(&["--chunk-execution", "temporal-ensemble"]);
     let file = File::open(out.join("episodes.parquet")).unwrap();
     let batch = ParquetRecordBatchReaderBuilder::try_new(file)
         .unwrap()
@@ -210,17 +213,7 @@ fn a_multi_task_run_is_evaluated_on_each_task_with_its_chunk_execution() {
     );
 
     // Another chunk execution is another evaluation of the same run; the first is kept.
-    run_ok(pvrkit().args([
-        "evaluate",
-        "--runs",
-        &runs.display().to_string(),
-        "--episodes",
-        "1",
-        "--workers",
-        "2",
-        "--out",
-        &out.display().to_string(),
-    ]));
+    evaluate(&[]);
     let log = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
     assert_eq!(log.lines().count(), 4, "{log}");
     let modes: Vec<String> = log

@@ -103,14 +103,15 @@ impl TransformerArgs {
             || self.heads.is_some()
             || self.mlp_ratio.is_some()
             || self.dropout.is_some();
-        let paper = TransformerShape::paper();
-        given.then(|| TransformerShape {
-            context: self.context.unwrap_or(paper.context),
-            chunk: self.chunk.unwrap_or(paper.chunk),
-            width: self.width.unwrap_or(paper.width),
-            heads: self.heads.unwrap_or(paper.heads),
-            mlp_ratio: self.mlp_ratio.unwrap_or(paper.mlp_ratio),
-            dropout: self.dropout.unwrap_or(paper.dropout),
+        given.then(|| {
+            TransformerShape::paper_with(
+                self.context,
+                self.chunk,
+                self.width,
+                self.heads,
+                self.mlp_ratio,
+                self.dropout,
+            )
         })
     }
 }

@@ -406,6 +406,7 @@ mod tests {
         // Part of every cache key: a change here invalidates existing caches.
         let json = |id: &str| serde_json::to_string(&entry(id).unwrap().arch).unwrap();
         assert_eq!(json("pixels"), r#"{"kind":"pixels"}"#);
+        assert_eq!(json("pixels16"), r#"{"kind":"pixels","side":16}"#);
         assert_eq!(
             json("random-resnet18"),
             r#"{"kind":"resnet","bottleneck":false,"blocks":[2,2,2,2],"stem":64,"planes":[64,128,256,512],"fc":null}"#
@@ -419,7 +420,7 @@ mod tests {
 
     #[test]
     fn a_family_without_seeded_weights_refuses_naming_the_entry() {
-        let msg = pixels::PixelsConfig
+        let msg = pixels::PixelsConfig::new(32)
             .seeded("pixels", 0)
             .unwrap_err()
             .to_string();

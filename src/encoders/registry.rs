@@ -58,6 +58,10 @@ pub struct Entry {
     pub id: &'static str,
     /// The method and its authors' repository.
     pub method: &'static str,
+    /// Table I's training objective.
+    pub objective: &'static str,
+    /// What the loaded checkpoint was trained on (and Table I's, where it differs).
+    pub data: &'static str,
     pub arch: Arch,
     pub preprocess: Option<Preprocess>,
     pub layout: Option<Layout>,
@@ -107,15 +111,30 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "pixels",
             method: "downsampled frames (baseline)",
-            arch: Arch::Pixels(PixelsConfig),
+            objective: "none",
+            data: "none (no weights)",
+            arch: Arch::Pixels(PixelsConfig::new(32)),
             preprocess: None,
             layout: None,
             weights: Weights::None,
             source: "pvrkit's own baseline: each frame area-averaged to 32x32 RGB, (y, x, c) order, /255",
         },
         Entry {
+            id: "pixels16",
+            method: "downsampled frames, coarser (baseline)",
+            objective: "none",
+            data: "none (no weights)",
+            arch: Arch::Pixels(PixelsConfig::new(16)),
+            preprocess: None,
+            layout: None,
+            weights: Weights::None,
+            source: "pvrkit's own baseline: each frame area-averaged to 16x16 RGB, (y, x, c) order, /255 (a third weight-free PVR, so that the demo's correlations are defined)",
+        },
+        Entry {
             id: "random-resnet18",
             method: "randomly initialised ResNet-18 (baseline)",
+            objective: "none (random initialisation)",
+            data: "none (seeded weights)",
             arch: Arch::Resnet(ResNetConfig::resnet18()),
             preprocess: Some(imagenet_bilinear()),
             layout: None,
@@ -125,6 +144,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "mocov2-resnet50",
             method: "MoCo v2 (facebookresearch/moco)",
+            objective: "contrastive",
+            data: "ImageNet-1K (1.2M)",
             arch: Arch::Resnet(ResNetConfig::resnet50()),
             preprocess: Some(imagenet_bilinear()),
             layout: Some(Layout {
@@ -141,6 +162,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "densecl-resnet50",
             method: "DenseCL (WXinlong/DenseCL)",
+            objective: "local contrastive",
+            data: "ImageNet-1K (1.2M)",
             arch: Arch::Resnet(ResNetConfig::resnet50()),
             preprocess: Some(imagenet_bilinear()),
             layout: Some(Layout {
@@ -155,6 +178,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "swav-resnet50",
             method: "SwAV (facebookresearch/swav)",
+            objective: "clustering",
+            data: "ImageNet-1K (1.2M)",
             arch: Arch::Resnet(ResNetConfig::resnet50()),
             preprocess: Some(Preprocess::resize_crop(256, Interpolation::Bilinear, 224, IMAGENET_MEAN, SWAV_STD)),
             layout: Some(Layout {
@@ -171,6 +196,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "vicregl-resnet50",
             method: "VICRegL, alpha 0.9 (facebookresearch/VICRegL)",
+            objective: "VICReg (global + local)",
+            data: "ImageNet-1K (1.2M)",
             arch: Arch::Resnet(ResNetConfig::resnet50()),
             preprocess: Some(imagenet_bilinear()),
             layout: Some(PLAIN),
@@ -182,6 +209,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "vfs-resnet50",
             method: "VFS (xvjiarui/VFS)",
+            objective: "self-distillation (video)",
+            data: "Kinetics-400 (240K videos)",
             arch: Arch::Resnet(ResNetConfig::resnet50()),
             preprocess: Some(imagenet_bilinear()),
             layout: Some(Layout {
@@ -198,6 +227,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "vip-resnet50",
             method: "VIP (facebookresearch/vip)",
+            objective: "value function",
+            data: "Ego4D (5M frames)",
             arch: Arch::Resnet(resnet50_with_fc(1024)),
             preprocess: Some(Preprocess {
                 range: InputRange::Times255Div255IfMaxAbove2,
@@ -216,6 +247,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "r3m-resnet50",
             method: "R3M (facebookresearch/r3m)",
+            objective: "time contrastive + language",
+            data: "Ego4D (5M frames)",
             arch: Arch::Resnet(ResNetConfig::resnet50()),
             preprocess: Some(Preprocess {
                 range: InputRange::Times255Div255,
@@ -234,6 +267,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "mae-vitb16",
             method: "MAE (facebookresearch/mae)",
+            objective: "masked image modelling",
+            data: "ImageNet-1K (1.2M)",
             arch: Arch::Vit(VitConfig::base16()),
             preprocess: Some(imagenet_bicubic()),
             layout: Some(Layout {
@@ -249,6 +284,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "vc1-vitb16",
             method: "VC-1 (facebookresearch/eai-vc)",
+            objective: "masked image modelling",
+            data: "Ego4D + MNI (5.6M frames)",
             arch: Arch::Vit(VitConfig::base16()),
             preprocess: Some(imagenet_bicubic()),
             layout: Some(Layout {
@@ -264,6 +301,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "dino-vitb16",
             method: "DINO (facebookresearch/dino)",
+            objective: "self-distillation",
+            data: "ImageNet-1K (1.2M)",
             arch: Arch::Vit(VitConfig::base16()),
             preprocess: Some(imagenet_bicubic()),
             layout: Some(Layout {
@@ -280,6 +319,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "ibot-vitb16",
             method: "iBOT (bytedance/ibot)",
+            objective: "MIM + self-distillation",
+            data: "ImageNet-1K (1.2M); Table I says ImageNet-22K (14M)",
             arch: Arch::Vit(VitConfig::base16()),
             preprocess: Some(imagenet_bicubic()),
             layout: Some(Layout {
@@ -296,6 +337,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "dinov2-vitb14",
             method: "DINOv2 (facebookresearch/dinov2)",
+            objective: "MIM + self-distillation",
+            data: "LVD-142M",
             arch: Arch::Vit(VitConfig::dinov2_base14()),
             preprocess: Some(imagenet_bicubic()),
             layout: Some(Layout {
@@ -311,6 +354,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "vit-vitb16",
             method: "supervised ViT-B/16 (timm vit_base_patch16_224.augreg2_in21k_ft_in1k)",
+            objective: "supervised",
+            data: "ImageNet-21K (14M), fine-tuned on ImageNet-1K; Table I says ImageNet-21K",
             arch: Arch::Vit(VitConfig::base16()),
             preprocess: Some(Preprocess::resize_crop(248, Interpolation::Bicubic, 224, HALF, HALF)),
             layout: Some(Layout {
@@ -326,6 +371,8 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "clip-vitb16",
             method: "CLIP ViT-B/16 (openai/CLIP)",
+            objective: "vision-language contrastive",
+            data: "OpenAI WIT (400M pairs); Table I says LAION-2B",
             arch: Arch::Clip(ClipConfig::base16()),
             preprocess: Some(Preprocess::resize_crop(224, Interpolation::Bicubic, 224, CLIP_MEAN, CLIP_STD)),
             layout: Some(Layout {

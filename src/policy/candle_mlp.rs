@@ -74,15 +74,8 @@ impl CandleMlp {
                 Ok(Linear::new(weight, Some(bias)))
             })
             .collect::<Result<Vec<_>>>()?;
-        let adam = ParamsAdamW {
-            lr: f64::from(lr),
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.0,
-        };
-        let optimiser = candle_nn::AdamW::new(varmap.all_vars(), adam)
-            .map_err(|e| candle_error("creating Adam", e))?;
+        let optimiser =
+            adam(varmap.all_vars(), lr).map_err(|e| candle_error("creating Adam", e))?;
         Ok(CandleMlp {
             config,
             device: device.clone(),
@@ -170,6 +163,18 @@ impl Learner for CandleMlp {
     fn finish(self) -> Result<Mlp> {
         self.to_mlp()
     }
+}
+
+/// PyTorch's Adam (β 0.9/0.999, ε 1e-8, no weight decay) as candle's AdamW.
+pub(super) fn adam(vars: Vec<candle_core::Var>, lr: f32) -> candle_core::Result<candle_nn::AdamW> {
+    let params = ParamsAdamW {
+        lr: f64::from(lr),
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        weight_decay: 0.0,
+    };
+    candle_nn::AdamW::new(vars, params)
 }
 
 fn candle_error(context: &str, source: candle_core::Error) -> Error {

@@ -6,7 +6,7 @@
 //! each other.
 
 use candle_core::{Device, Module, Tensor, Var, D};
-use candle_nn::{Linear, Optimizer, ParamsAdamW};
+use candle_nn::{Linear, Optimizer};
 
 use super::engine::Batch;
 use super::mlp::LAYER_NORM_EPS;
@@ -171,16 +171,9 @@ impl CandleTransformer {
             })
             .collect::<candle_core::Result<Vec<_>>>()
             .map_err(|e| model_error("copying the parameters to the device", e))?;
-        let adam = ParamsAdamW {
-            lr: f64::from(lr),
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.0,
-        };
         let vars = parameters.iter().map(|(_, v)| v.clone()).collect();
         let optimiser =
-            candle_nn::AdamW::new(vars, adam).map_err(|e| model_error("creating Adam", e))?;
+            super::candle_mlp::adam(vars, lr).map_err(|e| model_error("creating Adam", e))?;
         Ok(CandleTransformer {
             config: *initial.config(),
             device: device.clone(),

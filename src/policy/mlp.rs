@@ -31,9 +31,9 @@ use gemm::Parallelism;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use super::engine::Batch;
+use super::weights_file::{self, WeightsFile};
 use super::{Learner, Policy, PolicyKind};
 use crate::cache::ACTION_DIM;
 use crate::{Error, Result};
@@ -257,64 +257,27 @@ impl Mlp {
     /// Writes the weights as safetensors (PyTorch state_dict names), with the
     /// architecture and `metadata` in the header, atomically.
     pub fn save(&self, path: &Path, metadata: &HashMap<String, String>) -> Result<()> {
-        let mut info = metadata.clone();
-        let config = serde_json::to_string(&self.config)
-            .map_err(|e| Error::InvalidArgument(e.to_string()))?;
-        info.insert(CONFIG_METADATA_KEY.to_string(), config);
-        let bytes: Vec<u8> = self.params.iter().flat_map(|v| v.to_le_bytes()).collect();
-        let tensors = self.layout.tensors();
-        let views = tensors
-            .iter()
-            .map(|(name, shape, range)| {
-                let data = &bytes[range.start * 4..range.end * 4];
-                TensorView::new(Dtype::F32, shape.clone(), data).map(|view| (name.clone(), view))
-            })
-            .collect::<std::result::Result<Vec<_>, _>>()
-            .map_err(|e| bad_weights(path, e))?;
-        let file = safetensors::serialize(views, Some(info)).map_err(|e| bad_weights(path, e))?;
-        let file = with_sorted_header(file).map_err(|e| bad_weights(path, e))?;
-        crate::atomic::write_atomically(path, &file)
+        let tensors = self
+            .layout
+            .tensors()
+            .into_iter()
+            .map(|(name, shape, range)| (name, shape, &self.params[range]));
+        weights_file::write(path, CONFIG_METADATA_KEY, &self.config, metadata, tensors)
     }
 
     /// Reads weights written by [`Mlp::save`], with the file's metadata.
     pub fn load(path: &Path) -> Result<(Self, HashMap<String, String>)> {
-        let file = std::fs::read(path).map_err(|source| Error::io(path, source))?;
-        let (_, header) = SafeTensors::read_metadata(&file).map_err(|e| bad_weights(path, e))?;
-        let mut metadata = header.metadata().clone().unwrap_or_default();
-        let config_text = metadata.remove(CONFIG_METADATA_KEY).ok_or_else(|| {
-            let holds = if metadata.contains_key(super::transformer::CONFIG_METADATA_KEY) {
-                ": it holds a ct (causal transformer) policy, not an MLP"
-            } else {
-                ""
-            };
-            bad_weights(
-                path,
-                format!("no {CONFIG_METADATA_KEY} entry in the header{holds}"),
-            )
-        })?;
-        let config: MlpConfig = serde_json::from_str(&config_text)
-            .map_err(|e| bad_weights(path, format!("{CONFIG_METADATA_KEY}: {e}")))?;
+        let other = [(
+            super::transformer::CONFIG_METADATA_KEY,
+            "a ct (causal transformer) policy, not an MLP",
+        )];
+        let file = WeightsFile::read(path, CONFIG_METADATA_KEY, &other)?;
+        let config: MlpConfig = file.config(CONFIG_METADATA_KEY)?;
         config.check()?;
         let layout = Layout::new(&config);
-        let tensors = SafeTensors::deserialize(&file).map_err(|e| bad_weights(path, e))?;
         let mut params = vec![0.0f32; layout.len];
         for (name, shape, range) in layout.tensors() {
-            let view = tensors
-                .tensor(&name)
-                .map_err(|e| bad_weights(path, format!("{name}: {e}")))?;
-            if view.dtype() != Dtype::F32 || view.shape() != shape.as_slice() {
-                return Err(bad_weights(
-                    path,
-                    format!(
-                        "{name} is {:?} {:?}, expected F32 {shape:?}",
-                        view.dtype(),
-                        view.shape()
-                    ),
-                ));
-            }
-            for (value, bytes) in params[range].iter_mut().zip(view.data().chunks_exact(4)) {
-                *value = f32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]);
-            }
+            params[range].copy_from_slice(&file.tensor(&name, &shape)?);
         }
         Ok((
             Mlp {
@@ -322,41 +285,8 @@ impl Mlp {
                 layout,
                 params,
             },
-            metadata,
+            file.metadata,
         ))
-    }
-}
-
-/// safetensors writes the header's `__metadata__` from a `HashMap`, in a random
-/// order, so the same weights gave different bytes on every save (and a retrained
-/// seed a new `policy_sha256`). The header is rewritten as JSON with its keys
-/// sorted, padded to 8 bytes as the format asks; readers find tensors by offsets.
-pub(super) fn with_sorted_header(file: Vec<u8>) -> std::result::Result<Vec<u8>, String> {
-    let length_bytes: [u8; 8] = file
-        .get(..8)
-        .and_then(|bytes| bytes.try_into().ok())
-        .ok_or("shorter than its header length")?;
-    let header_end = usize::try_from(u64::from_le_bytes(length_bytes))
-        .ok()
-        .and_then(|length| length.checked_add(8))
-        .filter(|&end| end <= file.len())
-        .ok_or("header length past the end")?;
-    // serde_json's map is ordered by key (no `preserve_order` in this build).
-    let header: serde_json::Value =
-        serde_json::from_slice(&file[8..header_end]).map_err(|e| e.to_string())?;
-    let mut sorted = serde_json::to_vec(&header).map_err(|e| e.to_string())?;
-    sorted.resize(sorted.len().next_multiple_of(8), b' ');
-    let mut out = Vec::with_capacity(8 + sorted.len() + file.len() - header_end);
-    out.extend_from_slice(&(sorted.len() as u64).to_le_bytes());
-    out.extend_from_slice(&sorted);
-    out.extend_from_slice(&file[header_end..]);
-    Ok(out)
-}
-
-pub(super) fn bad_weights(path: &Path, reason: impl std::fmt::Display) -> Error {
-    Error::BadCheckpoint {
-        path: path.to_path_buf(),
-        reason: reason.to_string(),
     }
 }
 
@@ -1102,7 +1032,7 @@ mod tests {
         let bytes = std::fs::read(&a).unwrap();
         let header = u64::from_le_bytes(bytes[..8].try_into().unwrap());
         assert_eq!(header % 8, 0);
-        assert!(SafeTensors::deserialize(&bytes).is_ok());
+        assert!(safetensors::SafeTensors::deserialize(&bytes).is_ok());
     }
 
     #[test]

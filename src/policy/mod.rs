@@ -30,6 +30,7 @@ pub mod mlp;
 pub mod train;
 pub mod transformer;
 pub mod transformer_fused;
+mod weights_file;
 
 use std::collections::HashMap;
 use std::path::Path;

@@ -42,14 +42,13 @@ use std::time::Instant;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use super::candle_transformer::CandleTransformer;
 use super::engine::{run_steps, Batch, Dataset, Observer, TrainConfig};
-use super::mlp::{bad_weights, with_sorted_header};
 use super::transformer_fused::{
     self, Activations, DropoutMasks, Folded, FusedTrainer, Inputs, Offsets,
 };
+use super::weights_file::{self, bad_weights, WeightsFile};
 use super::{Engine, Learner, Policy, PolicyKind, TrainedPolicy};
 use crate::cache::ACTION_DIM;
 use crate::{defaults, Error, Result};
@@ -84,6 +83,26 @@ impl TransformerShape {
             dropout: defaults::CT_DROPOUT,
             context: defaults::CT_CONTEXT,
             chunk: defaults::CT_CHUNK,
+        }
+    }
+
+    /// [`TransformerShape::paper`] with the sizes given (a CLI's or a study file's options).
+    pub fn paper_with(
+        context: Option<usize>,
+        chunk: Option<usize>,
+        width: Option<usize>,
+        heads: Option<usize>,
+        mlp_ratio: Option<usize>,
+        dropout: Option<f32>,
+    ) -> Self {
+        let paper = Self::paper();
+        TransformerShape {
+            context: context.unwrap_or(paper.context),
+            chunk: chunk.unwrap_or(paper.chunk),
+            width: width.unwrap_or(paper.width),
+            heads: heads.unwrap_or(paper.heads),
+            mlp_ratio: mlp_ratio.unwrap_or(paper.mlp_ratio),
+            dropout: dropout.unwrap_or(paper.dropout),
         }
     }
 
@@ -362,71 +381,34 @@ impl CausalTransformer {
     /// Writes the weights as safetensors (the state-dict names), the
     /// architecture and `metadata` in the header, atomically.
     pub fn save(&self, path: &Path, metadata: &HashMap<String, String>) -> Result<()> {
-        let mut info = metadata.clone();
-        let config = serde_json::to_string(&self.config)
-            .map_err(|e| Error::InvalidArgument(e.to_string()))?;
-        info.insert(CONFIG_METADATA_KEY.to_string(), config);
-        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = self
-            .parameter_values()
-            .into_iter()
-            .map(|(name, shape, values)| {
-                let bytes = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-                (name, shape, bytes)
-            })
-            .collect();
-        let views = bytes
+        let values = self.parameter_values();
+        let tensors = values
             .iter()
-            .map(|(name, shape, data)| {
-                TensorView::new(Dtype::F32, shape.clone(), data).map(|view| (name.clone(), view))
-            })
-            .collect::<std::result::Result<Vec<_>, _>>()
-            .map_err(|e| bad_weights(path, e))?;
-        let file = safetensors::serialize(views, Some(info)).map_err(|e| bad_weights(path, e))?;
-        let file = with_sorted_header(file).map_err(|e| bad_weights(path, e))?;
-        crate::atomic::write_atomically(path, &file)
+            .map(|(name, shape, values)| (name.clone(), shape.clone(), values.as_slice()));
+        weights_file::write(path, CONFIG_METADATA_KEY, &self.config, metadata, tensors)
     }
 
     /// Reads weights written by [`CausalTransformer::save`], with the file's metadata.
     pub fn load(path: &Path) -> Result<(Self, HashMap<String, String>)> {
-        let file = std::fs::read(path).map_err(|source| Error::io(path, source))?;
-        let (_, header) = SafeTensors::read_metadata(&file).map_err(|e| bad_weights(path, e))?;
-        let mut metadata = header.metadata().clone().unwrap_or_default();
-        let config_text = metadata.remove(CONFIG_METADATA_KEY).ok_or_else(|| {
-            bad_weights(
-                path,
-                format!("no {CONFIG_METADATA_KEY} entry in the header: not a transformer policy"),
-            )
-        })?;
-        let config: TransformerConfig = serde_json::from_str(&config_text)
-            .map_err(|e| bad_weights(path, format!("{CONFIG_METADATA_KEY}: {e}")))?;
+        let other = [(
+            super::mlp::CONFIG_METADATA_KEY,
+            "an mlp policy, not a causal transformer",
+        )];
+        let file = WeightsFile::read(path, CONFIG_METADATA_KEY, &other)?;
+        let config: TransformerConfig = file.config(CONFIG_METADATA_KEY)?;
         config
             .check()
             .map_err(|e| bad_weights(path, format!("{CONFIG_METADATA_KEY}: {e}")))?;
-        let tensors = SafeTensors::deserialize(&file).map_err(|e| bad_weights(path, e))?;
-        let mut values = Vec::new();
-        for (name, shape) in config.parameter_shapes() {
-            let view = tensors
-                .tensor(&name)
-                .map_err(|e| bad_weights(path, format!("{name}: {e}")))?;
-            if view.dtype() != Dtype::F32 || view.shape() != shape.as_slice() {
-                return Err(bad_weights(
-                    path,
-                    format!(
-                        "{name} is {:?} {:?}, expected F32 {shape:?}",
-                        view.dtype(),
-                        view.shape()
-                    ),
-                ));
-            }
-            let data = view
-                .data()
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
-            values.push((name, shape, data));
-        }
+        let values = config
+            .parameter_shapes()
+            .into_iter()
+            .map(|(name, shape)| {
+                let values = file.tensor(&name, &shape)?;
+                Ok((name, shape, values))
+            })
+            .collect::<Result<Vec<_>>>()?;
         let network = Self::from_values(config, values).map_err(|e| bad_weights(path, e))?;
-        Ok((network, metadata))
+        Ok((network, file.metadata))
     }
 
     /// The chunk (`chunk × action_dim`) predicted at the newest step of the window.
@@ -803,6 +785,7 @@ mod tests {
     use crate::encoders::closed_form;
     use crate::policy::engine::Sampling;
     use crate::policy::mlp::OutputActivation;
+    use safetensors::tensor::SafeTensors;
 
     fn small(input_dim: usize) -> TransformerConfig {
         TransformerConfig {

@@ -506,10 +506,15 @@ pub struct PcaPanel {
     /// The cache's progress label per frame: the trajectory stage.
     pub progress: Vec<f32>,
     pub explained: [f64; 2],
+    /// The step of the episode's first success (`None`: the expert failed).
+    pub first_success: Option<usize>,
 }
 
-/// The PCA of `episode` (default: the first test episode of the first task)
-/// in every cache.
+/// The task Fig. 1 shows by default, as the paper does, when the results have it.
+pub const PCA_TASK: &str = "bin-picking";
+
+/// The PCA of `episode` in every cache (default: the first test episode of
+/// bin-picking, the paper's Fig. 1, else of the first task).
 pub fn pca(
     results: &Results,
     episode: Option<&EpisodeRef>,
@@ -523,8 +528,11 @@ pub fn pca(
                 e.task == wanted.task && e.split == wanted.split && e.seed == wanted.seed
             }),
             // stored() is sorted by task, split, seed: the first test episode
-            // of the first task that has one.
-            None => stored.iter().find(|e| e.split == "test"),
+            // of bin-picking, else of the first task that has one.
+            None => stored
+                .iter()
+                .find(|e| e.split == "test" && e.task == PCA_TASK)
+                .or_else(|| stored.iter().find(|e| e.split == "test")),
         };
         let Some(chosen) = chosen else {
             notes.push(format!(
@@ -554,6 +562,7 @@ pub fn pca(
                 projection.explained_variance_ratio[0],
                 projection.explained_variance_ratio[1],
             ],
+            first_success: rows.success.iter().position(|&s| s),
             episode: rows.episode_id,
         });
     }

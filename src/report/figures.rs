@@ -246,7 +246,15 @@ impl Report {
                         .pca
                         .iter()
                         .map(|panel| TrajectoryPanel {
-                            title: format!("{}\n{}", panel.pvr, panel.episode),
+                            title: format!(
+                                "{}\n{} ({})",
+                                panel.pvr,
+                                panel.episode,
+                                match panel.first_success {
+                                    Some(step) => format!("success at step {step}"),
+                                    None => "failed".into(),
+                                }
+                            ),
                             x: panel.coords.iter().map(|c| c[0]).collect(),
                             y: panel.coords.iter().map(|c| c[1]).collect(),
                             colour: panel.progress.clone(),
@@ -255,7 +263,8 @@ impl Report {
                 },
                 caption: "Fig. 1: each PVR's features of one expert episode on their first \
                           two principal components, coloured by trajectory stage (the \
-                          cache's progress label, start dark to end light)."
+                          cache's progress label, start dark to end light); each title says \
+                          whether the expert succeeded, and at which step."
                     .into(),
             });
         }

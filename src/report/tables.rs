@@ -146,6 +146,7 @@ impl Report {
         }
 
         self.transformer_section(&mut doc);
+        self.pvr_table(&mut doc);
         self.measures_section(&mut doc, &figure);
         self.augmented_entanglement(&mut doc);
         self.pca_section(&mut doc, &figure);
@@ -158,6 +159,67 @@ impl Report {
             doc.list(self.notes.clone());
         }
         doc
+    }
+
+    /// Table I: what each PVR of the results is, and which checkpoint its cache came from.
+    fn pvr_table(&self, doc: &mut Document) {
+        if self.results.caches.is_empty() {
+            return;
+        }
+        doc.heading(2, "The PVRs (Table I)");
+        doc.paragraph(
+            "Each PVR whose cache is in the results: its method, Table I's training objective, \
+             the data of the checkpoint pvrkit loads (and Table I's where it differs), the \
+             architecture, where the checkpoint is published, and the SHA-256 of the file the \
+             cache was encoded with (from its cache key).",
+        );
+        let rows = self
+            .results
+            .caches
+            .iter()
+            .map(|(pvr, cache)| {
+                let entry = crate::encoders::registry::entry(&cache.manifest.key.pvr);
+                let text = |f: fn(&crate::encoders::registry::Entry) -> String| {
+                    entry.as_ref().map_or("–".to_string(), f)
+                };
+                vec![
+                    pvr.clone(),
+                    text(|e| e.method.to_string()),
+                    text(|e| e.objective.to_string()),
+                    text(|e| e.data.to_string()),
+                    text(|e| e.arch.family().describe()),
+                    text(|e| match &e.weights {
+                        crate::encoders::registry::Weights::None => "none".into(),
+                        crate::encoders::registry::Weights::Seeded { seed } => {
+                            format!("built in (seed {seed})")
+                        }
+                        crate::encoders::registry::Weights::File { published } => {
+                            published.to_string()
+                        }
+                    }),
+                    or_dash(
+                        cache
+                            .manifest
+                            .key
+                            .weights_sha256
+                            .as_ref()
+                            .map(|sha| format!("`{sha}`")),
+                    ),
+                ]
+            })
+            .collect();
+        doc.table(
+            &[
+                "PVR",
+                "method",
+                "objective",
+                "data",
+                "architecture",
+                "checkpoint",
+                "SHA-256",
+            ],
+            rows,
+        );
     }
 
     /// Table II: the multi-task causal transformer with and without TE.
@@ -484,7 +546,11 @@ impl Report {
         doc.heading(2, "Feature trajectories (Fig. 1)");
         let which = match &self.pca_episode {
             Some(episode) => format!("episode `{episode}`"),
-            None => "the first test-split episode of the first task (sorted)".into(),
+            None => format!(
+                "the first test-split episode of {} (the paper's Fig. 1; else of the first \
+                 task, sorted)",
+                super::analysis::PCA_TASK
+            ),
         };
         doc.paragraph(format!(
             "The features of {which} in each PVR's cache, on their first two principal \
@@ -502,6 +568,10 @@ impl Report {
                     p.pvr.clone(),
                     p.episode.clone(),
                     p.coords.len().to_string(),
+                    match p.first_success {
+                        Some(step) => format!("success at step {step}"),
+                        None => "failed".into(),
+                    },
                     format!("{:.4}", p.explained[0]),
                     format!("{:.4}", p.explained[1]),
                 ]
@@ -512,6 +582,7 @@ impl Report {
                 "PVR",
                 "episode",
                 "frames",
+                "expert",
                 "PC1 variance share",
                 "PC2 variance share",
             ],

@@ -141,15 +141,14 @@ pub struct TransformerSettings {
 
 impl TransformerSettings {
     pub fn shape(&self) -> TransformerShape {
-        let paper = TransformerShape::paper();
-        TransformerShape {
-            context: self.context.unwrap_or(paper.context),
-            chunk: self.chunk.unwrap_or(paper.chunk),
-            width: self.width.unwrap_or(paper.width),
-            heads: self.heads.unwrap_or(paper.heads),
-            mlp_ratio: self.mlp_ratio.unwrap_or(paper.mlp_ratio),
-            dropout: self.dropout.unwrap_or(paper.dropout),
-        }
+        TransformerShape::paper_with(
+            self.context,
+            self.chunk,
+            self.width,
+            self.heads,
+            self.mlp_ratio,
+            self.dropout,
+        )
     }
 }
 
