@@ -36,7 +36,8 @@ enum Command {
     /// The task-progression probe: how well a shallow MLP on the features
     /// predicts progress on held-out episodes.
     Probe(commands::probe::ProbeArgs),
-    /// Train the paper's behaviour-cloning MLP policy on a cache's features,
+    /// Train the paper's behaviour-cloning policy on a cache's features — the
+    /// MLP, or the causal transformer (`--policy ct`, one or several tasks) —
     /// one run directory per seed (finished seeds are skipped).
     Train(commands::train::TrainArgs),
     /// Roll trained policies out in MetaWorld on test seeds (closed loop):
