@@ -11,13 +11,13 @@ fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/report/results")
 }
 
-/// The figures the fixture fills, with their pixel sizes (3 PVRs: one row of
-/// three PCA panels).
+/// The figures the fixture fills, with their pixel sizes (9 PVRs: three rows
+/// of up to four PCA panels).
 const FIGURES: [(&str, u32, u32); 4] = [
     ("success_gains.png", 1400, 520),
-    ("entanglement_vs_success.png", 1000, 450),
-    ("progression_vs_success.png", 500, 450),
-    ("pca_trajectories.png", 3 * 320 + 120, 380),
+    ("entanglement_vs_success.png", 2 * 560, 480),
+    ("progression_vs_success.png", 2 * 560, 480),
+    ("pca_trajectories.png", 4 * 320 + 120, 3 * 320 + 60),
 ];
 
 fn report(results: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
@@ -93,6 +93,112 @@ fn the_report_of_the_fixture() {
     assert!(html.contains("<td>TE vs none</td>"));
 }
 
+/// The fixture's PVRs of one subgroup, as the zoo assigns them.
+const VIT: [&str; 3] = ["dinov2-vitb14", "mae-vitb16", "vc1-vitb16"];
+
+#[test]
+fn subgroups_are_fitted_on_their_own_points_and_fig_3_leaves_out_the_other_resnets() {
+    use pvrkit::encoders::registry::Subgroup;
+    use pvrkit::report::{self, Measure};
+    let built = report::build(&fixture(), &report::Options::default()).unwrap();
+    let (x, y) = (Measure::LongRange, Measure::AverageSuccess);
+    let correlation = built
+        .correlations
+        .iter()
+        .find(|c| (c.x, c.y) == (x, y))
+        .unwrap();
+    assert_eq!(correlation.all.n, 9);
+    let groups: Vec<(Subgroup, usize)> = correlation
+        .subgroups
+        .iter()
+        .map(|(g, fit)| (*g, fit.n))
+        .collect();
+    assert_eq!(
+        groups,
+        [
+            (Subgroup::Vit, 3),
+            (Subgroup::Resnet, 3),
+            (Subgroup::TemporalResnet, 3)
+        ]
+    );
+    // The ViT fit from the metrics files and the per-PVR success, by hand.
+    let (xs, ys): (Vec<f64>, Vec<f64>) = VIT
+        .iter()
+        .map(|pvr| {
+            let metrics: serde_json::Value = serde_json::from_slice(
+                &std::fs::read(fixture().join(format!("metrics/{pvr}.json"))).unwrap(),
+            )
+            .unwrap();
+            let success = built.measures.iter().find(|m| m.pvr == *pvr).unwrap();
+            (
+                metrics["long_range"].as_f64().unwrap(),
+                success.average_success.unwrap().0,
+            )
+        })
+        .unzip();
+    let expected = pvrkit::stats::pearson(&xs, &ys).unwrap().statistic;
+    let (group, vit) = &correlation.subgroups[0];
+    assert_eq!(*group, Subgroup::Vit);
+    let found = vit.pearson.as_ref().unwrap().statistic;
+    assert!((found - expected).abs() < 1e-12, "{found} vs {expected}");
+    assert!((found - correlation.all.pearson.as_ref().unwrap().statistic).abs() > 1e-3);
+    // The least-squares line goes through the subgroup's centroid.
+    let (intercept, slope) = vit.line.unwrap();
+    let centroid = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    assert!((intercept + slope * centroid(&xs) - centroid(&ys)).abs() < 1e-12);
+    assert_eq!(vit.x_range, (xs.iter().cloned().fold(f64::INFINITY, f64::min), xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max)));
+
+    // Fig. 3 draws the all-PVR line and the ViT and temporal-ResNet lines; Fig. 4 all four.
+    let figures = built.figures();
+    let lines = |file: &str| -> Vec<Vec<Option<String>>> {
+        let figure = figures.iter().find(|f| f.file == file).unwrap();
+        let value = serde_json::to_value(figure).unwrap();
+        value["panels"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|panel| {
+                panel["lines"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|l| l["group"].as_str().map(String::from))
+                    .collect()
+            })
+            .collect()
+    };
+    let named = |names: &[Option<&str>]| -> Vec<Option<String>> {
+        names.iter().map(|n| n.map(String::from)).collect()
+    };
+    let fig3 = named(&[None, Some("ViT-based"), Some("temporal ResNets")]);
+    assert_eq!(lines("entanglement_vs_success.png"), [fig3.clone(), fig3]);
+    let fig4 = named(&[
+        None,
+        Some("ViT-based"),
+        Some("ResNet-based"),
+        Some("temporal ResNets"),
+    ]);
+    assert_eq!(lines("progression_vs_success.png"), [fig4.clone(), fig4]);
+}
+
+#[test]
+fn fig_4_left_is_the_progression_loss_against_the_entanglement_product() {
+    use pvrkit::report::{self, Measure};
+    let built = report::build(&fixture(), &report::Options::default()).unwrap();
+    let product = built
+        .correlations
+        .iter()
+        .find(|c| c.x == Measure::EntanglementProduct)
+        .unwrap();
+    assert_eq!(product.y, Measure::ProgressionLoss);
+    for (pvr, _, x, y) in &product.points {
+        let m = built.measures.iter().find(|m| &m.pvr == pvr).unwrap();
+        assert_eq!(*x, m.short_range.unwrap() * m.long_range.unwrap());
+        assert_eq!(*y, m.progression_loss.unwrap());
+    }
+    assert_eq!(product.points.len(), 9);
+}
+
 #[test]
 fn the_figures_are_the_same_on_a_second_run() {
     let first = scratch("report-again-1");
@@ -112,17 +218,15 @@ fn missing_parts_are_notes_not_failures() {
     let dir = scratch("report-missing");
     let results = dir.join("results");
     common::copy_dir(&fixture(), &results);
-    for gone in [
-        "eval",
-        "metrics",
-        "cache/r3m-resnet50",
-        "cache/vc1-vitb16",
-        "runs",
-    ] {
+    for gone in ["eval", "metrics", "runs"] {
         std::fs::remove_dir_all(results.join(gone)).unwrap();
     }
-    for gone in ["r3m-resnet50", "vc1-vitb16"] {
-        std::fs::remove_file(results.join("probe").join(format!("{gone}.json"))).unwrap();
+    for entry in std::fs::read_dir(results.join("cache")).unwrap() {
+        let pvr = entry.unwrap().file_name().into_string().unwrap();
+        if pvr != "dinov2-vitb14" {
+            std::fs::remove_dir_all(results.join("cache").join(&pvr)).unwrap();
+            std::fs::remove_file(results.join("probe").join(format!("{pvr}.json"))).unwrap();
+        }
     }
     let out = dir.join("report");
     report(&results, &out, &[]);
@@ -132,7 +236,7 @@ fn missing_parts_are_notes_not_failures() {
         "no metrics/ directory",
         "no runs/ directory",
         "dinov2-vitb14: no metrics",
-        "short-range entanglement vs average success: no correlation over 0 PVR(s)",
+        "short-range entanglement vs average success (IQM, none): no correlation over 0 PVR(s)",
     ] {
         assert!(markdown.contains(note), "no note {note:?} in\n{markdown}");
     }
@@ -148,7 +252,7 @@ fn the_pca_episode_can_be_chosen() {
     let out = scratch("report-pca-episode");
     report(&fixture(), &out, &["--pca-episode", "drawer-open/train/1"]);
     let markdown = std::fs::read_to_string(out.join("report.md")).unwrap();
-    assert_eq!(markdown.matches("| drawer-open/train/1 |").count(), 3);
+    assert_eq!(markdown.matches("| drawer-open/train/1 |").count(), 9);
 
     let out = scratch("report-pca-missing");
     report(&fixture(), &out, &["--pca-episode", "drawer-open/test/7"]);

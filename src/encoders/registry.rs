@@ -41,6 +41,30 @@ impl Arch {
     }
 }
 
+/// The PVR subgroups the paper fits separately in Figs. 3 and 4.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Subgroup {
+    /// ViT backbones (CLIP's image tower included).
+    Vit,
+    /// ResNets trained on still images.
+    Resnet,
+    /// ResNets trained with a temporal objective on video: R3M, VIP, VFS.
+    TemporalResnet,
+}
+
+impl Subgroup {
+    pub const ALL: [Subgroup; 3] = [Subgroup::Vit, Subgroup::Resnet, Subgroup::TemporalResnet];
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Subgroup::Vit => "ViT-based",
+            Subgroup::Resnet => "ResNet-based",
+            Subgroup::TemporalResnet => "temporal ResNets",
+        }
+    }
+}
+
 /// Where an entry's weights come from.
 #[derive(Clone, Debug, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -63,6 +87,8 @@ pub struct Entry {
     /// What the loaded checkpoint was trained on (and Table I's, where it differs).
     pub data: &'static str,
     pub arch: Arch,
+    /// The paper's subgroup for its correlation fits (Figs. 3, 4); `None` for the baselines.
+    pub subgroup: Option<Subgroup>,
     pub preprocess: Option<Preprocess>,
     pub layout: Option<Layout>,
     pub weights: Weights,
@@ -110,6 +136,7 @@ pub fn entries() -> Vec<Entry> {
     vec![
         Entry {
             id: "pixels",
+            subgroup: None,
             method: "downsampled frames (baseline)",
             objective: "none",
             data: "none (no weights)",
@@ -121,6 +148,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "pixels16",
+            subgroup: None,
             method: "downsampled frames, coarser (baseline)",
             objective: "none",
             data: "none (no weights)",
@@ -132,6 +160,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "random-resnet18",
+            subgroup: None,
             method: "randomly initialised ResNet-18 (baseline)",
             objective: "none (random initialisation)",
             data: "none (seeded weights)",
@@ -143,6 +172,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "mocov2-resnet50",
+            subgroup: Some(Subgroup::Resnet),
             method: "MoCo v2 (facebookresearch/moco)",
             objective: "contrastive",
             data: "ImageNet-1K (1.2M)",
@@ -161,6 +191,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "densecl-resnet50",
+            subgroup: Some(Subgroup::Resnet),
             method: "DenseCL (WXinlong/DenseCL)",
             objective: "local contrastive",
             data: "ImageNet-1K (1.2M)",
@@ -177,6 +208,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "swav-resnet50",
+            subgroup: Some(Subgroup::Resnet),
             method: "SwAV (facebookresearch/swav)",
             objective: "clustering",
             data: "ImageNet-1K (1.2M)",
@@ -195,6 +227,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "vicregl-resnet50",
+            subgroup: Some(Subgroup::Resnet),
             method: "VICRegL, alpha 0.9 (facebookresearch/VICRegL)",
             objective: "VICReg (global + local)",
             data: "ImageNet-1K (1.2M)",
@@ -208,6 +241,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "vfs-resnet50",
+            subgroup: Some(Subgroup::TemporalResnet),
             method: "VFS (xvjiarui/VFS)",
             objective: "self-distillation (video)",
             data: "Kinetics-400 (240K videos)",
@@ -226,6 +260,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "vip-resnet50",
+            subgroup: Some(Subgroup::TemporalResnet),
             method: "VIP (facebookresearch/vip)",
             objective: "value function",
             data: "Ego4D (5M frames)",
@@ -246,6 +281,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "r3m-resnet50",
+            subgroup: Some(Subgroup::TemporalResnet),
             method: "R3M (facebookresearch/r3m)",
             objective: "time contrastive + language",
             data: "Ego4D (5M frames)",
@@ -266,6 +302,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "mae-vitb16",
+            subgroup: Some(Subgroup::Vit),
             method: "MAE (facebookresearch/mae)",
             objective: "masked image modelling",
             data: "ImageNet-1K (1.2M)",
@@ -283,6 +320,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "vc1-vitb16",
+            subgroup: Some(Subgroup::Vit),
             method: "VC-1 (facebookresearch/eai-vc)",
             objective: "masked image modelling",
             data: "Ego4D + MNI (5.6M frames)",
@@ -300,6 +338,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "dino-vitb16",
+            subgroup: Some(Subgroup::Vit),
             method: "DINO (facebookresearch/dino)",
             objective: "self-distillation",
             data: "ImageNet-1K (1.2M)",
@@ -318,6 +357,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "ibot-vitb16",
+            subgroup: Some(Subgroup::Vit),
             method: "iBOT (bytedance/ibot)",
             objective: "MIM + self-distillation",
             data: "ImageNet-1K (1.2M); Table I says ImageNet-22K (14M)",
@@ -336,6 +376,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "dinov2-vitb14",
+            subgroup: Some(Subgroup::Vit),
             method: "DINOv2 (facebookresearch/dinov2)",
             objective: "MIM + self-distillation",
             data: "LVD-142M",
@@ -353,6 +394,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "vit-vitb16",
+            subgroup: Some(Subgroup::Vit),
             method: "supervised ViT-B/16 (timm vit_base_patch16_224.augreg2_in21k_ft_in1k)",
             objective: "supervised",
             data: "ImageNet-21K (14M), fine-tuned on ImageNet-1K; Table I says ImageNet-21K",
@@ -370,6 +412,7 @@ pub fn entries() -> Vec<Entry> {
         },
         Entry {
             id: "clip-vitb16",
+            subgroup: Some(Subgroup::Vit),
             method: "CLIP ViT-B/16 (openai/CLIP)",
             objective: "vision-language contrastive",
             data: "OpenAI WIT (400M pairs); Table I says LAION-2B",

@@ -6,6 +6,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use crate::augment::Augmentation;
 use crate::cache::read_episode_file;
+use crate::encoders::registry::Subgroup;
 use crate::stats::{
     compare_paired, pearson, spearman, BootstrapConfig, CorrelationResult, PairedComparison,
 };
@@ -377,6 +378,8 @@ fn pairs(
 #[derive(Clone, Debug)]
 pub struct Measures {
     pub pvr: String,
+    /// The paper's subgroup of the PVR (from the zoo), for the subgroup fits.
+    pub subgroup: Option<Subgroup>,
     /// Mean over tasks of the IQM success with augmentation none, and the
     /// number of tasks it averages.
     pub average_success: Option<(f64, usize)>,
@@ -401,6 +404,7 @@ pub fn measures(results: &Results, success: Option<&Success>) -> Vec<Measures> {
             });
             let metrics = results.metrics.get(&pvr).map(|(_, m)| m);
             Measures {
+                subgroup: crate::encoders::registry::entry(&pvr).and_then(|e| e.subgroup),
                 average_success,
                 short_range: metrics.map(|m| m.short_range),
                 long_range: metrics.map(|m| m.long_range),
@@ -411,26 +415,25 @@ pub fn measures(results: &Results, success: Option<&Success>) -> Vec<Measures> {
         .collect()
 }
 
-/// Which measure a correlation is of.
+/// One per-PVR quantity of a correlation's axes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Measure {
     ShortRange,
     LongRange,
+    /// Short- times long-range entanglement (Fig. 4 left).
+    EntanglementProduct,
     ProgressionLoss,
+    AverageSuccess,
 }
 
 impl Measure {
-    pub const ALL: [Measure; 3] = [
-        Measure::ShortRange,
-        Measure::LongRange,
-        Measure::ProgressionLoss,
-    ];
-
     pub fn label(self) -> &'static str {
         match self {
             Measure::ShortRange => "short-range entanglement",
             Measure::LongRange => "long-range entanglement",
+            Measure::EntanglementProduct => "short- × long-range entanglement",
             Measure::ProgressionLoss => "task-progression loss (probe test MSE)",
+            Measure::AverageSuccess => "average success (IQM, none)",
         }
     }
 
@@ -438,50 +441,107 @@ impl Measure {
         match self {
             Measure::ShortRange => m.short_range,
             Measure::LongRange => m.long_range,
+            Measure::EntanglementProduct => Some(m.short_range? * m.long_range?),
             Measure::ProgressionLoss => m.progression_loss,
+            Measure::AverageSuccess => m.average_success.map(|(s, _)| s),
         }
     }
 }
 
-/// A measure against average success over the PVRs that have both.
-pub struct Correlation {
-    pub measure: Measure,
-    /// (PVR, measure, average success).
-    pub points: Vec<(String, f64, f64)>,
+/// The correlations the paper draws, as (x, y): Fig. 3 left and right, Fig. 4
+/// left and right.
+pub const CORRELATIONS: [(Measure, Measure); 4] = [
+    (Measure::ShortRange, Measure::AverageSuccess),
+    (Measure::LongRange, Measure::AverageSuccess),
+    (Measure::EntanglementProduct, Measure::ProgressionLoss),
+    (Measure::ProgressionLoss, Measure::AverageSuccess),
+];
+
+/// A correlation over some PVRs, and its least-squares line.
+#[derive(Clone, Debug)]
+pub struct Fit {
+    pub n: usize,
     /// Pearson's r and p, or why there is none.
     pub pearson: std::result::Result<CorrelationResult, String>,
     /// Spearman's rank correlation, beside it.
     pub spearman: std::result::Result<CorrelationResult, String>,
-    /// Least-squares line success = intercept + slope · measure, with r.
+    /// Least-squares line y = intercept + slope · x, where Pearson's r is defined.
     pub line: Option<(f64, f64)>,
+    /// The x range the fit covers (and its line is drawn over).
+    pub x_range: (f64, f64),
+}
+
+impl Fit {
+    fn of(x: &[f64], y: &[f64]) -> Fit {
+        let pearson = pearson(x, y).map_err(|error| error.to_string());
+        Fit {
+            n: x.len(),
+            line: pearson.as_ref().ok().map(|_| least_squares(x, y)),
+            pearson,
+            spearman: spearman(x, y).map_err(|error| error.to_string()),
+            x_range: x
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+                    (lo.min(v), hi.max(v))
+                }),
+        }
+    }
+}
+
+/// Measure `x` against measure `y` over the PVRs that have both: over all of
+/// them, and within each of the paper's subgroups.
+pub struct Correlation {
+    pub x: Measure,
+    pub y: Measure,
+    /// (PVR, its subgroup, x, y).
+    pub points: Vec<(String, Option<Subgroup>, f64, f64)>,
+    pub all: Fit,
+    /// One per subgroup with at least one point, in [`Subgroup::ALL`] order.
+    pub subgroups: Vec<(Subgroup, Fit)>,
+}
+
+impl Correlation {
+    pub fn label(&self) -> String {
+        format!("{} vs {}", self.x.label(), self.y.label())
+    }
 }
 
 pub fn correlations(measures: &[Measures], notes: &mut Vec<String>) -> Vec<Correlation> {
-    Measure::ALL
+    CORRELATIONS
         .into_iter()
-        .map(|measure| {
-            let points: Vec<(String, f64, f64)> = measures
+        .map(|(x, y)| {
+            let points: Vec<(String, Option<Subgroup>, f64, f64)> = measures
                 .iter()
-                .filter_map(|m| Some((m.pvr.clone(), measure.of(m)?, m.average_success?.0)))
+                .filter_map(|m| Some((m.pvr.clone(), m.subgroup, x.of(m)?, y.of(m)?)))
                 .collect();
-            let x: Vec<f64> = points.iter().map(|p| p.1).collect();
-            let y: Vec<f64> = points.iter().map(|p| p.2).collect();
-            let pearson = pearson(&x, &y).map_err(|error| error.to_string());
-            if let Err(reason) = &pearson {
+            let fit = |keep: &dyn Fn(Option<Subgroup>) -> bool| {
+                let (xs, ys): (Vec<f64>, Vec<f64>) = points
+                    .iter()
+                    .filter(|p| keep(p.1))
+                    .map(|p| (p.2, p.3))
+                    .unzip();
+                Fit::of(&xs, &ys)
+            };
+            let all = fit(&|_| true);
+            if let Err(reason) = &all.pearson {
                 notes.push(format!(
-                    "{} vs average success: no correlation over {} PVR(s) ({reason})",
-                    measure.label(),
+                    "{} vs {}: no correlation over {} PVR(s) ({reason})",
+                    x.label(),
+                    y.label(),
                     points.len()
                 ));
             }
-            let line = pearson.as_ref().ok().map(|_| least_squares(&x, &y));
-            let spearman = spearman(&x, &y).map_err(|error| error.to_string());
+            let subgroups = Subgroup::ALL
+                .into_iter()
+                .filter(|&group| points.iter().any(|p| p.1 == Some(group)))
+                .map(|group| (group, fit(&|found| found == Some(group))))
+                .collect();
             Correlation {
-                measure,
+                x,
+                y,
                 points,
-                pearson,
-                spearman,
-                line,
+                all,
+                subgroups,
             }
         })
         .collect()

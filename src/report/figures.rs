@@ -9,7 +9,8 @@ use serde::Serialize;
 
 use crate::{Error, Result};
 
-use super::analysis::Measure;
+use super::analysis::{Correlation, Fit, Measure};
+use crate::encoders::registry::Subgroup;
 use super::Report;
 
 pub const DPI: u32 = 100;
@@ -68,23 +69,32 @@ pub struct ScatterPanel {
     pub xlabel: String,
     pub ylabel: String,
     pub points: Vec<Point>,
-    /// y = intercept + slope · x over the points' x range.
-    pub line: Option<Line>,
-    /// Shown in the panel's corner (r and p, or why there are none).
+    /// Least-squares lines: over all points (`group` null, drawn grey) and per subgroup.
+    pub lines: Vec<Line>,
+    /// Shown in the panel's corner (r and p over all points, or why there are none).
     pub annotation: String,
 }
 
 #[derive(Clone, Debug, Serialize)]
 pub struct Point {
     pub label: String,
+    /// The point's subgroup (its colour), or null.
+    pub group: Option<String>,
     pub x: f64,
     pub y: f64,
 }
 
-#[derive(Clone, Copy, Debug, Serialize)]
+/// y = intercept + slope · x drawn from x `from` to `to` (its points' range).
+#[derive(Clone, Debug, Serialize)]
 pub struct Line {
+    /// The legend's text.
+    pub label: String,
+    /// The subgroup it fits, or null for all points.
+    pub group: Option<String>,
     pub intercept: f64,
     pub slope: f64,
+    pub from: f64,
+    pub to: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -104,6 +114,91 @@ pub const SUCCESS_FIGURE: &str = "success_gains.png";
 pub const ENTANGLEMENT_FIGURE: &str = "entanglement_vs_success.png";
 pub const PROGRESSION_FIGURE: &str = "progression_vs_success.png";
 pub const PCA_FIGURE: &str = "pca_trajectories.png";
+
+/// Fig. 3 draws no line for the non-temporal ResNets: "no trend emerged" (the paper's caption).
+const FIG3_SUBGROUPS: [Subgroup; 2] = [Subgroup::Vit, Subgroup::TemporalResnet];
+
+/// A scatter of `correlation`'s points with the all-PVR line and those of `subgroups`.
+fn scatter_panel(correlation: &Correlation, subgroups: &[Subgroup]) -> Option<ScatterPanel> {
+    if correlation.points.is_empty() {
+        return None;
+    }
+    let fit_text = |fit: &Fit| match &fit.pearson {
+        Ok(r) => format!("r = {:.2}, n = {}", r.statistic, fit.n),
+        Err(_) => format!("n = {}", fit.n),
+    };
+    let line = |label: String, group: Option<Subgroup>, fit: &Fit| {
+        fit.line.map(|(intercept, slope)| Line {
+            label,
+            group: group.map(|g| g.label().to_string()),
+            intercept,
+            slope,
+            from: fit.x_range.0,
+            to: fit.x_range.1,
+        })
+    };
+    let mut lines: Vec<Line> = line(
+        format!("all PVRs ({})", fit_text(&correlation.all)),
+        None,
+        &correlation.all,
+    )
+    .into_iter()
+    .collect();
+    lines.extend(
+        correlation
+            .subgroups
+            .iter()
+            .filter(|(group, _)| subgroups.contains(group))
+            .filter_map(|(group, fit)| {
+                line(format!("{} ({})", group.label(), fit_text(fit)), Some(*group), fit)
+            }),
+    );
+    let all = &correlation.all;
+    Some(ScatterPanel {
+        title: format!("{} vs {}", short_label(correlation.y), short_label(correlation.x)),
+        xlabel: correlation.x.label().into(),
+        ylabel: correlation.y.label().into(),
+        points: correlation
+            .points
+            .iter()
+            .map(|(label, group, x, y)| Point {
+                label: label.clone(),
+                group: group.map(|g| g.label().to_string()),
+                x: *x,
+                y: *y,
+            })
+            .collect(),
+        lines,
+        annotation: match (&all.pearson, &all.spearman) {
+            (Ok(r), Ok(rho)) => format!(
+                "all PVRs: Pearson r = {:.3}, p = {}; Spearman ρ = {:.3}, p = {}; n = {}",
+                r.statistic,
+                p_text(r.pvalue),
+                rho.statistic,
+                p_text(rho.pvalue),
+                r.n
+            ),
+            (Ok(r), Err(_)) => format!(
+                "all PVRs: Pearson r = {:.3}, p = {}, n = {}",
+                r.statistic,
+                p_text(r.pvalue),
+                r.n
+            ),
+            (Err(_), _) => format!("n = {}: no correlation", all.n),
+        },
+    })
+}
+
+/// A panel title's name of a measure.
+fn short_label(measure: Measure) -> &'static str {
+    match measure {
+        Measure::ShortRange => "short-range",
+        Measure::LongRange => "long-range",
+        Measure::EntanglementProduct => "short × long",
+        Measure::ProgressionLoss => "progression loss",
+        Measure::AverageSuccess => "success",
+    }
+}
 
 fn p_text(p: f64) -> String {
     if p >= 1e-3 {
@@ -156,77 +251,56 @@ impl Report {
                     .into(),
             });
         }
-        let scatter = |measure: Measure| {
-            let correlation = self.correlations.iter().find(|c| c.measure == measure)?;
-            if correlation.points.is_empty() {
-                return None;
-            }
-            Some(ScatterPanel {
-                title: measure.label().into(),
-                xlabel: measure.label().into(),
-                ylabel: "average success (IQM, none)".into(),
-                points: correlation
-                    .points
-                    .iter()
-                    .map(|(label, x, y)| Point {
-                        label: label.clone(),
-                        x: *x,
-                        y: *y,
-                    })
-                    .collect(),
-                line: correlation
-                    .line
-                    .map(|(intercept, slope)| Line { intercept, slope }),
-                annotation: match (&correlation.pearson, &correlation.spearman) {
-                    (Ok(r), Ok(rho)) => format!(
-                        "Pearson r = {:.3}, p = {}; Spearman ρ = {:.3}, p = {}; n = {}",
-                        r.statistic,
-                        p_text(r.pvalue),
-                        rho.statistic,
-                        p_text(rho.pvalue),
-                        r.n
-                    ),
-                    (Ok(r), Err(_)) => format!(
-                        "Pearson r = {:.3}, p = {}, n = {}",
-                        r.statistic,
-                        p_text(r.pvalue),
-                        r.n
-                    ),
-                    (Err(_), _) => format!("n = {}: no correlation", correlation.points.len()),
-                },
-            })
+        let scatter = |x: Measure, y: Measure, subgroups: &[Subgroup]| {
+            let correlation = self
+                .correlations
+                .iter()
+                .find(|c| (c.x, c.y) == (x, y))?;
+            scatter_panel(correlation, subgroups)
         };
         let entanglement: Vec<ScatterPanel> = [Measure::ShortRange, Measure::LongRange]
             .into_iter()
-            .filter_map(scatter)
+            .filter_map(|x| scatter(x, Measure::AverageSuccess, &FIG3_SUBGROUPS))
             .collect();
         if !entanglement.is_empty() {
             figures.push(Figure {
                 file: ENTANGLEMENT_FIGURE.into(),
-                width: 500 * entanglement.len() as u32,
-                height: 450,
+                width: 560 * entanglement.len() as u32,
+                height: 480,
                 dpi: DPI,
                 title: "Temporal entanglement against average success".into(),
                 plot: Plot::Scatter {
                     panels: entanglement,
                 },
                 caption: "Fig. 3: short- and long-range temporal entanglement of each PVR \
-                          against its average success, with the least-squares line."
+                          against its average success, with the least-squares line over all \
+                          PVRs (grey) and over the ViT-based and the temporal ResNets (R3M, \
+                          VIP, VFS) subgroups; as in the paper, no line for the other ResNets \
+                          (their fit is in the table)."
                     .into(),
             });
         }
-        if let Some(panel) = scatter(Measure::ProgressionLoss) {
+        let progression: Vec<ScatterPanel> = [
+            (Measure::EntanglementProduct, Measure::ProgressionLoss),
+            (Measure::ProgressionLoss, Measure::AverageSuccess),
+        ]
+        .into_iter()
+        .filter_map(|(x, y)| scatter(x, y, &Subgroup::ALL))
+        .collect();
+        if !progression.is_empty() {
             figures.push(Figure {
                 file: PROGRESSION_FIGURE.into(),
-                width: 500,
-                height: 450,
+                width: 560 * progression.len() as u32,
+                height: 480,
                 dpi: DPI,
-                title: "Task-progression loss against average success".into(),
+                title: "Task-progression loss against entanglement and success".into(),
                 plot: Plot::Scatter {
-                    panels: vec![panel],
+                    panels: progression,
                 },
-                caption: "Fig. 4: the task-progression probe's test loss of each PVR against \
-                          its average success, with the least-squares line."
+                caption: "Fig. 4: left, each PVR's task-progression probe test loss against \
+                          the product of its short- and long-range entanglement; right, its \
+                          average success against that loss; least-squares lines over all \
+                          PVRs (grey) and per subgroup."
                     .into(),
             });
         }

@@ -381,7 +381,10 @@ impl Report {
              being done; `pvrkit probe --include-failed` keeps them). Each correlation \
              is over PVRs, Pearson's r beside Spearman's rank ρ, both p-values as scipy.stats \
              computes them (Spearman's from the t approximation: 0 for a perfect rank order, \
-             and unreliable below about 10 PVRs).",
+             and unreliable below about 10 PVRs). Each is fitted over all PVRs and within each \
+             of the paper's subgroups (ViT-based, ResNet-based, and the temporal ResNets R3M, \
+             VIP and VFS; the weight-free baselines belong to none). Fig. 4 left is the \
+             progression loss against the product of short- and long-range entanglement.",
         );
         let rows = self
             .measures
@@ -389,9 +392,11 @@ impl Report {
             .map(|m| {
                 vec![
                     m.pvr.clone(),
+                    or_dash(m.subgroup.map(|g| g.label().to_string())),
                     or_dash(m.average_success.map(|(s, n)| format!("{} ({n})", rate(s)))),
                     or_dash(m.short_range.map(rate)),
                     or_dash(m.long_range.map(rate)),
+                    or_dash(m.short_range.zip(m.long_range).map(|(s, l)| rate(s * l))),
                     or_dash(m.progression_loss.map(|l| format!("{l:.6}"))),
                 ]
             })
@@ -399,47 +404,57 @@ impl Report {
         doc.table(
             &[
                 "PVR",
+                "subgroup",
                 "average success",
                 "short-range",
                 "long-range",
+                "short × long",
                 "progression loss",
             ],
             rows,
         );
+        let fit_row = |what: String, over: &str, fit: &super::analysis::Fit| {
+            let statistic = |result: &std::result::Result<CorrelationResult, String>| match result {
+                Ok(result) => (format!("{:.4}", result.statistic), p_value(result.pvalue)),
+                Err(_) => ("n/a".into(), "n/a".into()),
+            };
+            let (r, p) = statistic(&fit.pearson);
+            let (rho, p_rho) = statistic(&fit.spearman);
+            vec![
+                what,
+                over.to_string(),
+                fit.n.to_string(),
+                r,
+                p,
+                rho,
+                p_rho,
+                or_dash(
+                    fit.line
+                        .map(|(intercept, slope)| format!("{intercept:.4} {slope:+.4} · x")),
+                ),
+            ]
+        };
         let rows = self
             .correlations
             .iter()
-            .map(|c| {
-                let statistic =
-                    |result: &std::result::Result<CorrelationResult, String>| match result {
-                        Ok(result) => (format!("{:.4}", result.statistic), p_value(result.pvalue)),
-                        Err(_) => ("n/a".into(), "n/a".into()),
-                    };
-                let (r, p) = statistic(&c.pearson);
-                let (rho, p_rho) = statistic(&c.spearman);
-                vec![
-                    format!("{} vs average success", c.measure.label()),
-                    c.points.len().to_string(),
-                    r,
-                    p,
-                    rho,
-                    p_rho,
-                    or_dash(
-                        c.line
-                            .map(|(intercept, slope)| format!("{intercept:.4} {slope:+.4} · x")),
-                    ),
-                ]
+            .flat_map(|c| {
+                std::iter::once(fit_row(c.label(), "all PVRs", &c.all)).chain(
+                    c.subgroups
+                        .iter()
+                        .map(|(group, fit)| fit_row(String::new(), group.label(), fit)),
+                )
             })
             .collect();
         doc.table(
             &[
-                "correlation",
+                "correlation (x vs y)",
+                "over",
                 "n PVRs",
                 "Pearson r",
                 "p (Pearson)",
                 "Spearman ρ",
                 "p (Spearman)",
-                "least-squares line",
+                "least-squares line y =",
             ],
             rows,
         );

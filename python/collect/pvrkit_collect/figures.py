@@ -11,8 +11,10 @@ Spec: `{"figures": [figure, ...]}`, each figure
 
 - `bars`: `panels: [{title, ylabel, groups: [name], series: [{label, values: [y|null],
   annotations: [text|null]}]}]` - grouped bars side by side;
-- `scatter`: `panels: [{title, xlabel, ylabel, points: [{label, x, y}],
-  line: {intercept, slope}|null, annotation}]`;
+- `scatter`: `panels: [{title, xlabel, ylabel, points: [{label, group|null, x, y}],
+  lines: [{label, group|null, intercept, slope, from, to}], annotation}]` - points coloured
+  by group; a line with group null fits all points and is drawn solid grey, the others
+  dashed in their group's colour;
 - `trajectories`: `columns, colour_label, panels: [{title, x: [], y: [], colour: []}]` - a
   grid of 2-D paths, points coloured by a value in [0, 1].
 """
@@ -145,25 +147,36 @@ def _scatter(fig, panels: list) -> None:
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     fig.subplots_adjust(left=0.14 / len(panels), right=0.97, bottom=0.14, top=0.84, wspace=0.3)
     for ax, panel in zip(axes, panels):
+        groups = sorted({p["group"] for p in panel["points"] if p.get("group") is not None})
+        colour = {group: f"C{k}" for k, group in enumerate(groups)}
         xs = [p["x"] for p in panel["points"]]
         ys = [p["y"] for p in panel["points"]]
-        ax.scatter(xs, ys, color="C0", zorder=3)
+        lined = {line["group"] for line in panel.get("lines", [])}
+        for group in [None, *groups]:
+            mine = [p for p in panel["points"] if p.get("group") == group]
+            # A group without its own line still says in the legend what its colour is.
+            label = group if group is not None and group not in lined else None
+            ax.scatter([p["x"] for p in mine], [p["y"] for p in mine], color=colour.get(group, "black"), label=label, zorder=3)
         for point in panel["points"]:
             ax.annotate(point["label"], (point["x"], point["y"]), xytext=(3, 3), textcoords="offset points", fontsize=7)
-        line = panel.get("line")
-        if line is not None and xs:
-            low, high = min(xs), max(xs)
+        for line in panel.get("lines", []):
+            group = line["group"]
+            low, high = line["from"], line["to"]
             ax.plot(
                 [low, high],
                 [line["intercept"] + line["slope"] * low, line["intercept"] + line["slope"] * high],
-                color="0.4",
-                linestyle="--",
+                color="0.6" if group is None else colour.get(group, "black"),
+                linestyle="-" if group is None else "--",
+                linewidth=1.5 if group is None else 1.2,
+                label=line["label"],
                 zorder=2,
             )
+        if ax.get_legend_handles_labels()[1]:
+            ax.legend(loc="best", fontsize=6)
         ax.set_xlabel(panel["xlabel"])
         ax.set_ylabel(panel["ylabel"])
         ax.set_title(panel["title"])
-        ax.text(0.02, 0.02, panel["annotation"], transform=ax.transAxes, fontsize=7, va="bottom")
+        ax.text(0.02, 0.02, panel["annotation"], transform=ax.transAxes, fontsize=6, va="bottom")
         ax.grid(True, alpha=0.3)
         ax.margins(x=0.2, y=0.15)  # room for the labels of the outermost points
 
