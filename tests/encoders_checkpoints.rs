@@ -61,6 +61,7 @@ fn tiny_clip() -> ClipConfig {
         heads: 2,
         mlp: 64,
         proj_dim: 8,
+        quick_gelu: true,
     }
 }
 
@@ -74,7 +75,10 @@ fn tiny_entry(id: &str) -> Entry {
         } else {
             tiny_vit(false, 4)
         }),
-        Arch::Clip(_) => Arch::Clip(tiny_clip()),
+        Arch::Clip(c) => Arch::Clip(ClipConfig {
+            quick_gelu: c.quick_gelu,
+            ..tiny_clip()
+        }),
         Arch::Pixels(c) => Arch::Pixels(c.clone()),
     };
     Entry { arch, ..entry }
@@ -168,7 +172,15 @@ fn dino_reads_pth_and_safetensors_alike() {
 
 #[test]
 fn ibot_reads_state_dict_and_drops_its_head() {
+    check_layout("ibot-vitb16-in1k", "ibot-vitb16-in1k.pth");
+}
+
+#[test]
+fn ibot_22k_reads_the_student_backbone_or_the_full_checkpoints_student() {
+    // The published backbone (s) file, with its MIM token and head.
     check_layout("ibot-vitb16", "ibot-vitb16.pth");
+    // The full checkpoint: ['student'] under DDP names; its teacher holds other values.
+    check_layout("ibot-vitb16", "ibot-vitb16.full.pth");
 }
 
 #[test]
@@ -187,18 +199,30 @@ fn dinov2_keeps_layer_scale_and_resizes_its_pos_embed() {
 
 #[test]
 fn timm_vit_drops_the_classifier() {
-    check_layout("vit-vitb16", "vit-vitb16.pth");
+    check_layout("vit-vitb16-in1k", "vit-vitb16-in1k.pth");
+    // The IN-21k checkpoint as the HF hub ships it, with its 21843-way head.
+    check_layout("vit-vitb16", "vit-vitb16.safetensors");
 }
 
 #[test]
 fn clip_reads_openai_layout_and_drops_the_text_tower() {
-    check_layout("clip-vitb16", "clip-vitb16.openai.safetensors");
+    check_layout(
+        "clip-vitb16-openai",
+        "clip-vitb16-openai.openai.safetensors",
+    );
+}
+
+#[test]
+fn openclip_reads_its_hub_file_and_its_training_checkpoint() {
+    check_layout("clip-vitb16", "clip-vitb16.openclip.safetensors");
+    // train.py's {'state_dict': module.visual.*, ...}.
+    check_layout("clip-vitb16", "clip-vitb16.train.pt");
 }
 
 #[test]
 fn clip_maps_hf_names_concatenating_qkv_and_transposing_proj() {
-    let entry = tiny_entry("clip-vitb16");
-    let t = encoders::read_weights(&entry, &file("clip-vitb16.hf.safetensors")).unwrap();
+    let entry = tiny_entry("clip-vitb16-openai");
+    let t = encoders::read_weights(&entry, &file("clip-vitb16-openai.hf.safetensors")).unwrap();
     let hf = |n: &str, s: &[usize]| closed_form::values(n, s);
     let mut qkv = Vec::new();
     for p in ["q_proj", "k_proj", "v_proj"] {
@@ -387,7 +411,11 @@ fn baselines_need_no_files_and_are_deterministic() {
 #[test]
 fn every_table_entry_says_where_its_weights_are_published() {
     let ids = encoders::ids();
-    assert_eq!(ids.len(), 17);
+    // Three weight-free baselines, Table I's 14, and three other checkpoints of Table I methods.
+    assert_eq!(ids.len(), 20);
+    for also in ["ibot-vitb16-in1k", "clip-vitb16-openai", "vit-vitb16-in1k"] {
+        assert!(ids.contains(&also), "{also}");
+    }
     for entry in registry::entries() {
         match entry.weights {
             registry::Weights::File { published } => {

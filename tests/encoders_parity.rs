@@ -216,7 +216,8 @@ fn dinov2_b14_matches_timm_with_resized_pos_embed() {
 fn clip_b16_matches_transformers() {
     let f = Fixture::open("clip_b16.safetensors");
     let config = ClipConfig::base16();
-    let entry = registry::entry("clip-vitb16").unwrap();
+    let entry = registry::entry("clip-vitb16-openai").unwrap();
+    assert_eq!(entry.arch, registry::Arch::Clip(config.clone()));
     let layout = entry.layout.unwrap();
     // HF names → OpenAI's, as a user's HF safetensors file would be loaded.
     let (w, _) = layout.normalise(String::new(), f.weights()).unwrap();
@@ -234,6 +235,46 @@ fn clip_b16_matches_transformers() {
         &model.forward_candle(&x).unwrap(),
         f.tensor("output"),
         1e-4,
+    );
+}
+
+/// The paper's CLIP (OpenCLIP, LAION-2B) against open_clip's own image tower:
+/// nn.GELU where OpenAI's has QuickGELU, same names.
+#[test]
+fn openclip_b16_matches_open_clip() {
+    let f = Fixture::open("clip_b16_openclip.safetensors");
+    assert!(f.metadata["reference"].contains("GELU"), "{:?}", f.metadata);
+    let entry = registry::entry("clip-vitb16").unwrap();
+    let registry::Arch::Clip(config) = &entry.arch else {
+        panic!("clip-vitb16 is not a CLIP")
+    };
+    assert!(!config.quick_gelu);
+    let (w, _) = entry
+        .layout
+        .unwrap()
+        .normalise(String::new(), f.weights())
+        .unwrap();
+    check_names("clip_b16_openclip", &config.expected(), &w);
+    let model = config.build(&w, &Device::Cpu).unwrap();
+    let x = model_input(2, 224);
+    for (what, got) in [
+        ("CPU fast path", model.forward(&x).unwrap()),
+        ("candle ops", model.forward_candle(&x).unwrap()),
+    ] {
+        // The reference is float64; float32 itself is 4e-4 off it on these weights.
+        assert_close(
+            &format!("openclip_b16 ({what})"),
+            &got,
+            f.tensor("output"),
+            1e-3,
+        );
+    }
+    // QuickGELU in its place is measurably not this model.
+    let quick = ClipConfig::base16().build(&w, &Device::Cpu).unwrap();
+    let (err, scale) = errors(&quick.forward(&x).unwrap(), f.tensor("output"));
+    assert!(
+        err > 1e-2 * scale,
+        "QuickGELU matches too: {err} of {scale}"
     );
 }
 

@@ -146,7 +146,13 @@ fn subgroups_are_fitted_on_their_own_points_and_fig_3_leaves_out_the_other_resne
     let (intercept, slope) = vit.line.unwrap();
     let centroid = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     assert!((intercept + slope * centroid(&xs) - centroid(&ys)).abs() < 1e-12);
-    assert_eq!(vit.x_range, (xs.iter().cloned().fold(f64::INFINITY, f64::min), xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max)));
+    assert_eq!(
+        vit.x_range,
+        (
+            xs.iter().cloned().fold(f64::INFINITY, f64::min),
+            xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+        )
+    );
 
     // Fig. 3 draws the all-PVR line and the ViT and temporal-ResNet lines; Fig. 4 all four.
     let figures = built.figures();

@@ -1,8 +1,9 @@
 //! CLIP's visual tower (ViT-B/16) with its 512-d projection, in OpenAI's layout
 //! (`conv1`, `class_embedding`, `positional_embedding`, `ln_pre`,
 //! `transformer.resblocks.i.{ln_1,attn.in_proj_*,attn.out_proj,ln_2,mlp.c_fc,mlp.c_proj}`,
-//! `ln_post`, `proj`), without the `visual.` prefix. HF transformers' names are
-//! mapped to these by the checkpoint layer (checkpoint::Rename::HfClip).
+//! `ln_post`, `proj`), without the `visual.` prefix; OpenCLIP saves the same
+//! names. HF transformers' names are mapped to these by the checkpoint layer
+//! (checkpoint::Rename::HfClip).
 //! Output: `ln_post(x[:, 0]) @ proj`.
 
 use std::collections::BTreeMap;
@@ -26,6 +27,9 @@ pub struct ClipConfig {
     pub heads: usize,
     pub mlp: usize,
     pub proj_dim: usize,
+    /// OpenAI's models use QuickGELU (x·σ(1.702x)); OpenCLIP's own ViT-B-16
+    /// trainings (LAION-2B) use nn.GELU. The weights cannot tell them apart.
+    pub quick_gelu: bool,
 }
 
 impl ClipConfig {
@@ -39,6 +43,15 @@ impl ClipConfig {
             heads: 12,
             mlp: 3072,
             proj_dim: 512,
+            quick_gelu: true,
+        }
+    }
+
+    /// OpenCLIP's `ViT-B-16` (model_configs/ViT-B-16.json: no quick_gelu).
+    pub const fn openclip_base16() -> Self {
+        ClipConfig {
+            quick_gelu: false,
+            ..Self::base16()
         }
     }
 
@@ -93,7 +106,11 @@ impl ClipConfig {
                 blocks,
                 norm: LayerNorm::new(get("ln_post.weight")?, get("ln_post.bias")?, EPS, device)?,
                 proj: Some(get("proj")?),
-                act: Activation::QuickGelu,
+                act: if self.quick_gelu {
+                    Activation::QuickGelu
+                } else {
+                    Activation::Gelu
+                },
             },
             device,
         )
@@ -137,7 +154,8 @@ impl Family for ClipConfig {
     }
 
     fn describe(&self) -> String {
-        format!("CLIP ViT-B/{} + proj {}", self.patch, self.proj_dim)
+        let act = if self.quick_gelu { "QuickGELU" } else { "GELU" };
+        format!("CLIP ViT-B/{} ({act}) + proj {}", self.patch, self.proj_dim)
     }
 
     fn output(&self) -> &'static str {

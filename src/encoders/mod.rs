@@ -413,8 +413,9 @@ mod tests {
         );
         assert_eq!(
             json("clip-vitb16"),
-            r#"{"kind":"clip","image":224,"patch":16,"dim":768,"depth":12,"heads":12,"mlp":3072,"proj_dim":512}"#
+            r#"{"kind":"clip","image":224,"patch":16,"dim":768,"depth":12,"heads":12,"mlp":3072,"proj_dim":512,"quick_gelu":false}"#
         );
+        assert!(json("clip-vitb16-openai").ends_with(r#""quick_gelu":true}"#));
         assert!(json("dinov2-vitb14").starts_with(r#"{"kind":"vit","image":224,"patch":14,"#));
     }
 

@@ -131,7 +131,9 @@ const PLAIN: Layout = Layout {
     rename: Rename::None,
 };
 
-/// Every entry, in Table I order after the two baselines.
+/// Every entry, in Table I order after the weight-free baselines; where the zoo
+/// has a second checkpoint of a Table I method (`-in1k`, `-openai`), it follows
+/// the paper's.
 pub fn entries() -> Vec<Entry> {
     vec![
         Entry {
@@ -360,7 +362,26 @@ pub fn entries() -> Vec<Entry> {
             subgroup: Some(Subgroup::Vit),
             method: "iBOT (bytedance/ibot)",
             objective: "MIM + self-distillation",
-            data: "ImageNet-1K (1.2M); Table I says ImageNet-22K (14M)",
+            data: "ImageNet-22K (14M)",
+            arch: Arch::Vit(VitConfig::base16()),
+            preprocess: Some(imagenet_bicubic()),
+            layout: Some(Layout {
+                nesting: &["state_dict", "student"],
+                strip: &["module.", "backbone."],
+                drop: &["head.", "masked_embed"],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://lf3-nlp-opensource.bytetos.com/obj/nlp-opensource/archive/2022/ibot/vitb_16_pt22k/checkpoint_student.pth (the README's IN-22K ViT-B/16 \"backbone (s)\"; the full checkpoint.pth beside it also loads, from ['student'])",
+            },
+            source: "README: for ImageNet-22K only the student backbone is published; extract_backbone_weights.py writes {'state_dict': backbone keys, masked_embed kept}; main_ibot.py's full checkpoint holds ['student'] with module.backbone.*; utils.load_pretrained_weights strips module./backbone. (its default checkpoint_key teacher is absent here); masked_embed (MIM token) and head unused; eval_linear.py Resize(256, interpolation=3) CenterCrop(224) ImageNet; CLS after norm (eval_linear's avgpool concatenation for ViT-B is not used)",
+        },
+        Entry {
+            id: "ibot-vitb16-in1k",
+            subgroup: Some(Subgroup::Vit),
+            method: "iBOT (bytedance/ibot)",
+            objective: "MIM + self-distillation",
+            data: "ImageNet-1K (1.2M); Table I's is ImageNet-22K (`ibot-vitb16`)",
             arch: Arch::Vit(VitConfig::base16()),
             preprocess: Some(imagenet_bicubic()),
             layout: Some(Layout {
@@ -395,9 +416,27 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "vit-vitb16",
             subgroup: Some(Subgroup::Vit),
+            method: "supervised ViT-B/16 (timm vit_base_patch16_224.augreg_in21k)",
+            objective: "supervised",
+            data: "ImageNet-21K (14M)",
+            arch: Arch::Vit(VitConfig::base16()),
+            preprocess: Some(Preprocess::resize_crop(248, Interpolation::Bicubic, 224, HALF, HALF)),
+            layout: Some(Layout {
+                nesting: &[""],
+                drop: &["head."],
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://huggingface.co/timm/vit_base_patch16_224.augreg_in21k (model.safetensors)",
+            },
+            source: "timm vision_transformer.py: Google's augreg B_16-i21k-300ep npz converted, num_classes 21843, no pre_logits; pretrained_cfg crop_pct 0.9 (Resize(int(224/0.9)=248), bicubic), mean = std = 0.5; the 21843-way head dropped, CLS token after norm",
+        },
+        Entry {
+            id: "vit-vitb16-in1k",
+            subgroup: Some(Subgroup::Vit),
             method: "supervised ViT-B/16 (timm vit_base_patch16_224.augreg2_in21k_ft_in1k)",
             objective: "supervised",
-            data: "ImageNet-21K (14M), fine-tuned on ImageNet-1K; Table I says ImageNet-21K",
+            data: "ImageNet-21K (14M), fine-tuned on ImageNet-1K; Table I's is ImageNet-21K only (`vit-vitb16`)",
             arch: Arch::Vit(VitConfig::base16()),
             preprocess: Some(Preprocess::resize_crop(248, Interpolation::Bicubic, 224, HALF, HALF)),
             layout: Some(Layout {
@@ -413,9 +452,28 @@ pub fn entries() -> Vec<Entry> {
         Entry {
             id: "clip-vitb16",
             subgroup: Some(Subgroup::Vit),
+            method: "OpenCLIP ViT-B/16, laion2b_s34b_b88k (mlfoundations/open_clip)",
+            objective: "vision-language contrastive",
+            data: "LAION-2B (2B pairs)",
+            arch: Arch::Clip(ClipConfig::openclip_base16()),
+            preprocess: Some(Preprocess::resize_crop(224, Interpolation::Bicubic, 224, CLIP_MEAN, CLIP_STD)),
+            layout: Some(Layout {
+                nesting: &["", "state_dict"],
+                select: &["visual.", "module.visual."],
+                rename: Rename::HfClip,
+                ..PLAIN
+            }),
+            weights: Weights::File {
+                published: "https://huggingface.co/laion/CLIP-ViT-B-16-laion2B-s34B-b88K (open_clip_model.safetensors or open_clip_pytorch_model.bin)",
+            },
+            source: "pretrained.py: ViT-B-16 laion2b_s34b_b88k (hf_hub laion/CLIP-ViT-B-16-laion2B-s34B-b88K, no quick_gelu); model_configs/ViT-B-16.json + model.py: nn.GELU, LayerNorm eps 1e-5, visual.* names as OpenAI's, ln_post(x[:, 0]) @ proj (512-d, not normalised); factory.load_state_dict unwraps ['state_dict'] and module.; transform.py: Resize(224, bicubic, shortest side) CenterCrop(224), OpenAI mean/std; text tower dropped",
+        },
+        Entry {
+            id: "clip-vitb16-openai",
+            subgroup: Some(Subgroup::Vit),
             method: "CLIP ViT-B/16 (openai/CLIP)",
             objective: "vision-language contrastive",
-            data: "OpenAI WIT (400M pairs); Table I says LAION-2B",
+            data: "OpenAI WIT (400M pairs); Table I's is LAION-2B (`clip-vitb16`)",
             arch: Arch::Clip(ClipConfig::base16()),
             preprocess: Some(Preprocess::resize_crop(224, Interpolation::Bicubic, 224, CLIP_MEAN, CLIP_STD)),
             layout: Some(Layout {

@@ -10,8 +10,8 @@ use serde::Serialize;
 use crate::{Error, Result};
 
 use super::analysis::{Correlation, Fit, Measure};
-use crate::encoders::registry::Subgroup;
 use super::Report;
+use crate::encoders::registry::Subgroup;
 
 pub const DPI: u32 = 100;
 
@@ -150,12 +150,20 @@ fn scatter_panel(correlation: &Correlation, subgroups: &[Subgroup]) -> Option<Sc
             .iter()
             .filter(|(group, _)| subgroups.contains(group))
             .filter_map(|(group, fit)| {
-                line(format!("{} ({})", group.label(), fit_text(fit)), Some(*group), fit)
+                line(
+                    format!("{} ({})", group.label(), fit_text(fit)),
+                    Some(*group),
+                    fit,
+                )
             }),
     );
     let all = &correlation.all;
     Some(ScatterPanel {
-        title: format!("{} vs {}", short_label(correlation.y), short_label(correlation.x)),
+        title: format!(
+            "{} vs {}",
+            short_label(correlation.y),
+            short_label(correlation.x)
+        ),
         xlabel: correlation.x.label().into(),
         ylabel: correlation.y.label().into(),
         points: correlation
@@ -252,10 +260,7 @@ impl Report {
             });
         }
         let scatter = |x: Measure, y: Measure, subgroups: &[Subgroup]| {
-            let correlation = self
-                .correlations
-                .iter()
-                .find(|c| (c.x, c.y) == (x, y))?;
+            let correlation = self.correlations.iter().find(|c| (c.x, c.y) == (x, y))?;
             scatter_panel(correlation, subgroups)
         };
         let entanglement: Vec<ScatterPanel> = [Measure::ShortRange, Measure::LongRange]
