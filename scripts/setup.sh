@@ -29,10 +29,11 @@ if [ ! -x .venv/bin/python ]; then
   "$python_bin" -m venv .venv
 fi
 stamp=.venv/.pvrkit-requirements
-want="$(cat python/requirements.txt python/requirements-dev.txt python/collect/pyproject.toml | sha256sum)"
+want="$(cat python/requirements.txt python/requirements-dev.txt python/requirements-ray.txt python/collect/pyproject.toml | sha256sum)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   log "installing Python dependencies"
-  .venv/bin/pip install -q --disable-pip-version-check -r python/requirements.txt -r python/requirements-dev.txt
+  .venv/bin/pip install -q --disable-pip-version-check -r python/requirements.txt -r python/requirements-dev.txt \
+    -r python/requirements-ray.txt
   .venv/bin/pip install -q --disable-pip-version-check --no-deps -e python/collect
   echo "$want" > "$stamp"
 fi

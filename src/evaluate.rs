@@ -38,6 +38,10 @@ pub struct EvaluateRequest {
     pub tables: bool,
     /// How transformer policies execute their action chunks (the MLP has none).
     pub chunk_execution: ChunkExecution,
+    /// `Some(runs root)`: each run's rows go to its own log
+    /// (`evaluation::run_log`), as a study's evaluations do; `None`: all to
+    /// `episodes.jsonl`. The tables read both.
+    pub per_run_logs: Option<PathBuf>,
 }
 
 impl EvaluateRequest {
@@ -53,6 +57,7 @@ impl EvaluateRequest {
             out,
             tables: true,
             chunk_execution: ChunkExecution::default(),
+            per_run_logs: None,
         }
     }
 }
@@ -104,7 +109,14 @@ fn prepare(request: &EvaluateRequest, check_encoders: bool) -> Result<Vec<RunSpe
     let mut checked_encoders = HashSet::new();
     let mut preparer = evaluation::RunPreparer::default();
     for dir in &evaluation::find_runs(&request.runs)? {
-        let (info, run_specs) = preparer.prepare(dir, &request.weights, request.chunk_execution)?;
+        let (info, mut run_specs) =
+            preparer.prepare(dir, &request.weights, request.chunk_execution)?;
+        if let Some(root) = &request.per_run_logs {
+            let log = evaluation::run_log(root, dir)?;
+            for spec in &mut run_specs {
+                spec.log.clone_from(&log);
+            }
+        }
         if check_encoders
             && checked_encoders.insert((info.pvr.clone(), info.cache.key_hash.clone()))
         {
@@ -159,8 +171,8 @@ pub fn execute(plan: &Plan) -> Result<Outcome> {
     let expected = plan.specs.len() * plan.seeds.len();
     if exit_code == 0 && rows.len() < expected {
         return Err(Error::BadEvaluation {
-            path: out.join(evaluation::LOG_FILE),
-            reason: format!("only {} of {expected} episodes are in the log", rows.len()),
+            path: out.to_path_buf(),
+            reason: format!("only {} of {expected} episodes are in its logs", rows.len()),
         });
     }
     Ok(Outcome {
@@ -182,7 +194,7 @@ pub fn tables(request: &EvaluateRequest) -> Result<Option<(usize, Summary)>> {
     Ok(Some((rows.len(), write_tables(&request.out, &rows)?)))
 }
 
-/// The log's rows for these runs (at their current weights), tasks, chunk
+/// The logs' rows for these runs (at their current weights), tasks, chunk
 /// executions and seeds, one per (run, task, chunk execution, seed), in that order.
 pub fn rows_asked_for(out: &Path, specs: &[RunSpec], seeds: &[u64]) -> Result<Vec<EpisodeRow>> {
     let wanted: HashSet<(&str, &str, &str, Option<&str>)> = specs
@@ -199,7 +211,7 @@ pub fn rows_asked_for(out: &Path, specs: &[RunSpec], seeds: &[u64]) -> Result<Ve
     let seeds: HashSet<u64> = seeds.iter().copied().collect();
     type Key = (String, String, Option<String>, u64);
     let mut rows: BTreeMap<Key, EpisodeRow> = BTreeMap::new();
-    for row in evaluation::read_log(&out.join(evaluation::LOG_FILE))? {
+    for row in evaluation::read_logs(out)? {
         let key = (
             row.run.as_str(),
             row.policy_sha256.as_str(),

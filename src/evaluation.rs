@@ -33,6 +33,10 @@ use crate::{Error, Result};
 
 /// The episode log the rollouts append to, one JSON row per line.
 pub const LOG_FILE: &str = "episodes.jsonl";
+/// Where a study's evaluations keep one log per run instead (`logs/<run
+/// under runs/>.jsonl`), so that runs evaluated at once, on any host, never
+/// append to the same file.
+pub const LOGS_DIR: &str = "logs";
 pub const EPISODES_FILE: &str = "episodes.parquet";
 pub const SUMMARY_FILE: &str = "summary.json";
 pub const SUMMARY_MARKDOWN_FILE: &str = "summary.md";
@@ -61,6 +65,56 @@ pub struct RunSpec {
     pub image_size: u32,
     pub render: String,
     pub max_steps: u32,
+    /// The log its rows are appended to, relative to the evaluation directory.
+    pub log: String,
+}
+
+/// The per-run log of `run` (a directory under `runs_root`), relative to the
+/// evaluation directory: `logs/<pvr>/<task>/<augmentation>/seed<k>.jsonl`.
+pub fn run_log(runs_root: &Path, run: &Path) -> Result<String> {
+    let relative = run
+        .strip_prefix(runs_root)
+        .map_err(|_| Error::BadEvaluation {
+            path: run.to_path_buf(),
+            reason: format!("not a run under {}", runs_root.display()),
+        })?;
+    let mut log = PathBuf::from(LOGS_DIR).join(relative);
+    log.set_extension("jsonl");
+    Ok(log.to_string_lossy().into_owned())
+}
+
+/// Every log of the evaluation directory `out`: `episodes.jsonl` and the
+/// per-run logs, sorted.
+pub fn log_files(out: &Path) -> Vec<PathBuf> {
+    fn walk(dir: &Path, found: &mut Vec<PathBuf>) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for entry in entries.flatten() {
+            let path = entry.path();
+            if path.is_dir() {
+                walk(&path, found);
+            } else if path.extension().is_some_and(|e| e == "jsonl") {
+                found.push(path);
+            }
+        }
+    }
+    let mut found: Vec<PathBuf> = Some(out.join(LOG_FILE))
+        .filter(|p| p.is_file())
+        .into_iter()
+        .collect();
+    walk(&out.join(LOGS_DIR), &mut found);
+    found.sort();
+    found
+}
+
+/// The rows of every log of `out` ([`log_files`]).
+pub fn read_logs(out: &Path) -> Result<Vec<EpisodeRow>> {
+    let mut rows = Vec::new();
+    for log in log_files(out) {
+        rows.extend(read_log(&log)?);
+    }
+    Ok(rows)
 }
 
 /// The run directories under `paths`: each path is a run (it holds
@@ -157,6 +211,7 @@ impl RunPreparer {
                 image_size: rendering.image_size,
                 render: rendering.render,
                 max_steps: rendering.max_steps,
+                log: LOG_FILE.into(),
             });
         }
         Ok((info, specs))

@@ -62,6 +62,7 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    pvrkit::parent::follow();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Record(args) => commands::record::run(args),

@@ -71,6 +71,9 @@ pub fn run_collect(args: &[String], envs: &[(&str, &Path)]) -> Result<ExitStatus
     for (key, value) in envs {
         command.env(key, value);
     }
+    if let Some((key, value)) = crate::parent::child_env() {
+        command.env(key, value);
+    }
     command.status().map_err(|source| Error::External {
         program: python.display().to_string(),
         reason: format!("could not start the Python recorder: {source}"),

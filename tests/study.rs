@@ -176,7 +176,12 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     ] {
         assert!(out.join(file).is_file(), "{file} missing");
     }
-    let log = std::fs::read_to_string(out.join("eval/episodes.jsonl")).unwrap();
+    // One log per run (eval/logs/<pvr>/<task>/<augmentation>/seed<k>.jsonl), none shared.
+    assert!(!out.join("eval/episodes.jsonl").exists());
+    let log: String = pvrkit::evaluation::log_files(&out.join("eval"))
+        .iter()
+        .map(|log| std::fs::read_to_string(log).unwrap())
+        .collect();
     assert_eq!(
         log.lines().count(),
         36 + 2 * 2,

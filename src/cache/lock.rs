@@ -1,18 +1,45 @@
 //! One writer per cache directory: a lock file created exclusively, naming
 //! its holder, removed when the writer ends. A lock left by a process that no
-//! longer runs on this host is taken over with a warning.
+//! longer runs on this host is taken over with a warning. A holder on another
+//! host (a Ray node, over shared storage) cannot be asked whether it runs: it
+//! touches its lock every [`HEARTBEAT`], and a lock of another host untouched
+//! for [`STALE_AFTER`] is taken over.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::time::{Duration, SystemTime};
 
 use crate::{Error, Result};
 
 pub const LOCK_FILE: &str = "_cache.lock";
 
+/// How often a holder touches its lock file.
+pub const HEARTBEAT: Duration = Duration::from_secs(10);
+/// How old another host's lock may be before its holder counts as gone
+/// (twelve missed heartbeats: room for clocks that differ).
+pub const STALE_AFTER: Duration = Duration::from_secs(120);
+
 /// Held while a process writes to a cache directory.
 #[derive(Debug)]
 pub struct WriterLock {
     path: PathBuf,
+    /// Dropping it stops the heartbeat thread.
+    heartbeat: Option<(mpsc::Sender<()>, std::thread::JoinHandle<()>)>,
+}
+
+/// Touches `file` every `interval` until the sender is dropped.
+fn heartbeat(
+    file: std::fs::File,
+    interval: Duration,
+) -> (mpsc::Sender<()>, std::thread::JoinHandle<()>) {
+    let (stop, stopped) = mpsc::channel::<()>();
+    let thread = std::thread::spawn(move || {
+        while let Err(mpsc::RecvTimeoutError::Timeout) = stopped.recv_timeout(interval) {
+            let _ = file.set_modified(SystemTime::now());
+        }
+    });
+    (stop, thread)
 }
 
 fn hostname() -> String {
@@ -33,8 +60,9 @@ fn holder_text() -> String {
     )
 }
 
-/// Whether the holder text names a process of this host that no longer runs.
-fn is_stale(holder: &str) -> bool {
+/// Whether the holder text names a process of this host that no longer runs,
+/// or one of another host whose lock (`modified` last) has missed its heartbeats.
+fn is_stale(holder: &str, modified: Option<SystemTime>) -> bool {
     let field = |name: &str| {
         holder
             .split_whitespace()
@@ -43,8 +71,19 @@ fn is_stale(holder: &str) -> bool {
     };
     match (field("pid"), field("host")) {
         (Some(pid), Some(host)) if host == hostname() => !Path::new("/proc").join(pid).exists(),
+        (Some(_), Some(_)) => modified
+            .and_then(|m| SystemTime::now().duration_since(m).ok())
+            .is_some_and(|age| age > STALE_AFTER),
         _ => false,
     }
+}
+
+/// The lock file's text and modification time.
+fn read_holder(path: &Path) -> (String, Option<SystemTime>) {
+    (
+        std::fs::read_to_string(path).unwrap_or_default(),
+        std::fs::metadata(path).and_then(|m| m.modified()).ok(),
+    )
 }
 
 impl WriterLock {
@@ -55,6 +94,10 @@ impl WriterLock {
 
     /// A lock file of any name (a study's output directory has one too).
     pub fn acquire_file(path: PathBuf) -> Result<Self> {
+        WriterLock::acquire_beating(path, HEARTBEAT)
+    }
+
+    fn acquire_beating(path: PathBuf, interval: Duration) -> Result<Self> {
         for _ in 0..2 {
             match std::fs::OpenOptions::new()
                 .write(true)
@@ -64,11 +107,14 @@ impl WriterLock {
                 Ok(mut file) => {
                     file.write_all(holder_text().as_bytes())
                         .map_err(|source| Error::io(&path, source))?;
-                    return Ok(WriterLock { path });
+                    return Ok(WriterLock {
+                        path,
+                        heartbeat: Some(heartbeat(file, interval)),
+                    });
                 }
                 Err(error) if error.kind() == std::io::ErrorKind::AlreadyExists => {
-                    let holder = std::fs::read_to_string(&path).unwrap_or_default();
-                    if is_stale(&holder) {
+                    let (holder, modified) = read_holder(&path);
+                    if is_stale(&holder, modified) {
                         eprintln!(
                             "warning: {} was left by a process that no longer runs ({}); taking it over",
                             path.display(),
@@ -118,12 +164,19 @@ impl WriterLock {
 
 /// The holder of the lock file at `path`, if a running process holds it.
 pub fn live_holder(path: &Path) -> Option<String> {
-    let holder = std::fs::read_to_string(path).ok()?;
-    (!is_stale(&holder)).then(|| holder.trim().to_string())
+    if !path.exists() {
+        return None;
+    }
+    let (holder, modified) = read_holder(path);
+    (!is_stale(&holder, modified)).then(|| holder.trim().to_string())
 }
 
 impl Drop for WriterLock {
     fn drop(&mut self) {
+        if let Some((stop, thread)) = self.heartbeat.take() {
+            drop(stop);
+            let _ = thread.join();
+        }
         let _ = std::fs::remove_file(&self.path);
     }
 }
@@ -143,6 +196,48 @@ mod tests {
         );
         drop(first);
         WriterLock::acquire(dir.path()).expect("free again after the first ends");
+    }
+
+    #[test]
+    fn another_hosts_lock_is_live_while_it_beats_and_stale_after() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(LOCK_FILE);
+        std::fs::write(&path, "pid=1 host=some-other-node started=0\n").unwrap();
+        // Just touched: its holder may be running there.
+        assert!(live_holder(&path).is_some());
+        assert!(matches!(
+            WriterLock::acquire(dir.path()),
+            Err(Error::CacheLocked { .. })
+        ));
+        // Untouched for longer than STALE_AFTER: taken over.
+        let old = SystemTime::now() - STALE_AFTER - Duration::from_secs(5);
+        std::fs::File::options()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_modified(old)
+            .unwrap();
+        assert!(live_holder(&path).is_none());
+        WriterLock::acquire(dir.path()).expect("a silent holder's lock is taken over");
+    }
+
+    #[test]
+    fn a_held_lock_beats() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(LOCK_FILE);
+        let lock = WriterLock::acquire_beating(path.clone(), Duration::from_millis(20)).unwrap();
+        let old = SystemTime::now() - Duration::from_secs(3600);
+        std::fs::File::options()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_modified(old)
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(200));
+        let modified = std::fs::metadata(&path).unwrap().modified().unwrap();
+        assert!(modified > old + Duration::from_secs(3000), "not touched");
+        drop(lock);
+        assert!(!path.exists());
     }
 
     #[test]

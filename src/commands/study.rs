@@ -15,7 +15,7 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use pvrkit::cache::{live_holder, WriterLock};
 use pvrkit::evaluate::EvaluateRequest;
-use pvrkit::executor::{ExecutorKind, Observer, Runner};
+use pvrkit::executor::{ExecutorKind, Observer, Ray, Runner};
 use pvrkit::study::{Stage, Study, StudyRecord, Work, WorkItem, LOCK_FILE, STAGE_FILE};
 
 use super::markdown_table;
@@ -53,15 +53,33 @@ pub struct StudyRunArgs {
     #[arg(long, value_enum)]
     pub until: Option<Stage>,
     /// What runs the study's work items: `local`, one after the other in
-    /// this process.
+    /// this process; `ray`, each item a Ray task (items whose inputs are
+    /// ready run at once, as many as the cluster's CPUs allow; a failed item
+    /// is reported and the others go on). With `ray`, `--workers` is per
+    /// record or evaluate item [default 1].
     #[arg(long, value_enum, default_value_t)]
     pub executor: ExecutorKind,
+    /// The Ray cluster (`--executor ray`): `auto` for the one `ray start
+    /// --head` made on this machine, or HOST:PORT of its head; without it,
+    /// a local Ray is started for the run and stopped after it.
+    #[arg(long, value_name = "ADDRESS")]
+    pub address: Option<String>,
+    /// CPUs of the local Ray started without --address [default: all].
+    #[arg(long, value_name = "N")]
+    pub ray_cpus: Option<u32>,
+    /// Run this one item only (an id from `pvrkit study status --items`),
+    /// without the study's lock: what each Ray task runs. Done already: nothing to do.
+    #[arg(long, value_name = "ID", conflicts_with_all = ["until", "address", "ray_cpus"])]
+    pub item: Option<String>,
 }
 
 #[derive(Args)]
 pub struct StudyStatusArgs {
     /// The study file.
     pub study: PathBuf,
+    /// Also list every work item with its id and progress.
+    #[arg(long)]
+    pub items: bool,
 }
 
 pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
@@ -73,6 +91,9 @@ pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
 
 fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
     let study = Study::load(&args.study)?;
+    if let Some(id) = &args.item {
+        return run_item(&study, id, args.workers);
+    }
     let out = study.out.clone();
     std::fs::create_dir_all(&out)
         .with_context(|| format!("creating the study directory {}", out.display()))?;
@@ -99,9 +120,18 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
         out: &out,
         skipped: Vec::new(),
     };
+    let ray = Ray {
+        study_file: study.file.clone(),
+        cwd: std::env::current_dir().context("the current directory")?,
+        out: std::path::absolute(&out).with_context(|| format!("the path of {}", out.display()))?,
+        address: args.address.clone(),
+        local_cpus: args.ray_cpus,
+        item_workers: args.workers.unwrap_or(1),
+        max_retries: 3,
+    };
     let outcome = args
         .executor
-        .executor()
+        .executor(ray)
         .execute(&items, &InProcess, &mut progress);
     progress.flush_skipped();
     note_uses(&study, &located);
@@ -115,6 +145,30 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
     if until == Stage::Inspect {
         print_outputs(&study, &located);
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// One item of the study, in this process, if it is not done: what a Ray
+/// task runs. No study lock: the run that submitted it holds that; the
+/// item's own outputs have their locks.
+fn run_item(study: &Study, id: &str, workers: Option<u32>) -> anyhow::Result<ExitCode> {
+    let located = study.locate(true)?;
+    let items = study.work_items(&located, workers);
+    let Some(item) = items.iter().find(|item| item.id == id) else {
+        anyhow::bail!(
+            "{}: no work item {id:?} (the study has {} items; `pvrkit study status {} --items` lists them)",
+            study.file.display(),
+            items.len(),
+            study.file.display()
+        );
+    };
+    let progress = item.progress(&pvrkit::study::DiskState::default())?;
+    if progress.finished() {
+        eprintln!("{}: up to date, nothing to do", item.label());
+        return Ok(ExitCode::SUCCESS);
+    }
+    eprintln!("=== {}", item.label());
+    InProcess.run(&[item], &item.work)?;
     Ok(ExitCode::SUCCESS)
 }
 
@@ -304,7 +358,27 @@ fn status(args: StudyStatusArgs) -> anyhow::Result<ExitCode> {
         "{}",
         markdown_table(&["stage", "item", "progress", "state"], &rows)
     );
-    match live_holder(&study.out.join(LOCK_FILE)) {
+    if args.items {
+        let disk = pvrkit::study::DiskState::default();
+        let mut rows = Vec::new();
+        for item in study.work_items(&study.locate(false)?, None) {
+            let progress = item.progress(&disk)?;
+            rows.push(vec![
+                item.id.clone(),
+                format!("{}/{} {}", progress.done, progress.total, progress.unit),
+                if progress.finished() { "done" } else { "left" }.to_string(),
+            ]);
+        }
+        println!();
+        print!("{}", markdown_table(&["item", "progress", "state"], &rows));
+    }
+    let holder = live_holder(&study.out.join(LOCK_FILE));
+    if holder.is_some() {
+        if let Some(ray) = ray_status(&study.out) {
+            print!("\n{ray}");
+        }
+    }
+    match holder {
         Some(holder) => {
             let stage = std::fs::read_to_string(study.out.join(STAGE_FILE)).unwrap_or_default();
             println!(
@@ -325,4 +399,59 @@ fn status(args: StudyStatusArgs) -> anyhow::Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The Ray run's progress from the driver's status file: per stage, how many
+/// items are done, running, failed and left, and which node runs what.
+fn ray_status(out: &Path) -> Option<String> {
+    let path = out.join(pvrkit::executor::ray::STATUS_FILE);
+    let status: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()?;
+    let items = status.get("items")?.as_object()?;
+    const STATES: [&str; 5] = ["done", "running", "submitted", "failed", "left"];
+    let mut per_stage: std::collections::BTreeMap<String, [usize; 5]> = Default::default();
+    let mut running = Vec::new();
+    for (id, item) in items {
+        let stage = item["stage"].as_str().unwrap_or("?").to_string();
+        let state = match item["state"].as_str().unwrap_or("left") {
+            "blocked" | "cancelled" => "failed",
+            other => other,
+        };
+        if let Some(k) = STATES.iter().position(|s| *s == state) {
+            per_stage.entry(stage).or_default()[k] += 1;
+        }
+        if state == "running" {
+            running.push(format!(
+                "  {id} on {}",
+                item["node"].as_str().unwrap_or("?")
+            ));
+        }
+    }
+    let rows: Vec<Vec<String>> = per_stage
+        .into_iter()
+        .map(|(stage, counts)| {
+            std::iter::once(stage)
+                .chain(counts.iter().map(usize::to_string))
+                .collect()
+        })
+        .collect();
+    let mut text = format!(
+        "ray run (nodes: {}):\n{}",
+        status["nodes"]
+            .as_array()
+            .map(|nodes| nodes
+                .iter()
+                .filter_map(|n| n.as_str())
+                .collect::<Vec<_>>()
+                .join(", "))
+            .unwrap_or_default(),
+        markdown_table(
+            &["stage", "done", "running", "queued", "failed", "left"],
+            &rows
+        )
+    );
+    if !running.is_empty() {
+        text += &format!("running now:\n{}\n", running.join("\n"));
+    }
+    Some(text)
 }

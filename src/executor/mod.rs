@@ -3,12 +3,15 @@
 //! An executor takes the study's items in dependency order and runs those
 //! that are not done, each after the items it needs, with a [`Runner`] that
 //! knows how to run one item's work. The `local` executor runs them one after
-//! the other in this process. Another executor (a cluster) implements
-//! [`Executor`] in a file of its own and is named in [`ExecutorKind`].
+//! the other in this process; the `ray` executor runs them as Ray tasks on
+//! a cluster. Another executor implements [`Executor`] in a file of its own
+//! and is named in [`ExecutorKind`].
 
 mod local;
+pub mod ray;
 
 pub use local::Local;
+pub use ray::Ray;
 
 use crate::study::{Work, WorkItem};
 use crate::Result;
@@ -39,7 +42,8 @@ pub struct Summary {
 
 pub trait Executor {
     /// Runs every item of `items` (in dependency order) that is not done.
-    /// Stops at the first item that fails, with its error.
+    /// Returns an error naming the items that failed (the local executor
+    /// stops at the first; the Ray executor finishes the others first).
     fn execute(
         &self,
         items: &[WorkItem],
@@ -54,18 +58,23 @@ pub enum ExecutorKind {
     /// One item after the other, in this process.
     #[default]
     Local,
+    /// Each item a Ray task, on a cluster (`--address`) or a Ray started for the run.
+    Ray,
 }
 
 impl ExecutorKind {
     pub fn name(self) -> &'static str {
         match self {
             ExecutorKind::Local => "local",
+            ExecutorKind::Ray => "ray",
         }
     }
 
-    pub fn executor(self) -> Box<dyn Executor> {
+    /// The executor; `ray` is what the Ray executor needs (the others ignore it).
+    pub fn executor(self, ray: Ray) -> Box<dyn Executor> {
         match self {
             ExecutorKind::Local => Box::new(Local),
+            ExecutorKind::Ray => Box::new(ray),
         }
     }
 }

@@ -265,7 +265,16 @@ impl WorkItem {
             Work::Evaluate(request) => {
                 let seeds = crate::archive::split_seeds(&request.split, request.episodes)
                     .unwrap_or_default();
-                let log = request.out.join(evaluation::LOG_FILE);
+                // Rows of a run are in its own log, or in the shared one of older studies.
+                let logs = |run: &Path| {
+                    let own = request
+                        .per_run_logs
+                        .as_ref()
+                        .and_then(|root| evaluation::run_log(root, run).ok());
+                    std::iter::once(request.out.join(evaluation::LOG_FILE))
+                        .chain(own.map(|log| request.out.join(log)))
+                        .collect::<Vec<PathBuf>>()
+                };
                 let (mut done, mut total) = (0, 0);
                 for run in &request.runs {
                     let Some((info, sha256)) = finished_run(run) else {
@@ -278,7 +287,10 @@ impl WorkItem {
                         total += tasks * seeds.len();
                         continue;
                     };
-                    let logged = disk.logged(&log, &run.display().to_string(), &sha256);
+                    let logged: HashSet<Logged> = logs(run)
+                        .iter()
+                        .flat_map(|log| disk.logged(log, &run.display().to_string(), &sha256))
+                        .collect();
                     let chunk = (info.policy == crate::policy::PolicyKind::Ct)
                         .then(|| request.chunk_execution.to_string());
                     for task in info.task_list() {
@@ -296,10 +308,10 @@ impl WorkItem {
                 }
             }
             Work::EvaluationTables(request) => {
-                let log = request.out.join(evaluation::LOG_FILE);
+                let logs = evaluation::log_files(&request.out);
                 Progress::file(
-                    up_to_date(&request.out.join(evaluation::EPISODES_FILE), &[log.clone()])
-                        && up_to_date(&request.out.join(evaluation::SUMMARY_MARKDOWN_FILE), &[log]),
+                    up_to_date(&request.out.join(evaluation::EPISODES_FILE), &logs)
+                        && up_to_date(&request.out.join(evaluation::SUMMARY_MARKDOWN_FILE), &logs),
                 )
             }
             Work::Report(_) | Work::Inspect(_) => {
@@ -494,6 +506,7 @@ impl Study {
             weights: weights.clone(),
             tables,
             chunk_execution: self.chunk_execution(),
+            per_run_logs: Some(self.runs_dir()),
             ..EvaluateRequest::new(runs, self.eval_dir())
         };
         let mut evaluated = Vec::new();
@@ -507,7 +520,10 @@ impl Study {
                 group: cell.pvr.clone(),
                 needs: vec![train_id],
                 inputs: vec![self.run_dir(cell)],
-                outputs: vec![self.eval_dir().join(evaluation::LOG_FILE)],
+                outputs: vec![self.eval_dir().join(
+                    evaluation::run_log(&self.runs_dir(), &self.run_dir(cell))
+                        .unwrap_or_else(|_| evaluation::LOG_FILE.into()),
+                )],
                 work: Work::Evaluate(evaluation(vec![self.run_dir(cell)], false)),
             });
         }
@@ -517,7 +533,7 @@ impl Study {
             stage: Stage::Evaluate,
             group: "tables".into(),
             needs: evaluated,
-            inputs: vec![self.eval_dir().join(evaluation::LOG_FILE)],
+            inputs: vec![self.eval_dir().join(evaluation::LOGS_DIR)],
             outputs: vec![
                 self.eval_dir().join(evaluation::EPISODES_FILE),
                 self.eval_dir().join(evaluation::SUMMARY_FILE),

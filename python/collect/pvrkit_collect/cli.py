@@ -1,4 +1,4 @@
-"""Command line: `python -m pvrkit_collect record|upright-reference|evaluate|figures|inspect ...`.
+"""Command line: `python -m pvrkit_collect record|upright-reference|evaluate|figures|inspect|ray-run ...`.
 
 `pvrkit record` (src/commands/record.rs) runs the first with every option
 spelled out. All input is checked before any work starts; a bad value gets one
@@ -106,13 +106,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _front_ends():
-    """The subcommands beyond recording: closed-loop evaluation, report figures, rerun inspection."""
-    from . import evaluate, figures, inspect_rrd
+    """The subcommands beyond recording: closed-loop evaluation, report figures, rerun inspection,
+    and the Ray driver of `pvrkit study run --executor ray`."""
+    from . import evaluate, figures, inspect_rrd, ray_run
 
-    return (evaluate, figures, inspect_rrd)
+    return (evaluate, figures, inspect_rrd, ray_run)
+
+
+def follow_parent() -> None:
+    """SIGKILL when the parent named in PVRKIT_DIE_WITH_PARENT dies (src/parent.rs: a
+    pvrkit under a Ray task passes its own pid), so that no rollout outlives its pvrkit."""
+    parent = os.environ.get("PVRKIT_DIE_WITH_PARENT", "")
+    if not parent.isdigit() or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    PR_SET_PDEATHSIG = 1
+    if ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL) == 0 and os.getppid() != int(parent):
+        sys.exit(f"error: the process that started this ({parent}) has exited")
 
 
 def main(argv: list[str] | None = None) -> int:
+    follow_parent()
     use_headless_gl()  # before anything imports mujoco, which reads MUJOCO_GL once
     try:
         args = build_parser().parse_args(argv)

@@ -11,8 +11,9 @@ GL contexts from one episode to the next.
 With `--record`, each rollout is also written as an MCAP episode in the
 archive format, one archive per run (`rollout_path`), before its row is logged.
 
-Each finished episode is appended to `<out>/episodes.jsonl` at once (flushed
-and fsynced), so an interrupted evaluation loses only the episodes in flight:
+Each finished episode is appended to `<out>/episodes.jsonl` (or to the log its
+run's spec names: a study keeps one per run) at once (flushed and fsynced), so an
+interrupted evaluation loses only the episodes in flight:
 a re-run skips every (run, policy weights, episode seed) already there. Rust
 turns the log into Parquet and the summary when this exits.
 
@@ -23,6 +24,7 @@ the policy sees step n's frame and `obs[:4]`, and the episode succeeds if
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -79,6 +81,8 @@ class RunSpec:
     image_size: int
     render: str
     max_steps: int
+    #: The log its rows go to, relative to --out (a study keeps one per run).
+    log: str = LOG_NAME
 
 
 @dataclass(frozen=True)
@@ -140,8 +144,10 @@ def run(args) -> int:
     if args.record is not None and args.descriptor_set is None:
         raise UsageError("--record needs --descriptor-set")
     args.out.mkdir(parents=True, exist_ok=True)
-    log_path = args.out / LOG_NAME
-    done = read_log(log_path)
+    # The shared log, and each run's own where the spec names one.
+    log_paths = sorted({args.out / LOG_NAME} | {args.out / run.log for run in runs})
+    done = set().union(*(read_log(path) for path in log_paths))
+    logs_named = ", ".join(str(path) for path in log_paths if path.exists()) or str(args.out / LOG_NAME)
     jobs = [
         EpisodeJob(run, seed, rollout_path(args.record, run, seed) if args.record else None)
         for run in runs
@@ -150,7 +156,7 @@ def run(args) -> int:
     ]
     skipped = len(runs) * len(seeds) - len(jobs)
     if skipped:
-        print(f"{skipped} episodes already evaluated in {log_path}, skipped", file=sys.stderr)
+        print(f"{skipped} episodes already evaluated in {logs_named}, skipped", file=sys.stderr)
     if not jobs:
         return EXIT_OK
 
@@ -160,7 +166,7 @@ def run(args) -> int:
     processes = max(1, min(args.workers, len(jobs)))
     pending = iter(jobs)
     try:
-        with log_path.open("a") as log, WorkerPool(
+        with contextlib.ExitStack() as open_logs, WorkerPool(
             processes,
             setup=worker_setup,
             setup_args=(str(args.descriptor_set) if args.descriptor_set else None,),
@@ -170,7 +176,14 @@ def run(args) -> int:
             activity="evaluating",
         ) as pool:
 
+            logs: dict[str, object] = {}
+
             def on_result(job: EpisodeJob, row: dict) -> None:
+                log = logs.get(job.run.log)
+                if log is None:
+                    path = args.out / job.run.log
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    log = logs[job.run.log] = open_logs.enter_context(path.open("a"))
                 log.write(json.dumps(row) + "\n")
                 log.flush()
                 os.fsync(log.fileno())
@@ -182,7 +195,7 @@ def run(args) -> int:
     except KeyboardInterrupt:
         bar.close()
         print(
-            f"interrupted: {totals.episodes} episodes evaluated and kept in {log_path}; "
+            f"interrupted: {totals.episodes} episodes evaluated and kept in {logs_named}; "
             "run the same command again to evaluate the rest",
             file=sys.stderr,
         )

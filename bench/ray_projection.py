@@ -1,0 +1,76 @@
+#!/usr/bin/env python3
+"""The paper's grid (studies/paper.toml) projected from pvrkit's measured per-item costs
+(docs/BENCHMARKS.md) onto N nodes of C cores under the Ray executor.
+
+    python3 bench/ray_projection.py              # the table of docs/BENCHMARKS.md and the README
+    python3 bench/ray_projection.py --frames 150 # another mean episode length
+
+Every item of the grid is independent of the others but for its own chain (encode → train →
+evaluate), so a cluster of N x C cores runs the grid in about CPU-hours / (N x C), and never in
+less than one chain. Costs are per core: the 2-core figures of BENCHMARKS.md halved where both
+cores worked on one item. No GPU figure exists yet, so there is no GPU column.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+# The grid: 10 tasks x (25 train + 25 test) episodes; 17 PVRs x 10 tasks x 3 augmentations x
+# 5 seeds MLP policies of 80 000 steps; 50 evaluation episodes each.
+TASKS, EPISODES_PER_TASK, SEEDS, AUGMENTATIONS = 10, 50, 5, 3
+TRAIN_STEPS, EVAL_EPISODES = 80_000, 50
+# PVRs by encoder cost class: ResNet-50s (incl. R3M, VIP, VFS), ViT-B/16s (incl. CLIP and
+# DINOv2's B/14), the ResNet-18 baseline, and the two pixel baselines.
+PVRS = {"resnet50": 7, "vit_b": 7, "resnet18": 1, "pixels": 2}
+# Images per second per core at 224x224 (BENCHMARKS "Encoders": 2 threads, halved; ResNet-18
+# taken as a third of ResNet-50's cost; pixels as free).
+IMAGES_PER_CORE_S = {"resnet50": 35.0 / 2, "vit_b": 8.6 / 2, "resnet18": 3 * 35.0 / 2, "pixels": 2000.0}
+# Training: CPU ms per step, 1 seed on 1 thread (BENCHMARKS "Training", pvrkit column).
+TRAIN_MS_PER_STEP = 5.43
+# Evaluation, per step in a worker on one core (BENCHMARKS "Evaluation"): rendering + physics +
+# the policy's MLP and pyo3 around the encoder; the encoder per frame from the rates above.
+EVAL_STEP_OVERHEAD_MS = 12.4 + 0.83 + 0.9
+
+
+def cpu_hours(frames: float) -> dict[str, float]:
+    policies_per_pvr = TASKS * AUGMENTATIONS * SEEDS
+    encode = sum(count * TASKS * EPISODES_PER_TASK * frames / IMAGES_PER_CORE_S[kind] for kind, count in PVRS.items())
+    train = sum(PVRS.values()) * policies_per_pvr * TRAIN_STEPS * TRAIN_MS_PER_STEP / 1000
+    evaluate = sum(
+        count * policies_per_pvr * EVAL_EPISODES * frames * (EVAL_STEP_OVERHEAD_MS / 1000 + 1 / IMAGES_PER_CORE_S[kind])
+        for kind, count in PVRS.items()
+    )
+    return {"encode": encode / 3600, "train": train / 3600, "evaluate": evaluate / 3600}
+
+
+def longest_chain_hours(frames: float) -> float:
+    """One ViT PVR's encode, then one policy's training and its evaluation, on one core each."""
+    encode = TASKS * EPISODES_PER_TASK * frames / IMAGES_PER_CORE_S["vit_b"]
+    train = TRAIN_STEPS * TRAIN_MS_PER_STEP / 1000
+    evaluate = EVAL_EPISODES * frames * (EVAL_STEP_OVERHEAD_MS / 1000 + 1 / IMAGES_PER_CORE_S["vit_b"])
+    return (encode + train + evaluate) / 3600
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--frames", type=float, default=120.0, help="mean frames per episode (MetaWorld's budget is 175)")
+    args = parser.parse_args()
+    hours = cpu_hours(args.frames)
+    total = sum(hours.values())
+    chain = longest_chain_hours(args.frames)
+    policies = sum(PVRS.values()) * TASKS * AUGMENTATIONS * SEEDS
+    print(f"paper grid: {policies} policies, {args.frames:.0f} frames per episode on average\n")
+    print("| stage | CPU-hours |")
+    print("|---|---:|")
+    for stage, value in hours.items():
+        print(f"| {stage} | {value:,.0f} |")
+    print(f"| **total** | **{total:,.0f}** |\n")
+    print(f"longest chain (ViT encode, one policy's training and evaluation): {chain:.1f} h\n")
+    print("| nodes x cores | wall hours (CPU-hours / cores, at least the longest chain) |")
+    print("|---|---:|")
+    for nodes, cores in [(1, 2), (1, 32), (4, 32), (8, 64), (32, 64)]:
+        print(f"| {nodes} x {cores} | {max(total / (nodes * cores), chain):,.1f} |")
+
+
+if __name__ == "__main__":
+    main()

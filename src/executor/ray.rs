@@ -1,0 +1,282 @@
+//! The Ray executor: every item that is not done becomes a Ray task on a
+//! cluster (or on a Ray started for the run), which runs `pvrkit study run
+//! STUDY --item ID` as a subprocess on whichever node Ray picks.
+//!
+//! This side plans: it reads the done-checks, drops what is done, and writes
+//! the items left with their dependencies and resources into a plan file.
+//! Ray itself is driven from Python (`python -m pvrkit_collect ray-run`,
+//! python/collect/pvrkit_collect/ray_run.py): it submits an item once the
+//! items it needs have finished, retries an item whose worker or node died,
+//! reports a failing item and goes on with the others, and prints one JSON
+//! event per line, which are turned into the observer's calls here.
+//!
+//! Every item writes its outputs atomically and skips finished work, so a
+//! retried item redoes only what it had not finished. The study's `out`
+//! directory must be on storage every node sees; the driver checks that with
+//! a probe task per node before it submits anything.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::io::BufRead;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+
+use serde::{Deserialize, Serialize};
+
+use super::{Executor, Observer, Runner, Summary};
+use crate::study::{DiskState, Stage, WorkItem};
+use crate::{Error, Result};
+
+/// The plan the Python driver reads.
+pub const PLAN_FILE: &str = "plan.json";
+/// Where the driver keeps each item's state (`pvrkit study status` shows it).
+pub const STATUS_FILE: &str = ".ray-run.json";
+/// Each item's output (its `pvrkit` subprocess's stdout and stderr), by id.
+pub const LOGS_DIR: &str = "logs/ray";
+
+/// How to reach Ray and how to run the items.
+#[derive(Clone, Debug)]
+pub struct Ray {
+    /// The study file each item's `pvrkit study run --item` reads, as the
+    /// user named it: every item runs in `cwd`, so that each output names
+    /// its paths exactly as the local executor's do.
+    pub study_file: PathBuf,
+    /// The directory the items run in (on every node: shared storage).
+    pub cwd: PathBuf,
+    /// The study's output directory (shared by every node).
+    pub out: PathBuf,
+    /// `auto`, `HOST:PORT` or `ray://HOST:PORT`; `None`: a local Ray just for this run.
+    pub address: Option<String>,
+    /// CPUs of the local Ray (`None`: all of this machine's).
+    pub local_cpus: Option<u32>,
+    /// Worker processes of each record and evaluate item, and the CPUs Ray
+    /// reserves for it.
+    pub item_workers: u32,
+    /// Retries of an item whose worker or node died.
+    pub max_retries: u32,
+}
+
+#[derive(Serialize)]
+struct Plan<'a> {
+    study: String,
+    out: String,
+    logs: String,
+    status_file: String,
+    max_retries: u32,
+    items: Vec<PlannedItem<'a>>,
+}
+
+#[derive(Serialize)]
+struct PlannedItem<'a> {
+    id: &'a str,
+    stage: Stage,
+    /// The items left that it needs (those done already are not waited for).
+    needs: Vec<&'a str>,
+    num_cpus: u32,
+    num_gpus: u32,
+    argv: Vec<String>,
+    cwd: String,
+    /// Extra environment of the subprocess: its thread pools sized to its CPUs.
+    env: BTreeMap<String, String>,
+}
+
+/// One line the driver prints.
+#[derive(Debug, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+enum Event {
+    /// The cluster, once connected and checked.
+    Cluster {
+        nodes: Vec<String>,
+        cpus: f64,
+    },
+    Submitted {
+        id: String,
+    },
+    Finished {
+        id: String,
+        node: String,
+    },
+    Failed {
+        id: String,
+        reason: String,
+    },
+    /// Not run: an item it needs failed.
+    Blocked {
+        id: String,
+        failed_need: String,
+    },
+    /// The run stopped (Ctrl-C): the items still submitted were cancelled.
+    Cancelled {
+        left: usize,
+    },
+}
+
+impl Ray {
+    /// The CPUs an item asks Ray for: the workers of its rollouts, else one
+    /// (its thread pool is sized to match).
+    fn cpus(&self, stage: Stage) -> u32 {
+        match stage {
+            Stage::Record | Stage::Evaluate => self.item_workers,
+            _ => 1,
+        }
+    }
+
+    fn plan<'a>(&self, left: &[&'a WorkItem]) -> Result<Plan<'a>> {
+        let pvrkit = std::env::current_exe().map_err(|source| Error::io("pvrkit", source))?;
+        let ids: HashSet<&str> = left.iter().map(|item| item.id.as_str()).collect();
+        let items = left
+            .iter()
+            .map(|item| {
+                let cpus = self.cpus(item.stage);
+                let threads = cpus.to_string();
+                PlannedItem {
+                    id: &item.id,
+                    stage: item.stage,
+                    needs: item
+                        .needs
+                        .iter()
+                        .map(String::as_str)
+                        .filter(|need| ids.contains(need))
+                        .collect(),
+                    num_cpus: cpus,
+                    // Studies run their PVRs on the CPU.
+                    num_gpus: 0,
+                    argv: vec![
+                        pvrkit.display().to_string(),
+                        "study".into(),
+                        "run".into(),
+                        self.study_file.display().to_string(),
+                        "--item".into(),
+                        item.id.clone(),
+                        "--workers".into(),
+                        self.item_workers.to_string(),
+                    ],
+                    cwd: self.cwd.display().to_string(),
+                    env: [("RAYON_NUM_THREADS", threads.as_str())]
+                        .into_iter()
+                        .map(|(k, v)| (k.to_string(), v.to_string()))
+                        .collect(),
+                }
+            })
+            .collect();
+        Ok(Plan {
+            study: self.study_file.display().to_string(),
+            out: self.out.display().to_string(),
+            logs: self.out.join(LOGS_DIR).display().to_string(),
+            status_file: self.out.join(STATUS_FILE).display().to_string(),
+            max_retries: self.max_retries,
+            items,
+        })
+    }
+}
+
+impl Executor for Ray {
+    fn execute(
+        &self,
+        items: &[WorkItem],
+        _runner: &dyn Runner,
+        observer: &mut dyn Observer,
+    ) -> Result<Summary> {
+        let disk = DiskState::default();
+        let mut summary = Summary::default();
+        let mut left = Vec::new();
+        for item in items {
+            if item.progress(&disk)?.finished() {
+                observer.skipped(item);
+                summary.skipped += 1;
+            } else {
+                left.push(item);
+            }
+        }
+        if left.is_empty() {
+            return Ok(summary);
+        }
+        let scratch = tempfile::tempdir().map_err(|e| Error::io(std::env::temp_dir(), e))?;
+        let plan_file = scratch.path().join(PLAN_FILE);
+        crate::atomic::write_json(&plan_file, &self.plan(&left)?)?;
+
+        let python = crate::python::interpreter()?;
+        let mut command = Command::new(&python);
+        command
+            .args(["-m", "pvrkit_collect", "ray-run", "--plan"])
+            .arg(&plan_file)
+            .stdout(Stdio::piped());
+        match (&self.address, self.local_cpus) {
+            (Some(address), _) => command.args(["--address", address]),
+            (None, Some(cpus)) => command.args(["--num-cpus", &cpus.to_string()]),
+            (None, None) => &mut command,
+        };
+        let mut driver = command.spawn().map_err(|source| Error::External {
+            program: python.display().to_string(),
+            reason: format!("could not start the Ray driver: {source}"),
+        })?;
+        let by_id: HashMap<&str, &WorkItem> =
+            left.iter().map(|item| (item.id.as_str(), *item)).collect();
+        let mut failures: Vec<String> = Vec::new();
+        let mut cancelled = None;
+        if let Some(stdout) = driver.stdout.take() {
+            for line in std::io::BufReader::new(stdout).lines() {
+                let line = line.map_err(|source| Error::io("the Ray driver's output", source))?;
+                // Anything that is not an event (a library's print) passes through.
+                let Ok(event) = serde_json::from_str::<Event>(&line) else {
+                    eprintln!("{line}");
+                    continue;
+                };
+                let item = |id: &str| by_id.get(id).copied();
+                match event {
+                    Event::Cluster { nodes, cpus } => eprintln!(
+                        "ray: {} node(s), {cpus} CPUs: {}",
+                        nodes.len(),
+                        nodes.join(", ")
+                    ),
+                    Event::Submitted { id } => {
+                        if let Some(item) = item(&id) {
+                            observer.started(&[item]);
+                        }
+                    }
+                    Event::Finished { id, node } => {
+                        if let Some(item) = item(&id) {
+                            eprintln!("done: {} (on {node})", item.label());
+                            observer.finished(&[item]);
+                            summary.ran += 1;
+                        }
+                    }
+                    Event::Failed { id, reason } => {
+                        eprintln!("FAILED: {id}: {reason}");
+                        failures.push(format!("{id}: {reason}"));
+                    }
+                    Event::Blocked { id, failed_need } => {
+                        failures.push(format!("{id}: not run, it needs {failed_need}"));
+                    }
+                    Event::Cancelled { left } => cancelled = Some(left),
+                }
+            }
+        }
+        let status = driver.wait().map_err(|source| Error::External {
+            program: python.display().to_string(),
+            reason: format!("waiting for the Ray driver: {source}"),
+        })?;
+        if let Some(left) = cancelled {
+            return Err(Error::WorkFailed {
+                item: "ray".into(),
+                reason: format!("interrupted; {left} item(s) cancelled"),
+            });
+        }
+        if !failures.is_empty() {
+            return Err(Error::WorkFailed {
+                item: format!("{} of {} items", failures.len(), left.len()),
+                reason: format!(
+                    "the others finished; each item's output is in {}:\n  {}",
+                    self.out.join(LOGS_DIR).display(),
+                    failures.join("\n  ")
+                ),
+            });
+        }
+        if !status.success() {
+            return Err(Error::External {
+                program: "python -m pvrkit_collect ray-run".into(),
+                reason: format!("the Ray driver failed ({status}); see its message above"),
+            });
+        }
+        Ok(summary)
+    }
+}
