@@ -8,7 +8,7 @@ import json
 import pytest
 
 from pvrkit_collect.errors import UsageError
-from pvrkit_collect.evaluate import read_log
+from pvrkit_collect.evaluate import load_spec, read_log
 
 
 def row(seed: int, **extra) -> dict:
@@ -40,3 +40,28 @@ def test_tasks_and_chunk_executions_of_one_run_are_episodes_of_their_own(tmp_pat
     ]
     log.write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert len(read_log(log)) == 3
+
+
+def spec_file(tmp_path, **run):
+    fields = {
+        "run": "runs/a", "policy_sha256": "ab", "weights": None, "pvr": "pixels", "task": "drawer-open",
+        "task_set": "drawer-open", "augmentation": "none", "seed": 0, "policy": "mlp", "chunk_execution": None,
+        "cache_key_hash": "k", "camera": "corner", "image_size": 64, "render": "fast", "max_steps": 175, **run,
+    }  # fmt: skip
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps({"runs": [fields], "episode_seeds": [1000000]}))
+    return path
+
+
+def test_a_spec_without_a_suite_is_metaworlds(tmp_path):
+    (run,), seeds = load_spec(spec_file(tmp_path))
+    assert run.suite == "metaworld" and seeds == [1000000]
+    (run,), _ = load_spec(spec_file(tmp_path, suite="fetch", task="push", camera="overview"))
+    assert run.suite == "fetch"
+
+
+def test_a_spec_whose_task_is_not_its_suites_is_refused(tmp_path):
+    with pytest.raises(UsageError, match="unknown task drawer-open in suite fetch.*valid tasks: pick-and-place, push, reach"):
+        load_spec(spec_file(tmp_path, suite="fetch"))
+    with pytest.raises(UsageError, match="unknown suite 'isaac'"):
+        load_spec(spec_file(tmp_path, suite="isaac"))

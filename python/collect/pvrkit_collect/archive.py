@@ -15,14 +15,18 @@ from pathlib import Path
 
 from .episode_file import EPISODE_METADATA, OUTCOME_METADATA, PARTIAL_SUFFIX
 from .errors import UsageError
+from .suites import DEFAULT_SUITE
 
 SPLITS = ("train", "test", "failed")
 TRAIN_SEED_START = 0
 TEST_SEED_START = 1_000_000
 
 #: Metadata keys whose value must match between a re-run and the files it keeps,
-#: or the archive would mix episodes recorded differently.
-SETTINGS_KEYS = ("cameras", "image_width", "image_height", "max_steps", "post_success_steps", "render_quality")
+#: or the archive would mix episodes recorded differently. A task name may
+#: exist in two suites (MetaWorld's and Fetch's `push`), hence `suite`.
+SETTINGS_KEYS = ("suite", "cameras", "image_width", "image_height", "max_steps", "post_success_steps", "render_quality")
+#: The value of a settings key that a file (or the run's settings) leaves out.
+SETTINGS_DEFAULTS = {"suite": DEFAULT_SUITE}
 
 
 def episode_path(archive: Path, task: str, split: str, seed: int) -> Path:
@@ -95,9 +99,12 @@ def read_metadata(path: Path) -> tuple[dict[str, str], dict[str, str]]:
 
 
 def _check_settings(path: Path, episode: dict[str, str], settings: dict[str, str]) -> None:
-    differing = [key for key in SETTINGS_KEYS if episode.get(key) != settings[key]]
+    def setting(record: dict[str, str], key: str) -> str | None:
+        return record.get(key, SETTINGS_DEFAULTS.get(key))
+
+    differing = [key for key in SETTINGS_KEYS if setting(episode, key) != setting(settings, key)]
     if differing:
-        detail = ", ".join(f"{key}={episode.get(key)!r} (this run: {settings[key]!r})" for key in differing)
+        detail = ", ".join(f"{key}={setting(episode, key)!r} (this run: {setting(settings, key)!r})" for key in differing)
         raise UsageError(
             f"{path} was recorded with other settings: {detail}; "
             "record into another --out directory or delete the old episodes"

@@ -50,18 +50,26 @@ def _positive(value: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .tasks import METAWORLD_MAX_PATH_LENGTH
+    from .suites import DEFAULT_SUITE, SUITE_NAMES
 
-    parser = _Parser(prog="python -m pvrkit_collect", description="pvrkit's MetaWorld recorder (see data/README.md).")
+    parser = _Parser(
+        prog="python -m pvrkit_collect", description="pvrkit's recorder of MetaWorld and Fetch experts (see data/README.md)."
+    )
     parser.add_argument("--version", action="version", version=f"pvrkit-collect {__version__}")
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     # No defaults here: `pvrkit record` passes every setting, its defaults written
-    # once in Rust (src/defaults.rs).
+    # once in Rust (src/defaults.rs). The one exception, --suite, defaults to
+    # MetaWorld so that command lines from before suites existed still work.
+    suite_help = f"simulator suite of the tasks (default: {DEFAULT_SUITE})"
     record = commands.add_parser("record", help="record expert episodes into an MCAP archive")
     record.add_argument("--out", required=True, type=Path, help="archive directory (created if missing)")
+    record.add_argument("--suite", choices=SUITE_NAMES, default=DEFAULT_SUITE, help=suite_help)
     record.add_argument(
-        "--tasks", required=True, type=_comma_list, help="comma-separated MetaWorld v3 task names without -v3"
+        "--tasks",
+        required=True,
+        type=_comma_list,
+        help="comma-separated task names of the suite (MetaWorld: v3 names without -v3; Fetch: reach, push, pick-and-place)",
     )
     record.add_argument(
         "--train-episodes", required=True, type=_non_negative, help="successful train episodes per task"
@@ -70,10 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--cameras", required=True, type=_comma_list, help="comma-separated camera names")
     record.add_argument("--image-size", required=True, type=_positive, help="square frame size in pixels")
     record.add_argument(
-        "--max-steps",
-        required=True,
-        type=_positive,
-        help=f"step budget per episode (at most {METAWORLD_MAX_PATH_LENGTH}, MetaWorld's limit)",
+        "--max-steps", required=True, type=_positive, help="step budget per episode (MetaWorld: at most 500, its limit)"
     )
     record.add_argument(
         "--post-success-steps", required=True, type=_non_negative, help="steps kept after the first success"
@@ -92,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
         "upright-reference",
         help="render step 0 upright from a free camera placed like --camera (raw rgb8 bytes)",
     )
+    reference.add_argument("--suite", choices=SUITE_NAMES, default=DEFAULT_SUITE, help=suite_help)
     reference.add_argument("--task", required=True)
     reference.add_argument("--seed", required=True, type=int)
     reference.add_argument("--camera", required=True)
@@ -151,19 +157,19 @@ def record(args: argparse.Namespace) -> int:
     from .recording import RecordSettings
     from .runner import run_recording
     from .schemas import SchemaError, Schemas
-    from .tasks import METAWORLD_MAX_PATH_LENGTH, validate_cameras, validate_tasks
+    from .suites import get_suite
 
     # Every check before any work, cheapest first.
-    if args.max_steps > METAWORLD_MAX_PATH_LENGTH:
-        raise UsageError(f"--max-steps {args.max_steps} exceeds MetaWorld's limit of {METAWORLD_MAX_PATH_LENGTH} steps")
+    suite = get_suite(args.suite)
+    suite.validate_max_steps(args.max_steps)
     tasks = list(dict.fromkeys(args.tasks))
     cameras = list(dict.fromkeys(args.cameras))
-    validate_tasks(tasks)
+    suite.validate_tasks(tasks)
     try:
         Schemas.load(args.descriptor_set)
     except SchemaError as error:
         raise UsageError(str(error)) from None
-    validate_cameras(tasks, cameras)
+    suite.validate_cameras(tasks, cameras)
     check_output_dir(args.out)
 
     settings = RecordSettings(
@@ -172,6 +178,7 @@ def record(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         post_success_steps=args.post_success_steps,
         render=args.render,
+        suite=suite.name,
     )
     archive = args.out
     existing = scan(archive, tasks, settings.metadata())  # may still refuse: settings differ
@@ -185,12 +192,13 @@ def record(args: argparse.Namespace) -> int:
 
 def upright_reference(args: argparse.Namespace) -> int:
     from .rendering import upright_reference as render_reference
-    from .tasks import quiet_library_warnings, validate_cameras, validate_tasks
+    from .suites import get_suite
 
-    validate_tasks([args.task])
-    validate_cameras([args.task], [args.camera])
-    quiet_library_warnings()
-    image = render_reference(args.task, args.seed, args.camera, args.size, args.render)
+    suite = get_suite(args.suite)
+    suite.validate_tasks([args.task])
+    suite.validate_cameras([args.task], [args.camera])
+    suite.quiet_warnings()
+    image = render_reference(suite, args.task, args.seed, args.camera, args.size, args.render)
     try:
         args.out.write_bytes(image.tobytes())
     except OSError as error:

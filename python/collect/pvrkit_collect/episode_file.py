@@ -22,6 +22,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from . import RECORDER
 from .schemas import RAW_IMAGE, STEP, Schemas
+from .suites import PROPRIO_DIM
 
 EPISODE_METADATA = "pvrkit.episode"
 OUTCOME_METADATA = "pvrkit.outcome"
@@ -78,22 +79,24 @@ class StepEncoder:
         action: np.ndarray,
         reward: float,
         success: bool,
-        info: dict,
+        info: dict[str, float],
         truncated: bool,
     ) -> bytes:
+        """A `pvrkit.Step`: `observation` is the suite's (proprio first), `info`
+        the `StepInfo` fields the suite fills."""
         observed = observation.tolist()
         step = self._schemas.step(
             index=index,
             sim_time=sim_time,
             observation=observed,
-            proprio=observed[:4],
+            proprio=observed[:PROPRIO_DIM],
             action=action.tolist(),
             reward=reward,
             success=success,
             truncated=truncated,
         )
-        for key in ("near_object", "grasp_success", "grasp_reward", "in_place_reward", "obj_to_target", "unscaled_reward"):
-            setattr(step.info, key, float(info[key]))
+        for key, value in info.items():
+            setattr(step.info, key, value)
         return step.SerializeToString()
 
 

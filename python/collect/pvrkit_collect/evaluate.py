@@ -1,9 +1,10 @@
-"""Closed-loop evaluation: trained policies rolled out in MetaWorld.
+"""Closed-loop evaluation: trained policies rolled out in their simulator
+(MetaWorld or Fetch, suites/).
 
 `pvrkit evaluate` (src/commands/evaluate.rs) finds the runs, checks them
 against their caches and archives, and hands this module a spec: per run, its
-directory, PVR weights and the camera, image size, render quality and step
-budget of the archive its features came from, and the episode seeds. Here each (run, episode seed)
+directory, PVR weights and the suite, camera, image size, render quality and
+step budget of the archive its features came from, and the episode seeds. Here each (run, episode seed)
 is one job for the worker pool; a worker keeps the policies it has loaded
 (`pvrkit.Policy`, the Rust encoder + augmentation + MLP through pyo3) and its
 GL contexts from one episode to the next.
@@ -17,8 +18,10 @@ a re-run skips every (run, policy weights, episode seed) already there. Rust
 turns the log into Parquet and the summary when this exits.
 
 Episode semantics follow the recorder's: step n is the state after n actions,
-the policy sees step n's frame and `obs[:4]`, and the episode succeeds if
-`info['success']` is set after any step within the budget (it stops there).
+the policy sees step n's frame and the proprio the archive records for it
+(`observation[0:4]`), and the episode succeeds if the suite's success
+(MetaWorld's `info['success']`, Fetch's `info['is_success']`) is set after any
+step within the budget (it stops there).
 """
 
 from __future__ import annotations
@@ -31,8 +34,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from .archive import episode_path
 from .episode_file import StepEncoder, time_ns
 from .errors import EXIT_INTERRUPTED, EXIT_OK, UsageError
@@ -42,7 +43,7 @@ from .recording import RecordSettings, episode_metadata, write_episode
 from .rendering import CameraRig, ViewerCache, apply_quality, close_env, use_headless_gl
 from .schemas import Schemas
 from .spec import read_spec
-from .tasks import make_env, quiet_library_warnings
+from .suites import DEFAULT_SUITE, get_suite, quiet_library_warnings
 
 LOG_NAME = "episodes.jsonl"
 #: Loaded policies a worker keeps (jobs come grouped by run, so a few suffice).
@@ -50,7 +51,7 @@ POLICIES_KEPT = 4
 
 
 def add_parser(commands) -> None:
-    parser = commands.add_parser("evaluate", help="roll trained policies out in MetaWorld (closed loop)")
+    parser = commands.add_parser("evaluate", help="roll trained policies out in their simulator (closed loop)")
     parser.add_argument("--spec", required=True, type=Path, help="JSON written by `pvrkit evaluate`")
     parser.add_argument("--out", required=True, type=Path, help="evaluation directory (episodes.jsonl goes here)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes")
@@ -79,6 +80,8 @@ class RunSpec:
     image_size: int
     render: str
     max_steps: int
+    #: The simulator suite of the archive (absent from specs before suites existed).
+    suite: str = DEFAULT_SUITE
 
 
 @dataclass(frozen=True)
@@ -125,6 +128,8 @@ def load_spec(path: Path) -> tuple[list[RunSpec], list[int]]:
         seeds = [int(seed) for seed in spec["episode_seeds"]]
     except (ValueError, KeyError, TypeError) as error:
         raise UsageError(f"{path}: not an evaluation spec ({error})") from None
+    for run_spec in runs:  # before any worker starts: a bad suite or task is a usage error
+        get_suite(run_spec.suite).validate_tasks([run_spec.task])
     return runs, seeds
 
 
@@ -245,15 +250,16 @@ def policy_for(state: WorkerState, spec: RunSpec):
 
 def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
     spec = job.run
+    suite = get_suite(spec.suite)
     policy = policy_for(state, spec)
     timings = dict.fromkeys(("setup", "render", "act", "physics"), 0.0)
     clock = time.perf_counter()
-    env = make_env(spec.task, job.episode_seed, spec.camera, spec.image_size, spec.max_steps)
+    env = suite.make_env(spec.task, job.episode_seed, spec.camera, spec.image_size, spec.max_steps)
     try:
         render_settings = apply_quality(env.unwrapped.model, spec.render)
-        obs, _ = env.reset(seed=job.episode_seed)
-        viewer = state.viewers.viewer(env, spec.task, spec.image_size, spec.render)
-        rig = CameraRig(env, [spec.camera], viewer)
+        obs = suite.reset(env, job.episode_seed)
+        viewer = state.viewers.viewer(env, suite.env_name(spec.task), spec.image_size, spec.render)
+        rig = CameraRig(env, [spec.camera], viewer, suite.views)
         encoder = StepEncoder(state.schemas, spec.image_size) if job.record_path else None
         recorded: list[tuple[int, list[bytes], bytes]] = []  # as the recorder keeps them
         policy.reset(spec.task)
@@ -268,7 +274,7 @@ def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
             now = time.perf_counter()
             timings["render"] += now - clock
             clock = now
-            action = policy.act(frame, obs[:4].astype(np.float32).tolist(), steps)
+            action = policy.act(frame, suite.proprio(obs), steps)
             now = time.perf_counter()
             timings["act"] += now - clock
             clock = now
@@ -276,14 +282,17 @@ def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
             now = time.perf_counter()
             timings["physics"] += now - clock
             clock = now
-            success = float(info["success"]) > 0
+            success = suite.succeeded(info)
             if encoder is not None:
                 nanos = time_ns(sim_time)
                 recorded.append(
                     (
                         nanos,
                         [encoder.frame(spec.camera, nanos, frame)],
-                        encoder.step(steps, sim_time, obs, action, float(reward), success, info, bool(truncated)),
+                        encoder.step(
+                            steps, sim_time, suite.observation(obs), action, float(reward), success,
+                            suite.step_info(info, next_obs), bool(truncated),
+                        ),  # fmt: skip
                     )
                 )
             if success:
@@ -293,8 +302,8 @@ def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
                 break
             obs = next_obs
         if job.record_path is not None:
-            settings = RecordSettings((spec.camera,), spec.image_size, spec.max_steps, 0, spec.render)
-            metadata = episode_metadata(spec.task, job.episode_seed, settings, rig, "pvrkit.Policy", render_settings, env)
+            settings = RecordSettings((spec.camera,), spec.image_size, spec.max_steps, 0, spec.render, suite.name)
+            metadata = episode_metadata(suite, spec.task, job.episode_seed, settings, rig, "pvrkit.Policy", render_settings, env)
             metadata.update(split="test", policy_run=spec.run, policy_sha256=spec.policy_sha256)
     finally:
         close_env(env)

@@ -1,6 +1,8 @@
 """Recording one expert episode into one MCAP file.
 
-The loop follows the step semantics of data/README.md: step n is the state
+The loop is the same for every suite (suites/): the suite makes the env and
+the expert and maps the env's observation and info to the archive's fields.
+It follows the step semantics of data/README.md: step n is the state
 after n actions; its frames and observation are what the expert saw, its
 action what the expert did (clipped to [-1, 1], the action the env was given),
 and its reward, success and info what `env.step(action)` returned. The
@@ -8,27 +10,23 @@ episode ends after the step with the first success plus `post_success_steps`
 steps, or after `max_steps` steps.
 
 Everything an episode depends on is its (task, seed) and the run's settings:
-a fresh env is made per episode with `gym.make(..., seed=seed)` and
-`env.reset(seed=seed)`, and the experts are deterministic, so the same seed
+a fresh env is made per episode and reset with `seed`, and the experts are
+deterministic, so the same seed
 gives the same actions, states and frames in any process, in any order.
 """
 
 from __future__ import annotations
 
-import platform
 import time
 from dataclasses import dataclass, field
-from importlib.metadata import version
 from pathlib import Path
-
-import numpy as np
 
 from . import RECORDER, SCHEMA_VERSION
 from .archive import episode_path
 from .episode_file import EpisodeWriter, StepEncoder, time_ns
 from .rendering import CameraRig, ViewerCache, apply_quality, close_env, render_settings_json, use_headless_gl
 from .schemas import Schemas
-from .tasks import env_name, make_env, make_expert, quiet_library_warnings
+from .suites import DEFAULT_SUITE, Suite, expert_action, get_suite, quiet_library_warnings
 
 
 @dataclass(frozen=True)
@@ -40,10 +38,18 @@ class RecordSettings:
     max_steps: int
     post_success_steps: int
     render: str
+    #: The simulator suite of every task of the run (suites/).
+    suite: str = DEFAULT_SUITE
 
     def metadata(self) -> dict[str, str]:
-        """The settings as `pvrkit.episode` metadata values (also what a re-run compares)."""
+        """The settings as `pvrkit.episode` metadata values (also what a re-run compares).
+
+        `suite` is written only when it is not MetaWorld: absent means
+        MetaWorld, so MetaWorld episodes stay byte for byte those recorded
+        before suites existed.
+        """
         return {
+            **({} if self.suite == DEFAULT_SUITE else {"suite": self.suite}),
             "cameras": ",".join(self.cameras),
             "image_width": str(self.image_size),
             "image_height": str(self.image_size),
@@ -80,15 +86,6 @@ class EpisodeResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def software_versions() -> dict[str, str]:
-    return {
-        "metaworld_version": version("metaworld"),
-        "mujoco_version": version("mujoco"),
-        "gymnasium_version": version("gymnasium"),
-        "python_version": platform.python_version(),
-    }
-
-
 def record_episode(job: EpisodeJob, schemas: Schemas, viewers: ViewerCache) -> EpisodeResult:
     """Runs the episode and writes it to `<task>/<split>/<seed>.mcap`.
 
@@ -99,16 +96,17 @@ def record_episode(job: EpisodeJob, schemas: Schemas, viewers: ViewerCache) -> E
     go at the end; that also keeps the `.partial` file's lifetime short.
     """
     settings = job.settings
+    suite = get_suite(settings.suite)
     timings = dict.fromkeys(("setup", "render", "physics", "encode", "write", "commit"), 0.0)
     clock = time.perf_counter()
 
-    env = make_env(job.task, job.seed, settings.cameras[0], settings.image_size, settings.max_steps)
+    env = suite.make_env(job.task, job.seed, settings.cameras[0], settings.image_size, settings.max_steps)
     try:
         render_settings = apply_quality(env.unwrapped.model, settings.render)
-        obs, _ = env.reset(seed=job.seed)
-        viewer = viewers.viewer(env, job.task, settings.image_size, settings.render)
-        rig = CameraRig(env, list(settings.cameras), viewer)
-        expert = make_expert(job.task)
+        obs = suite.reset(env, job.seed)
+        viewer = viewers.viewer(env, suite.env_name(job.task), settings.image_size, settings.render)
+        rig = CameraRig(env, list(settings.cameras), viewer, suite.views)
+        expert = suite.make_expert(job.task)
         data = env.unwrapped.data
         encoder = StepEncoder(schemas, settings.image_size)
         now = time.perf_counter()
@@ -125,9 +123,9 @@ def record_episode(job: EpisodeJob, schemas: Schemas, viewers: ViewerCache) -> E
             timings["render"] += now - clock
             clock = now
 
-            action = np.clip(expert.get_action(obs), -1.0, 1.0).astype(np.float32)
+            action = expert_action(expert, obs)
             next_obs, reward, terminated, truncated, info = env.step(action)
-            success = float(info["success"]) > 0
+            success = suite.succeeded(info)
             now = time.perf_counter()
             timings["physics"] += now - clock
             clock = now
@@ -137,7 +135,10 @@ def record_episode(job: EpisodeJob, schemas: Schemas, viewers: ViewerCache) -> E
                 (
                     nanos,
                     [encoder.frame(camera, nanos, frame) for camera, frame in zip(settings.cameras, frames)],
-                    encoder.step(n, sim_time, obs, action, float(reward), success, info, bool(truncated)),
+                    encoder.step(
+                        n, sim_time, suite.observation(obs), action, float(reward), success,
+                        suite.step_info(info, next_obs), bool(truncated),
+                    ),  # fmt: skip
                 )
             )
             now = time.perf_counter()
@@ -151,7 +152,7 @@ def record_episode(job: EpisodeJob, schemas: Schemas, viewers: ViewerCache) -> E
             if terminated or truncated:
                 break
             obs = next_obs
-        metadata_base = episode_metadata(job.task, job.seed, settings, rig, type(expert).__name__, render_settings, env)
+        metadata_base = episode_metadata(suite, job.task, job.seed, settings, rig, type(expert).__name__, render_settings, env)
     finally:
         close_env(env)
 
@@ -173,18 +174,20 @@ def record_episode(job: EpisodeJob, schemas: Schemas, viewers: ViewerCache) -> E
     )
 
 
-def episode_metadata(task: str, seed: int, settings: RecordSettings, rig: CameraRig, actor: str, render_settings: dict, env) -> dict[str, str]:
+def episode_metadata(
+    suite: Suite, task: str, seed: int, settings: RecordSettings, rig: CameraRig, actor: str, render_settings: dict, env
+) -> dict[str, str]:
     """The `pvrkit.episode` metadata of an episode, all but its split (data/README.md)."""
     return {
         "task": task,
-        "env_name": env_name(task),
+        "env_name": suite.env_name(task),
         "seed": str(seed),
         **settings.metadata(),
         "image_flip": ",".join(rig.image_flip),
         "expert_policy": actor,
         "render_settings": render_settings_json(render_settings),
         "env_dt": repr(float(env.unwrapped.dt)),
-        **software_versions(),
+        **suite.software_versions(),
         "recorder": RECORDER,
         "schema_version": SCHEMA_VERSION,
     }

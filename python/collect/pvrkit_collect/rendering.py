@@ -17,6 +17,10 @@ reversing only the rows would give a mirror image of the scene (see
 `upright_reference`, which proves the difference on real frames). The decision
 is made once per episode from the state after reset, so a camera attached to a
 moving body never switches orientation mid-episode.
+
+Views. A suite may also name cameras of its own (`FreeView`, e.g. Fetch's
+`overview`) where the model has none that frames the task: MuJoCo free cameras
+at a fixed pose, world-z up and so upright by construction.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -83,6 +88,27 @@ def is_upside_down(data, cam: int) -> bool:
     return bool(image_up[2] < 0.0)
 
 
+@dataclass(frozen=True)
+class FreeView:
+    """A camera pose of a suite's own: MuJoCo free-camera parameters (the
+    vertical field of view is the model's `vis.global_.fovy`)."""
+
+    lookat: tuple[float, float, float]
+    distance: float
+    azimuth: float
+    elevation: float
+
+    def place(self, camera) -> None:
+        """Puts `camera` (an `mujoco.MjvCamera`) at this view."""
+        import mujoco
+
+        camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+        camera.lookat[:] = self.lookat
+        camera.distance = self.distance
+        camera.azimuth = self.azimuth
+        camera.elevation = self.elevation
+
+
 def make_upright(frame: np.ndarray, rotate: bool) -> np.ndarray:
     """The frame as a person sees the scene: turned by 180 degrees if `rotate`."""
     return frame[::-1, ::-1] if rotate else frame
@@ -94,8 +120,8 @@ class ViewerCache:
     Making a GL context and MuJoCo's MjrContext (meshes, textures, the shadow
     map and multisample buffers) costs 0.3-1 s, as much as rendering a whole
     episode at `fast` quality; gymnasium would make a new one for every env,
-    that is every episode. All episodes of a task load the same MuJoCo model
-    file, so the context made for one serves the next: what differs between
+    that is every episode. All episodes of an environment (a suite's task)
+    load the same MuJoCo model file, so the context made for one serves the next: what differs between
     episodes (object and goal positions, in `data` and in model fields such as
     `body_pos`) is read from the new env's model and data by every frame's
     scene update. The frames are bit-identical to a fresh viewer's (checked by
@@ -107,12 +133,16 @@ class ViewerCache:
         self._key = None
         self._viewer = None
 
-    def viewer(self, env, task: str, size: int, quality: str):
-        """A viewer bound to `env`'s model and data. Call after apply_quality()."""
+    def viewer(self, env, env_name: str, size: int, quality: str):
+        """A viewer bound to `env`'s model and data. Call after apply_quality().
+
+        `env_name` names the model: the environment id, unique across suites
+        (MetaWorld's `push-v3` and Fetch's `FetchPush-v4` are both task `push`).
+        """
         from gymnasium.envs.mujoco.mujoco_rendering import OffScreenViewer
 
         model, data = env.unwrapped.model, env.unwrapped.data
-        key = (task, size, quality)
+        key = (env_name, size, quality)
         if key != self._key:
             self.close()
             renderer = env.unwrapped.mujoco_renderer
@@ -135,15 +165,16 @@ class CameraRig:
     """Renders the requested cameras of one env, upright, one frame each per call.
 
     Construct it after `env.reset()`: the upright decision reads the camera
-    poses of that state.
+    poses of that state. A name in `views` is the suite's free view, any
+    other a camera of the model.
     """
 
-    def __init__(self, env, cameras: list[str], viewer):
+    def __init__(self, env, cameras: list[str], viewer, views: dict[str, FreeView]):
         model, data = env.unwrapped.model, env.unwrapped.data
         self._viewer = viewer
         self.cameras = list(cameras)
-        self._ids = [camera_id(model, name) for name in self.cameras]
-        self._rotate = [is_upside_down(data, cam) for cam in self._ids]
+        self._ids = [views.get(name) or camera_id(model, name) for name in self.cameras]
+        self._rotate = [not isinstance(cam, FreeView) and is_upside_down(data, cam) for cam in self._ids]
 
     @property
     def image_flip(self) -> list[str]:
@@ -156,10 +187,13 @@ class CameraRig:
         The arrays may be views with negative strides; callers serialise them
         (one copy) rather than copy them here.
         """
-        return [
-            make_upright(self._viewer.render("rgb_array", camera_id=cam), rotate)
-            for cam, rotate in zip(self._ids, self._rotate)
-        ]
+        return [make_upright(self._render(cam), rotate) for cam, rotate in zip(self._ids, self._rotate)]
+
+    def _render(self, cam: int | FreeView) -> np.ndarray:
+        if isinstance(cam, FreeView):
+            cam.place(self._viewer.cam)
+            return self._viewer.render("rgb_array", camera_id=-1)
+        return self._viewer.render("rgb_array", camera_id=cam)
 
 
 def close_env(env) -> None:
@@ -206,26 +240,28 @@ def free_camera_matching(model, data, cam: int):
     return free, float(model.cam_fovy[cam])
 
 
-def upright_reference(task: str, seed: int, camera: str, size: int, quality: str = "default") -> np.ndarray:
+def upright_reference(suite, task: str, seed: int, camera: str, size: int, quality: str = "default") -> np.ndarray:
     """Step 0 of the episode with `seed`, seen upright from where `camera` is.
 
     Rendered with MuJoCo's own `mujoco.Renderer` and a free camera, a path
     independent of the recorder's (gymnasium's renderer, fixed camera, our
     flip), so a recorded frame 0 that is upright is close to this image and
-    one that is flipped or mirrored is not.
+    one that is flipped or mirrored is not. A suite's free view is its own
+    reference (it is upright by construction).
     """
     import mujoco
 
-    from .tasks import make_env
-
-    env = make_env(task, seed, camera, size, max_steps=1)
+    env = suite.make_env(task, seed, camera, size, max_steps=1)
     try:
-        env.reset(seed=seed)
+        suite.reset(env, seed)
         model, data = env.unwrapped.model, env.unwrapped.data
-        cam = camera_id(model, camera)
         apply_quality(model, quality)
-        free, fovy = free_camera_matching(model, data, cam)
-        model.vis.global_.fovy = fovy
+        if camera in suite.views:
+            free = mujoco.MjvCamera()
+            suite.views[camera].place(free)
+        else:
+            free, fovy = free_camera_matching(model, data, camera_id(model, camera))
+            model.vis.global_.fovy = fovy
         with mujoco.Renderer(model, height=size, width=size) as renderer:
             renderer.update_scene(data, camera=free)
             return renderer.render().copy()
