@@ -31,6 +31,17 @@ pub const POST_SUCCESS_STEPS: u32 = 0;
 /// Render quality: MetaWorld's own rendering.
 pub const RENDER: &str = "default";
 
+/// The simulator suite of an archive whose metadata names none (every
+/// archive before suites existed): MetaWorld.
+pub const SUITE: &str = "metaworld";
+/// The Fetch suite's three tasks of the paper's Fig. 6 (gymnasium-robotics).
+pub const FETCH_TASKS: [&str; 3] = ["push", "pick-and-place", "reach"];
+/// The Fetch suite's camera: a fixed free camera that sees arm, table, block
+/// and goals (python/collect/pvrkit_collect/suites/fetch.py).
+pub const FETCH_CAMERA: &str = "overview";
+/// The Fetch suite's step budget: gymnasium-robotics' own episode length.
+pub const FETCH_MAX_STEPS: u32 = 50;
+
 /// Encoding: frames (windows) per forward pass.
 pub const ENCODE_BATCH: usize = 32;
 /// Encoding: the splits a cache holds.

@@ -67,6 +67,8 @@ pub struct RunSpec {
     pub max_steps: u32,
     /// The log its rows are appended to, relative to the evaluation directory.
     pub log: String,
+    /// The simulator suite the task is rolled out in.
+    pub suite: String,
 }
 
 /// The per-run log of `run` (a directory under `runs_root`), relative to the
@@ -170,6 +172,8 @@ struct Rendering {
     image_size: u32,
     render: String,
     max_steps: u32,
+    /// The simulator suite of the archive (`metaworld`, `fetch`).
+    suite: String,
 }
 
 /// Prepares runs for rollouts. The rendering is read from the archive's
@@ -212,6 +216,7 @@ impl RunPreparer {
                 render: rendering.render,
                 max_steps: rendering.max_steps,
                 log: LOG_FILE.into(),
+                suite: rendering.suite,
             });
         }
         Ok((info, specs))
@@ -296,12 +301,20 @@ fn rendering_of(run_dir: &Path, info: &RunInfo, task: &str) -> Result<Rendering>
             size.0, size.1
         )));
     }
+    let suite = crate::suite::Suite::of_metadata(&meta).ok_or_else(|| {
+        bad(format!(
+            "{} names the suite {:?}, which this pvrkit does not know",
+            first.path.display(),
+            meta.all.get("suite").cloned().unwrap_or_default()
+        ))
+    })?;
     Ok(Rendering {
         key_hash: cache.manifest.key_hash.clone(),
         camera: key.camera.clone(),
         image_size: size.0,
         render: meta.render_quality,
         max_steps: meta.max_steps,
+        suite: suite.to_string(),
     })
 }
 

@@ -33,6 +33,7 @@ pub mod record;
 pub mod report;
 pub mod stats;
 pub mod study;
+pub mod suite;
 
 pub use error::{Error, Result};
 

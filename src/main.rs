@@ -17,7 +17,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Record MetaWorld expert rollouts into an MCAP archive (runs the Python recorder).
+    /// Record expert rollouts (MetaWorld, or Fetch with `--suite fetch`) into an MCAP
+    /// archive (runs the Python recorder).
     Record(commands::record::RecordArgs),
     /// Inspect and check a recorded archive.
     #[command(subcommand)]

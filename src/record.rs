@@ -6,13 +6,16 @@
 
 use std::path::PathBuf;
 
+use crate::suite::Suite;
 use crate::{defaults, Error, Result};
 
 /// What to record, where.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RecordRequest {
     pub out: PathBuf,
-    /// MetaWorld v3 task names without `-v3`.
+    /// The simulator suite the tasks are of.
+    pub suite: Suite,
+    /// The suite's task names (MetaWorld: v3 names without `-v3`).
     pub tasks: Vec<String>,
     pub train_episodes: u32,
     pub test_episodes: u32,
@@ -33,6 +36,7 @@ impl RecordRequest {
     pub fn new(out: PathBuf) -> Self {
         RecordRequest {
             out,
+            suite: Suite::Metaworld,
             tasks: defaults::TASKS.iter().map(|t| t.to_string()).collect(),
             train_episodes: defaults::TRAIN_EPISODES,
             test_episodes: defaults::TEST_EPISODES,
@@ -52,6 +56,8 @@ impl RecordRequest {
             "record".to_string(),
             "--out".into(),
             self.out.display().to_string(),
+            "--suite".into(),
+            self.suite.to_string(),
             "--tasks".into(),
             self.tasks.join(","),
             "--train-episodes".into(),
@@ -176,6 +182,14 @@ impl RecordRequest {
             self.post_success_steps.to_string(),
         );
         compare("render", meta.render_quality.clone(), self.render.clone());
+        compare(
+            "suite",
+            meta.all
+                .get("suite")
+                .cloned()
+                .unwrap_or_else(|| defaults::SUITE.into()),
+            self.suite.to_string(),
+        );
         differences
     }
 }
@@ -207,6 +221,46 @@ mod tests {
         assert_eq!(value("--max-steps"), "175");
         assert_eq!(value("--render"), "default");
         assert_eq!(value("--workers"), "3");
+        assert_eq!(value("--suite"), "metaworld");
         assert!(!args.contains(&"--keep-failed".to_string()));
+    }
+
+    #[test]
+    fn an_archive_of_another_suite_is_a_difference_and_none_named_is_metaworld() {
+        let mut map = std::collections::BTreeMap::new();
+        for (key, value) in [
+            ("task", "reach"),
+            ("env_name", "FetchReach-v4"),
+            ("split", "train"),
+            ("seed", "0"),
+            ("cameras", "overview"),
+            ("image_width", "64"),
+            ("image_height", "64"),
+            ("max_steps", "50"),
+            ("post_success_steps", "0"),
+            ("render_quality", "default"),
+            ("schema_version", "1"),
+        ] {
+            map.insert(key.to_string(), value.to_string());
+        }
+        let path = std::path::Path::new("reach/train/0.mcap");
+        let mut request = RecordRequest {
+            cameras: vec!["overview".into()],
+            image_size: 64,
+            max_steps: 50,
+            ..RecordRequest::new("archive".into())
+        };
+        // No `suite` key: an archive from before suites, MetaWorld's.
+        let meta = crate::archive::EpisodeMeta::parse(path, &map).unwrap();
+        assert!(request.differences(&meta).is_empty());
+        request.suite = Suite::Fetch;
+        assert_eq!(
+            request.differences(&meta),
+            ["suite metaworld (asked: fetch)"]
+        );
+        map.insert("suite".into(), "fetch".into());
+        let meta = crate::archive::EpisodeMeta::parse(path, &map).unwrap();
+        assert!(request.differences(&meta).is_empty());
+        assert_eq!(Suite::of_metadata(&meta), Some(Suite::Fetch));
     }
 }

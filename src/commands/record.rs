@@ -1,4 +1,4 @@
-//! `pvrkit record`: MetaWorld expert rollouts into an MCAP archive: arguments
+//! `pvrkit record`: expert rollouts (MetaWorld, or the Fetch suite) into an MCAP archive: arguments
 //! → `pvrkit::record::RecordRequest` → the Python recorder, whose exit code
 //! is the command's.
 
@@ -8,6 +8,7 @@ use std::process::ExitCode;
 use clap::{Args, ValueEnum};
 use pvrkit::defaults;
 use pvrkit::record::RecordRequest;
+use pvrkit::suite::Suite;
 
 #[derive(Clone, Copy, ValueEnum)]
 pub enum RenderQuality {
@@ -23,8 +24,13 @@ pub struct RecordArgs {
     /// there are kept and skipped).
     #[arg(long)]
     pub out: PathBuf,
-    /// Comma-separated MetaWorld v3 task names, without `-v3` [default: the
-    /// paper's ten tasks].
+    /// The simulator suite: MetaWorld v3, or gymnasium-robotics' Fetch tasks
+    /// (the paper's Fig. 6). The defaults of --tasks, --cameras and
+    /// --max-steps are the suite's.
+    #[arg(long, value_enum, default_value_t)]
+    pub suite: Suite,
+    /// Comma-separated task names of the suite [default: MetaWorld, the
+    /// paper's ten tasks (v3 names without `-v3`); Fetch: push,pick-and-place,reach].
     #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<String>,
     /// Successful expert demonstrations per task in `train` (seeds 0, 1, ...).
@@ -33,15 +39,18 @@ pub struct RecordArgs {
     /// Held-out episodes per task in `test` (seeds from 1000000).
     #[arg(long, default_value_t = defaults::TEST_EPISODES)]
     pub test_episodes: u32,
-    /// Comma-separated camera names; `corner*` cameras are flipped upright.
-    #[arg(long, value_delimiter = ',', default_value = defaults::CAMERA)]
+    /// Comma-separated camera names; `corner*` cameras are flipped upright
+    /// [default: MetaWorld corner; Fetch overview, a fixed camera on arm,
+    /// table and goal].
+    #[arg(long, value_delimiter = ',')]
     pub cameras: Vec<String>,
     /// Square image size in pixels.
     #[arg(long, default_value_t = defaults::IMAGE_SIZE)]
     pub image_size: u32,
-    /// Step budget per episode.
-    #[arg(long, default_value_t = defaults::MAX_STEPS)]
-    pub max_steps: u32,
+    /// Step budget per episode [default: MetaWorld 175; Fetch 50, its own
+    /// episode length].
+    #[arg(long)]
+    pub max_steps: Option<u32>,
     /// Steps to keep recording after the first success.
     #[arg(long, default_value_t = defaults::POST_SUCCESS_STEPS)]
     pub post_success_steps: u32,
@@ -58,18 +67,24 @@ pub struct RecordArgs {
 
 impl From<RecordArgs> for RecordRequest {
     fn from(args: RecordArgs) -> Self {
+        let suite = args.suite;
         RecordRequest {
             out: args.out,
+            suite,
             tasks: if args.tasks.is_empty() {
-                defaults::TASKS.iter().map(|t| t.to_string()).collect()
+                suite.default_tasks()
             } else {
                 args.tasks
             },
             train_episodes: args.train_episodes,
             test_episodes: args.test_episodes,
-            cameras: args.cameras,
+            cameras: if args.cameras.is_empty() {
+                vec![suite.default_camera().to_string()]
+            } else {
+                args.cameras
+            },
             image_size: args.image_size,
-            max_steps: args.max_steps,
+            max_steps: args.max_steps.unwrap_or(suite.default_max_steps()),
             post_success_steps: args.post_success_steps,
             keep_failed: args.keep_failed,
             render: match args.render {

@@ -34,7 +34,8 @@ pub enum StudyCommand {
 A study file (see studies/demo.toml and studies/paper.toml):
 
   [study]    name, out (output directory, relative to the file; default out/<name>), workers
-  [archive]  tasks, train_episodes, test_episodes, camera, image_size, max_steps, render
+  [archive]  suite (metaworld, fetch), tasks, train_episodes, test_episodes, camera, image_size,
+             max_steps, render, path, record
   [[pvr]]    id (pvrkit pvr list), weights (for PVRs with a checkpoint); one table per PVR
   [train]    augmentations (none, flare, te, te-paper-eq), seeds (0..seeds), steps, batch, lr
   [probe]    seeds, steps

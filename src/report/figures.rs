@@ -11,6 +11,7 @@ use crate::{Error, Result};
 
 use super::analysis::{Correlation, Fit, Measure};
 use super::Report;
+use crate::augment::Augmentation;
 use crate::encoders::registry::Subgroup;
 
 pub const DPI: u32 = 100;
@@ -111,6 +112,7 @@ struct Spec<'a> {
 }
 
 pub const SUCCESS_FIGURE: &str = "success_gains.png";
+pub const FETCH_FIGURE: &str = "fetch_success.png";
 pub const ENTANGLEMENT_FIGURE: &str = "entanglement_vs_success.png";
 pub const PROGRESSION_FIGURE: &str = "progression_vs_success.png";
 pub const PCA_FIGURE: &str = "pca_trajectories.png";
@@ -217,6 +219,38 @@ fn p_text(p: f64) -> String {
 }
 
 impl Report {
+    /// Fig. 6's bars: per task, none and TE, where the archive is of the Fetch suite.
+    fn fetch_panel(&self) -> Option<BarPanel> {
+        let success = self.success.as_ref()?;
+        let shown: Vec<Augmentation> = [Augmentation::None, Augmentation::Te]
+            .into_iter()
+            .filter(|a| success.augmentations.contains(a))
+            .collect();
+        if self.results.suite != crate::suite::Suite::Fetch || shown.is_empty() {
+            return None;
+        }
+        let rows = &self.by_task;
+        Some(BarPanel {
+            title: "per Fetch task, mean over PVRs".into(),
+            ylabel: "IQM success".into(),
+            groups: rows.iter().map(|r| r.name.clone()).collect(),
+            series: shown
+                .iter()
+                .map(|&augmentation| BarSeries {
+                    label: augmentation.to_string(),
+                    values: rows
+                        .iter()
+                        .map(|r| r.success.get(&augmentation).copied())
+                        .collect(),
+                    annotations: rows
+                        .iter()
+                        .map(|r| r.gain.get(&augmentation).map(|g| format!("{g:+.2}")))
+                        .collect(),
+                })
+                .collect(),
+        })
+    }
+
     /// The figures this report's data can fill.
     pub fn figures(&self) -> Vec<Figure> {
         let mut figures = Vec::new();
@@ -256,6 +290,21 @@ impl Report {
                 caption: "Fig. 5: IQM success per task (a) and per PVR (b) with each \
                           augmentation, sorted by TE; the numbers above the FLARE and TE bars \
                           are their gains over none."
+                    .into(),
+            });
+        }
+        if let Some(panel) = self.fetch_panel() {
+            figures.push(Figure {
+                file: FETCH_FIGURE.into(),
+                width: 700,
+                height: 480,
+                dpi: DPI,
+                title: "Fetch tasks: success without and with TE".into(),
+                plot: Plot::Bars {
+                    panels: vec![panel],
+                },
+                caption: "Fig. 6: IQM success per Fetch task, the mean over PVRs, without \
+                          augmentation and with TE; the number above the TE bar is its gain."
                     .into(),
             });
         }

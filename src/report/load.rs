@@ -58,6 +58,8 @@ pub struct Results {
     pub archive: Option<PathBuf>,
     /// Its identity (`_archive.json`), if it has one.
     pub archive_id: Option<String>,
+    /// The simulator suite of its episodes (MetaWorld where there is no archive to say).
+    pub suite: crate::suite::Suite,
     /// `eval/episodes.parquet`, if present.
     pub eval: Option<Vec<EpisodeRow>>,
     /// By PVR id: the metrics of its own features.
@@ -97,6 +99,18 @@ impl Results {
     }
 }
 
+/// The suite the first episode of `archive` names (MetaWorld if none can be read).
+fn archive_suite(archive: &Path) -> crate::suite::Suite {
+    crate::archive::Archive::open(archive)
+        .ok()
+        .and_then(|archive| {
+            let first = archive.episodes.first()?;
+            let meta = crate::archive::EpisodeSummary::read(&first.path).ok()?.meta;
+            crate::suite::Suite::of_metadata(&meta)
+        })
+        .unwrap_or_default()
+}
+
 /// Reads the results directory `dir`.
 pub fn load(dir: &Path) -> Result<Results> {
     if !dir.is_dir() {
@@ -117,6 +131,7 @@ pub fn load(dir: &Path) -> Result<Results> {
         dir: dir.to_path_buf(),
         archive: None,
         archive_id: None,
+        suite: crate::suite::Suite::default(),
         eval: None,
         metrics: BTreeMap::new(),
         augmented_metrics: Vec::new(),
@@ -136,6 +151,7 @@ pub fn load(dir: &Path) -> Result<Results> {
     results.archive = Some(archive).filter(|a| a.is_dir());
     if let Some(archive) = &results.archive {
         results.archive_id = crate::archive::identity::read(archive)?.map(|i| i.id);
+        results.suite = archive_suite(archive);
     }
     let eval = dir.join(EVAL_FILE);
     if eval.is_file() {

@@ -141,6 +141,17 @@ impl Report {
                 summary_table(&mut doc, "PVR", &self.by_pvr, augmentations, &gains);
                 figure(&mut doc, super::figures::SUCCESS_FIGURE);
 
+                if self.results.suite == crate::suite::Suite::Fetch {
+                    doc.heading(3, "The Fetch tasks (Fig. 6)");
+                    doc.paragraph(
+                        "The archive is of the Fetch suite (gymnasium-robotics; the paper's \
+                         Fig. 6: TE more than doubles success on Push and Pick and Place): per \
+                         task, the mean over PVRs of the IQM success without augmentation and \
+                         with TE, as in the table above.",
+                    );
+                    figure(&mut doc, super::figures::FETCH_FIGURE);
+                }
+
                 self.tests(&mut doc);
             }
         }

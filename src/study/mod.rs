@@ -27,6 +27,7 @@ use crate::augment::Augmentation;
 use crate::defaults;
 use crate::policy::train::{task_set_name, BcRequest, Hyperparameters, TaskConditioning};
 use crate::policy::{ChunkExecution, PolicyKind, TransformerShape};
+use crate::suite::Suite;
 use crate::{Error, Result};
 
 /// A parsed study file; relative paths in it are resolved against the
@@ -52,6 +53,10 @@ pub struct Study {
 #[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ArchiveSettings {
+    /// The simulator suite of the tasks (`metaworld`, `fetch`); the defaults
+    /// of `camera` and `max_steps` are the suite's.
+    #[serde(default)]
+    pub suite: Suite,
     pub tasks: Vec<String>,
     #[serde(default = "default_train_episodes")]
     pub train_episodes: u32,
@@ -190,6 +195,27 @@ fn default_train_episodes() -> u32 {
 fn default_test_episodes() -> u32 {
     defaults::TEST_EPISODES
 }
+/// `[archive] camera` and `max_steps` default to the suite's (serde's
+/// defaults cannot look at another field): filled in before parsing.
+fn fill_suite_defaults(file: &mut toml::Table) {
+    let Some(toml::Value::Table(archive)) = file.get_mut("archive") else {
+        return;
+    };
+    let Some(suite) = archive
+        .get("suite")
+        .and_then(toml::Value::as_str)
+        .and_then(|name| <Suite as clap::ValueEnum>::from_str(name, false).ok())
+    else {
+        return;
+    };
+    archive
+        .entry("camera")
+        .or_insert_with(|| suite.default_camera().into());
+    archive
+        .entry("max_steps")
+        .or_insert_with(|| i64::from(suite.default_max_steps()).into());
+}
+
 fn default_camera() -> String {
     defaults::CAMERA.into()
 }
@@ -265,7 +291,11 @@ impl Study {
             path: file.to_path_buf(),
             reason,
         };
-        let parsed: StudyFile = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
+        let mut value: toml::Table = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
+        fill_suite_defaults(&mut value);
+        let parsed: StudyFile = value
+            .try_into()
+            .map_err(|e: toml::de::Error| bad(e.to_string()))?;
         let base = file.parent().unwrap_or(Path::new("."));
         let resolve = |path: &Path| {
             if path.is_absolute() {
@@ -572,7 +602,7 @@ pub fn metrics_name(pvr: &str, measured: crate::metrics::Measured) -> String {
 }
 
 /// Where a study's archive and caches are (`Study::locate`).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct Located {
     /// The archive's identity; `None` before it is made.
     pub archive_id: Option<String>,
@@ -778,6 +808,36 @@ mod tests {
             study.run_dir(&cells[1]),
             Path::new("studies/out/small/runs/pixels/drawer-open/none/seed1")
         );
+    }
+
+    #[test]
+    fn a_fetch_study_takes_the_suites_camera_and_budget_unless_it_names_its_own() {
+        let fetch = SMALL.replace(
+            "tasks = [\"drawer-open\", \"button-press-wall\"]",
+            "suite = \"fetch\"\ntasks = [\"push\", \"reach\"]",
+        );
+        let study = Study::parse(&fetch, Path::new("studies/fetch.toml")).unwrap();
+        assert_eq!(study.archive.suite, Suite::Fetch);
+        assert_eq!(
+            (study.archive.camera.as_str(), study.archive.max_steps),
+            ("overview", 50)
+        );
+        let items = study.work_items(&Located::default(), None);
+        let Work::Record(request) = &items[0].work else {
+            panic!("the first item records")
+        };
+        assert_eq!((request.suite, request.max_steps), (Suite::Fetch, 50));
+        let own = fetch.replace("suite = \"fetch\"", "suite = \"fetch\"\nmax_steps = 40");
+        let study = Study::parse(&own, Path::new("studies/fetch.toml")).unwrap();
+        assert_eq!(study.archive.max_steps, 40);
+        // And MetaWorld's when no suite is named.
+        let study = Study::parse(SMALL, Path::new("studies/small.toml")).unwrap();
+        assert_eq!(
+            (study.archive.suite, study.archive.max_steps),
+            (Suite::Metaworld, 175)
+        );
+        let studies = Path::new(env!("CARGO_MANIFEST_DIR")).join("studies/fetch.toml");
+        assert_eq!(Study::load(&studies).unwrap().archive.suite, Suite::Fetch);
     }
 
     #[test]

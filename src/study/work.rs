@@ -386,6 +386,7 @@ impl Study {
                 } else {
                     Work::RequireEpisodes
                 })(RecordRequest {
+                    suite: settings.suite,
                     tasks: vec![task.clone()],
                     train_episodes: settings.train_episodes,
                     test_episodes: settings.test_episodes,
