@@ -198,6 +198,11 @@ mod tests {
         WriterLock::acquire(dir.path()).expect("free again after the first ends");
     }
 
+    fn set_modified(path: &Path, time: SystemTime) {
+        let file = std::fs::File::options().write(true).open(path).unwrap();
+        file.set_modified(time).unwrap();
+    }
+
     #[test]
     fn another_hosts_lock_is_live_while_it_beats_and_stale_after() {
         let dir = tempfile::tempdir().unwrap();
@@ -211,12 +216,7 @@ mod tests {
         ));
         // Untouched for longer than STALE_AFTER: taken over.
         let old = SystemTime::now() - STALE_AFTER - Duration::from_secs(5);
-        std::fs::File::options()
-            .write(true)
-            .open(&path)
-            .unwrap()
-            .set_modified(old)
-            .unwrap();
+        set_modified(&path, old);
         assert!(live_holder(&path).is_none());
         WriterLock::acquire(dir.path()).expect("a silent holder's lock is taken over");
     }
@@ -227,12 +227,7 @@ mod tests {
         let path = dir.path().join(LOCK_FILE);
         let lock = WriterLock::acquire_beating(path.clone(), Duration::from_millis(20)).unwrap();
         let old = SystemTime::now() - Duration::from_secs(3600);
-        std::fs::File::options()
-            .write(true)
-            .open(&path)
-            .unwrap()
-            .set_modified(old)
-            .unwrap();
+        set_modified(&path, old);
         std::thread::sleep(Duration::from_millis(200));
         let modified = std::fs::metadata(&path).unwrap().modified().unwrap();
         assert!(modified > old + Duration::from_secs(3000), "not touched");

@@ -199,6 +199,33 @@ fn scatter_panel(correlation: &Correlation, subgroups: &[Subgroup]) -> Option<Sc
     })
 }
 
+/// Bars of each row's IQM success per augmentation, its gain over none above each bar.
+fn success_panel(
+    title: &str,
+    rows: &[super::SummaryRow],
+    augmentations: &[Augmentation],
+) -> BarPanel {
+    BarPanel {
+        title: title.into(),
+        ylabel: "IQM success".into(),
+        groups: rows.iter().map(|r| r.name.clone()).collect(),
+        series: augmentations
+            .iter()
+            .map(|&augmentation| BarSeries {
+                label: augmentation.to_string(),
+                values: rows
+                    .iter()
+                    .map(|r| r.success.get(&augmentation).copied())
+                    .collect(),
+                annotations: rows
+                    .iter()
+                    .map(|r| r.gain.get(&augmentation).map(|g| format!("{g:+.2}")))
+                    .collect(),
+            })
+            .collect(),
+    }
+}
+
 /// A panel title's name of a measure.
 fn short_label(measure: Measure) -> &'static str {
     match measure {
@@ -229,51 +256,19 @@ impl Report {
         if self.results.suite != crate::suite::Suite::Fetch || shown.is_empty() {
             return None;
         }
-        let rows = &self.by_task;
-        Some(BarPanel {
-            title: "per Fetch task, mean over PVRs".into(),
-            ylabel: "IQM success".into(),
-            groups: rows.iter().map(|r| r.name.clone()).collect(),
-            series: shown
-                .iter()
-                .map(|&augmentation| BarSeries {
-                    label: augmentation.to_string(),
-                    values: rows
-                        .iter()
-                        .map(|r| r.success.get(&augmentation).copied())
-                        .collect(),
-                    annotations: rows
-                        .iter()
-                        .map(|r| r.gain.get(&augmentation).map(|g| format!("{g:+.2}")))
-                        .collect(),
-                })
-                .collect(),
-        })
+        Some(success_panel(
+            "per Fetch task, mean over PVRs",
+            &self.by_task,
+            &shown,
+        ))
     }
 
     /// The figures this report's data can fill.
     pub fn figures(&self) -> Vec<Figure> {
         let mut figures = Vec::new();
         if let Some(success) = &self.success {
-            let panel = |title: &str, rows: &[super::SummaryRow]| BarPanel {
-                title: title.into(),
-                ylabel: "IQM success".into(),
-                groups: rows.iter().map(|r| r.name.clone()).collect(),
-                series: success
-                    .augmentations
-                    .iter()
-                    .map(|&augmentation| BarSeries {
-                        label: augmentation.to_string(),
-                        values: rows
-                            .iter()
-                            .map(|r| r.success.get(&augmentation).copied())
-                            .collect(),
-                        annotations: rows
-                            .iter()
-                            .map(|r| r.gain.get(&augmentation).map(|g| format!("{g:+.2}")))
-                            .collect(),
-                    })
-                    .collect(),
+            let panel = |title: &str, rows: &[super::SummaryRow]| {
+                success_panel(title, rows, &success.augmentations)
             };
             figures.push(Figure {
                 file: SUCCESS_FIGURE.into(),
