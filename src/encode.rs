@@ -241,6 +241,14 @@ pub fn plan(request: EncodeRequest) -> Result<Plan> {
         render_quality: rendering.render_quality,
     };
     let archive_id = crate::archive::identity::read(&archive.root)?.map(|identity| identity.id);
+    // The lock comes first: a second writer must not write the manifest of
+    // its key into a cache another one is filling with features of its own.
+    std::fs::create_dir_all(&request.cache).map_err(|source| Error::io(&request.cache, source))?;
+    let lock = if request.wait_for_lock {
+        WriterLock::acquire_waiting(&request.cache)?
+    } else {
+        WriterLock::acquire(&request.cache)?
+    };
     let cache = Cache::open_or_create(
         &request.cache,
         &key,
@@ -248,11 +256,6 @@ pub fn plan(request: EncodeRequest) -> Result<Plan> {
         &archive.root,
         archive_id.as_deref(),
     )?;
-    let lock = if request.wait_for_lock {
-        WriterLock::acquire_waiting(&cache.dir)?
-    } else {
-        WriterLock::acquire(&cache.dir)?
-    };
     let total_steps = episodes.iter().map(Planned::steps).sum();
     Ok(Plan {
         camera: key.camera,

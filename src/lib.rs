@@ -23,6 +23,7 @@ pub mod executor;
 pub mod image;
 pub mod inspect;
 pub mod metrics;
+pub mod parquet_read;
 pub mod pca;
 pub mod policy;
 pub mod probe;

@@ -318,15 +318,17 @@ fn decode_image(
     if raw.encoding != "rgb8" {
         return Ok(Err(format!("encoding '{}', expected 'rgb8'", raw.encoding)));
     }
-    let row = raw.width as usize * 3;
-    if raw.step as usize != row || raw.data.len() != row * raw.height as usize {
+    // In u128 the size of any u32 × u32 image is exact: a damaged size cannot
+    // wrap round to the length of the data.
+    let row = raw.width as u128 * 3;
+    let bytes = row * raw.height as u128;
+    if raw.step as u128 != row || raw.data.len() as u128 != bytes {
         return Ok(Err(format!(
-            "{}x{} rgb8 image with step {} holds {} bytes, expected step {row} and {} bytes",
+            "{}x{} rgb8 image with step {} holds {} bytes, expected step {row} and {bytes} bytes",
             raw.width,
             raw.height,
             raw.step,
             raw.data.len(),
-            row * raw.height as usize
         )));
     }
     Ok(Ok(RgbImage {

@@ -87,11 +87,13 @@ pub(crate) fn walk<'a>(
                 let records = decompress_chunk(&header, &data, record_offset)?;
                 walk_chunk(&records, record_offset, visit)?;
             }
-            op::HEADER | op::MESSAGE_INDEX | op::CHUNK_INDEX | op::ATTACHMENT_INDEX => {}
-            _ => {
+            _ if is_read(opcode) => {
                 let record = parse(opcode, body, record_offset)?;
                 visit(Item { record })?;
             }
+            // Headers, indexes, attachments, statistics, records of later
+            // MCAP versions: nothing pvrkit reads, so not parsed.
+            _ => {}
         }
     }
 }
@@ -106,11 +108,114 @@ fn next_record(buf: &[u8], offset: usize) -> Option<(u8, &[u8])> {
     Some((prefix[0], buf.get(start..end)?))
 }
 
+/// The records pvrkit reads from an episode file (chunks are opened apart).
+fn is_read(opcode: u8) -> bool {
+    matches!(
+        opcode,
+        op::SCHEMA | op::CHANNEL | op::MESSAGE | op::METADATA
+    )
+}
+
 fn parse(opcode: u8, body: &[u8], offset: u64) -> Result<Record<'_>, Corruption> {
-    mcap::parse_record(opcode, body).map_err(|error| Corruption {
+    let corruption = |reason: String| Corruption {
         offset,
-        reason: format!("record with opcode 0x{opcode:02x} does not parse: {error}"),
-    })
+        reason: format!("record with opcode 0x{opcode:02x} does not parse: {reason}"),
+    };
+    check_field_lengths(opcode, body).map_err(corruption)?;
+    mcap::parse_record(opcode, body).map_err(|error| corruption(error.to_string()))
+}
+
+/// Checks that every length-prefixed field of a record fits in the record.
+///
+/// The `mcap` crate reserves as many bytes as a string's length prefix says
+/// before it reads the string, so one damaged prefix would ask for up to
+/// 4 GiB from a file of a few kilobytes. Layouts from the MCAP specification.
+fn check_field_lengths(opcode: u8, body: &[u8]) -> Result<(), String> {
+    let mut fields = Fields { body, at: 0 };
+    match opcode {
+        op::SCHEMA => {
+            fields.skip(2, "id")?;
+            fields.string("name")?;
+            fields.string("encoding")?;
+            fields.prefixed(4, "data")?;
+        }
+        op::CHANNEL => {
+            fields.skip(4, "id and schema id")?;
+            fields.string("topic")?;
+            fields.string("message encoding")?;
+            fields.string_map("metadata")?;
+        }
+        op::METADATA => {
+            fields.string("name")?;
+            fields.string_map("metadata")?;
+        }
+        op::CHUNK => {
+            fields.skip(28, "times, size and CRC")?;
+            fields.string("compression")?;
+            fields.prefixed(8, "records")?;
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+/// A cursor over a record's body for [`check_field_lengths`].
+struct Fields<'a> {
+    body: &'a [u8],
+    at: usize,
+}
+
+impl Fields<'_> {
+    fn remaining(&self) -> usize {
+        self.body.len() - self.at
+    }
+
+    fn skip(&mut self, bytes: usize, what: &str) -> Result<(), String> {
+        if bytes > self.remaining() {
+            return Err(format!("the record ends inside its {what}"));
+        }
+        self.at += bytes;
+        Ok(())
+    }
+
+    /// A little-endian length of `width` bytes, then that many bytes.
+    fn prefixed(&mut self, width: usize, what: &str) -> Result<(), String> {
+        let prefix = self
+            .body
+            .get(self.at..self.at + width)
+            .ok_or_else(|| format!("the record ends inside the length of its {what}"))?;
+        let mut bytes = [0u8; 8];
+        bytes[..width].copy_from_slice(prefix);
+        let length = u64::from_le_bytes(bytes);
+        self.at += width;
+        if length > self.remaining() as u64 {
+            return Err(format!(
+                "its {what} claims {length} bytes, but only {} follow in the record",
+                self.remaining()
+            ));
+        }
+        self.at += length as usize;
+        Ok(())
+    }
+
+    fn string(&mut self, what: &str) -> Result<(), String> {
+        self.prefixed(4, what)
+    }
+
+    /// A map of strings: its length in bytes, then key and value strings.
+    fn string_map(&mut self, what: &str) -> Result<(), String> {
+        let start = self.at + 4;
+        self.prefixed(4, what)?;
+        let mut entries = Fields {
+            body: &self.body[..self.at],
+            at: start,
+        };
+        while entries.remaining() > 0 {
+            entries.string(&format!("{what} key"))?;
+            entries.string(&format!("{what} value"))?;
+        }
+        Ok(())
+    }
 }
 
 fn decompress_chunk<'a>(
@@ -120,15 +225,7 @@ fn decompress_chunk<'a>(
 ) -> Result<Cow<'a, [u8]>, Corruption> {
     let records: Cow<'a, [u8]> = match header.compression.as_str() {
         "" => Cow::Borrowed(data),
-        "zstd" => {
-            let capacity = usize::try_from(header.uncompressed_size).unwrap_or(0);
-            Cow::Owned(
-                zstd::bulk::decompress(data, capacity).map_err(|error| Corruption {
-                    offset,
-                    reason: format!("zstd chunk does not decompress: {error}"),
-                })?,
-            )
-        }
+        "zstd" => Cow::Owned(decompress_zstd(data, header.uncompressed_size, offset)?),
         other => {
             return Err(Corruption {
                 offset,
@@ -164,6 +261,24 @@ fn decompress_chunk<'a>(
     Ok(records)
 }
 
+/// Decompresses a zstd chunk into at most `size + 1` bytes (one more than the
+/// header says tells a wrong header). The buffer grows with what the data
+/// holds, not with the header, whose size field may be damaged.
+fn decompress_zstd(data: &[u8], size: u64, offset: u64) -> Result<Vec<u8>, Corruption> {
+    use std::io::Read;
+    let failed = |error: std::io::Error| Corruption {
+        offset,
+        reason: format!("zstd chunk does not decompress: {error}"),
+    };
+    let decoder = zstd::stream::read::Decoder::with_buffer(data).map_err(failed)?;
+    let mut records = Vec::new();
+    decoder
+        .take(size.saturating_add(1))
+        .read_to_end(&mut records)
+        .map_err(failed)?;
+    Ok(records)
+}
+
 fn walk_chunk(
     records: &[u8],
     chunk_offset: u64,
@@ -178,9 +293,11 @@ fn walk_chunk(
             });
         };
         offset += RECORD_PREFIX + body.len();
-        visit(Item {
-            record: parse(opcode, body, chunk_offset)?,
-        })?;
+        if is_read(opcode) {
+            visit(Item {
+                record: parse(opcode, body, chunk_offset)?,
+            })?;
+        }
     }
     Ok(())
 }
@@ -293,6 +410,54 @@ mod tests {
         let (end, _) = message_sequences(&file);
         let corruption = end.expect_err("corruption");
         assert_eq!(corruption.offset, first_chunk as u64);
+    }
+
+    /// The offset of the first record with `opcode`.
+    fn first_record(file: &[u8], opcode: u8) -> usize {
+        let mut offset = MAGIC.len();
+        loop {
+            let (found, body) = next_record(file, offset).expect("record");
+            if found == opcode {
+                return offset;
+            }
+            offset += RECORD_PREFIX + body.len();
+        }
+    }
+
+    #[test]
+    fn a_string_length_beyond_its_record_is_corruption_at_that_record() {
+        let mut file = sample_file(4);
+        let metadata = first_record(&file, op::METADATA);
+        // The metadata name's u32 length follows the record prefix.
+        let length = metadata + RECORD_PREFIX;
+        file[length..length + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+        let (end, _) = message_sequences(&file);
+        let corruption = end.expect_err("corruption");
+        assert_eq!(corruption.offset, metadata as u64);
+        assert!(
+            corruption
+                .reason
+                .contains("its name claims 4294967295 bytes"),
+            "{}",
+            corruption.reason
+        );
+    }
+
+    #[test]
+    fn a_chunk_header_claiming_a_huge_size_is_corruption_not_an_allocation() {
+        let mut file = sample_file(4);
+        let chunk = first_record(&file, op::CHUNK);
+        // uncompressed_size follows the two u64 message times.
+        let size = chunk + RECORD_PREFIX + 16;
+        file[size..size + 8].copy_from_slice(&(1u64 << 40).to_le_bytes());
+        let (end, _) = message_sequences(&file);
+        let corruption = end.expect_err("corruption");
+        assert_eq!(corruption.offset, chunk as u64);
+        assert!(
+            corruption.reason.contains("its header says 1099511627776"),
+            "{}",
+            corruption.reason
+        );
     }
 
     #[test]

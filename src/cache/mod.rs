@@ -20,7 +20,6 @@ use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use arrow::array::{BooleanArray, StringArray, UInt32Array, UInt64Array};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::file::metadata::KeyValue;
@@ -34,6 +33,7 @@ pub use lock::{live_holder, WriterLock, LOCK_FILE};
 pub use table::{schema, EpisodeRows, ACTION_DIM, PROPRIO_DIM};
 
 use crate::atomic::write_atomically;
+use crate::parquet_read;
 use crate::{Error, Result};
 
 /// The description of a cache directory.
@@ -340,8 +340,7 @@ impl Cache {
             .map(|(task, split, seed, path)| {
                 let file = File::open(&path).map_err(|source| Error::io(&path, source))?;
                 let bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
-                let builder =
-                    ParquetRecordBatchReaderBuilder::try_new(file).map_err(parquet_error(&path))?;
+                let builder = parquet_read::open(file).map_err(parquet_error(&path))?;
                 let metadata = builder.metadata().file_metadata();
                 let value = |key: &str| {
                     metadata.key_value_metadata().and_then(|pairs| {
@@ -484,10 +483,19 @@ fn sorted_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
 /// every invariant checked (consecutive steps, one episode, finite features).
 pub fn read_episode_file(path: &Path) -> Result<EpisodeRows> {
     let file = File::open(path).map_err(|source| Error::io(path, source))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(parquet_error(path))?
-        .build()
-        .map_err(parquet_error(path))?;
+    let builder = parquet_read::open(file).map_err(parquet_error(path))?;
+    // Collected up to the first error: after one, the reader may yield errors forever.
+    let batches = parquet_read::guarded(|| {
+        builder
+            .build()
+            .map(|reader| reader.collect::<std::result::Result<Vec<_>, _>>())
+    })
+    .and_then(|built| built)
+    .map_err(parquet_error(path))?
+    .map_err(|source| Error::Arrow {
+        path: path.to_path_buf(),
+        source,
+    })?;
     let bad = |reason: String| bad_cache(path, reason);
     let mut rows: Vec<(
         u32,
@@ -499,11 +507,7 @@ pub fn read_episode_file(path: &Path) -> Result<EpisodeRows> {
     let mut values = Vec::new();
     let mut identity: Option<(String, String, String, u64, u32)> = None;
     let mut dim = 0;
-    for batch in reader {
-        let batch = batch.map_err(|source| Error::Arrow {
-            path: path.to_path_buf(),
-            source,
-        })?;
+    for batch in batches {
         let text =
             |name: &str| -> Result<&StringArray> { table::column(&batch, name).map_err(&bad) };
         let (ids, tasks, splits) = (text("episode_id")?, text("task")?, text("split")?);

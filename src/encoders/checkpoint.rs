@@ -226,11 +226,22 @@ fn open_torch_zip(path: &Path) -> Result<Checkpoint> {
         .ok_or_else(|| bad(path, "zip archive without data.pkl: not a torch.save file"))?
         .clone();
     let dir = PathBuf::from(pkl.trim_end_matches(".pkl"));
-    let mut reader =
-        std::io::BufReader::new(zip.by_name(&pkl).map_err(|e| bad(path, e.to_string()))?);
+    let mut pickle = Vec::new();
+    zip.by_name(&pkl)
+        .map_err(|e| bad(path, e.to_string()))?
+        .take(MAX_PICKLE_BYTES + 1)
+        .read_to_end(&mut pickle)
+        .map_err(|e| bad(path, format!("{pkl}: {e}")))?;
+    if pickle.len() as u64 > MAX_PICKLE_BYTES {
+        return Err(bad(
+            path,
+            format!("{pkl} is over {MAX_PICKLE_BYTES} bytes: not a state dict's pickle"),
+        ));
+    }
+    check_pickle_lengths(&pickle).map_err(|e| bad(path, format!("unpickling {pkl}: {e}")))?;
     let mut stack = Stack::empty();
     stack
-        .read_loop(&mut reader)
+        .read_loop(&mut pickle.as_slice())
         .map_err(|e| bad(path, format!("unpickling {pkl}: {e}")))?;
     let root = stack
         .finalize()
@@ -263,6 +274,127 @@ fn open_torch_zip(path: &Path) -> Result<Checkpoint> {
     })
 }
 
+/// The pickle of a state dict names its tensors and their storages: a few
+/// hundred bytes per tensor. Larger is not a state dict (or a damaged size).
+const MAX_PICKLE_BYTES: u64 = 64 << 20;
+
+/// Checks that every opcode argument of a pickle fits in it, for the opcodes
+/// candle's unpickler knows, read as it reads them; it stops at the end
+/// (`STOP`) or at an opcode candle refuses (candle reports that one).
+///
+/// candle allocates a string's length (`BINUNICODE`, a u32) before reading the
+/// string, so one damaged length would ask for up to 4 GiB.
+fn check_pickle_lengths(pickle: &[u8]) -> std::result::Result<(), String> {
+    let mut at = 0;
+    while let Some(&opcode) = pickle.get(at) {
+        let start = at;
+        at += 1;
+        let rest = &pickle[at..];
+        let argument = match opcode {
+            b'.' => return Ok(()),
+            b')'
+            | b'R'
+            | b'('
+            | b't'
+            | b'Q'
+            | b'N'
+            | 0x81
+            | 0x85..=0x89
+            | b's'
+            | b'u'
+            | b'}'
+            | b'd'
+            | b'b'
+            | b']'
+            | b'a'
+            | b'e' => 0,
+            0x80 | b'K' | b'h' | b'q' => 1,
+            b'M' => 2,
+            b'J' | b'j' | b'r' => 4,
+            b'G' => 8,
+            // A length, then the string.
+            b'X' => match rest.get(..4) {
+                Some(length) => {
+                    4 + u32::from_le_bytes(length.try_into().unwrap_or_default()) as usize
+                }
+                None => 4,
+            },
+            // LONG1: a byte count, then the bytes.
+            0x8a => 1 + rest.first().map_or(0, |&n| n as usize),
+            // GLOBAL: module and class names, one line each (read up to the end, if need be).
+            b'c' => rest
+                .iter()
+                .enumerate()
+                .filter(|(_, &b)| b == b'\n')
+                .nth(1)
+                .map_or(rest.len(), |(n, _)| n + 1),
+            _ => return Ok(()),
+        };
+        if argument > rest.len() {
+            return Err(format!(
+                "opcode 0x{opcode:02x} at byte {start} needs {argument} bytes of argument, but \
+                 only {} follow",
+                rest.len()
+            ));
+        }
+        at += argument;
+    }
+    Ok(())
+}
+
+/// candle's `into_tensor_info` takes the tuple elements it needs by index,
+/// and panics where a damaged pickle holds fewer; this checks the counts
+/// first. `Ok` also for what is not a tensor (candle skips those).
+fn check_tensor_arity(value: &Object) -> std::result::Result<(), String> {
+    let class = |object: &Object| match object {
+        Object::Class {
+            module_name,
+            class_name,
+        } => Some(format!("{module_name}.{class_name}")),
+        _ => None,
+    };
+    let elements = |object: &Object, what: &str, at_least: usize| match object {
+        Object::Tuple(items) if items.len() < at_least => Err(format!(
+            "{what} holds {} elements, expected at least {at_least}",
+            items.len()
+        )),
+        _ => Ok(()),
+    };
+    let Object::Reduce { callable, args } = value else {
+        return Ok(());
+    };
+    let (callable, args) = match class(callable).as_deref() {
+        Some("torch._tensor._rebuild_from_type_v2") => {
+            elements(args, "_rebuild_from_type_v2's arguments", 3)?;
+            match args.as_ref() {
+                Object::Tuple(items) => (&items[0], &items[2]),
+                _ => return Ok(()),
+            }
+        }
+        Some("torch._utils._rebuild_parameter") => {
+            elements(args, "_rebuild_parameter's arguments", 1)?;
+            match args.as_ref() {
+                Object::Tuple(items) => match &items[0] {
+                    Object::Reduce { callable, args } => (callable.as_ref(), args.as_ref()),
+                    _ => return Ok(()),
+                },
+                _ => return Ok(()),
+            }
+        }
+        _ => (callable.as_ref(), args.as_ref()),
+    };
+    if class(callable).as_deref() != Some("torch._utils._rebuild_tensor_v2") {
+        return Ok(());
+    }
+    elements(args, "_rebuild_tensor_v2's arguments", 4)?;
+    if let Object::Tuple(items) = args {
+        if let Object::PersistentLoad(storage) = &items[0] {
+            elements(storage, "the tensor's storage record", 5)?;
+        }
+    }
+    Ok(())
+}
+
 /// Collects every tensor of nested dicts, with the keys leading to it.
 fn walk(
     obj: Object,
@@ -286,6 +418,9 @@ fn walk(
             nesting.push(key);
             walk(value, nesting, dir, out);
             nesting.pop();
+        } else if check_tensor_arity(&value).is_err() {
+            // Like any entry candle cannot read as a tensor: skipped, so the
+            // weights check names it as missing.
         } else if let Ok(Some(info)) = value.into_tensor_info(Object::Unicode(key), dir) {
             out.push((nesting.clone(), info));
         }
@@ -305,11 +440,28 @@ fn read_torch_tensor<R: std::io::Read + std::io::Seek>(
     let size = info.dtype.size_in_bytes();
     let layout = &info.layout;
     let dims = layout.dims().to_vec();
-    let count: usize = dims.iter().product();
+    // candle's pickle reader gives the storage offset in bytes.
+    let start = layout.start_offset();
+    // A view of more bytes than its storage holds is damage (state dicts hold
+    // parameters, which own their storage); checked before allocating for it.
+    let bytes = dims
+        .iter()
+        .try_fold(size, |bytes, &dim| bytes.checked_mul(dim))
+        .filter(|&bytes| bytes <= storage.len())
+        .ok_or_else(|| {
+            bad(
+                path,
+                format!(
+                    "{}: shape {dims:?} needs more than the {} bytes of its storage",
+                    info.name,
+                    storage.len()
+                ),
+            )
+        })?;
     let bytes = if layout.is_contiguous() {
-        let start = layout.start_offset() * size;
-        storage
-            .get(start..start + count * size)
+        start
+            .checked_add(bytes)
+            .and_then(|end| storage.get(start..end))
             .ok_or_else(|| {
                 bad(
                     path,
@@ -319,10 +471,11 @@ fn read_torch_tensor<R: std::io::Read + std::io::Seek>(
             .to_vec()
     } else {
         // A strided view (e.g. a saved transpose): gather element by element.
-        let mut out = Vec::with_capacity(count * size);
-        for index in strided_offsets(layout.dims(), layout.stride(), layout.start_offset()) {
-            let at = index * size;
-            out.extend_from_slice(storage.get(at..at + size).ok_or_else(|| {
+        let mut out = Vec::with_capacity(bytes);
+        for index in strided_offsets(layout.dims(), layout.stride()) {
+            let at = index.checked_mul(size).and_then(|at| at.checked_add(start));
+            let element = at.and_then(|at| storage.get(at..at.checked_add(size)?));
+            out.extend_from_slice(element.ok_or_else(|| {
                 bad(
                     path,
                     format!("{}: strided view outside its storage", info.name),
@@ -335,13 +488,16 @@ fn read_torch_tensor<R: std::io::Read + std::io::Seek>(
         .map_err(|e| bad(path, format!("{}: {e}", info.name)))
 }
 
-/// Element offsets of a strided view, in row-major order of its shape.
-fn strided_offsets(dims: &[usize], stride: &[usize], start: usize) -> Vec<usize> {
+/// Element offsets of a strided view from its first element, in row-major
+/// order of its shape (the caller has checked the element count).
+fn strided_offsets(dims: &[usize], stride: &[usize]) -> Vec<usize> {
     let count: usize = dims.iter().product();
     let mut index = vec![0usize; dims.len()];
     let mut out = Vec::with_capacity(count);
     for _ in 0..count {
-        out.push(start + index.iter().zip(stride).map(|(i, s)| i * s).sum::<usize>());
+        out.push(index.iter().zip(stride).fold(0usize, |sum, (i, s)| {
+            sum.saturating_add(i.saturating_mul(*s))
+        }));
         for d in (0..dims.len()).rev() {
             index[d] += 1;
             if index[d] < dims[d] {
@@ -620,6 +776,132 @@ pub fn check(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn binunicode(text: &str) -> Vec<u8> {
+        let mut out = vec![b'X'];
+        out.extend((text.len() as u32).to_le_bytes());
+        out.extend(text.as_bytes());
+        out
+    }
+
+    /// The pickle of `{"w": _rebuild_tensor_v2(storage "0" of 6 floats,
+    /// offset, (size,), (stride,), False, {})}`, as torch writes it.
+    fn one_tensor_pickle(offset: u8, size: u8, stride: u8) -> Vec<u8> {
+        let mut p = b"\x80\x02}".to_vec();
+        p.extend(binunicode("w"));
+        p.extend(b"ctorch._utils\n_rebuild_tensor_v2\n((");
+        p.extend(binunicode("storage"));
+        p.extend(b"ctorch\nFloatStorage\n");
+        p.extend(binunicode("0"));
+        p.extend(binunicode("cpu"));
+        p.extend([
+            b'K', 6, b't', b'Q', b'K', offset, b'K', size, 0x85, b'K', stride, 0x85,
+        ]);
+        p.extend(b"\x89}tRs.");
+        p
+    }
+
+    /// A zip-format torch.save file of `pickle` and storage "0" = 0.0, 1.0, ..., 5.0.
+    fn torch_zip(dir: &Path, pickle: &[u8]) -> PathBuf {
+        use std::io::Write;
+        let path = dir.join("weights.pth");
+        let mut zip = zip::ZipWriter::new(std::fs::File::create(&path).unwrap());
+        let stored = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored);
+        zip.start_file("archive/data.pkl", stored).unwrap();
+        zip.write_all(pickle).unwrap();
+        zip.start_file("archive/data/0", stored).unwrap();
+        for value in 0..6 {
+            zip.write_all(&(value as f32).to_le_bytes()).unwrap();
+        }
+        zip.finish().unwrap();
+        path
+    }
+
+    fn load_w(path: &Path) -> Result<Vec<f32>> {
+        let (_, tensors) = Checkpoint::open(path)?.load(&[""])?;
+        Ok(tensors["w"].to_vec1::<f32>().unwrap())
+    }
+
+    #[test]
+    fn a_tensor_at_a_storage_offset_is_read_from_that_offset() {
+        let dir = tempfile::tempdir().unwrap();
+        let contiguous = torch_zip(dir.path(), &one_tensor_pickle(2, 2, 1));
+        assert_eq!(load_w(&contiguous).unwrap(), [2.0, 3.0]);
+        let strided = torch_zip(dir.path(), &one_tensor_pickle(1, 3, 2));
+        assert_eq!(load_w(&strided).unwrap(), [1.0, 3.0, 5.0]);
+    }
+
+    #[test]
+    fn a_view_beyond_its_storage_is_an_error_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        for (offset, size, stride) in [(5, 2, 1), (0, 7, 1), (0, 4, 2), (0, 255, 255)] {
+            let path = torch_zip(dir.path(), &one_tensor_pickle(offset, size, stride));
+            let error = load_w(&path).unwrap_err().to_string();
+            assert!(
+                error.contains(&path.display().to_string()) && error.contains("w: "),
+                "{error}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_string_longer_than_the_pickle_is_an_error_before_any_allocation() {
+        let mut pickle = one_tensor_pickle(0, 2, 1);
+        pickle[4..8].copy_from_slice(&u32::MAX.to_le_bytes());
+        let error = check_pickle_lengths(&pickle).unwrap_err();
+        assert!(
+            error.contains("opcode 0x58 at byte 3 needs 4294967299 bytes"),
+            "{error}"
+        );
+        assert_eq!(check_pickle_lengths(&one_tensor_pickle(0, 2, 1)), Ok(()));
+
+        let dir = tempfile::tempdir().unwrap();
+        let path = torch_zip(dir.path(), &pickle);
+        let error = Checkpoint::open(&path).err().unwrap().to_string();
+        assert!(
+            error.starts_with(&format!("{}: ", path.display())),
+            "{error}"
+        );
+    }
+
+    /// candle indexes the arguments of a tensor's rebuild call and panics on
+    /// too few (if this test fails, candle checks them itself now and
+    /// `check_tensor_arity` may go).
+    #[test]
+    fn tensor_records_with_too_few_elements_are_skipped_not_a_panic() {
+        let unpickle = |pickle: &[u8]| {
+            let mut stack = Stack::empty();
+            stack.read_loop(&mut &pickle[..]).unwrap();
+            let Object::Dict(mut items) = stack.finalize().unwrap() else {
+                panic!("a dict")
+            };
+            items.remove(0).1
+        };
+        // Three arguments instead of six: the stride and what follows cut off.
+        let mut short_call = one_tensor_pickle(0, 2, 1);
+        let cut = short_call.len() - b"K\x01\x85\x89}tRs.".len();
+        short_call.splice(cut.., b"tRs.".iter().copied());
+        // A storage record of four elements instead of five.
+        let mut short_storage = one_tensor_pickle(0, 2, 1);
+        let at = short_storage
+            .windows(3)
+            .position(|w| w == b"K\x06t")
+            .unwrap();
+        short_storage.drain(at..at + 2);
+        for pickle in [short_call, short_storage] {
+            let value = unpickle(&pickle);
+            assert!(check_tensor_arity(&value).is_err());
+            let candle = std::panic::catch_unwind(|| {
+                value.into_tensor_info(Object::Unicode("w".into()), Path::new("archive/data"))
+            });
+            assert!(candle.is_err(), "candle no longer panics");
+
+            let dir = tempfile::tempdir().unwrap();
+            let checkpoint = Checkpoint::open(&torch_zip(dir.path(), &pickle)).unwrap();
+            assert!(checkpoint.entries.is_empty());
+        }
+    }
 
     #[test]
     fn mmaction_names_map_to_torchvision() {

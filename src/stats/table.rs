@@ -190,11 +190,9 @@ fn read_csv(path: &Path) -> Result<(Arc<Schema>, Vec<RecordBatch>)> {
 
 /// The needed top-level columns of a Parquet file.
 fn read_parquet(path: &Path, needed: &[String]) -> Result<(Arc<Schema>, Vec<RecordBatch>)> {
-    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
     use parquet::arrow::ProjectionMask;
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let builder =
-        ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| table_error(path, e))?;
+    let builder = crate::parquet_read::open(file).map_err(|e| table_error(path, e))?;
     let full = builder.schema().clone();
     // Read only what is asked for (results may sit beside large columns);
     // a missing column is reported from the full schema below.
@@ -206,13 +204,14 @@ fn read_parquet(path: &Path, needed: &[String]) -> Result<(Arc<Schema>, Vec<Reco
         return Ok((full, Vec::new()));
     }
     let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
-    let reader = builder
-        .with_projection(mask)
-        .build()
-        .map_err(|e| table_error(path, e))?;
-    let batches = reader
-        .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|e| table_error(path, e))?;
+    // Decoding runs guarded, building the reader (and each batch) may fail too.
+    let batches = crate::parquet_read::guarded(|| {
+        let reader = builder.with_projection(mask).build()?;
+        Ok(reader.collect::<std::result::Result<Vec<_>, _>>())
+    })
+    .and_then(|built: parquet::errors::Result<_>| built)
+    .map_err(|e| table_error(path, e))?
+    .map_err(|e| table_error(path, e))?;
     match batches.first() {
         // Projected batches: their schema holds just the needed columns.
         Some(first) => Ok((first.schema(), batches)),

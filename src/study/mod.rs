@@ -253,6 +253,12 @@ struct Header {
     workers: Option<u32>,
 }
 
+/// The most episodes of a split: train seeds count up from 0 and test seeds
+/// from 1 000 000 (`archive::TEST_SEED_START`), so more would mix the two.
+pub const MAX_EPISODES: u64 = crate::archive::TEST_SEED_START - crate::archive::TRAIN_SEED_START;
+/// The most seeds of a training condition or the probe (the paper runs 3).
+pub const MAX_SEEDS: u64 = 1000;
+
 impl Study {
     pub fn load(file: &Path) -> Result<Study> {
         let text = std::fs::read_to_string(file).map_err(|e| Error::io(file, e))?;
@@ -344,6 +350,41 @@ impl Study {
                 "[train] augmentations is empty and there is no [ct]: nothing to train".into(),
             ));
         }
+        let probe: ProbeSettings = parsed
+            .probe
+            .unwrap_or_else(|| toml::from_str("").expect("defaults"));
+        let evaluate: EvaluateSettings = parsed
+            .evaluate
+            .unwrap_or_else(|| toml::from_str("").expect("defaults"));
+        // Counts that become lists (work items, seeds): a mistyped or damaged
+        // number is an error here, not a request for gigabytes later.
+        let counts = [
+            (
+                "[archive] train_episodes",
+                archive.train_episodes as u64,
+                MAX_EPISODES,
+            ),
+            (
+                "[archive] test_episodes",
+                archive.test_episodes as u64,
+                MAX_EPISODES,
+            ),
+            (
+                "[evaluate] episodes",
+                evaluate.episodes as u64,
+                MAX_EPISODES,
+            ),
+            ("[train] seeds", train.seeds, MAX_SEEDS),
+            ("[probe] seeds", probe.seeds, MAX_SEEDS),
+            (
+                "[ct] seeds",
+                parsed.ct.as_ref().map_or(1, |ct| ct.seeds),
+                MAX_SEEDS,
+            ),
+        ];
+        if let Some((what, count, most)) = counts.iter().find(|(_, count, most)| count > most) {
+            return Err(bad(format!("{what} = {count}: at most {most}")));
+        }
         Ok(Study {
             file: file.to_path_buf(),
             name,
@@ -354,12 +395,8 @@ impl Study {
             pvrs,
             train,
             ct: parsed.ct,
-            probe: parsed
-                .probe
-                .unwrap_or_else(|| toml::from_str("").expect("defaults")),
-            evaluate: parsed
-                .evaluate
-                .unwrap_or_else(|| toml::from_str("").expect("defaults")),
+            probe,
+            evaluate,
             inspect: parsed.inspect.unwrap_or(InspectSettings { episodes: None }),
         })
     }
@@ -424,7 +461,14 @@ impl Study {
     /// study's archive (it checks the archive's episodes against the same
     /// camera, size and render).
     pub fn cache_key(&self, pvr: &PvrSettings) -> Result<crate::cache::CacheKey> {
-        let identity = crate::encoders::identify(&pvr.id, pvr.weights.as_deref())?;
+        // The weights named (or found) for the entry: an error names the study too.
+        let identity =
+            crate::encoders::identify(&pvr.id, pvr.weights.as_deref()).map_err(|error| {
+                Error::BadStudy {
+                    path: self.file.clone(),
+                    reason: format!("[[pvr]] {}: {error}", pvr.id),
+                }
+            })?;
         Ok(crate::cache::CacheKey {
             pvr: pvr.id.clone(),
             weights_sha256: identity.weights_sha256,
@@ -753,6 +797,33 @@ mod tests {
         seeds = 2
         steps = 100
     "#;
+
+    #[test]
+    fn counts_that_become_lists_are_bounded() {
+        let parse = |text: &str| Study::parse(text, Path::new("s.toml"));
+        assert!(parse(&SMALL.replace("seeds = 2", "seeds = 1000")).is_ok());
+        let error = parse(&SMALL.replace("seeds = 2", "seeds = 4294967296"))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(error, "s.toml: [train] seeds = 4294967296: at most 1000");
+        let error = parse(&SMALL.replace("test_episodes = 1", "test_episodes = 1000001"))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            error,
+            "s.toml: [archive] test_episodes = 1000001: at most 1000000"
+        );
+    }
+
+    #[test]
+    fn a_pvr_the_zoo_lacks_is_an_error_naming_the_study_file() {
+        let study = Study::parse(SMALL, Path::new("studies/small.toml")).unwrap();
+        let error = study.cache_key(&study.pvrs[1]).unwrap_err().to_string();
+        assert!(
+            error.starts_with("studies/small.toml: [[pvr]] r3m: unknown PVR id \"r3m\""),
+            "{error}"
+        );
+    }
 
     #[test]
     fn parses_with_defaults_and_resolves_paths() {
