@@ -3,8 +3,39 @@
 //! directory, synced, then renamed over the target.
 
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::OnceLock;
 
 use crate::{Error, Result};
+
+/// Fault injection for the tests (docs/RELIABILITY.md): with
+/// `PVRKIT_FAULT_DISK_FULL_AFTER=N` set, this module writes as onto a disk
+/// that is full once the process has written N bytes through it.
+pub const DISK_FULL_AFTER_ENV: &str = "PVRKIT_FAULT_DISK_FULL_AFTER";
+
+/// Bytes written through this module, counted only under fault injection.
+static WRITTEN: AtomicU64 = AtomicU64::new(0);
+
+fn disk_full_after() -> Option<u64> {
+    static LIMIT: OnceLock<Option<u64>> = OnceLock::new();
+    *LIMIT.get_or_init(|| std::env::var(DISK_FULL_AFTER_ENV).ok()?.parse().ok())
+}
+
+/// Writes `bytes` to `file`, or as much as the injected full disk takes and
+/// then the error the kernel gives on a full disk.
+fn write_all(file: &mut impl std::io::Write, bytes: &[u8]) -> std::io::Result<()> {
+    let Some(limit) = disk_full_after() else {
+        return file.write_all(bytes);
+    };
+    let before = WRITTEN.fetch_add(bytes.len() as u64, Ordering::SeqCst);
+    let room = limit.saturating_sub(before).min(bytes.len() as u64) as usize;
+    file.write_all(&bytes[..room])?;
+    if room < bytes.len() {
+        const ENOSPC: i32 = 28;
+        return Err(std::io::Error::from_raw_os_error(ENOSPC));
+    }
+    Ok(())
+}
 
 /// Writes `value` to `path` as pretty JSON with a final newline, atomically.
 pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
@@ -24,7 +55,8 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
         .prefix(".tmp-")
         .tempfile_in(dir)
         .map_err(|source| Error::io(dir, source))?;
-    std::io::Write::write_all(&mut temp, bytes).map_err(|source| Error::io(path, source))?;
+    // On failure the temp file is removed when `temp` drops: nothing partial stays.
+    write_all(&mut temp, bytes).map_err(|source| Error::io(path, source))?;
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;

@@ -1,6 +1,7 @@
-//! Two writers at once on one feature cache (docs/RELIABILITY.md): one is
-//! refused with an error naming the lock and its holder, or finds the other's
-//! work done; the cache never holds output of both.
+//! Writing a feature cache when things go wrong (docs/RELIABILITY.md): two
+//! writers at once (one is refused with an error naming the lock and its
+//! holder, or finds the other's work done; the cache never holds output of
+//! both), and a disk that fills up mid-run (injected at the write layer).
 
 mod common;
 
@@ -8,6 +9,7 @@ use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 
 use common::{pixels_cache, pvrkit, scratch, tiny_archive};
+use pvrkit::atomic::DISK_FULL_AFTER_ENV;
 use pvrkit::cache::{read_episode_file, Cache, LOCK_FILE};
 
 fn encode_command(cache: &Path, pvr: &str) -> Command {
@@ -135,4 +137,62 @@ fn two_encodes_of_one_pvr_at_once_make_the_cache_one_run_makes() {
         );
     }
     assert!(!cache.join(LOCK_FILE).exists());
+}
+
+/// Every path under `dir`.
+fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut paths = Vec::new();
+    for entry in std::fs::read_dir(dir).expect("dir") {
+        let path = entry.expect("entry").path();
+        if path.is_dir() {
+            paths.extend(walk(&path));
+        }
+        paths.push(path);
+    }
+    paths
+}
+
+#[test]
+fn an_encode_that_fills_the_disk_leaves_no_partial_file_and_a_rerun_completes() {
+    let reference = Cache::open(pixels_cache()).unwrap().stored().unwrap();
+    let cache = scratch("writers-full-disk").join("cache");
+    // Room for the manifest and about two and a half episode files.
+    let room = 1024 + reference[0].bytes * 5 / 2;
+    let output = encode_command(&cache, "pixels")
+        .env(DISK_FULL_AFTER_ENV, room.to_string())
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let error = stderr(&output);
+    let named = error
+        .lines()
+        .find(|line| line.contains("No space left on device"))
+        .unwrap_or_else(|| panic!("{error}"));
+    assert!(
+        named.contains(&cache.display().to_string()) && named.contains(".parquet: "),
+        "the error names the file: {named}"
+    );
+    // Under final names only complete files; no temp file left behind.
+    let written = Cache::open(&cache).unwrap().stored().unwrap();
+    assert!(!written.is_empty() && written.len() < reference.len());
+    for episode in &written {
+        read_episode_file(&episode.path).expect("a complete file");
+    }
+    for path in walk(&cache) {
+        let name = path.file_name().unwrap().to_string_lossy();
+        assert!(!name.starts_with(".tmp-"), "{} left behind", path.display());
+    }
+    assert!(!cache.join(LOCK_FILE).exists());
+
+    // With the space back, a re-run writes what is missing.
+    let output = encode_command(&cache, "pixels").output().unwrap();
+    assert!(output.status.success(), "{}", stderr(&output));
+    let made = Cache::open(&cache).unwrap().stored().unwrap();
+    assert_eq!(made.len(), reference.len());
+    for (made, expected) in made.iter().zip(&reference) {
+        assert_eq!(
+            read_episode_file(&made.path).unwrap(),
+            read_episode_file(&expected.path).unwrap()
+        );
+    }
 }
