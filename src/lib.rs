@@ -24,6 +24,7 @@ pub mod image;
 pub mod inspect;
 pub mod metrics;
 pub mod parent;
+pub mod parquet_read;
 pub mod pca;
 pub mod policy;
 pub mod probe;
