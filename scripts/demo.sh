@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # The main job on the embedded defaults (README): set-up, then the demo study
 # (studies/demo.toml): record a small archive in MetaWorld, encode it with the
-# two weight-free PVRs, measure entanglement and the progression probe, train
-# the BC policy with none / FLARE / TE (shortened), evaluate every policy in
-# closed loop, write the report and a rerun recording.
+# three weight-free PVRs, measure entanglement and the progression probe, train
+# the BC policy with none / FLARE / TE and a small causal transformer
+# (shortened), evaluate every policy in closed loop, write the report and a
+# rerun recording.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
