@@ -305,7 +305,7 @@ fn rendering_of(run_dir: &Path, info: &RunInfo, task: &str) -> Result<Rendering>
         bad(format!(
             "{} names the suite {:?}, which this pvrkit does not know",
             first.path.display(),
-            meta.all.get("suite").cloned().unwrap_or_default()
+            crate::suite::Suite::name_in(&meta)
         ))
     })?;
     Ok(Rendering {

@@ -184,10 +184,7 @@ impl RecordRequest {
         compare("render", meta.render_quality.clone(), self.render.clone());
         compare(
             "suite",
-            meta.all
-                .get("suite")
-                .cloned()
-                .unwrap_or_else(|| defaults::SUITE.into()),
+            Suite::name_in(meta).to_string(),
             self.suite.to_string(),
         );
         differences

@@ -29,13 +29,16 @@ impl Suite {
         }
     }
 
-    /// The suite an episode's metadata names (none: MetaWorld).
-    pub fn of_metadata(meta: &crate::archive::EpisodeMeta) -> Option<Suite> {
-        let name = meta
-            .all
+    /// The suite name an episode's metadata holds (none: MetaWorld's), known or not.
+    pub fn name_in(meta: &crate::archive::EpisodeMeta) -> &str {
+        meta.all
             .get("suite")
-            .map_or(defaults::SUITE, String::as_str);
-        <Suite as clap::ValueEnum>::from_str(name, false).ok()
+            .map_or(defaults::SUITE, String::as_str)
+    }
+
+    /// The suite an episode's metadata names, if this pvrkit knows it.
+    pub fn of_metadata(meta: &crate::archive::EpisodeMeta) -> Option<Suite> {
+        <Suite as clap::ValueEnum>::from_str(Suite::name_in(meta), false).ok()
     }
 
     pub fn default_tasks(self) -> Vec<String> {

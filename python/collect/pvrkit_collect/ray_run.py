@@ -244,9 +244,11 @@ def run(args) -> int:
         ) from None
     try:
         plan = json.loads(args.plan.read_text())
-        plan["items"], plan["logs"], plan["status_file"], plan["out"]  # noqa: B018 (the fields it needs)
-    except (OSError, ValueError, KeyError) as error:
+    except (OSError, ValueError) as error:
         raise UsageError(f"{args.plan}: not a Ray plan ({error})") from None
+    missing = [key for key in ("items", "logs", "status_file", "out") if key not in plan]
+    if missing:
+        raise UsageError(f"{args.plan}: not a Ray plan (no {', '.join(missing)})")
 
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     events = Events()
