@@ -251,69 +251,173 @@ pub(crate) fn activation(act: Activation, hidden: &mut [f32]) {
     });
 }
 
+/// Bytes of one score block, `[rows, T]`: it stays in a core's L2 cache (2 MB
+/// here) while it is written, softmaxed and multiplied by V. Unblocked, a video
+/// PVR's 3,137 tokens make a 39 MB matrix per head. 1.5 MB measured best of
+/// 0.25–3 MB on ViViT and VideoMAE.
+const SCORE_BLOCK_BYTES: usize = 1536 * 1024;
+
+/// Query rows per block: all of them for short sequences (an image ViT's 197
+/// tokens), else blocks of equal size within `SCORE_BLOCK_BYTES`.
+fn query_block(t: usize) -> usize {
+    let t = t.max(1);
+    let blocks = t.div_ceil((SCORE_BLOCK_BYTES / (4 * t)).max(32));
+    t.div_ceil(blocks)
+}
+
 /// Multi-head self-attention of each of the `n` sequences; `qkv`: [N*T, 3D] → `out`: [N*T, D].
+///
+/// Tasks are (sequence, head), run in parallel; each walks its query rows in blocks.
+/// Both products are handed to gemm transposed (`Sᵀ = K·Qᵀ`, `Oᵀ = Vᵀ·Pᵀ`) so that
+/// every operand it packs is column-major, which it copies with vector loads; the
+/// row-major forms make it gather element by element (a fifth of a video PVR's time).
 pub(crate) fn attention(qkv: &[f32], n: usize, t: usize, d: usize, heads: usize, out: &mut [f32]) {
     let hd = d / heads;
     let scale = (hd as f32).powf(-0.5);
+    let rows = query_block(t);
+    let row = 3 * d;
     let dst = SharedMut(out.as_mut_ptr());
     (0..n * heads).into_par_iter().for_each_init(
-        || vec![0f32; t * t],
-        |scores, task| {
+        || (vec![0f32; rows * t], vec![0f32; hd * t], vec![0f32; rows]),
+        |(scores, k_t, inv_sums), task| {
             let (b, head) = (task / heads, task % heads);
-            let base = b * t * 3 * d + head * hd;
-            let (q, k, v) = (base, base + d, base + 2 * d);
-            let row = 3 * d as isize;
-            // SAFETY: reads stay inside qkv (rows b*t..(b+1)*t, this head's columns);
-            // each task writes only its own head's columns of its own image's rows.
-            unsafe {
-                // scores[i, j] = scale * q_i · k_j
-                gemm::gemm(
-                    t,
-                    t,
-                    hd,
-                    scores.as_mut_ptr(),
-                    1,
-                    t as isize,
-                    false,
-                    qkv.as_ptr().add(q),
-                    1,
-                    row,
-                    qkv.as_ptr().add(k),
-                    row,
-                    1,
-                    0.0,
-                    scale,
-                    false,
-                    false,
-                    false,
-                    Parallelism::None,
-                );
+            let base = b * t * row + head * hd;
+            let (q, v) = (base, base + 2 * d);
+            // K transposed once per head: [hd, T], each channel's T keys contiguous.
+            for (j, key) in qkv[base + d..].chunks(row).take(t).enumerate() {
+                for (c, &x) in key[..hd].iter().enumerate() {
+                    k_t[c * t + j] = x;
+                }
             }
-            vecmath::softmax_rows(scores, t);
-            let dst = dst;
-            unsafe {
-                gemm::gemm(
-                    t,
-                    hd,
-                    t,
-                    dst.0.add(b * t * d + head * hd),
-                    1,
-                    d as isize,
-                    false,
-                    scores.as_ptr(),
-                    1,
-                    t as isize,
-                    qkv.as_ptr().add(v),
-                    1,
-                    row,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    Parallelism::None,
-                );
+            for first in (0..t).step_by(rows) {
+                let m = rows.min(t - first);
+                let scores = &mut scores[..m * t];
+                // SAFETY: reads stay inside qkv (rows b*t..(b+1)*t, this head's columns)
+                // and the task's own buffers; each task writes only its own head's
+                // columns of its own sequence's rows.
+                unsafe {
+                    // scores[i, j] = scale * q_i · k_j, computed as scoresᵀ = K · Qᵀ.
+                    gemm::gemm(
+                        t,
+                        m,
+                        hd,
+                        scores.as_mut_ptr(),
+                        t as isize,
+                        1,
+                        false,
+                        k_t.as_ptr(),
+                        t as isize,
+                        1,
+                        qkv.as_ptr().add(q + first * row),
+                        row as isize,
+                        1,
+                        0.0,
+                        scale,
+                        false,
+                        false,
+                        false,
+                        Parallelism::None,
+                    );
+                }
+                vecmath::exp_rows(scores, t, inv_sums);
+                let dst = dst;
+                // SAFETY: as above; after the product the task scales the rows it wrote.
+                unsafe {
+                    // out[i, head] = Σ_j p_ij v_j, computed as outᵀ = Vᵀ · Pᵀ.
+                    gemm::gemm(
+                        hd,
+                        m,
+                        t,
+                        dst.0.add((b * t + first) * d + head * hd),
+                        d as isize,
+                        1,
+                        false,
+                        qkv.as_ptr().add(v),
+                        row as isize,
+                        1,
+                        scores.as_ptr(),
+                        t as isize,
+                        1,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        Parallelism::None,
+                    );
+                    for (i, inv) in inv_sums[..m].iter().enumerate() {
+                        let out = dst.0.add((b * t + first + i) * d + head * hd);
+                        std::slice::from_raw_parts_mut(out, hd)
+                            .iter_mut()
+                            .for_each(|o| *o *= inv);
+                    }
+                }
             }
         },
     );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// softmax(q·kᵀ/√hd)·v per sequence and head, in f64.
+    fn naive_attention(qkv: &[f32], n: usize, t: usize, d: usize, heads: usize) -> Vec<f64> {
+        let hd = d / heads;
+        let scale = (hd as f64).powf(-0.5);
+        let at = |b: usize, i: usize, part: usize, c: usize| {
+            f64::from(qkv[(b * t + i) * 3 * d + part * d + c])
+        };
+        let mut out = vec![0f64; n * t * d];
+        for b in 0..n {
+            for h in 0..heads {
+                for i in 0..t {
+                    let s: Vec<f64> = (0..t)
+                        .map(|j| {
+                            (0..hd)
+                                .map(|c| at(b, i, 0, h * hd + c) * at(b, j, 1, h * hd + c))
+                                .sum::<f64>()
+                                * scale
+                        })
+                        .collect();
+                    let m = s.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+                    let total: f64 = e.iter().sum();
+                    for c in 0..hd {
+                        out[(b * t + i) * d + h * hd + c] =
+                            (0..t).map(|j| e[j] * at(b, j, 2, h * hd + c)).sum::<f64>() / total;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn blocked_attention_matches_the_definition() {
+        // One block (8, 197 tokens), two blocks (700) and six of 250 rows (1500).
+        assert_eq!(query_block(8), 8);
+        assert_eq!(query_block(197), 197);
+        assert_eq!(query_block(700), 350);
+        assert_eq!(query_block(1500), 250);
+        for (n, t, d, heads) in [
+            (3, 8, 32, 4),
+            (2, 197, 32, 2),
+            (1, 700, 32, 2),
+            (1, 1500, 16, 1),
+        ] {
+            let qkv: Vec<f32> = (0..n * t * 3 * d)
+                .map(|i| ((i * 7919) % 1000) as f32 / 250.0 - 2.0)
+                .collect();
+            let mut out = vec![f32::NAN; n * t * d];
+            attention(&qkv, n, t, d, heads, &mut out);
+            let want = naive_attention(&qkv, n, t, d, heads);
+            for (i, (got, want)) in out.iter().zip(&want).enumerate() {
+                assert!(
+                    (f64::from(*got) - want).abs() <= 1e-5 * want.abs().max(1.0),
+                    "t {t}, element {i}: {got} vs {want}"
+                );
+            }
+        }
+    }
 }

@@ -1,5 +1,5 @@
 //! Vectorisable element-wise kernels for the CPU fast paths: GELU (erf and
-//! quick), softmax rows and LayerNorm rows.
+//! quick), softmax rows (their exponentials and sums) and LayerNorm rows.
 //!
 //! libm's `erff`/`expf` are scalar calls and float sums are sequential, so
 //! these loops don't vectorise as written in the obvious way; here `exp` and
@@ -54,7 +54,10 @@ fn exp(x: f32) -> f32 {
         * r
         + 0.5;
     let y = 1.0 + r + r * r * p;
-    y * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    // 2^n from the bits of n + 127 + 1.5·2^23: the low mantissa bits of that sum are the
+    // integer n + 127 (in 1..=254 after the clamp), shifted into the exponent. `n as i32`
+    // would be a saturating cast, which the compiler does lane by lane.
+    y * f32::from_bits((n + (127.0 + 12_582_912.0)).to_bits() << 23)
 }
 
 /// Eigen's (and XLA's) rational approximation: odd degree-13 numerator over
@@ -140,17 +143,26 @@ dispatch! {
 }
 
 dispatch! {
-    /// Softmax of each `t`-long row of `scores`, in place.
-    pub(crate) fn softmax_rows(scores: &mut [f32], t: usize) {
-        for r in scores.chunks_exact_mut(t) {
+    /// Softmax of each `t`-long row of `scores` without its division: the row
+    /// becomes `e^(v - max)` and `inv_sums[i]` its `1 / Σ`, which the caller
+    /// applies to the far smaller product with V (one pass over the row less).
+    pub(crate) fn exp_rows(scores: &mut [f32], t: usize, inv_sums: &mut [f32]) {
+        for (r, inv) in scores.chunks_exact_mut(t).zip(inv_sums.iter_mut()) {
             let m = max(r);
-            for v in r.iter_mut() {
+            let mut acc = [0f32; 16];
+            let mut chunks = r.chunks_exact_mut(16);
+            for c in &mut chunks {
+                for (a, v) in acc.iter_mut().zip(c.iter_mut()) {
+                    *v = exp(*v - m);
+                    *a += *v;
+                }
+            }
+            let mut total = 0.0;
+            for v in chunks.into_remainder() {
                 *v = exp(*v - m);
+                total += *v;
             }
-            let inv = 1.0 / sum(r);
-            for v in r.iter_mut() {
-                *v *= inv;
-            }
+            *inv = 1.0 / (acc.iter().sum::<f32>() + total);
         }
     }
 }
@@ -209,12 +221,17 @@ mod tests {
             let (got, want) = (erf(*x), libm_erf(*x));
             assert!((got - want).abs() <= 5e-7, "erf({x}) = {got}, want {want}");
         }
-        for x in [-87.0f32, -20.0, -1.0, -1e-3, 0.0, 0.3, 1.0, 10.0, 88.0] {
-            let (got, want) = (exp(x), x.exp());
+        // The whole unclamped range, densely: every exponent 2^n the bit trick builds.
+        for i in -8730..=8830 {
+            let x = i as f32 * 0.01;
+            let (got, want) = (exp(x), f64::from(x).exp());
             assert!(
-                (got - want).abs() <= 1e-6 * want,
+                (f64::from(got) - want).abs() <= 1e-6 * want,
                 "exp({x}) = {got}, want {want}"
             );
+        }
+        for (x, at) in [(-1e4f32, -87.3f32), (f32::NEG_INFINITY, -87.3), (1e4, 88.3)] {
+            assert_eq!(exp(x), exp(at), "exp({x}) saturates");
         }
         let mut s: Vec<f32> = (0..2 * 197)
             .map(|i| ((i * 37) % 101) as f32 * 0.1 - 5.0)
@@ -228,8 +245,10 @@ mod tests {
                 e.into_iter().map(move |v| v / total)
             })
             .collect();
-        softmax_rows(&mut s, 197);
-        for (a, b) in s.iter().zip(&want) {
+        let mut inv = [0f32; 2];
+        exp_rows(&mut s, 197, &mut inv);
+        for (i, (a, b)) in s.iter().zip(&want).enumerate() {
+            let a = a * inv[i / 197];
             assert!((a - b).abs() <= 1e-6, "softmax {a} vs {b}");
         }
     }
