@@ -17,7 +17,7 @@ pub mod preprocess;
 pub mod registry;
 pub mod resnet;
 pub mod timesformer;
-mod vecmath;
+pub(crate) mod vecmath;
 pub mod video;
 pub mod videomae;
 pub mod vit;

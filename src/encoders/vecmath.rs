@@ -44,7 +44,7 @@ macro_rules! dispatch {
 /// `e^x` for x in [-87.3, 88.3] (clamped outside: softmax and sigmoid only
 /// need it to saturate).
 #[inline(always)]
-fn exp(x: f32) -> f32 {
+pub(crate) fn exp(x: f32) -> f32 {
     let x = x.clamp(-87.3, 88.3);
     // x = n ln2 + r, |r| <= ln2 / 2; ln2 in two parts so that n ln2 is exact enough.
     let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
@@ -64,7 +64,7 @@ fn exp(x: f32) -> f32 {
 /// an even degree-8 denominator in x, on x clamped to [-4, 4] where erf is
 /// ±1 in f32. No `exp`, one division.
 #[inline(always)]
-fn erf(x: f32) -> f32 {
+pub(crate) fn erf(x: f32) -> f32 {
     let x = x.clamp(-4.0, 4.0);
     let x2 = x * x;
     let p = ((((((-2.726_142_3e-10 * x2 + 2.770_681_4e-8) * x2 - 2.101_024e-6) * x2

@@ -18,6 +18,7 @@ use rayon::prelude::*;
 
 use super::mlp::{lane_sum, matmul, simd, Adam, LAYER_NORM_EPS};
 use super::transformer::TransformerConfig;
+use crate::encoders::vecmath;
 
 /// Where each parameter lies in the flat buffer (the order of
 /// `TransformerConfig::parameter_shapes`).
@@ -348,19 +349,18 @@ fn layer_norm_backward(
     }
 }
 
-fn erf(x: f32) -> f32 {
-    libm::erff(x)
-}
-
-/// The standard normal CDF Φ(x) (GELU is x Φ(x), with the exact erf).
+/// The standard normal CDF Φ(x) (GELU is x Φ(x), with the exact erf). The
+/// encoders' branch-free erf and exp, so that the loops calling these vectorise.
+#[inline(always)]
 fn normal_cdf(x: f32) -> f32 {
-    0.5 * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
+    0.5 * (1.0 + vecmath::erf(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
 /// d/dx x Φ(x) = Φ(x) + x φ(x).
+#[inline(always)]
 fn gelu_derivative(x: f32, cdf: f32) -> f32 {
     const INV_SQRT_2PI: f32 = 0.398_942_3;
-    cdf + x * (-0.5 * x * x).exp() * INV_SQRT_2PI
+    cdf + x * vecmath::exp(-0.5 * x * x) * INV_SQRT_2PI
 }
 
 /// Sums the rows of `m` (`rows × width`) onto `out`, in row order.
@@ -558,10 +558,15 @@ pub fn forward(
         .zip(acts.cdf.par_chunks_mut(hidden * 64))
         .zip(acts.z.par_chunks(hidden * 64))
         .for_each(|((g, cdf), z)| {
-            for ((g, cdf), &z) in g.iter_mut().zip(cdf).zip(z) {
-                *cdf = normal_cdf(z);
-                *g = z * *cdf;
-            }
+            simd(
+                #[inline(always)]
+                || {
+                    for ((g, cdf), &z) in g.iter_mut().zip(cdf).zip(z) {
+                        *cdf = normal_cdf(z);
+                        *g = z * *cdf;
+                    }
+                },
+            )
         });
     linear(
         rows,
@@ -831,9 +836,14 @@ impl FusedTrainer {
             .zip(acts.z.par_chunks(hidden * 64))
             .zip(acts.cdf.par_chunks(hidden * 64))
             .for_each(|((g, z), cdf)| {
-                for ((g, &z), &cdf) in g.iter_mut().zip(z).zip(cdf) {
-                    *g *= gelu_derivative(z, cdf);
-                }
+                simd(
+                    #[inline(always)]
+                    || {
+                        for ((g, &z), &cdf) in g.iter_mut().zip(z).zip(cdf) {
+                            *g *= gelu_derivative(z, cdf);
+                        }
+                    },
+                )
             });
         linear_parameter_gradients(
             rows,
