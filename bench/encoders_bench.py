@@ -16,6 +16,11 @@ input; weights don't affect speed. `--threads N` pins both sides to N threads
 `--threads 1` compares per-core speed without torch's OpenMP threads waiting
 on each other. `--repeat R` runs the whole comparison R times and also prints
 the median ratio. Prints Markdown tables for docs/BENCHMARKS.md.
+
+`--peak` (with vitb16 among the models) also times torch's sgemm (MKL/oneDNN) on
+ViT-B/16's four linear layers at the same batch and threads, and prints how many
+GFLOP/s each side's ViT-B/16 sustains end to end against that rate (a ViT-B/16
+is ~97% matmuls, so an f32 implementation cannot sustain much more than it).
 """
 
 import argparse
@@ -39,6 +44,36 @@ def torch_images_per_s(model, batch, iters, frames=1):
     return batch * iters / secs
 
 
+VIT_TOKENS, VIT_DIM, VIT_LAYERS = 197, 768, 12
+
+
+def vit_b16_flop_per_image():
+    """Multiply-adds × 2 of ViT-B/16 at 224x224: patch embedding, 12 layers (qkv,
+    proj, MLP 4x, attention's two products)."""
+    t, d = VIT_TOKENS, VIT_DIM
+    linears = 2 * t * (d * 3 * d + d * d + 2 * d * 4 * d)
+    attention = 2 * 2 * t * t * d
+    return 2 * (t - 1) * 3 * 16 * 16 * d + VIT_LAYERS * (linears + attention)
+
+
+def vit_b16_sgemm_peak(batch, seconds=1.0):
+    """GFLOP/s of torch's sgemm on ViT-B/16's linear layers (rows = batch × 197)."""
+    m, d = batch * VIT_TOKENS, VIT_DIM
+    shapes = [(d, 3 * d), (d, d), (d, 4 * d), (4 * d, d)]
+    xs = [torch.randn(m, k) for k, _ in shapes]
+    ws = [torch.randn(k, n) for k, n in shapes]
+    flop = sum(2 * m * k * n for k, n in shapes)
+    with torch.no_grad():
+        for x, w in zip(xs, ws):
+            x @ w
+        start, rounds = time.perf_counter(), 0
+        while time.perf_counter() - start < seconds:
+            for x, w in zip(xs, ws):
+                x @ w
+            rounds += 1
+        return flop * rounds / (time.perf_counter() - start) / 1e9
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--batch", type=int, default=32)
@@ -46,6 +81,7 @@ def main():
     parser.add_argument("--threads", type=int, default=0, help="threads per side (0: all cores)")
     parser.add_argument("--repeat", type=int, default=1)
     parser.add_argument("--models", default="resnet50,vitb16", help="resnet50, vitb16, timesformer, videomae, vivit")
+    parser.add_argument("--peak", action="store_true", help="also ViT-B/16's GFLOP/s against torch's sgemm on its shapes")
     parser.add_argument("--binary", default=os.path.join("target", "release", "examples", "encoders_bench"))
     args = parser.parse_args()
 
@@ -94,6 +130,12 @@ def main():
             relative = f"{vit[3] / ours:.1f}x" if vit else "–"
             print(f"| {name} | {frames} | {theirs:.3f} | {ours:.3f} | {ours / theirs:.2f}x | {1 / ours:.3f} s | {relative} | {load:.1f} |")
         print(flush=True)
+        if args.peak and vit:
+            peak = vit_b16_sgemm_peak(args.batch)
+            flop = vit_b16_flop_per_image() / 1e9
+            print(f"ViT-B/16: {flop:.1f} GFLOP per image; torch sgemm on its linear layers {peak:.0f} GFLOP/s")
+            print(f"  PyTorch sustains {vit[2] * flop:.0f} GFLOP/s ({vit[2] * flop / peak:.0%} of that), pvrkit {vit[3] * flop:.0f} GFLOP/s ({vit[3] * flop / peak:.0%})")
+            print(f"  1.2x PyTorch would need {1.2 * vit[2] * flop / peak:.0%} of that rate, end to end\n", flush=True)
     if args.repeat > 1:
         for name, r in ratios.items():
             print(f"{name}: median ratio {statistics.median(r):.2f}x over {len(r)} runs (min {min(r):.2f}x, max {max(r):.2f}x)")

@@ -68,10 +68,12 @@ pub struct StudyRunArgs {
     /// CPUs of the local Ray started without --address [default: all].
     #[arg(long, value_name = "N")]
     pub ray_cpus: Option<u32>,
-    /// Run this one item only (an id from `pvrkit study status --items`),
-    /// without the study's lock: what each Ray task runs. Done already: nothing to do.
-    #[arg(long, value_name = "ID", conflicts_with_all = ["until", "address", "ray_cpus"])]
-    pub item: Option<String>,
+    /// Run this item only (an id from `pvrkit study status --items`), without
+    /// the study's lock: what each Ray task runs. Repeated, the items run as
+    /// one call (the rollouts of several runs in one pool of workers), so
+    /// they must be of one kind. Done already: nothing to do.
+    #[arg(long = "item", value_name = "ID", conflicts_with_all = ["until", "address", "ray_cpus"])]
+    pub items: Vec<String>,
 }
 
 #[derive(Args)]
@@ -92,8 +94,8 @@ pub fn run(command: StudyCommand) -> anyhow::Result<ExitCode> {
 
 fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
     let study = Study::load(&args.study)?;
-    if let Some(id) = &args.item {
-        return run_item(&study, id, args.workers);
+    if !args.items.is_empty() {
+        return run_items(&study, &args.items, args.workers);
     }
     let out = study.out.clone();
     pvrkit::atomic::create_dir_all(&out)?;
@@ -148,27 +150,43 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// One item of the study, in this process, if it is not done: what a Ray
-/// task runs. No study lock: the run that submitted it holds that; the
-/// item's own outputs have their locks.
-fn run_item(study: &Study, id: &str, workers: Option<u32>) -> anyhow::Result<ExitCode> {
+/// Items of the study, in this process, those not done as one call: what a
+/// Ray task runs. No study lock: the run that submitted them holds that; the
+/// items' own outputs have their locks.
+fn run_items(study: &Study, ids: &[String], workers: Option<u32>) -> anyhow::Result<ExitCode> {
     let located = study.locate(true)?;
     let items = study.work_items(&located, workers);
-    let Some(item) = items.iter().find(|item| item.id == id) else {
-        anyhow::bail!(
-            "{}: no work item {id:?} (the study has {} items; `pvrkit study status {} --items` lists them)",
-            study.file.display(),
-            items.len(),
-            study.file.display()
-        );
-    };
-    let progress = item.progress(&pvrkit::study::DiskState::default())?;
-    if progress.finished() {
-        eprintln!("{}: up to date, nothing to do", item.label());
+    let disk = pvrkit::study::DiskState::default();
+    let mut pending = Vec::new();
+    for id in ids {
+        let Some(item) = items.iter().find(|item| &item.id == id) else {
+            anyhow::bail!(
+                "{}: no work item {id:?} (the study has {} items; `pvrkit study status {} --items` lists them)",
+                study.file.display(),
+                items.len(),
+                study.file.display()
+            );
+        };
+        if item.progress(&disk)?.finished() {
+            eprintln!("{}: up to date, nothing to do", item.label());
+        } else {
+            pending.push(item);
+        }
+    }
+    if pending.is_empty() {
         return Ok(ExitCode::SUCCESS);
     }
-    eprintln!("=== {}", item.label());
-    InProcess.run(&[item], &item.work)?;
+    let Some(work) = pvrkit::study::folded_work(&pending) else {
+        anyhow::bail!(
+            "{}: items {} cannot run as one call (only the seeds of one training condition, or the evaluations of runs with the same settings, can)",
+            study.file.display(),
+            ids.join(", ")
+        );
+    };
+    for item in &pending {
+        eprintln!("=== {}", item.label());
+    }
+    InProcess.run(&pending, &work)?;
     Ok(ExitCode::SUCCESS)
 }
 

@@ -10,6 +10,11 @@
 //! reports a failing item and goes on with the others, and prints one JSON
 //! event per line, which are turned into the observer's calls here.
 //!
+//! Evaluation items with few episodes are folded, several to a task, as the
+//! local executor folds them (`Work::absorb`): each task starts a `pvrkit`
+//! and a Python worker (MuJoCo, a GL context), which would otherwise be a
+//! large share of a two-episode item (see `FOLD_EPISODES`).
+//!
 //! Every item writes its outputs atomically and skips finished work, so a
 //! retried item redoes only what it had not finished. The study's `out`
 //! directory must be on storage every node sees; the driver checks that with
@@ -23,7 +28,7 @@ use std::process::{Command, Stdio};
 use serde::{Deserialize, Serialize};
 
 use super::{Executor, Observer, Runner, Summary};
-use crate::study::{DiskState, Stage, WorkItem};
+use crate::study::{DiskState, Stage, Work, WorkItem};
 use crate::{Error, Result};
 
 /// The plan the Python driver reads.
@@ -110,6 +115,54 @@ enum Event {
     },
 }
 
+/// Evaluation items fold into one Ray task until it holds this many episodes:
+/// a task's start-up (~2 s) is then a few percent of it. The paper's 50
+/// episodes per run make one item a task; the demo's 2 make ten.
+pub const FOLD_EPISODES: u32 = 20;
+
+/// The most items a task of `work`'s kind holds.
+fn fold_limit(work: &Work) -> usize {
+    match work {
+        Work::Evaluate(request) => (FOLD_EPISODES / request.episodes.max(1)).max(1) as usize,
+        _ => 1,
+    }
+}
+
+/// One Ray task: consecutive items of one PVR (in the study's dependency
+/// order) that one call does. It starts once every item's inputs are done.
+struct Task<'a> {
+    id: String,
+    members: Vec<&'a WorkItem>,
+}
+
+/// `left` in tasks of one item each, or several where they fold.
+fn tasks<'a>(left: &[&'a WorkItem]) -> Vec<Task<'a>> {
+    let mut groups: Vec<(Vec<&'a WorkItem>, Work)> = Vec::new();
+    for &item in left {
+        if let Some((members, work)) = groups.last_mut() {
+            // Only items of one PVR (`group`): a PVR whose inputs fail blocks its own tasks only.
+            if members.len() < fold_limit(work)
+                && members[0].group == item.group
+                && work.absorb(&item.work)
+            {
+                members.push(item);
+                continue;
+            }
+        }
+        groups.push((vec![item], item.work.clone()));
+    }
+    groups
+        .into_iter()
+        .map(|(members, _)| Task {
+            id: match members.len() {
+                1 => members[0].id.clone(),
+                n => format!("{}+{}", members[0].id, n - 1),
+            },
+            members,
+        })
+        .collect()
+}
+
 impl Ray {
     /// The CPUs an item asks Ray for: the workers of its rollouts, else one
     /// (its thread pool is sized to match).
@@ -120,36 +173,50 @@ impl Ray {
         }
     }
 
-    fn plan<'a>(&self, left: &[&'a WorkItem]) -> Result<Plan<'a>> {
+    fn plan<'a>(&self, tasks: &'a [Task<'a>]) -> Result<Plan<'a>> {
         let pvrkit = std::env::current_exe().map_err(|source| Error::io("pvrkit", source))?;
-        let ids: HashSet<&str> = left.iter().map(|item| item.id.as_str()).collect();
-        let items = left
+        let task_of: HashMap<&str, &str> = tasks
             .iter()
-            .map(|item| {
-                let cpus = self.cpus(item.stage);
+            .flat_map(|task| {
+                task.members
+                    .iter()
+                    .map(|item| (item.id.as_str(), task.id.as_str()))
+            })
+            .collect();
+        let items = tasks
+            .iter()
+            .map(|task| {
+                let stage = task.members[0].stage;
+                let cpus = self.cpus(stage);
                 let threads = cpus.to_string();
+                // The tasks left holding what its items need (those done are not waited for).
+                let needs: HashSet<&str> = task
+                    .members
+                    .iter()
+                    .flat_map(|item| &item.needs)
+                    .filter_map(|need| task_of.get(need.as_str()).copied())
+                    .filter(|need| *need != task.id)
+                    .collect();
+                let mut needs: Vec<&str> = needs.into_iter().collect();
+                needs.sort_unstable();
+                let mut argv = vec![
+                    pvrkit.display().to_string(),
+                    "study".into(),
+                    "run".into(),
+                    self.study_file.display().to_string(),
+                ];
+                for item in &task.members {
+                    argv.extend(["--item".into(), item.id.clone()]);
+                }
+                argv.extend(["--workers".into(), self.item_workers.to_string()]);
                 PlannedItem {
-                    id: &item.id,
-                    stage: item.stage,
-                    needs: item
-                        .needs
-                        .iter()
-                        .map(String::as_str)
-                        .filter(|need| ids.contains(need))
-                        .collect(),
+                    id: &task.id,
+                    stage,
+                    needs,
                     num_cpus: cpus,
                     // Studies run their PVRs on the CPU.
                     num_gpus: 0,
-                    argv: vec![
-                        pvrkit.display().to_string(),
-                        "study".into(),
-                        "run".into(),
-                        self.study_file.display().to_string(),
-                        "--item".into(),
-                        item.id.clone(),
-                        "--workers".into(),
-                        self.item_workers.to_string(),
-                    ],
+                    argv,
                     cwd: self.cwd.display().to_string(),
                     env: [("RAYON_NUM_THREADS", threads.as_str())]
                         .into_iter()
@@ -192,7 +259,8 @@ impl Executor for Ray {
         }
         let scratch = tempfile::tempdir().map_err(|e| Error::io(std::env::temp_dir(), e))?;
         let plan_file = scratch.path().join(PLAN_FILE);
-        crate::atomic::write_json(&plan_file, &self.plan(&left)?)?;
+        let tasks = tasks(&left);
+        crate::atomic::write_json(&plan_file, &self.plan(&tasks)?)?;
 
         let python = crate::python::interpreter()?;
         let mut command = Command::new(&python);
@@ -209,8 +277,10 @@ impl Executor for Ray {
             program: python.display().to_string(),
             reason: format!("could not start the Ray driver: {source}"),
         })?;
-        let by_id: HashMap<&str, &WorkItem> =
-            left.iter().map(|item| (item.id.as_str(), *item)).collect();
+        let by_id: HashMap<&str, &[&WorkItem]> = tasks
+            .iter()
+            .map(|task| (task.id.as_str(), task.members.as_slice()))
+            .collect();
         let mut failures: Vec<String> = Vec::new();
         let mut cancelled = None;
         if let Some(stdout) = driver.stdout.take() {
@@ -229,15 +299,17 @@ impl Executor for Ray {
                         nodes.join(", ")
                     ),
                     Event::Submitted { id } => {
-                        if let Some(item) = item(&id) {
-                            observer.started(&[item]);
+                        if let Some(members) = item(&id) {
+                            observer.started(members);
                         }
                     }
                     Event::Finished { id, node } => {
-                        if let Some(item) = item(&id) {
-                            eprintln!("done: {} (on {node})", item.label());
-                            observer.finished(&[item]);
-                            summary.ran += 1;
+                        if let Some(members) = item(&id) {
+                            for item in members {
+                                eprintln!("done: {} (on {node})", item.label());
+                            }
+                            observer.finished(members);
+                            summary.ran += members.len();
                         }
                     }
                     Event::Failed { id, reason } => {
@@ -278,5 +350,93 @@ impl Executor for Ray {
             });
         }
         Ok(summary)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    use super::*;
+    use crate::evaluate::EvaluateRequest;
+    use crate::metrics::MetricsRequest;
+
+    fn item(id: &str, stage: Stage, needs: &[&str], work: Work) -> WorkItem {
+        WorkItem {
+            id: id.into(),
+            stage,
+            group: "g".into(),
+            needs: needs.iter().map(|n| n.to_string()).collect(),
+            inputs: Vec::new(),
+            outputs: Vec::new(),
+            work,
+        }
+    }
+
+    fn evaluate(id: &str, episodes: u32, needs: &[&str]) -> WorkItem {
+        let mut request = EvaluateRequest::new(vec![PathBuf::from(id)], "eval".into());
+        request.episodes = episodes;
+        item(id, Stage::Evaluate, needs, Work::Evaluate(request))
+    }
+
+    #[test]
+    fn evaluations_with_few_episodes_fold_into_tasks_of_twenty_episodes() {
+        let metrics = item(
+            "metrics",
+            Stage::Metrics,
+            &[],
+            Work::Metrics {
+                request: MetricsRequest::new("cache".into()),
+                out: "m.json".into(),
+            },
+        );
+        let mut items = vec![metrics];
+        // 23 two-episode evaluations of one PVR and setting, then others.
+        items.extend(
+            (0..23).map(|i| evaluate(&format!("e{i:02}"), 2, &["metrics", "done-earlier"])),
+        );
+        // Another PVR's evaluation of the same setting: a task of its own.
+        let mut other = evaluate("q0", 2, &[]);
+        other.group = "another-pvr".into();
+        items.push(other);
+        items.extend((0..2).map(|i| evaluate(&format!("p{i}"), 50, &[])));
+        let left: Vec<&WorkItem> = items.iter().collect();
+        let tasks = tasks(&left);
+        let ids: Vec<&str> = tasks.iter().map(|t| t.id.as_str()).collect();
+        assert_eq!(
+            ids,
+            ["metrics", "e00+9", "e10+9", "e20+2", "q0", "p0", "p1"]
+        );
+        assert_eq!(tasks[3].members.len(), 3);
+
+        let ray = Ray {
+            study_file: "study.toml".into(),
+            cwd: ".".into(),
+            out: "out".into(),
+            address: None,
+            local_cpus: None,
+            item_workers: 1,
+            max_retries: 1,
+        };
+        let plan = serde_json::to_value(ray.plan(&tasks).unwrap()).unwrap();
+        let task = &plan["items"][1];
+        // Needs name tasks, and only those left: the item done earlier is not waited for.
+        assert_eq!(task["needs"], serde_json::json!(["metrics"]));
+        let argv: Vec<&str> = task["argv"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|a| a.as_str().unwrap())
+            .collect();
+        let items: Vec<&str> = argv
+            .windows(2)
+            .filter(|w| w[0] == "--item")
+            .map(|w| w[1])
+            .collect();
+        assert_eq!(
+            items,
+            (0..10).map(|i| format!("e{i:02}")).collect::<Vec<_>>()
+        );
+        assert!(Path::new(argv[0]).is_absolute());
     }
 }

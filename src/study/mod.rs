@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 mod work;
 
-pub use work::{DiskState, Progress, Stage, StageStatus, Work, WorkItem};
+pub use work::{folded_work, DiskState, Progress, Stage, StageStatus, Work, WorkItem};
 
 use crate::augment::Augmentation;
 use crate::defaults;

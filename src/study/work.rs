@@ -123,6 +123,16 @@ impl Work {
     }
 }
 
+/// The work of `items` as one call (see [`Work::absorb`]), or `None` when
+/// they cannot be done together.
+pub fn folded_work(items: &[&WorkItem]) -> Option<Work> {
+    let (first, rest) = items.split_first()?;
+    let mut work = first.work.clone();
+    rest.iter()
+        .all(|item| work.absorb(&item.work))
+        .then_some(work)
+}
+
 /// One unit of a study.
 #[derive(Clone, Debug)]
 pub struct WorkItem {
