@@ -27,9 +27,9 @@ PVRS = {"resnet50": 7, "vit_b": 7, "timesformer": 1, "videomae": 1, "vivit": 1}
 IMAGES_PER_CORE_S = {
     "resnet50": 35.0 / 2,
     "vit_b": 8.6 / 2,
-    "timesformer": 0.591 / 2,
-    "videomae": 0.562 / 2,
-    "vivit": 0.164 / 2,
+    "timesformer": 0.561 / 2,
+    "videomae": 0.627 / 2,
+    "vivit": 0.238 / 2,
 }
 # Training: CPU ms per step, 1 seed on 1 thread (BENCHMARKS "Training", pvrkit column).
 TRAIN_MS_PER_STEP = 5.43
