@@ -30,7 +30,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{pixels_cache, pvrkit, run_ok, scratch, tiny_archive};
+use common::{files, pixels_cache, pvrkit, run_ok, scratch, tiny_archive};
 use pvrkit::atomic::{KillPhase, KILL_AT_WRITE_ENV};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -96,27 +96,6 @@ struct Tally {
     locks_taken_over: usize,
     temp_files_left: usize,
     failures: Vec<String>,
-}
-
-/// Every path under `dir` (files only), relative, sorted.
-fn files(dir: &Path) -> Vec<PathBuf> {
-    let mut found = Vec::new();
-    let mut pending = vec![dir.to_path_buf()];
-    while let Some(at) = pending.pop() {
-        let Ok(entries) = std::fs::read_dir(&at) else {
-            continue;
-        };
-        for entry in entries.flatten() {
-            let path = entry.path();
-            if path.is_dir() {
-                pending.push(path);
-            } else {
-                found.push(path.strip_prefix(dir).unwrap().to_path_buf());
-            }
-        }
-    }
-    found.sort();
-    found
 }
 
 fn name_of(path: &Path) -> String {

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use common::{encode, pvrkit, python, resnet_test_cache, run_ok, scratch, tiny_archive};
+use common::{encode, files, pvrkit, python, resnet_test_cache, run_ok, scratch, tiny_archive};
 use pvrkit::cache::{read_episode_file, Cache, Selection};
 
 /// Every cache file's rows, by relative path.
@@ -112,12 +112,12 @@ fn two_shards_make_the_same_dataset_as_one_run() {
     assert_eq!(contents(&whole), contents(&sharded));
     // Byte for byte, too: the same inputs make the same files, however the work was split.
     let bytes = |cache: &Path| -> Vec<(PathBuf, Vec<u8>)> {
-        let mut files: Vec<_> = walk(cache)
+        let mut files: Vec<_> = files(cache)
             .into_iter()
             .filter(|path| path.extension().is_some_and(|ext| ext == "parquet"))
             .map(|path| {
-                let bytes = std::fs::read(&path).unwrap();
-                (path.strip_prefix(cache).unwrap().to_path_buf(), bytes)
+                let bytes = std::fs::read(cache.join(&path)).unwrap();
+                (path, bytes)
             })
             .collect();
         files.sort();
@@ -187,7 +187,7 @@ fn a_killed_encode_resumes_to_the_same_content() {
     );
     assert!(resumed.contains("encoded"), "{resumed}");
     assert_eq!(contents(&dir), contents(resnet_test_cache()));
-    let leftovers: Vec<_> = walk(&dir)
+    let leftovers: Vec<_> = files(&dir)
         .into_iter()
         .filter(|p| {
             let name = p.file_name().unwrap().to_string_lossy().to_string();
@@ -195,19 +195,6 @@ fn a_killed_encode_resumes_to_the_same_content() {
         })
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
-}
-
-fn walk(dir: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    for entry in std::fs::read_dir(dir).unwrap() {
-        let path = entry.unwrap().path();
-        if path.is_dir() {
-            out.extend(walk(&path));
-        } else {
-            out.push(path);
-        }
-    }
-    out
 }
 
 #[test]

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::Output;
 use std::time::{Duration, Instant};
 
-use common::{pvrkit, scratch, tiny_archive};
+use common::{files, pvrkit, scratch, tiny_archive};
 
 /// A small study over the tiny archive's drawer-open episodes, in `dir`
 /// (its outputs in `dir/out`); `pvrs` are `[[pvr]]` tables.
@@ -53,24 +53,6 @@ fn ok(output: Output) -> Output {
 }
 
 const RAY: [&str; 4] = ["--executor", "ray", "--ray-cpus", "2"];
-
-/// Every file under `dir`, relative, sorted.
-fn files(dir: &Path) -> Vec<PathBuf> {
-    let mut found = Vec::new();
-    let mut pending = vec![dir.to_path_buf()];
-    while let Some(at) = pending.pop() {
-        for entry in std::fs::read_dir(&at).unwrap().flatten() {
-            let path = entry.path();
-            if path.is_dir() {
-                pending.push(path);
-            } else {
-                found.push(path.strip_prefix(dir).unwrap().to_path_buf());
-            }
-        }
-    }
-    found.sort();
-    found
-}
 
 /// The outputs that must not depend on the executor: every file but those
 /// that hold wall times or say what ran where.
