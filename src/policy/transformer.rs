@@ -1103,6 +1103,58 @@ mod tests {
     }
 
     #[test]
+    fn a_batch_of_several_shards_gives_the_same_bits_on_any_thread_count() {
+        // 150 windows: three shards (64, 64, 22) of the fused learner's step.
+        let config = small(6);
+        let (w, c) = (config.shape.context, config.shape.chunk);
+        let samples = 150;
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let inputs: Vec<f32> = (0..samples * w * 6)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let mask: Vec<f32> = (0..samples * w)
+            .map(|i| if i % w < (i / w) % w { 0.0 } else { 1.0 })
+            .collect();
+        let targets: Vec<f32> = (0..samples * w)
+            .flat_map(|_| {
+                let actions: Vec<f32> = (0..c * ACTION_DIM)
+                    .map(|_| rng.random_range(-0.9..0.9))
+                    .collect();
+                let valid: Vec<f32> = (0..c).map(|k| if k + 1 < c { 1.0 } else { 0.0 }).collect();
+                [actions, valid].concat()
+            })
+            .collect();
+        let network = CausalTransformer::seeded(config, 5).unwrap();
+        let trained = |threads: usize| {
+            let mut learner = FusedLearner::new(&network, 1e-3, 0, threads);
+            let losses: Vec<f32> = (0..3)
+                .map(|_| learner.step_on(&inputs, &targets, &mask).unwrap())
+                .collect();
+            (losses, learner.to_network())
+        };
+        let (losses, one) = trained(1);
+        for threads in [2, 3] {
+            let (other_losses, other) = trained(threads);
+            assert_eq!(losses, other_losses, "{threads} threads");
+            assert_eq!(one.params(), other.params(), "{threads} threads");
+        }
+        // The shards' summed gradient is the whole batch's: candle's one step agrees.
+        let mut fused = FusedLearner::new(&network, 1e-3, 0, 2);
+        let mut candle =
+            CandleTransformer::new(&network, 1e-3, 0, &candle_core::Device::Cpu).unwrap();
+        let fused_loss = fused.step_on(&inputs, &targets, &mask).unwrap();
+        let candle_loss = candle.step_on(&inputs, &targets, &mask).unwrap();
+        assert!((fused_loss - candle_loss).abs() <= 1e-5 * candle_loss);
+        let window = &inputs[..4 * w * 6];
+        let outputs = |n: &CausalTransformer| n.predict(window, &mask[..4 * w]).unwrap();
+        let gap = max_difference(
+            &outputs(&fused.to_network()),
+            &outputs(&candle.to_network().unwrap()),
+        );
+        assert!(gap <= 1e-4, "fused vs candle after one step: {gap}");
+    }
+
+    #[test]
     fn chunk_targets_hold_the_next_actions_inside_the_episode() {
         // Two episodes of 3 and 2 steps, 1-d actions equal to the row index.
         let actions = [0.0, 1.0, 2.0, 3.0, 4.0];

@@ -184,6 +184,17 @@ pub enum Inputs<'a> {
     Standardised(&'a [f32]),
 }
 
+impl<'a> Inputs<'a> {
+    /// Rows `rows` of these inputs (`width` values each).
+    fn rows(self, rows: Range<usize>, width: usize) -> Inputs<'a> {
+        let span = rows.start * width..rows.end * width;
+        match self {
+            Inputs::Raw(x) => Inputs::Raw(&x[span]),
+            Inputs::Standardised(x) => Inputs::Standardised(&x[span]),
+        }
+    }
+}
+
 /// Every row of `x` (`width` values each) standardised: the input
 /// LayerNorm without its affine part.
 pub fn standardise(x: &[f32], width: usize) -> Vec<f32> {
@@ -221,9 +232,21 @@ pub struct Activations {
 }
 
 /// Dropout keep-scales of the two residual branches (`rows × width` each).
+#[derive(Clone, Copy)]
 pub struct DropoutMasks<'a> {
     pub attention: &'a [f32],
     pub mlp: &'a [f32],
+}
+
+impl<'a> DropoutMasks<'a> {
+    /// The masks of rows `rows` (`width` values each).
+    fn rows(&self, rows: Range<usize>, width: usize) -> DropoutMasks<'a> {
+        let span = rows.start * width..rows.end * width;
+        DropoutMasks {
+            attention: &self.attention[span.clone()],
+            mlp: &self.mlp[span],
+        }
+    }
 }
 
 fn parallelism(threads: usize) -> Parallelism {
@@ -275,38 +298,58 @@ fn layer_norm(
     let rows = x.len() / width;
     norm.xhat.resize(x.len(), 0.0);
     norm.rstd.resize(rows, 0.0);
+    let (gamma_beta, y) = match affine {
+        Some((gamma, beta, y)) => {
+            y.resize(x.len(), 0.0);
+            (Some((gamma, beta)), y.as_mut_slice())
+        }
+        None => (None, &mut [][..]),
+    };
     // Rows are independent, and each sums in a fixed order: any split gives the same bits.
-    const ROWS_PER_TASK: usize = 64;
-    x.par_chunks(width * ROWS_PER_TASK)
-        .zip(norm.xhat.par_chunks_mut(width * ROWS_PER_TASK))
-        .zip(norm.rstd.par_chunks_mut(ROWS_PER_TASK))
-        .for_each(|((x, xhat), rstd)| {
-            simd(
-                #[inline(always)]
-                || {
-                    for ((row, out), rstd) in x
-                        .chunks_exact(width)
-                        .zip(xhat.chunks_exact_mut(width))
-                        .zip(rstd.iter_mut())
-                    {
-                        let mean = lane_sum(row.iter().copied()) / width as f32;
-                        let variance =
-                            lane_sum(row.iter().map(|v| (v - mean) * (v - mean))) / width as f32;
-                        *rstd = 1.0 / (variance + LAYER_NORM_EPS).sqrt();
-                        for (o, v) in out.iter_mut().zip(row) {
-                            *o = (v - mean) * *rstd;
+    let normalise = |x: &[f32], xhat: &mut [f32], rstd: &mut [f32], y: &mut [f32]| {
+        simd(
+            #[inline(always)]
+            || {
+                for ((row, out), rstd) in x
+                    .chunks_exact(width)
+                    .zip(xhat.chunks_exact_mut(width))
+                    .zip(rstd.iter_mut())
+                {
+                    let mean = lane_sum(row.iter().copied()) / width as f32;
+                    let variance =
+                        lane_sum(row.iter().map(|v| (v - mean) * (v - mean))) / width as f32;
+                    *rstd = 1.0 / (variance + LAYER_NORM_EPS).sqrt();
+                    for (o, v) in out.iter_mut().zip(row) {
+                        *o = (v - mean) * *rstd;
+                    }
+                }
+                if let Some((gamma, beta)) = gamma_beta {
+                    for (out, xhat) in y.chunks_exact_mut(width).zip(xhat.chunks_exact(width)) {
+                        for (((o, x), g), b) in out.iter_mut().zip(xhat).zip(gamma).zip(beta) {
+                            *o = g * x + b;
                         }
                     }
-                },
-            )
-        });
-    if let Some((gamma, beta, y)) = affine {
-        y.resize(x.len(), 0.0);
-        for (out, xhat) in y.chunks_exact_mut(width).zip(norm.xhat.chunks_exact(width)) {
-            for (((o, x), g), b) in out.iter_mut().zip(xhat).zip(gamma).zip(beta) {
-                *o = g * x + b;
-            }
-        }
+                }
+            },
+        )
+    };
+    const ROWS_PER_TASK: usize = 64;
+    if rows <= ROWS_PER_TASK {
+        // One task (acting): run it here rather than hand it to the thread pool.
+        normalise(x, &mut norm.xhat, &mut norm.rstd, y);
+        return;
+    }
+    let span = width * ROWS_PER_TASK;
+    let tasks = x
+        .par_chunks(span)
+        .zip(norm.xhat.par_chunks_mut(span))
+        .zip(norm.rstd.par_chunks_mut(ROWS_PER_TASK));
+    if gamma_beta.is_some() {
+        tasks
+            .zip(y.par_chunks_mut(span))
+            .for_each(|(((x, xhat), rstd), y)| normalise(x, xhat, rstd, y));
+    } else {
+        tasks.for_each(|((x, xhat), rstd)| normalise(x, xhat, rstd, &mut []));
     }
 }
 
@@ -322,31 +365,33 @@ fn layer_norm_backward(
 ) {
     let width = gamma.len();
     let mut dxhat = vec![0.0f32; width];
-    for (((dy, xhat), rstd), dx) in dy
-        .chunks_exact(width)
-        .zip(norm.xhat.chunks_exact(width))
-        .zip(&norm.rstd)
-        .zip(dx.chunks_exact_mut(width))
-    {
-        let (mut mean_d, mut mean_dx) = (0.0f32, 0.0f32);
-        for j in 0..width {
-            dgamma[j] += dy[j] * xhat[j];
-            dbeta[j] += dy[j];
-            dxhat[j] = dy[j] * gamma[j];
-            mean_d += dxhat[j];
-            mean_dx += dxhat[j] * xhat[j];
-        }
-        mean_d /= width as f32;
-        mean_dx /= width as f32;
-        for j in 0..width {
-            let value = rstd * (dxhat[j] - mean_d - xhat[j] * mean_dx);
-            if accumulate {
-                dx[j] += value;
-            } else {
-                dx[j] = value;
+    simd(
+        #[inline(always)]
+        || {
+            for (((dy, xhat), rstd), dx) in dy
+                .chunks_exact(width)
+                .zip(norm.xhat.chunks_exact(width))
+                .zip(&norm.rstd)
+                .zip(dx.chunks_exact_mut(width))
+            {
+                for j in 0..width {
+                    dgamma[j] += dy[j] * xhat[j];
+                    dbeta[j] += dy[j];
+                    dxhat[j] = dy[j] * gamma[j];
+                }
+                let mean_d = lane_sum(dxhat.iter().copied()) / width as f32;
+                let mean_dx = lane_sum(dxhat.iter().zip(xhat).map(|(d, x)| d * x)) / width as f32;
+                for j in 0..width {
+                    let value = rstd * (dxhat[j] - mean_d - xhat[j] * mean_dx);
+                    if accumulate {
+                        dx[j] += value;
+                    } else {
+                        dx[j] = value;
+                    }
+                }
             }
-        }
-    }
+        },
+    )
 }
 
 /// The standard normal CDF Φ(x) (GELU is x Φ(x), with the exact erf). The
@@ -365,11 +410,16 @@ fn gelu_derivative(x: f32, cdf: f32) -> f32 {
 
 /// Sums the rows of `m` (`rows × width`) onto `out`, in row order.
 fn add_column_sums(m: &[f32], out: &mut [f32]) {
-    for row in m.chunks_exact(out.len()) {
-        for (o, v) in out.iter_mut().zip(row) {
-            *o += v;
-        }
-    }
+    simd(
+        #[inline(always)]
+        || {
+            for row in m.chunks_exact(out.len()) {
+                for (o, v) in out.iter_mut().zip(row) {
+                    *o += v;
+                }
+            }
+        },
+    )
 }
 
 /// Whether query `q` may attend key `k` of a window with step mask `mask`.
@@ -465,55 +515,64 @@ pub fn forward(
     acts.attention.resize(samples * heads * w * w, 0.0);
     acts.context.resize(rows * e, 0.0);
     let qkv = &acts.qkv;
-    acts.attention
-        .par_chunks_mut(heads * w * w)
-        .zip(acts.context.par_chunks_mut(w * e))
-        .enumerate()
-        .for_each(|(s, (weights, context))| {
-            let window_mask = &mask[s * w..(s + 1) * w];
-            let at = |i: usize, part: usize, h: usize| {
-                let start = (s * w + i) * 3 * e + part * e + h * head_dim;
-                &qkv[start..start + head_dim]
-            };
-            for h in 0..heads {
-                for i in 0..w {
-                    let row = &mut weights[(h * w + i) * w..(h * w + i + 1) * w];
-                    let mut max = f32::NEG_INFINITY;
-                    for (j, score) in row.iter_mut().enumerate() {
-                        *score = if allowed(window_mask, i, j) {
-                            let dot: f32 = at(i, 0, h)
-                                .iter()
-                                .zip(at(j, 1, h))
-                                .map(|(a, b)| a * b)
-                                .sum();
-                            dot * scale
-                        } else {
-                            f32::NEG_INFINITY
-                        };
-                        max = max.max(*score);
-                    }
-                    let mut total = 0.0f32;
-                    for score in row.iter_mut() {
-                        *score = if *score == f32::NEG_INFINITY {
-                            0.0
-                        } else {
-                            (*score - max).exp()
-                        };
-                        total += *score;
-                    }
-                    row.iter_mut().for_each(|v| *v /= total);
-                    let out = &mut context[i * e + h * head_dim..i * e + (h + 1) * head_dim];
-                    out.fill(0.0);
-                    for (j, &weight) in row.iter().enumerate() {
-                        if weight != 0.0 {
-                            for (o, v) in out.iter_mut().zip(at(j, 2, h)) {
-                                *o += weight * v;
+    let attend = |(s, (weights, context)): (usize, (&mut [f32], &mut [f32]))| {
+        simd(
+            #[inline(always)]
+            || {
+                let window_mask = &mask[s * w..(s + 1) * w];
+                let at = |i: usize, part: usize, h: usize| {
+                    let start = (s * w + i) * 3 * e + part * e + h * head_dim;
+                    &qkv[start..start + head_dim]
+                };
+                for h in 0..heads {
+                    for i in 0..w {
+                        let row = &mut weights[(h * w + i) * w..(h * w + i + 1) * w];
+                        let mut max = f32::NEG_INFINITY;
+                        for (j, score) in row.iter_mut().enumerate() {
+                            *score = if allowed(window_mask, i, j) {
+                                let dot = lane_sum(
+                                    at(i, 0, h).iter().zip(at(j, 1, h)).map(|(a, b)| a * b),
+                                );
+                                dot * scale
+                            } else {
+                                f32::NEG_INFINITY
+                            };
+                            max = max.max(*score);
+                        }
+                        let mut total = 0.0f32;
+                        for score in row.iter_mut() {
+                            *score = if *score == f32::NEG_INFINITY {
+                                0.0
+                            } else {
+                                (*score - max).exp()
+                            };
+                            total += *score;
+                        }
+                        row.iter_mut().for_each(|v| *v /= total);
+                        let out = &mut context[i * e + h * head_dim..i * e + (h + 1) * head_dim];
+                        out.fill(0.0);
+                        for (j, &weight) in row.iter().enumerate() {
+                            if weight != 0.0 {
+                                for (o, v) in out.iter_mut().zip(at(j, 2, h)) {
+                                    *o += weight * v;
+                                }
                             }
                         }
                     }
                 }
-            }
-        });
+            },
+        )
+    };
+    if samples == 1 {
+        // Acting: one window, run here rather than handed to the thread pool.
+        attend((0, (&mut acts.attention[..], &mut acts.context[..])));
+    } else {
+        acts.attention
+            .par_chunks_mut(heads * w * w)
+            .zip(acts.context.par_chunks_mut(w * e))
+            .enumerate()
+            .for_each(attend);
+    }
     linear(
         rows,
         e,
@@ -553,21 +612,27 @@ pub fn forward(
     );
     acts.gelu.resize(acts.z.len(), 0.0);
     acts.cdf.resize(acts.z.len(), 0.0);
-    acts.gelu
-        .par_chunks_mut(hidden * 64)
-        .zip(acts.cdf.par_chunks_mut(hidden * 64))
-        .zip(acts.z.par_chunks(hidden * 64))
-        .for_each(|((g, cdf), z)| {
-            simd(
-                #[inline(always)]
-                || {
-                    for ((g, cdf), &z) in g.iter_mut().zip(cdf).zip(z) {
-                        *cdf = normal_cdf(z);
-                        *g = z * *cdf;
-                    }
-                },
-            )
-        });
+    let gelu = |((g, cdf), z): ((&mut [f32], &mut [f32]), &[f32])| {
+        simd(
+            #[inline(always)]
+            || {
+                for ((g, cdf), &z) in g.iter_mut().zip(cdf).zip(z) {
+                    *cdf = normal_cdf(z);
+                    *g = z * *cdf;
+                }
+            },
+        )
+    };
+    const GELU_ROWS_PER_TASK: usize = 64;
+    if rows <= GELU_ROWS_PER_TASK {
+        gelu(((&mut acts.gelu[..], &mut acts.cdf[..]), &acts.z[..]));
+    } else {
+        acts.gelu
+            .par_chunks_mut(hidden * GELU_ROWS_PER_TASK)
+            .zip(acts.cdf.par_chunks_mut(hidden * GELU_ROWS_PER_TASK))
+            .zip(acts.z.par_chunks(hidden * GELU_ROWS_PER_TASK))
+            .for_each(gelu);
+    }
     linear(
         rows,
         hidden,
@@ -673,6 +738,21 @@ fn linear_input_gradient(
     );
 }
 
+/// Windows per shard of a training batch. A step's shards run side by side
+/// (forward and backward each on its own rows, with its own buffers) and their
+/// gradients are summed in shard order: every core works through the whole
+/// pass, not only through the matmuls, and the bits depend on the batch size
+/// alone, never on the thread count.
+const SHARD_WINDOWS: usize = 64;
+
+/// One shard's buffers, kept between steps.
+#[derive(Debug, Default)]
+struct Shard {
+    acts: Activations,
+    buffers: Gradients,
+    grads: Vec<f32>,
+}
+
 /// The transformer being trained on the CPU: parameters, their gradients,
 /// Adam, and the buffers of both passes.
 pub struct FusedTrainer {
@@ -682,8 +762,7 @@ pub struct FusedTrainer {
     folded: Folded,
     grads: Vec<f32>,
     adam: Adam,
-    acts: Activations,
-    buffers: Gradients,
+    shards: Vec<Shard>,
     threads: usize,
 }
 
@@ -697,8 +776,7 @@ impl FusedTrainer {
             config,
             offsets,
             params,
-            acts: Activations::default(),
-            buffers: Gradients::default(),
+            shards: Vec::new(),
             threads,
         }
     }
@@ -713,317 +791,401 @@ impl FusedTrainer {
         dropout: Option<&DropoutMasks>,
     ) -> f32 {
         let config = self.config;
-        forward(
-            &config,
-            &self.offsets,
-            &self.params,
-            &self.folded,
-            inputs,
-            mask,
-            dropout,
-            &mut self.acts,
-            self.threads,
-        );
-        let loss = self.loss_gradient(targets, mask);
-        self.backward(inputs, dropout);
-        self.adam
-            .update(&mut self.params, &self.grads, self.threads);
+        let (d, e, w) = (config.input_dim, config.shape.width, config.shape.context);
+        let per_row = config.shape.chunk * (config.action_dim + 1);
+        let samples = mask.len() / w;
+        let count = loss_count(&config, targets, mask);
+        let shard_count = samples.div_ceil(SHARD_WINDOWS).max(1);
+        self.shards.resize_with(shard_count, Shard::default);
+        let threads_per_shard = (self.threads / shard_count).max(1);
+        let (offsets, params, folded) = (&self.offsets, &self.params, &self.folded);
+        let run = |(index, shard): (usize, &mut Shard)| -> f32 {
+            let windows = index * SHARD_WINDOWS..((index + 1) * SHARD_WINDOWS).min(samples);
+            let rows = windows.start * w..windows.end * w;
+            let inputs = inputs.rows(rows.clone(), d);
+            let dropout = dropout.map(|masks| masks.rows(rows.clone(), e));
+            let mask = &mask[rows.clone()];
+            forward(
+                &config,
+                offsets,
+                params,
+                folded,
+                inputs,
+                mask,
+                dropout.as_ref(),
+                &mut shard.acts,
+                threads_per_shard,
+            );
+            let loss = loss_gradient(
+                &config,
+                &shard.acts.output,
+                &targets[rows.start * per_row..rows.end * per_row],
+                mask,
+                count,
+                &mut shard.buffers.d_output,
+            );
+            shard.grads.resize(params.len(), 0.0);
+            backward(
+                &config,
+                offsets,
+                params,
+                &shard.acts,
+                &mut shard.buffers,
+                &mut shard.grads,
+                inputs,
+                dropout.as_ref(),
+                threads_per_shard,
+            );
+            loss
+        };
+        let losses: Vec<f32> = if self.threads > 1 && shard_count > 1 {
+            self.shards.par_iter_mut().enumerate().map(run).collect()
+        } else {
+            self.shards.iter_mut().enumerate().map(run).collect()
+        };
+        let grads = if shard_count == 1 {
+            &self.shards[0].grads
+        } else {
+            let shards = &self.shards;
+            const CHUNK: usize = 1 << 14;
+            self.grads
+                .par_chunks_mut(CHUNK)
+                .enumerate()
+                .for_each(|(c, out)| {
+                    let at = c * CHUNK..c * CHUNK + out.len();
+                    out.copy_from_slice(&shards[0].grads[at.clone()]);
+                    for shard in &shards[1..] {
+                        for (o, g) in out.iter_mut().zip(&shard.grads[at.clone()]) {
+                            *o += g;
+                        }
+                    }
+                });
+            &self.grads
+        };
+        self.adam.update(&mut self.params, grads, self.threads);
         self.folded.update(&config, &self.offsets, &self.params);
-        loss
+        losses.iter().sum::<f32>() / count
     }
+}
 
-    /// The masked MSE of `acts.output` and dL/d(pre-tanh output) in `d_output`.
-    fn loss_gradient(&mut self, targets: &[f32], mask: &[f32]) -> f32 {
-        let (c, a) = (self.config.shape.chunk, self.config.action_dim);
-        let per_row = c * (a + 1);
-        let mut count = 0.0f32;
-        for (row, step) in targets.chunks_exact(per_row).zip(mask) {
-            count += step * row[c * a..].iter().sum::<f32>();
-        }
-        let count = count * a as f32;
-        let d = &mut self.buffers.d_output;
-        d.resize(self.acts.output.len(), 0.0);
-        let mut loss = 0.0f32;
-        for (r, (row, step)) in targets.chunks_exact(per_row).zip(mask).enumerate() {
-            for k in 0..c {
-                let weight = step * row[c * a + k];
-                for j in 0..a {
-                    let i = (r * c + k) * a + j;
-                    let y = self.acts.output[i];
-                    let error = y - row[k * a + j];
-                    loss += weight * error * error;
-                    d[i] = 2.0 * weight * error / count * (1.0 - y * y);
-                }
+/// The number of terms of the masked MSE: valid chunk elements of real steps.
+fn loss_count(config: &TransformerConfig, targets: &[f32], mask: &[f32]) -> f32 {
+    let (c, a) = (config.shape.chunk, config.action_dim);
+    let mut count = 0.0f32;
+    for (row, step) in targets.chunks_exact(c * (a + 1)).zip(mask) {
+        count += step * row[c * a..].iter().sum::<f32>();
+    }
+    count * a as f32
+}
+
+/// dL/d(pre-tanh output) of the masked MSE (over `count` terms in the whole
+/// batch) into `d`; the sum of these rows' squared errors.
+fn loss_gradient(
+    config: &TransformerConfig,
+    output: &[f32],
+    targets: &[f32],
+    mask: &[f32],
+    count: f32,
+    d: &mut Vec<f32>,
+) -> f32 {
+    let (c, a) = (config.shape.chunk, config.action_dim);
+    d.resize(output.len(), 0.0);
+    let mut loss = 0.0f32;
+    for (r, (row, step)) in targets.chunks_exact(c * (a + 1)).zip(mask).enumerate() {
+        for k in 0..c {
+            let weight = step * row[c * a + k];
+            for j in 0..a {
+                let i = (r * c + k) * a + j;
+                let y = output[i];
+                let error = y - row[k * a + j];
+                loss += weight * error * error;
+                d[i] = 2.0 * weight * error / count * (1.0 - y * y);
             }
         }
-        loss / count
     }
+    loss
+}
 
-    fn backward(&mut self, inputs: Inputs, dropout: Option<&DropoutMasks>) {
-        let config = self.config;
-        let (d, e, w) = (config.input_dim, config.shape.width, config.shape.context);
-        let hidden = e * config.shape.mlp_ratio;
-        let outputs = config.shape.chunk * config.action_dim;
-        let rows = self.acts.rows;
-        let threads = self.threads;
-        let o = &self.offsets;
-        let (params, acts, b) = (&self.params, &self.acts, &mut self.buffers);
-        self.grads.fill(0.0);
-        let [g_input_gamma, g_input_beta, g_embed_weight, g_embed_bias, g_position, g_norm1_gamma, g_norm1_beta, g_qkv_weight, g_qkv_bias, g_out_weight, g_out_bias, g_norm2_gamma, g_norm2_beta, g_linear1_weight, g_linear1_bias, g_linear2_weight, g_linear2_bias, g_final_gamma, g_final_beta, g_head_weight, g_head_bias] =
-            o.split_mut(&mut self.grads);
-        let p = |r: &Range<usize>| &params[r.clone()];
+/// The gradients of one shard's rows (their forward pass in `acts`, dL/d
+/// output in `b.d_output`) into `grads`.
+#[allow(clippy::too_many_arguments)]
+fn backward(
+    config: &TransformerConfig,
+    o: &Offsets,
+    params: &[f32],
+    acts: &Activations,
+    b: &mut Gradients,
+    grads: &mut [f32],
+    inputs: Inputs,
+    dropout: Option<&DropoutMasks>,
+    threads: usize,
+) {
+    let (d, e, w) = (config.input_dim, config.shape.width, config.shape.context);
+    let hidden = e * config.shape.mlp_ratio;
+    let outputs = config.shape.chunk * config.action_dim;
+    let rows = acts.rows;
+    grads.fill(0.0);
+    let [g_input_gamma, g_input_beta, g_embed_weight, g_embed_bias, g_position, g_norm1_gamma, g_norm1_beta, g_qkv_weight, g_qkv_bias, g_out_weight, g_out_bias, g_norm2_gamma, g_norm2_beta, g_linear1_weight, g_linear1_bias, g_linear2_weight, g_linear2_bias, g_final_gamma, g_final_beta, g_head_weight, g_head_bias] =
+        o.split_mut(grads);
+    let p = |r: &Range<usize>| &params[r.clone()];
 
-        // Head and final LayerNorm.
-        linear_parameter_gradients(
-            rows,
-            e,
-            outputs,
-            &b.d_output,
-            &acts.u3,
-            g_head_weight,
-            g_head_bias,
-            threads,
-        );
-        linear_input_gradient(
-            rows,
-            e,
-            outputs,
-            &b.d_output,
-            p(&o.head_weight),
-            &mut b.d_u,
-            threads,
-        );
-        b.d_h2.resize(rows * e, 0.0);
-        layer_norm_backward(
-            &b.d_u,
-            &acts.norm3,
-            p(&o.final_gamma),
-            g_final_gamma,
-            g_final_beta,
-            &mut b.d_h2,
-            false,
-        );
+    // Head and final LayerNorm.
+    linear_parameter_gradients(
+        rows,
+        e,
+        outputs,
+        &b.d_output,
+        &acts.u3,
+        g_head_weight,
+        g_head_bias,
+        threads,
+    );
+    linear_input_gradient(
+        rows,
+        e,
+        outputs,
+        &b.d_output,
+        p(&o.head_weight),
+        &mut b.d_u,
+        threads,
+    );
+    b.d_h2.resize(rows * e, 0.0);
+    layer_norm_backward(
+        &b.d_u,
+        &acts.norm3,
+        p(&o.final_gamma),
+        g_final_gamma,
+        g_final_beta,
+        &mut b.d_h2,
+        false,
+    );
 
-        // The block's MLP: h2 = h1 + m2 ⊙ (linear2(gelu(linear1(norm2(h1))))).
-        b.d_branch.clear();
-        b.d_branch.extend(
-            b.d_h2
-                .iter()
-                .enumerate()
-                .map(|(i, g)| g * dropout.map_or(1.0, |m| m.mlp[i])),
-        );
-        linear_parameter_gradients(
-            rows,
-            hidden,
-            e,
-            &b.d_branch,
-            &acts.gelu,
-            g_linear2_weight,
-            g_linear2_bias,
-            threads,
-        );
-        linear_input_gradient(
-            rows,
-            hidden,
-            e,
-            &b.d_branch,
-            p(&o.linear2_weight),
-            &mut b.d_hidden,
-            threads,
-        );
-        b.d_hidden
-            .par_chunks_mut(hidden * 64)
-            .zip(acts.z.par_chunks(hidden * 64))
-            .zip(acts.cdf.par_chunks(hidden * 64))
-            .for_each(|((g, z), cdf)| {
-                simd(
-                    #[inline(always)]
-                    || {
-                        for ((g, &z), &cdf) in g.iter_mut().zip(z).zip(cdf) {
-                            *g *= gelu_derivative(z, cdf);
-                        }
-                    },
-                )
-            });
-        linear_parameter_gradients(
-            rows,
-            e,
-            hidden,
-            &b.d_hidden,
-            &acts.u2,
-            g_linear1_weight,
-            g_linear1_bias,
-            threads,
-        );
-        linear_input_gradient(
-            rows,
-            e,
-            hidden,
-            &b.d_hidden,
-            p(&o.linear1_weight),
-            &mut b.d_u,
-            threads,
-        );
-        b.d_h1.clear();
-        b.d_h1.extend_from_slice(&b.d_h2);
-        layer_norm_backward(
-            &b.d_u,
-            &acts.norm2,
-            p(&o.norm2_gamma),
-            g_norm2_gamma,
-            g_norm2_beta,
-            &mut b.d_h1,
-            true,
-        );
-
-        // Attention: h1 = tokens + m1 ⊙ out_proj(attention(norm1(tokens))).
-        b.d_branch.clear();
-        b.d_branch.extend(
-            b.d_h1
-                .iter()
-                .enumerate()
-                .map(|(i, g)| g * dropout.map_or(1.0, |m| m.attention[i])),
-        );
-        linear_parameter_gradients(
-            rows,
-            e,
-            e,
-            &b.d_branch,
-            &acts.context,
-            g_out_weight,
-            g_out_bias,
-            threads,
-        );
-        linear_input_gradient(
-            rows,
-            e,
-            e,
-            &b.d_branch,
-            p(&o.out_weight),
-            &mut b.d_context,
-            threads,
-        );
-        let heads = config.shape.heads;
-        let head_dim = e / heads;
-        let scale = 1.0 / (head_dim as f32).sqrt();
-        b.d_qkv.resize(rows * 3 * e, 0.0);
-        b.d_qkv.fill(0.0);
-        let (qkv, attention, d_context) = (&acts.qkv, &acts.attention, &b.d_context);
-        b.d_qkv
-            .par_chunks_mut(w * 3 * e)
+    // The block's MLP: h2 = h1 + m2 ⊙ (linear2(gelu(linear1(norm2(h1))))).
+    b.d_branch.clear();
+    b.d_branch.extend(
+        b.d_h2
+            .iter()
             .enumerate()
-            .for_each(|(s, d_qkv)| {
-                let local = |i: usize, part: usize, h: usize| i * 3 * e + part * e + h * head_dim;
-                let at = |i: usize, part: usize, h: usize| {
-                    let start = s * w * 3 * e + local(i, part, h);
-                    &qkv[start..start + head_dim]
-                };
-                let mut d_scores = vec![0.0f32; w];
-                for h in 0..heads {
-                    for i in 0..w {
-                        let weights = &attention[((s * heads + h) * w + i) * w..][..w];
-                        let d_out = &d_context[(s * w + i) * e + h * head_dim..][..head_dim];
-                        // dP_ij = dctx_i · v_j;  dv_j += P_ij dctx_i.
-                        let mut weighted = 0.0f32;
-                        for j in 0..w {
-                            if weights[j] == 0.0 {
-                                d_scores[j] = 0.0;
-                                continue;
+            .map(|(i, g)| g * dropout.map_or(1.0, |m| m.mlp[i])),
+    );
+    linear_parameter_gradients(
+        rows,
+        hidden,
+        e,
+        &b.d_branch,
+        &acts.gelu,
+        g_linear2_weight,
+        g_linear2_bias,
+        threads,
+    );
+    linear_input_gradient(
+        rows,
+        hidden,
+        e,
+        &b.d_branch,
+        p(&o.linear2_weight),
+        &mut b.d_hidden,
+        threads,
+    );
+    b.d_hidden
+        .par_chunks_mut(hidden * 64)
+        .zip(acts.z.par_chunks(hidden * 64))
+        .zip(acts.cdf.par_chunks(hidden * 64))
+        .for_each(|((g, z), cdf)| {
+            simd(
+                #[inline(always)]
+                || {
+                    for ((g, &z), &cdf) in g.iter_mut().zip(z).zip(cdf) {
+                        *g *= gelu_derivative(z, cdf);
+                    }
+                },
+            )
+        });
+    linear_parameter_gradients(
+        rows,
+        e,
+        hidden,
+        &b.d_hidden,
+        &acts.u2,
+        g_linear1_weight,
+        g_linear1_bias,
+        threads,
+    );
+    linear_input_gradient(
+        rows,
+        e,
+        hidden,
+        &b.d_hidden,
+        p(&o.linear1_weight),
+        &mut b.d_u,
+        threads,
+    );
+    b.d_h1.clear();
+    b.d_h1.extend_from_slice(&b.d_h2);
+    layer_norm_backward(
+        &b.d_u,
+        &acts.norm2,
+        p(&o.norm2_gamma),
+        g_norm2_gamma,
+        g_norm2_beta,
+        &mut b.d_h1,
+        true,
+    );
+
+    // Attention: h1 = tokens + m1 ⊙ out_proj(attention(norm1(tokens))).
+    b.d_branch.clear();
+    b.d_branch.extend(
+        b.d_h1
+            .iter()
+            .enumerate()
+            .map(|(i, g)| g * dropout.map_or(1.0, |m| m.attention[i])),
+    );
+    linear_parameter_gradients(
+        rows,
+        e,
+        e,
+        &b.d_branch,
+        &acts.context,
+        g_out_weight,
+        g_out_bias,
+        threads,
+    );
+    linear_input_gradient(
+        rows,
+        e,
+        e,
+        &b.d_branch,
+        p(&o.out_weight),
+        &mut b.d_context,
+        threads,
+    );
+    let heads = config.shape.heads;
+    let head_dim = e / heads;
+    let scale = 1.0 / (head_dim as f32).sqrt();
+    b.d_qkv.resize(rows * 3 * e, 0.0);
+    b.d_qkv.fill(0.0);
+    let (qkv, attention, d_context) = (&acts.qkv, &acts.attention, &b.d_context);
+    b.d_qkv
+        .par_chunks_mut(w * 3 * e)
+        .enumerate()
+        .for_each(|(s, d_qkv)| {
+            simd(
+                #[inline(always)]
+                || {
+                    let local =
+                        |i: usize, part: usize, h: usize| i * 3 * e + part * e + h * head_dim;
+                    let at = |i: usize, part: usize, h: usize| {
+                        let start = s * w * 3 * e + local(i, part, h);
+                        &qkv[start..start + head_dim]
+                    };
+                    let mut d_scores = vec![0.0f32; w];
+                    for h in 0..heads {
+                        for i in 0..w {
+                            let weights = &attention[((s * heads + h) * w + i) * w..][..w];
+                            let d_out = &d_context[(s * w + i) * e + h * head_dim..][..head_dim];
+                            // dP_ij = dctx_i · v_j;  dv_j += P_ij dctx_i.
+                            let mut weighted = 0.0f32;
+                            for j in 0..w {
+                                if weights[j] == 0.0 {
+                                    d_scores[j] = 0.0;
+                                    continue;
+                                }
+                                let dp =
+                                    lane_sum(d_out.iter().zip(at(j, 2, h)).map(|(a, b)| a * b));
+                                d_scores[j] = dp;
+                                weighted += weights[j] * dp;
+                                let dv = &mut d_qkv[local(j, 2, h)..][..head_dim];
+                                for (g, x) in dv.iter_mut().zip(d_out) {
+                                    *g += weights[j] * x;
+                                }
                             }
-                            let dp: f32 = d_out.iter().zip(at(j, 2, h)).map(|(a, b)| a * b).sum();
-                            d_scores[j] = dp;
-                            weighted += weights[j] * dp;
-                            let dv = &mut d_qkv[local(j, 2, h)..][..head_dim];
-                            for (g, x) in dv.iter_mut().zip(d_out) {
-                                *g += weights[j] * x;
-                            }
-                        }
-                        // Softmax backward, then the scores' q·k/√d.
-                        for j in 0..w {
-                            if weights[j] == 0.0 {
-                                continue;
-                            }
-                            let ds = weights[j] * (d_scores[j] - weighted) * scale;
-                            let (k_j, q_i) = (at(j, 1, h), at(i, 0, h));
-                            let dq = &mut d_qkv[local(i, 0, h)..][..head_dim];
-                            for (g, k) in dq.iter_mut().zip(k_j) {
-                                *g += ds * k;
-                            }
-                            let dk = &mut d_qkv[local(j, 1, h)..][..head_dim];
-                            for (g, q) in dk.iter_mut().zip(q_i) {
-                                *g += ds * q;
+                            // Softmax backward, then the scores' q·k/√d.
+                            for j in 0..w {
+                                if weights[j] == 0.0 {
+                                    continue;
+                                }
+                                let ds = weights[j] * (d_scores[j] - weighted) * scale;
+                                let (k_j, q_i) = (at(j, 1, h), at(i, 0, h));
+                                let dq = &mut d_qkv[local(i, 0, h)..][..head_dim];
+                                for (g, k) in dq.iter_mut().zip(k_j) {
+                                    *g += ds * k;
+                                }
+                                let dk = &mut d_qkv[local(j, 1, h)..][..head_dim];
+                                for (g, q) in dk.iter_mut().zip(q_i) {
+                                    *g += ds * q;
+                                }
                             }
                         }
                     }
-                }
-            });
-        linear_parameter_gradients(
-            rows,
-            e,
-            3 * e,
-            &b.d_qkv,
-            &acts.u1,
-            g_qkv_weight,
-            g_qkv_bias,
-            threads,
-        );
-        linear_input_gradient(
-            rows,
-            e,
-            3 * e,
-            &b.d_qkv,
-            p(&o.qkv_weight),
-            &mut b.d_u,
-            threads,
-        );
-        b.d_tokens.clear();
-        b.d_tokens.extend_from_slice(&b.d_h1);
-        layer_norm_backward(
-            &b.d_u,
-            &acts.norm1,
-            p(&o.norm1_gamma),
-            g_norm1_gamma,
-            g_norm1_beta,
-            &mut b.d_tokens,
-            true,
-        );
+                },
+            )
+        });
+    linear_parameter_gradients(
+        rows,
+        e,
+        3 * e,
+        &b.d_qkv,
+        &acts.u1,
+        g_qkv_weight,
+        g_qkv_bias,
+        threads,
+    );
+    linear_input_gradient(
+        rows,
+        e,
+        3 * e,
+        &b.d_qkv,
+        p(&o.qkv_weight),
+        &mut b.d_u,
+        threads,
+    );
+    b.d_tokens.clear();
+    b.d_tokens.extend_from_slice(&b.d_h1);
+    layer_norm_backward(
+        &b.d_u,
+        &acts.norm1,
+        p(&o.norm1_gamma),
+        g_norm1_gamma,
+        g_norm1_beta,
+        &mut b.d_tokens,
+        true,
+    );
 
-        // Embedding: tokens = x̂ (W ⊙ γ)ᵀ + (W β + b) + position.
-        for (r, row) in b.d_tokens.chunks_exact(e).enumerate() {
-            let slot = r % w;
-            for (g, v) in g_position[slot * e..(slot + 1) * e].iter_mut().zip(row) {
-                *g += v;
-            }
+    // Embedding: tokens = x̂ (W ⊙ γ)ᵀ + (W β + b) + position.
+    for (r, row) in b.d_tokens.chunks_exact(e).enumerate() {
+        let slot = r % w;
+        for (g, v) in g_position[slot * e..(slot + 1) * e].iter_mut().zip(row) {
+            *g += v;
         }
-        let d_bias = g_embed_bias;
-        add_column_sums(&b.d_tokens, d_bias);
-        b.d_folded_weight.resize(e * d, 0.0);
-        matmul(
-            e,
-            d,
-            rows,
-            &mut b.d_folded_weight,
-            false,
-            &b.d_tokens,
-            true,
-            match inputs {
-                Inputs::Raw(_) => &acts.xhat,
-                Inputs::Standardised(xhat) => xhat,
-            },
-            false,
-            parallelism(threads),
-        );
-        let (gamma, beta, weight) = (p(&o.input_gamma), p(&o.input_beta), p(&o.embed_weight));
-        // dW = dW' ⊙ γ + db' ⊗ β;  dγ = Σ_k W ⊙ dW';  dβ = Wᵀ db'  (W' = W ⊙ γ, b' = W β + b).
-        for k in 0..e {
-            let w_row = &weight[k * d..(k + 1) * d];
-            let g_row = &b.d_folded_weight[k * d..(k + 1) * d];
-            let out = &mut g_embed_weight[k * d..(k + 1) * d];
-            for j in 0..d {
-                out[j] = g_row[j] * gamma[j] + d_bias[k] * beta[j];
-                g_input_gamma[j] += w_row[j] * g_row[j];
-                g_input_beta[j] += w_row[j] * d_bias[k];
-            }
+    }
+    let d_bias = g_embed_bias;
+    add_column_sums(&b.d_tokens, d_bias);
+    b.d_folded_weight.resize(e * d, 0.0);
+    matmul(
+        e,
+        d,
+        rows,
+        &mut b.d_folded_weight,
+        false,
+        &b.d_tokens,
+        true,
+        match inputs {
+            Inputs::Raw(_) => &acts.xhat,
+            Inputs::Standardised(xhat) => xhat,
+        },
+        false,
+        parallelism(threads),
+    );
+    let (gamma, beta, weight) = (p(&o.input_gamma), p(&o.input_beta), p(&o.embed_weight));
+    // dW = dW' ⊙ γ + db' ⊗ β;  dγ = Σ_k W ⊙ dW';  dβ = Wᵀ db'  (W' = W ⊙ γ, b' = W β + b).
+    for k in 0..e {
+        let w_row = &weight[k * d..(k + 1) * d];
+        let g_row = &b.d_folded_weight[k * d..(k + 1) * d];
+        let out = &mut g_embed_weight[k * d..(k + 1) * d];
+        for j in 0..d {
+            out[j] = g_row[j] * gamma[j] + d_bias[k] * beta[j];
+            g_input_gamma[j] += w_row[j] * g_row[j];
+            g_input_beta[j] += w_row[j] * d_bias[k];
         }
     }
 }
