@@ -176,7 +176,15 @@ impl FastVit {
             let src = h.clone();
             layer_norm(&src, d, norm, &mut h);
         }
-        run_blocks(&self.blocks, &mut h, n, t, self.heads, self.act);
+        run_blocks(
+            &self.blocks,
+            &mut h,
+            n,
+            t,
+            self.heads,
+            self.act,
+            LastBlock::ClassToken,
+        );
         // The class tokens, normed, then projected (CLIP).
         let cls: Vec<f32> = (0..n)
             .flat_map(|b| h[b * t * d..b * t * d + d].to_vec())
@@ -194,6 +202,18 @@ impl FastVit {
     }
 }
 
+/// Which tokens the last block computes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum LastBlock {
+    /// Every token (a model that pools them all, or its `last_hidden_state`).
+    AllTokens,
+    /// Only each sequence's first token, the class token, for a model that
+    /// pools it alone: the last block's attention output, projection and MLP
+    /// for the other T − 1 tokens are never read (~6% of a ViT-B/16's work).
+    /// The other tokens' rows keep the previous block's output.
+    ClassToken,
+}
+
 /// Runs `blocks` over `h` in place: `n` sequences of `t` tokens each, of the
 /// blocks' width (the shared block of every ViT, CLIP's and the video PVRs').
 pub(crate) fn run_blocks(
@@ -203,6 +223,7 @@ pub(crate) fn run_blocks(
     t: usize,
     heads: usize,
     act: Activation,
+    last: LastBlock,
 ) {
     let Some(first) = blocks.first() else {
         return;
@@ -214,7 +235,11 @@ pub(crate) fn run_blocks(
     let mut attn = vec![0f32; m * d];
     let mut projected = vec![0f32; m * d];
     let mut hidden = vec![0f32; MLP_ROWS.min(m) * mlp];
-    for block in blocks {
+    for (index, block) in blocks.iter().enumerate() {
+        if last == LastBlock::ClassToken && index + 1 == blocks.len() {
+            class_token_block(block, h, n, t, heads, act, &mut normed, &mut qkv);
+            return;
+        }
         layer_norm(h, d, &block.norm1, &mut normed);
         matmul_bias(&normed, m, &block.qkv, &mut qkv);
         attention(&qkv, n, t, d, heads, &mut attn);
@@ -241,6 +266,96 @@ pub(crate) fn run_blocks(
         }
         residual(h, &projected, d, block.ls2.as_deref());
     }
+}
+
+/// One block for the class tokens alone (`LastBlock::ClassToken`): the keys
+/// and values of every token, then attention, projection and MLP of token 0
+/// of each sequence, written back into its row of `h`.
+#[allow(clippy::too_many_arguments)]
+fn class_token_block(
+    block: &FastBlock,
+    h: &mut [f32],
+    n: usize,
+    t: usize,
+    heads: usize,
+    act: Activation,
+    normed: &mut [f32],
+    qkv: &mut [f32],
+) {
+    let (d, m) = (block.qkv.inp, n * t);
+    layer_norm(h, d, &block.norm1, normed);
+    matmul_bias(normed, m, &block.qkv, qkv);
+    let mut attended = vec![0f32; n * d];
+    class_token_attention(qkv, n, t, d, heads, &mut attended);
+    let mut tokens: Vec<f32> = h.chunks(t * d).flat_map(|s| s[..d].to_vec()).collect();
+    let mut projected = vec![0f32; n * d];
+    matmul_bias(&attended, n, &block.proj, &mut projected);
+    residual(&mut tokens, &projected, d, block.ls1.as_deref());
+    mlp_residual(block, &mut tokens, n, act);
+    for (sequence, token) in h.chunks_mut(t * d).zip(tokens.chunks(d)) {
+        sequence[..d].copy_from_slice(token);
+    }
+}
+
+/// The block's MLP branch on `rows` rows of `x`, in one piece (few rows):
+/// `x += ls2 ⊙ fc2(act(fc1(norm2(x))))`.
+pub(crate) fn mlp_residual(block: &FastBlock, x: &mut [f32], rows: usize, act: Activation) {
+    let d = block.fc1.inp;
+    let mut normed = vec![0f32; rows * d];
+    layer_norm(x, d, &block.norm2, &mut normed);
+    let mut hidden = vec![0f32; rows * block.fc1.out];
+    matmul_bias(&normed, rows, &block.fc1, &mut hidden);
+    activation(act, &mut hidden);
+    let mut out = vec![0f32; rows * d];
+    matmul_bias(&hidden, rows, &block.fc2, &mut out);
+    residual(x, &out, d, block.ls2.as_deref());
+}
+
+/// Attention of each sequence's first query over all its `t` keys; `qkv`:
+/// [N*T, 3D] → `out`: [N, D].
+pub(crate) fn class_token_attention(
+    qkv: &[f32],
+    n: usize,
+    t: usize,
+    d: usize,
+    heads: usize,
+    out: &mut [f32],
+) {
+    let hd = d / heads;
+    let scale = (hd as f32).powf(-0.5);
+    let row = 3 * d;
+    debug_assert_eq!((qkv.len(), out.len()), (n * t * row, n * d));
+    out.par_chunks_mut(hd).enumerate().for_each_init(
+        || vec![0f32; t],
+        |scores, (task, out)| {
+            let (b, head) = (task / heads, task % heads);
+            let base = b * t * row + head * hd;
+            let query = &qkv[base..base + hd];
+            let keys = qkv[base + d..].chunks(row).take(t);
+            for (score, key) in scores.iter_mut().zip(keys) {
+                *score = scale
+                    * query
+                        .iter()
+                        .zip(&key[..hd])
+                        .map(|(q, k)| q * k)
+                        .sum::<f32>();
+            }
+            let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut total = 0.0f32;
+            for score in scores.iter_mut() {
+                *score = (*score - max).exp();
+                total += *score;
+            }
+            out.fill(0.0);
+            let values = qkv[base + 2 * d..].chunks(row).take(t);
+            for (p, value) in scores.iter().zip(values) {
+                for (o, v) in out.iter_mut().zip(&value[..hd]) {
+                    *o += p * v;
+                }
+            }
+            out.iter_mut().for_each(|o| *o /= total);
+        },
+    );
 }
 
 pub(crate) fn activation(act: Activation, hidden: &mut [f32]) {
@@ -391,6 +506,81 @@ mod tests {
             }
         }
         out
+    }
+
+    fn seeded(len: usize, seed: usize) -> Vec<f32> {
+        (0..len)
+            .map(|i| (((i + 31 * seed) * 7919) % 1000) as f32 / 2000.0 - 0.25)
+            .collect()
+    }
+
+    fn dense(inp: usize, out: usize, seed: usize) -> Dense {
+        Dense {
+            weight_t: seeded(inp * out, seed),
+            bias: Some(seeded(out, seed + 1)),
+            inp,
+            out,
+        }
+    }
+
+    fn norm(d: usize, seed: usize) -> Norm {
+        Norm {
+            weight: seeded(d, seed).iter().map(|v| 1.0 + v).collect(),
+            bias: seeded(d, seed + 1),
+            eps: 1e-6,
+        }
+    }
+
+    #[test]
+    fn the_class_token_last_block_gives_the_full_blocks_class_token() {
+        let (n, t, d, heads, mlp) = (3, 37, 32, 4, 64);
+        let blocks: Vec<FastBlock> = (0..2)
+            .map(|i| FastBlock {
+                norm1: norm(d, 10 * i),
+                qkv: dense(d, 3 * d, 10 * i + 2),
+                proj: dense(d, d, 10 * i + 3),
+                ls1: (i == 1).then(|| seeded(d, 10 * i + 4)),
+                norm2: norm(d, 10 * i + 5),
+                fc1: dense(d, mlp, 10 * i + 6),
+                fc2: dense(mlp, d, 10 * i + 7),
+                ls2: None,
+            })
+            .collect();
+        let input = seeded(n * t * d, 99);
+        let mut all = input.clone();
+        run_blocks(
+            &blocks,
+            &mut all,
+            n,
+            t,
+            heads,
+            Activation::Gelu,
+            LastBlock::AllTokens,
+        );
+        let mut class = input.clone();
+        run_blocks(
+            &blocks,
+            &mut class,
+            n,
+            t,
+            heads,
+            Activation::Gelu,
+            LastBlock::ClassToken,
+        );
+        let moved: f32 = (0..d).map(|c| (all[c] - input[c]).abs()).sum();
+        assert!(
+            moved > 1e-2,
+            "the blocks changed the class token by {moved}"
+        );
+        for b in 0..n {
+            let (got, want) = (&class[b * t * d..][..d], &all[b * t * d..][..d]);
+            for (c, (got, want)) in got.iter().zip(want).enumerate() {
+                assert!(
+                    (got - want).abs() <= 1e-5 * want.abs().max(1.0),
+                    "sequence {b}, channel {c}: {got} vs {want}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use candle_core::{Device, IndexOp, Tensor};
 use serde::Serialize;
 
-use super::fast_vit;
+use super::fast_vit::{self, LastBlock};
 use super::preprocess::Preprocess;
 use super::video::{self, QkvNames, Tubelets};
 use super::vit::{self, get, Activation, LayerNorm, Linear};
@@ -224,20 +224,35 @@ struct FastLayer {
     spatial: fast_vit::FastBlock,
 }
 
+/// The fast path's buffers, kept from layer to layer (fresh ones would be
+/// zeroed and page-faulted in again for every layer: ~4% of a clip's time).
+#[derive(Default)]
+struct Scratch {
+    patches: Vec<f32>,
+    normed: Vec<f32>,
+    qkv: Vec<f32>,
+    attended: Vec<f32>,
+    projected: Vec<f32>,
+    hidden: Vec<f32>,
+}
+
 impl Timesformer {
     /// `[B, frames, 3, image, image]` → `[B, D]`.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        self.norm.forward(&self.encoded(x)?.i((.., 0))?)
+        self.norm
+            .forward(&self.encoded(x, LastBlock::ClassToken)?.i((.., 0))?)
     }
 
     /// What HF's model returns as `last_hidden_state`: every token after the final norm.
     pub fn last_hidden_state(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        self.norm.forward(&self.encoded(x)?)
+        self.norm.forward(&self.encoded(x, LastBlock::AllTokens)?)
     }
 
     /// `[B, frames, 3, image, image]` → `[B, 1 + patches·frames, D]` after the
     /// layers (before the final norm); patch tokens in (patch, frame) order.
-    fn encoded(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+    /// With `LastBlock::ClassToken` the fast path's last layer computes only
+    /// the class token (the other rows keep the layer before's output).
+    fn encoded(&self, x: &Tensor, last: LastBlock) -> candle_core::Result<Tensor> {
         let c = &self.config;
         let b = video::check_clip(x, c.frames, c.image)?;
         let (t, n, d) = (c.frames, c.patches(), c.dim);
@@ -257,8 +272,10 @@ impl Timesformer {
         let mut h = Tensor::cat(&[&cls, &tokens], 1)?;
         if let Some(fast) = &self.fast {
             let mut buffer: Vec<f32> = h.flatten_all()?.to_vec1()?;
-            for layer in fast {
-                self.fast_layer(layer, &mut buffer, b);
+            let mut scratch = Scratch::default();
+            for (index, layer) in fast.iter().enumerate() {
+                let class_only = last == LastBlock::ClassToken && index + 1 == fast.len();
+                self.fast_layer(layer, &mut buffer, b, class_only, &mut scratch);
             }
             return Tensor::from_vec(buffer, (b, 1 + n * t, d), x.device());
         }
@@ -274,33 +291,53 @@ impl Timesformer {
         self
     }
 
-    /// [`Self::layer`] on plain buffers: `h` is `[B, 1 + N·T, D]`, tokens in (patch, frame) order.
-    fn fast_layer(&self, l: &FastLayer, h: &mut [f32], b: usize) {
+    /// [`Self::layer`] on plain buffers: `h` is `[B, 1 + N·T, D]`, tokens in
+    /// (patch, frame) order. `class_only`: the class token's output alone (the
+    /// spatial attention of its copies, its MLP); the patch rows stay as they were.
+    fn fast_layer(
+        &self,
+        l: &FastLayer,
+        h: &mut [f32],
+        b: usize,
+        class_only: bool,
+        scratch: &mut Scratch,
+    ) {
         let c = &self.config;
         let (t, n, d) = (c.frames, c.patches(), c.dim);
         let tokens = 1 + n * t;
+        let Scratch {
+            patches,
+            normed,
+            qkv,
+            attended,
+            projected,
+            hidden,
+        } = scratch;
+        // Every buffer is written whole before it is read: no need to clear.
+        let sized = |buffer: &mut Vec<f32>, len: usize| buffer.resize(len, 0.0);
         // Time: the patch tokens of each clip, in (patch, frame) order, are
         // already B·N sequences of T rows.
         let rows = b * n * t;
-        let mut patches = vec![0f32; rows * d];
+        sized(patches, rows * d);
         for (clip, out) in patches.chunks_mut(n * t * d).enumerate() {
             out.copy_from_slice(&h[(clip * tokens + 1) * d..(clip + 1) * tokens * d]);
         }
-        let mut normed = vec![0f32; rows * d];
-        let mut qkv = vec![0f32; rows * 3 * d];
-        let mut attended = vec![0f32; rows * d];
-        let mut projected = vec![0f32; rows * d];
-        fast_vit::layer_norm(&patches, d, &l.temporal_norm, &mut normed);
-        fast_vit::matmul_bias(&normed, rows, &l.temporal_qkv, &mut qkv);
-        fast_vit::attention(&qkv, b * n, t, d, c.heads, &mut attended);
-        fast_vit::matmul_bias(&attended, rows, &l.temporal_proj, &mut projected);
-        fast_vit::matmul_bias(&projected, rows, &l.temporal_dense, &mut attended);
-        fast_vit::residual(&mut patches, &attended, d, None);
+        sized(normed, rows * d);
+        sized(qkv, rows * 3 * d);
+        sized(attended, rows * d);
+        sized(projected, rows * d);
+        fast_vit::layer_norm(patches, d, &l.temporal_norm, normed);
+        fast_vit::matmul_bias(normed, rows, &l.temporal_qkv, qkv);
+        fast_vit::attention(qkv, b * n, t, d, c.heads, attended);
+        fast_vit::matmul_bias(attended, rows, &l.temporal_proj, projected);
+        fast_vit::matmul_bias(projected, rows, &l.temporal_dense, attended);
+        fast_vit::residual(patches, attended, d, None);
         // Space: per frame, a copy of the class token and the frame's N patches.
         let frames = b * t;
         let seq = 1 + n;
         let srows = frames * seq;
-        let mut spatial_in = vec![0f32; srows * d];
+        let spatial_in = projected;
+        sized(spatial_in, srows * d);
         for clip in 0..b {
             for frame in 0..t {
                 let base = (clip * t + frame) * seq * d;
@@ -314,14 +351,39 @@ impl Timesformer {
             }
         }
         let s = &l.spatial;
-        let mut normed = vec![0f32; srows * d];
-        let mut qkv = vec![0f32; srows * 3 * d];
-        let mut attended = vec![0f32; srows * d];
-        let mut spatial = vec![0f32; srows * d];
-        fast_vit::layer_norm(&spatial_in, d, &s.norm1, &mut normed);
-        fast_vit::matmul_bias(&normed, srows, &s.qkv, &mut qkv);
-        fast_vit::attention(&qkv, frames, seq, d, c.heads, &mut attended);
-        fast_vit::matmul_bias(&attended, srows, &s.proj, &mut spatial);
+        sized(normed, srows * d);
+        sized(qkv, srows * 3 * d);
+        fast_vit::layer_norm(spatial_in, d, &s.norm1, normed);
+        fast_vit::matmul_bias(normed, srows, &s.qkv, qkv);
+        if class_only {
+            // The class token's copies, one per frame: attention, projection,
+            // their mean onto the class token, then its MLP.
+            sized(attended, frames * d);
+            fast_vit::class_token_attention(qkv, frames, seq, d, c.heads, attended);
+            let spatial = &mut spatial_in[..frames * d];
+            fast_vit::matmul_bias(attended, frames, &s.proj, spatial);
+            let mut cls: Vec<f32> = h
+                .chunks(tokens * d)
+                .flat_map(|clip| clip[..d].to_vec())
+                .collect();
+            for (clip, cls) in cls.chunks_mut(d).enumerate() {
+                for out in spatial[clip * t * d..(clip + 1) * t * d].chunks(d) {
+                    cls.iter_mut()
+                        .zip(out)
+                        .for_each(|(c, o)| *c += o / t as f32);
+                }
+            }
+            fast_vit::mlp_residual(s, &mut cls, b, Activation::Gelu);
+            for (clip, cls) in h.chunks_mut(tokens * d).zip(cls.chunks(d)) {
+                clip[..d].copy_from_slice(cls);
+            }
+            return;
+        }
+        sized(attended, srows * d);
+        fast_vit::attention(qkv, frames, seq, d, c.heads, attended);
+        let spatial = qkv;
+        spatial.truncate(srows * d);
+        fast_vit::matmul_bias(attended, srows, &s.proj, spatial);
         // Back to (patch, frame) order; the class token gains the mean of its copies' outputs.
         for clip in 0..b {
             let cls = &mut h[clip * tokens * d..(clip * tokens + 1) * d];
@@ -344,14 +406,14 @@ impl Timesformer {
         }
         // The MLP.
         let all = b * tokens;
-        let mut normed = vec![0f32; all * d];
-        let mut hidden = vec![0f32; all * s.fc1.out];
-        let mut out = vec![0f32; all * d];
-        fast_vit::layer_norm(h, d, &s.norm2, &mut normed);
-        fast_vit::matmul_bias(&normed, all, &s.fc1, &mut hidden);
-        fast_vit::activation(Activation::Gelu, &mut hidden);
-        fast_vit::matmul_bias(&hidden, all, &s.fc2, &mut out);
-        fast_vit::residual(h, &out, d, None);
+        sized(normed, all * d);
+        sized(hidden, all * s.fc1.out);
+        sized(attended, all * d);
+        fast_vit::layer_norm(h, d, &s.norm2, normed);
+        fast_vit::matmul_bias(normed, all, &s.fc1, hidden);
+        fast_vit::activation(Activation::Gelu, hidden);
+        fast_vit::matmul_bias(hidden, all, &s.fc2, attended);
+        fast_vit::residual(h, attended, d, None);
     }
 
     fn layer(&self, l: &Layer, h: &Tensor, b: usize) -> candle_core::Result<Tensor> {

@@ -7,9 +7,9 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, IndexOp, Tensor};
 
-use super::fast_vit::{run_blocks as run_fast, FastBlock};
+use super::fast_vit::{run_blocks as run_fast, FastBlock, LastBlock};
 use super::preprocess::Preprocess;
 use super::vit::{get, Activation, Block, LayerNorm, Linear};
 use super::{model_error, Encoder, Family, RgbImage};
@@ -414,6 +414,16 @@ impl Layers {
 
     /// `[B, L, D]` tokens through every layer.
     pub fn forward(&self, x: Tensor) -> candle_core::Result<Tensor> {
+        self.run(x, LastBlock::AllTokens)
+    }
+
+    /// `[B, L, D]` tokens through every layer → `[B, D]`: the first (class)
+    /// token only, which the fast path's last block computes alone.
+    pub fn class_tokens(&self, x: Tensor) -> candle_core::Result<Tensor> {
+        self.run(x, LastBlock::ClassToken)?.i((.., 0))
+    }
+
+    fn run(&self, x: Tensor, last: LastBlock) -> candle_core::Result<Tensor> {
         let Some(fast) = &self.fast else {
             let mut x = x;
             for block in &self.blocks {
@@ -423,7 +433,7 @@ impl Layers {
         };
         let (b, l, d) = x.dims3()?;
         let mut h: Vec<f32> = x.flatten_all()?.to_vec1()?;
-        run_fast(fast, &mut h, b, l, self.heads, self.act);
+        run_fast(fast, &mut h, b, l, self.heads, self.act, last);
         Tensor::from_vec(h, (b, l, d), x.device())
     }
 }

@@ -160,17 +160,18 @@ impl Vivit {
 
     /// `[B, frames, 3, image, image]` → `[B, D]`.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        self.norm.forward(&self.encoded(x)?.i((.., 0))?)
+        self.norm
+            .forward(&self.layers.class_tokens(self.embedded(x)?)?)
     }
 
     /// What HF's model returns as `last_hidden_state`: every token after the final norm.
     pub fn last_hidden_state(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        self.norm.forward(&self.encoded(x)?)
+        self.norm.forward(&self.layers.forward(self.embedded(x)?)?)
     }
 
-    /// `[B, frames, 3, image, image]` → `[B, 1 + tokens, D]` after the layers
-    /// (before the final norm).
-    fn encoded(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+    /// `[B, frames, 3, image, image]` → `[B, 1 + tokens, D]`: the class token
+    /// and the tubelets, with their positions, before the layers.
+    fn embedded(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let c = &self.config;
         let b = video::check_clip(x, c.frames, c.image)?;
         let tokens = self.embed.forward(x)?.broadcast_add(&self.pos)?;
@@ -178,7 +179,6 @@ impl Vivit {
             .cls_pos
             .reshape((1, 1, c.dim))?
             .broadcast_as((b, 1, c.dim))?;
-        let h = Tensor::cat(&[&cls, &tokens], 1)?;
-        self.layers.forward(h)
+        Tensor::cat(&[&cls, &tokens], 1)
     }
 }
