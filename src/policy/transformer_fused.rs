@@ -408,6 +408,16 @@ fn gelu_derivative(x: f32, cdf: f32) -> f32 {
     cdf + x * vecmath::exp(-0.5 * x * x) * INV_SQRT_2PI
 }
 
+/// A residual branch's output gradient: the sum's gradient `upstream` times
+/// the branch's dropout keep-scales, if any.
+fn branch_gradient(d_branch: &mut Vec<f32>, upstream: &[f32], keep: Option<&[f32]>) {
+    d_branch.clear();
+    match keep {
+        Some(keep) => d_branch.extend(upstream.iter().zip(keep).map(|(g, k)| g * k)),
+        None => d_branch.extend_from_slice(upstream),
+    }
+}
+
 /// Sums the rows of `m` (`rows × width`) onto `out`, in row order.
 fn add_column_sums(m: &[f32], out: &mut [f32]) {
     simd(
@@ -961,13 +971,7 @@ fn backward(
     );
 
     // The block's MLP: h2 = h1 + m2 ⊙ (linear2(gelu(linear1(norm2(h1))))).
-    b.d_branch.clear();
-    b.d_branch.extend(
-        b.d_h2
-            .iter()
-            .enumerate()
-            .map(|(i, g)| g * dropout.map_or(1.0, |m| m.mlp[i])),
-    );
+    branch_gradient(&mut b.d_branch, &b.d_h2, dropout.map(|m| m.mlp));
     linear_parameter_gradients(
         rows,
         hidden,
@@ -1033,13 +1037,7 @@ fn backward(
     );
 
     // Attention: h1 = tokens + m1 ⊙ out_proj(attention(norm1(tokens))).
-    b.d_branch.clear();
-    b.d_branch.extend(
-        b.d_h1
-            .iter()
-            .enumerate()
-            .map(|(i, g)| g * dropout.map_or(1.0, |m| m.attention[i])),
-    );
+    branch_gradient(&mut b.d_branch, &b.d_h1, dropout.map(|m| m.attention));
     linear_parameter_gradients(
         rows,
         e,
