@@ -58,8 +58,10 @@ pub(crate) struct FastVit {
     pub act: Activation,
 }
 
-/// Rows per MLP chunk: big enough for efficient matmuls, small enough for the cache.
-const MLP_ROWS: usize = 512;
+/// Most rows per MLP chunk, which bounds the 4x wider hidden buffer. Measured
+/// 2026-12-17 against 512 and 2048 (equal chunks): 1024 was best or level on
+/// ViT-B/16 at batches 8 and 32 and on the video PVRs.
+const MLP_ROWS: usize = 1024;
 
 fn threads() -> Parallelism {
     match rayon::current_num_threads() {
@@ -234,7 +236,10 @@ pub(crate) fn run_blocks(
     let mut qkv = vec![0f32; m * 3 * d];
     let mut attn = vec![0f32; m * d];
     let mut projected = vec![0f32; m * d];
-    let mut hidden = vec![0f32; MLP_ROWS.min(m) * mlp];
+    // Chunks of equal size, none past MLP_ROWS: a ragged last chunk (1,568 rows
+    // in 512s left 32) runs its matmuls at a fraction of the rate.
+    let chunk = m.div_ceil(m.div_ceil(MLP_ROWS).max(1)).max(1);
+    let mut hidden = vec![0f32; chunk.min(m) * mlp];
     for (index, block) in blocks.iter().enumerate() {
         if last == LastBlock::ClassToken && index + 1 == blocks.len() {
             class_token_block(block, h, n, t, heads, act, &mut normed, &mut qkv);
@@ -247,8 +252,8 @@ pub(crate) fn run_blocks(
         residual(h, &projected, d, block.ls1.as_deref());
         layer_norm(h, d, &block.norm2, &mut normed);
         // The MLP in row chunks, so that its 4x wider hidden layer stays in cache.
-        for start in (0..m).step_by(MLP_ROWS) {
-            let rows = MLP_ROWS.min(m - start);
+        for start in (0..m).step_by(chunk) {
+            let rows = chunk.min(m - start);
             let hid = &mut hidden[..rows * mlp];
             matmul_bias(
                 &normed[start * d..(start + rows) * d],
