@@ -41,25 +41,17 @@ fn smallest_demo(out: &Path) -> PathBuf {
     file
 }
 
-/// Every run.json under `runs`, with its modification time.
+/// Every run.json under `runs`, with its modification time, sorted.
 fn finished_runs(runs: &Path) -> Vec<(PathBuf, SystemTime)> {
-    let mut found = Vec::new();
-    let mut pending = vec![runs.to_path_buf()];
-    while let Some(dir) = pending.pop() {
-        let Ok(entries) = std::fs::read_dir(&dir) else {
-            continue;
-        };
-        for entry in entries.flatten() {
-            let path = entry.path();
-            if path.is_dir() {
-                pending.push(path);
-            } else if path.file_name().is_some_and(|n| n == "run.json") {
-                found.push((path, entry.metadata().unwrap().modified().unwrap()));
-            }
-        }
-    }
-    found.sort();
-    found
+    common::files(runs)
+        .into_iter()
+        .filter(|path| path.file_name().is_some_and(|n| n == "run.json"))
+        .map(|path| {
+            let path = runs.join(path);
+            let modified = std::fs::metadata(&path).unwrap().modified().unwrap();
+            (path, modified)
+        })
+        .collect()
 }
 
 /// The progress and state columns of a `study status` row.
