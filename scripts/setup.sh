@@ -9,8 +9,9 @@ cd "$(dirname "$0")/.."
 
 log() { printf '\033[1m[setup]\033[0m %s\n' "$*" >&2; }
 
-# 1. System packages: Mesa's EGL for headless rendering, a C compiler for -sys crates.
-apt_packages=(libegl1 libegl-mesa0 libgl1 python3-venv gcc pkg-config)
+# 1. System packages: Mesa's EGL for headless rendering, a C compiler for -sys crates,
+# OpenBLAS for the encoders' large matmuls (loaded at run time; src/encoders/sgemm.rs).
+apt_packages=(libegl1 libegl-mesa0 libgl1 python3-venv gcc pkg-config libopenblas0-pthread)
 missing=()
 for package in "${apt_packages[@]}"; do
   dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q "install ok installed" || missing+=("$package")

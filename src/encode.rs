@@ -117,6 +117,11 @@ pub struct EncodeTiming {
     pub device: String,
     /// CPU threads the forward passes ran on.
     pub threads: usize,
+    /// What ran the large matmuls on the CPU (`encoders::sgemm::Backend`):
+    /// OpenBLAS's build string or `gemm crate`; empty in files written before
+    /// it was recorded.
+    #[serde(default)]
+    pub matmul: String,
     pub host: String,
 }
 
@@ -137,6 +142,11 @@ impl EncodeTiming {
             batch_windows: windows_per_pass(request.batch, pvr.window()),
             device: if request.cuda { "cuda:0" } else { "cpu" }.to_string(),
             threads: rayon::current_num_threads(),
+            matmul: if request.cuda {
+                String::new()
+            } else {
+                crate::encoders::sgemm::Backend::current().describe()
+            },
             host: crate::cache::hostname(),
         })
     }

@@ -361,6 +361,7 @@ fn table_iii_shows_each_video_pvr_with_the_inference_time_its_encode_measured() 
         batch_windows: 4,
         device: "cpu".into(),
         threads: 2,
+        matmul: "OpenBLAS 0.3.21".into(),
         host: "bench-host".into(),
     };
     pvrkit::atomic::write_json(&timing.join("timesformer-k400.json"), &measured).unwrap();
@@ -381,7 +382,7 @@ fn table_iii_shows_each_video_pvr_with_the_inference_time_its_encode_measured() 
         [
             "8",
             "1.450 s",
-            "cpu (2 threads), bench-host, 4 window(s) a pass",
+            "cpu (2 threads, OpenBLAS 0.3.21), bench-host, 4 window(s) a pass",
             "–",
             "–",
             "≈ 0.145 s",

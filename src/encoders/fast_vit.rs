@@ -11,8 +11,8 @@ use rayon::prelude::*;
 
 use gemm::Parallelism;
 
-use super::vecmath;
 use super::vit::Activation;
+use super::{sgemm, vecmath};
 
 /// `[rows, cols]` row-major.
 pub(crate) struct Dense {
@@ -63,49 +63,17 @@ pub(crate) struct FastVit {
 /// ViT-B/16 at batches 8 and 32 and on the video PVRs.
 const MLP_ROWS: usize = 1024;
 
-fn threads() -> Parallelism {
-    match rayon::current_num_threads() {
-        1 => Parallelism::None,
-        n => Parallelism::Rayon(n),
-    }
-}
-
 /// `dst[m, n] = (bias or 0) + a[m, k] · b[k, n]`, all row-major.
 pub(crate) fn matmul_bias(a: &[f32], m: usize, layer: &Dense, dst: &mut [f32]) {
     let (k, n) = (layer.inp, layer.out);
-    debug_assert_eq!(a.len(), m * k);
-    debug_assert_eq!(dst.len(), m * n);
-    let read_dst = match &layer.bias {
+    let accumulate = match &layer.bias {
         Some(b) => {
             dst.par_chunks_mut(n).for_each(|row| row.copy_from_slice(b));
             true
         }
         None => false,
     };
-    // SAFETY: the pointers and strides describe the row-major buffers checked above.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            read_dst,
-            a.as_ptr(),
-            1,
-            k as isize,
-            layer.weight_t.as_ptr(),
-            1,
-            n as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            threads(),
-        );
-    }
+    sgemm::matmul(m, n, k, a, &layer.weight_t, dst, accumulate);
 }
 
 pub(crate) fn layer_norm(x: &[f32], dim: usize, norm: &Norm, out: &mut [f32]) {

@@ -282,8 +282,12 @@ impl Report {
                             .map(|t| format!("{:.3} s", t.seconds_per_step())),
                     ),
                     or_dash(row.timing.as_ref().map(|t| {
+                        let matmul = match t.matmul.as_str() {
+                            "" => String::new(),
+                            m => format!(", {m}"),
+                        };
                         format!(
-                            "{} ({} threads), {}, {} window(s) a pass",
+                            "{} ({} threads{matmul}), {}, {} window(s) a pass",
                             t.device, t.threads, t.host, t.batch_windows
                         )
                     })),
