@@ -17,6 +17,10 @@ input; weights don't affect speed. `--threads N` pins both sides to N threads
 on each other. `--repeat R` runs the whole comparison R times and also prints
 the median ratio. Prints Markdown tables for docs/BENCHMARKS.md.
 
+pvrkit's large matmuls run on OpenBLAS where the machine has it (its header line
+names the library); `PVRKIT_SGEMM=gemm python bench/encoders_bench.py …` times
+the gemm-crate build of the same binary against the same PyTorch.
+
 `--peak` (with vitb16 among the models) also times torch's sgemm (MKL/oneDNN) on
 ViT-B/16's four linear layers at the same batch and threads, and prints how many
 GFLOP/s each side's ViT-B/16 sustains end to end against that rate (a ViT-B/16
@@ -121,7 +125,7 @@ def main():
             theirs = torch_images_per_s(build(), args.batch, args.iters, frames)
             rows.append((name, frames, theirs, ours["images_per_s"], load))
             ratios[name].append(ours["images_per_s"] / theirs)
-        print(f"torch {torch.__version__} ({torch.get_num_threads()} threads, pvrkit {ours['rayon_threads']}), batch {args.batch}, {args.iters} timed iterations after a warm-up, run {run + 1}/{args.repeat}\n")
+        print(f"torch {torch.__version__} ({torch.get_num_threads()} threads, pvrkit {ours['rayon_threads']}, matmuls on {ours.get('matmul', '?')}), batch {args.batch}, {args.iters} timed iterations after a warm-up, run {run + 1}/{args.repeat}\n")
         # T_p: seconds per step, one image or one clip each; relative to ViT-B/16's where it ran.
         vit = next((r for r in rows if r[0] == "vitb16"), None)
         print("| model | N_f | PyTorch img or clip/s | pvrkit img or clip/s | ratio | pvrkit T_p | T_p / ViT-B/16's | 1-min load before |")
