@@ -10,7 +10,7 @@ cd "$(dirname "$0")/.."
 log() { printf '\033[1m[setup]\033[0m %s\n' "$*" >&2; }
 
 # 1. System packages: Mesa's EGL for headless rendering, a C compiler for -sys crates,
-# OpenBLAS for the encoders' large matmuls (loaded at run time; src/encoders/sgemm.rs).
+# OpenBLAS for the encoders' large matmuls (loaded at run time; src/sgemm.rs).
 apt_packages=(libegl1 libegl-mesa0 libgl1 python3-venv gcc pkg-config libopenblas0-pthread)
 missing=()
 for package in "${apt_packages[@]}"; do

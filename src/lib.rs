@@ -32,6 +32,7 @@ pub mod proto;
 pub mod python;
 pub mod record;
 pub mod report;
+pub mod sgemm;
 pub mod stats;
 pub mod study;
 pub mod suite;

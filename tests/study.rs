@@ -182,9 +182,23 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(stdout.contains("report/report.html"), "{stdout}");
 
+    // A lock that a run killed between an output's last write and its unlock left:
+    // no item takes it over (each is skipped), so the next run removes it.
+    let leftover = pvrkit::evaluation::log_files(&out.join("eval"))[0].with_extension("jsonl.lock");
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap();
+    std::fs::write(
+        &leftover,
+        format!("pid=4000000000 host={} started=0\n", host.trim()),
+    )
+    .unwrap();
+
     // Run once more: everything is up to date, nothing is trained or rolled out.
     let output = run_ok(pvrkit().args(["study", "run"]).arg(&study));
     let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !leftover.exists() && stderr.contains(&format!("note: removed {}", leftover.display())),
+        "the dead run's lock on a finished log:\n{stderr}"
+    );
     for skipped in [
         "record archive: 2 items up to date, skipped",
         "train pixels: 12 items up to date, skipped",

@@ -220,6 +220,38 @@ impl WriterLock {
     }
 }
 
+/// Removes every lock file under `root` whose holder no longer runs, and
+/// returns them with the holder each named. A writer killed after its output
+/// was complete leaves its lock behind, and nothing takes it over: a resumed
+/// study skips the finished item. Unreadable directories are passed over.
+pub fn remove_stale_under(root: &Path) -> Vec<(PathBuf, String)> {
+    let mut removed = Vec::new();
+    let mut pending = vec![root.to_path_buf()];
+    while let Some(dir) = pending.pop() {
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        for entry in entries.flatten() {
+            let Ok(kind) = entry.file_type() else {
+                continue;
+            };
+            let path = entry.path();
+            if kind.is_dir() {
+                pending.push(path);
+            } else if kind.is_file() && is_lock_name(&entry.file_name()) {
+                let Some((holder, modified)) = read_holder(&path) else {
+                    continue;
+                };
+                if is_stale(&holder, modified) && std::fs::remove_file(&path).is_ok() {
+                    removed.push((path, holder.trim().to_string()));
+                }
+            }
+        }
+    }
+    removed.sort();
+    removed
+}
+
 /// The holder of the lock file at `path`, if a running process holds it.
 pub fn live_holder(path: &Path) -> Option<String> {
     let (holder, modified) = read_holder(path)?;
@@ -329,6 +361,29 @@ mod tests {
         assert!(live_holder(&dir.path().join(LOCK_FILE)).is_none());
         WriterLock::acquire(dir.path()).expect("a zombie's lock is taken over");
         child.wait().unwrap();
+    }
+
+    #[test]
+    fn stale_locks_under_a_directory_are_removed_and_live_ones_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let deep = dir.path().join("eval/logs/pixels/task");
+        std::fs::create_dir_all(&deep).unwrap();
+        let dead = deep.join("seed0.jsonl.lock");
+        std::fs::write(
+            &dead,
+            format!("pid=4000000000 host={} started=0\n", hostname()),
+        )
+        .unwrap();
+        let content = deep.join("seed0.jsonl");
+        std::fs::write(&content, "{}\n").unwrap();
+        let live = WriterLock::acquire(dir.path()).unwrap();
+        let removed = remove_stale_under(dir.path());
+        assert_eq!(removed.len(), 1, "{removed:?}");
+        assert_eq!(removed[0].0, dead);
+        assert!(removed[0].1.starts_with("pid=4000000000"), "{removed:?}");
+        assert!(!dead.exists() && content.exists());
+        assert!(dir.path().join(LOCK_FILE).exists(), "the live lock is kept");
+        drop(live);
     }
 
     #[test]

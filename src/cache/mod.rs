@@ -30,7 +30,7 @@ use rayon::prelude::*;
 
 pub use crate::digest::file_sha256;
 pub use key::{store_dir, CacheKey, Rendering};
-pub use lock::{is_lock_name, live_holder, WriterLock, LOCK_FILE};
+pub use lock::{is_lock_name, live_holder, remove_stale_under, WriterLock, LOCK_FILE};
 pub use table::{schema, EpisodeRows, ACTION_DIM, PROPRIO_DIM};
 
 use crate::atomic::write_atomically;

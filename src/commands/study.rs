@@ -13,7 +13,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use pvrkit::cache::{live_holder, WriterLock};
+use pvrkit::cache::{live_holder, remove_stale_under, WriterLock};
 use pvrkit::evaluate::EvaluateRequest;
 use pvrkit::executor::{ExecutorKind, Observer, Ray, Runner};
 use pvrkit::study::{Stage, Study, StudyRecord, Work, WorkItem, LOCK_FILE, STAGE_FILE};
@@ -101,6 +101,16 @@ fn run_study(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
     pvrkit::atomic::create_dir_all(&out)?;
     let _lock = WriterLock::acquire_file(out.join(LOCK_FILE))?;
     let located = study.locate(true)?;
+    // Locks a killed run left on outputs it had finished: no item takes them
+    // over, since the resumed study skips those items.
+    for root in std::iter::once(&out).chain(located.caches.values()) {
+        for (path, holder) in remove_stale_under(root) {
+            eprintln!(
+                "note: removed {}, left by a process that no longer runs ({holder})",
+                path.display()
+            );
+        }
+    }
     super::write_json(
         &out.join(pvrkit::study::STUDY_FILE),
         &StudyRecord::new(&study, &located),

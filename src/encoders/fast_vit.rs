@@ -11,8 +11,9 @@ use rayon::prelude::*;
 
 use gemm::Parallelism;
 
+use super::vecmath;
 use super::vit::Activation;
-use super::{sgemm, vecmath};
+use crate::sgemm;
 
 /// `[rows, cols]` row-major.
 pub(crate) struct Dense {
@@ -73,7 +74,8 @@ pub(crate) fn matmul_bias(a: &[f32], m: usize, layer: &Dense, dst: &mut [f32]) {
         }
         None => false,
     };
-    sgemm::matmul(m, n, k, a, &layer.weight_t, dst, accumulate);
+    let backend = sgemm::Backend::current();
+    sgemm::matmul(backend, m, n, k, a, &layer.weight_t, dst, accumulate);
 }
 
 pub(crate) fn layer_norm(x: &[f32], dim: usize, norm: &Norm, out: &mut [f32]) {

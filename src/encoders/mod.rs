@@ -16,7 +16,6 @@ pub mod pixels;
 pub mod preprocess;
 pub mod registry;
 pub mod resnet;
-pub mod sgemm;
 pub mod timesformer;
 pub(crate) mod vecmath;
 pub mod video;

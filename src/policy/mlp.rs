@@ -36,6 +36,7 @@ use super::engine::Batch;
 use super::weights_file::{self, WeightsFile};
 use super::{Learner, Policy, PolicyKind};
 use crate::cache::ACTION_DIM;
+use crate::sgemm::gemm_crate;
 use crate::{Error, Result};
 
 /// PyTorch's `nn.LayerNorm` default.
@@ -332,61 +333,6 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
     (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
 }
 
-/// `dst[m×n] (+)= op(a)[m×k] · op(b)[k×n]`, every buffer row-major; `a_t`
-/// means `a` is stored `k×m` (use its transpose), `b_t` that `b` is `n×k`.
-#[allow(clippy::too_many_arguments)]
-pub(super) fn matmul(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    accumulate: bool,
-    a: &[f32],
-    a_t: bool,
-    b: &[f32],
-    b_t: bool,
-    parallelism: Parallelism,
-) {
-    assert!(
-        dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n,
-        "matmul buffer sizes"
-    );
-    let (a_rs, a_cs) = if a_t {
-        (1, m as isize)
-    } else {
-        (k as isize, 1)
-    };
-    let (b_rs, b_cs) = if b_t {
-        (1, k as isize)
-    } else {
-        (n as isize, 1)
-    };
-    // SAFETY: the strides describe row-major buffers whose lengths were checked above.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            a.as_ptr(),
-            a_cs,
-            a_rs,
-            b.as_ptr(),
-            b_cs,
-            b_rs,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-    }
-}
-
 /// What the forward pass keeps for the backward pass.
 #[derive(Debug, Default)]
 struct Activations {
@@ -454,7 +400,7 @@ fn forward(
             &acts.layers[l - 1]
         };
         let weight = &params[slot.weight..slot.bias];
-        matmul(
+        gemm_crate(
             rows,
             slot.outputs,
             slot.inputs,
@@ -655,7 +601,7 @@ impl Trainer {
             let weight = &params[slot.weight..slot.bias];
             if l > 0 {
                 let input = &acts.layers[l - 1];
-                matmul(
+                gemm_crate(
                     slot.outputs,
                     slot.inputs,
                     rows,
@@ -669,7 +615,7 @@ impl Trainer {
                 );
                 // The previous layer's delta: (δ · W) ⊙ relu'(its output).
                 scratch.resize(rows * slot.inputs, 0.0);
-                matmul(
+                gemm_crate(
                     rows,
                     slot.inputs,
                     slot.outputs,
@@ -693,7 +639,7 @@ impl Trainer {
                 std::mem::swap(delta, scratch);
             } else {
                 // G = δᵀ x̂ in dW₁'s place; dW₁, dγ and dβ follow from it.
-                matmul(
+                gemm_crate(
                     slot.outputs,
                     slot.inputs,
                     rows,

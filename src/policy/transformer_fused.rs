@@ -16,9 +16,10 @@ use std::ops::Range;
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use super::mlp::{lane_sum, matmul, simd, Adam, LAYER_NORM_EPS};
+use super::mlp::{lane_sum, simd, Adam, LAYER_NORM_EPS};
 use super::transformer::TransformerConfig;
 use crate::encoders::vecmath;
+use crate::sgemm::gemm_crate;
 
 /// Where each parameter lies in the flat buffer (the order of
 /// `TransformerConfig::parameter_shapes`).
@@ -273,7 +274,7 @@ fn linear(
     for row in y.chunks_exact_mut(outputs) {
         row.copy_from_slice(b);
     }
-    matmul(
+    gemm_crate(
         rows,
         outputs,
         inputs,
@@ -485,7 +486,7 @@ pub fn forward(
             *o = b + pos;
         }
     }
-    matmul(
+    gemm_crate(
         rows,
         e,
         d,
@@ -708,7 +709,7 @@ fn linear_parameter_gradients(
     db: &mut [f32],
     threads: usize,
 ) {
-    matmul(
+    gemm_crate(
         outputs,
         inputs,
         rows,
@@ -734,7 +735,7 @@ fn linear_input_gradient(
     threads: usize,
 ) {
     dx.resize(rows * inputs, 0.0);
-    matmul(
+    gemm_crate(
         rows,
         inputs,
         outputs,
@@ -1159,7 +1160,7 @@ fn backward(
     let d_bias = g_embed_bias;
     add_column_sums(&b.d_tokens, d_bias);
     b.d_folded_weight.resize(e * d, 0.0);
-    matmul(
+    gemm_crate(
         e,
         d,
         rows,

@@ -1,4 +1,4 @@
-//! The encoders' large f32 matmuls (every ViT-family layer), on OpenBLAS where
+//! f32 matmuls. The encoders' large ones (every ViT-family layer) run on OpenBLAS where
 //! the machine has it, else on the gemm crate.
 //!
 //! Why two: on an AMD EPYC (Zen 3, AVX2) Debian's OpenBLAS 0.3.21 ran ViT-B/16's
@@ -7,6 +7,9 @@
 //! (docs/BENCHMARKS.md). OpenBLAS is loaded at run time (`libopenblas.so.0`,
 //! Debian's `libopenblas0-pthread`), so building pvrkit needs no BLAS and a
 //! machine without one runs the gemm crate.
+//!
+//! The policies' learners call `gemm_crate` directly (their shards and seeds
+//! run one core each, with their own transposes).
 //!
 //! `PVRKIT_SGEMM` picks: `auto` (the default: OpenBLAS if it loads), `openblas`
 //! (warns once if it does not load) or `gemm`. Features differ between the two
@@ -73,21 +76,10 @@ impl Backend {
 static CURRENT: OnceLock<Backend> = OnceLock::new();
 
 /// `c[m, n] = (c if accumulate, else 0) + a[m, k] · b[k, n]`, all row-major and
-/// contiguous, on all of rayon's threads.
-pub(crate) fn matmul(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[f32],
-    b: &[f32],
-    c: &mut [f32],
-    accumulate: bool,
-) {
-    matmul_on(Backend::current(), m, n, k, a, b, c, accumulate)
-}
-
+/// contiguous, on all of rayon's threads, on `backend` (`Backend::current()`
+/// but in tests).
 #[allow(clippy::too_many_arguments)]
-fn matmul_on(
+pub(crate) fn matmul(
     backend: Backend,
     m: usize,
     n: usize,
@@ -121,22 +113,54 @@ fn matmul_on(
         1 => Parallelism::None,
         t => Parallelism::Rayon(t),
     };
-    // SAFETY: the pointers and strides describe the row-major buffers checked above.
+    gemm_crate(m, n, k, c, accumulate, a, false, b, false, parallelism);
+}
+
+/// `dst[m×n] (+)= op(a)[m×k] · op(b)[k×n]` on the gemm crate, every buffer row-major; `a_t`
+/// means `a` is stored `k×m` (use its transpose), `b_t` that `b` is `n×k`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_crate(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    accumulate: bool,
+    a: &[f32],
+    a_t: bool,
+    b: &[f32],
+    b_t: bool,
+    parallelism: Parallelism,
+) {
+    assert!(
+        dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n,
+        "matmul buffer sizes"
+    );
+    let (a_rs, a_cs) = if a_t {
+        (1, m as isize)
+    } else {
+        (k as isize, 1)
+    };
+    let (b_rs, b_cs) = if b_t {
+        (1, k as isize)
+    } else {
+        (n as isize, 1)
+    };
+    // SAFETY: the strides describe row-major buffers whose lengths were checked above.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            c.as_mut_ptr(),
+            dst.as_mut_ptr(),
             1,
             n as isize,
             accumulate,
             a.as_ptr(),
-            1,
-            k as isize,
+            a_cs,
+            a_rs,
             b.as_ptr(),
-            1,
-            n as isize,
+            b_cs,
+            b_rs,
             1.0,
             1.0,
             false,
@@ -325,7 +349,7 @@ mod tests {
                     } else {
                         vec![f32::NAN; m * n]
                     };
-                    matmul_on(backend, m, n, k, &a, &b, &mut c, accumulate);
+                    matmul(backend, m, n, k, &a, &b, &mut c, accumulate);
                     for (ij, (got, want)) in c.iter().zip(exact(accumulate)).enumerate() {
                         assert!(
                             (f64::from(*got) - want).abs() <= 1e-4 * want.abs().max(1.0),
