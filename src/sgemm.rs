@@ -93,20 +93,22 @@ pub(crate) fn matmul(
         a.len() == m * k && b.len() == k * n && c.len() == m * n,
         "matmul shapes"
     );
+    if m == 0 || n == 0 {
+        return;
+    }
     let threads = rayon::current_num_threads();
-    if backend == Backend::OpenBlas {
+    // Checked before any call: a fallback after some chunks ran would add them twice.
+    let fits = [m, n, k].into_iter().all(|d| c_int::try_from(d).is_ok());
+    if backend == Backend::OpenBlas && fits {
         if let Ok(blas) = OpenBlas::get() {
             // Rows split over rayon's threads, each a single-threaded call: OpenBLAS's
             // own thread pool spins between calls and took the cores from the
             // attention and LayerNorms that run on rayon's in between.
             let rows = m.div_ceil(threads).max(1);
-            let done = c
-                .par_chunks_mut(rows * n)
+            c.par_chunks_mut(rows * n)
                 .zip(a.par_chunks(rows * k))
-                .all(|(c, a)| blas.run(c.len() / n, n, k, a, b, c, accumulate));
-            if done {
-                return;
-            }
+                .for_each(|(c, a)| blas.run(n, k, a, b, c, accumulate));
+            return;
         }
     }
     let parallelism = match threads {
@@ -190,7 +192,7 @@ type CblasSgemm = unsafe extern "C" fn(
 const CBLAS_ROW_MAJOR: c_int = 101;
 const CBLAS_NO_TRANS: c_int = 111;
 
-/// The loaded library: its `cblas_sgemm` and thread-count setter.
+/// The loaded library: its `cblas_sgemm` and build string.
 struct OpenBlas {
     sgemm: CblasSgemm,
     config: String,
@@ -248,32 +250,16 @@ impl OpenBlas {
                 }
                 Err(_) => "OpenBLAS".to_string(),
             };
-            // Every call runs on its caller's thread (see `matmul_on`).
+            // Every call runs on its caller's thread (see `matmul`).
             set_num_threads(1);
             Ok(OpenBlas { sgemm, config })
         }
     }
 
-    /// Runs the product on the calling thread; false where a dimension is past
-    /// OpenBLAS's 32-bit ints.
-    #[allow(clippy::too_many_arguments)]
-    fn run(
-        &self,
-        m: usize,
-        n: usize,
-        k: usize,
-        a: &[f32],
-        b: &[f32],
-        c: &mut [f32],
-        accumulate: bool,
-    ) -> bool {
-        let (Ok(mi), Ok(ni), Ok(ki)) = (c_int::try_from(m), c_int::try_from(n), c_int::try_from(k))
-        else {
-            return false;
-        };
-        if m == 0 || n == 0 {
-            return true;
-        }
+    /// `c = (c if accumulate) + a · b` on the calling thread, for the `c.len() / n`
+    /// rows of `a` and `c`; the caller checked that every dimension fits a C int.
+    fn run(&self, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32], accumulate: bool) {
+        let (m, n, k) = ((c.len() / n) as c_int, n as c_int, k as c_int);
         // SAFETY: the buffers hold the row-major [m, k], [k, n] and [m, n] the caller
         // checked; the leading dimensions are their row lengths (OpenBLAS wants them
         // ≥ 1 even where k = 0). A threaded OpenBLAS build takes calls from several
@@ -283,20 +269,19 @@ impl OpenBlas {
                 CBLAS_ROW_MAJOR,
                 CBLAS_NO_TRANS,
                 CBLAS_NO_TRANS,
-                mi,
-                ni,
-                ki,
+                m,
+                n,
+                k,
                 1.0,
                 a.as_ptr(),
-                ki.max(1),
+                k.max(1),
                 b.as_ptr(),
-                ni,
+                n,
                 if accumulate { 1.0 } else { 0.0 },
                 c.as_mut_ptr(),
-                ni,
+                n,
             );
         }
-        true
     }
 }
 
