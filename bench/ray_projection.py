@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""The paper's grid (studies/paper.toml) projected from pvrkit's measured per-item costs
-(docs/BENCHMARKS.md) onto N nodes of C cores under the Ray executor.
+"""The paper's grid (studies/paper.toml and studies/video.toml) projected from pvrkit's
+measured per-item costs (docs/BENCHMARKS.md) onto N nodes of C cores under the Ray executor.
 
     python3 bench/ray_projection.py              # the table of docs/BENCHMARKS.md and the README
     python3 bench/ray_projection.py --frames 150 # another mean episode length
@@ -15,13 +15,19 @@ from __future__ import annotations
 
 import argparse
 
-# The grid: 10 tasks x (25 train + 25 test) episodes; 17 PVRs x 10 tasks x 3 augmentations x
+# The grid: 10 tasks x (25 train + 25 test) episodes; per PVR 10 tasks x its augmentations x
 # 5 seeds MLP policies of 80 000 steps; 50 evaluation episodes each.
-TASKS, EPISODES_PER_TASK, SEEDS, AUGMENTATIONS = 10, 50, 5, 3
+TASKS, EPISODES_PER_TASK, SEEDS = 10, 50, 5
 TRAIN_STEPS, EVAL_EPISODES = 80_000, 50
-# studies/paper.toml's PVRs by encoder cost class: the ResNet-50s (incl. R3M, VIP, VFS), the
-# ViT-B/16s (incl. CLIP and DINOv2's B/14), and Table III's three video PVRs.
-PVRS = {"resnet50": 7, "vit_b": 7, "timesformer": 1, "videomae": 1, "vivit": 1}
+# The PVRs by encoder cost class, (count, augmentations): studies/paper.toml's Table I PVRs,
+# the ResNet-50s (incl. R3M, VIP, VFS) and the ViT-B/16s (incl. CLIP and DINOv2's B/14), with
+# none / FLARE / TE; studies/video.toml's three video PVRs with none and TE (its ViT-B/16 is
+# the main study's cache, and trains nothing).
+STUDIES = {
+    "studies/paper.toml": {"resnet50": (7, 3), "vit_b": (7, 3)},
+    "studies/video.toml": {"timesformer": (1, 2), "videomae": (1, 2), "vivit": (1, 2)},
+}
+PVRS = {kind: shape for study in STUDIES.values() for kind, shape in study.items()}
 # Features per second per core at 224x224 (BENCHMARKS "Encoders": 2 threads, halved): images
 # for the image PVRs, clips (one per step: its N_f-frame buffer) for the video PVRs.
 IMAGES_PER_CORE_S = {
@@ -38,25 +44,19 @@ TRAIN_MS_PER_STEP = 5.43
 EVAL_STEP_OVERHEAD_MS = 12.4 + 0.83 + 0.9
 
 
-def cpu_hours(frames: float) -> dict[str, float]:
-    policies_per_pvr = TASKS * AUGMENTATIONS * SEEDS
-    encode = sum(count * TASKS * EPISODES_PER_TASK * frames / IMAGES_PER_CORE_S[kind] for kind, count in PVRS.items())
-    train = sum(PVRS.values()) * policies_per_pvr * TRAIN_STEPS * TRAIN_MS_PER_STEP / 1000
+def cpu_hours(frames: float, pvrs: dict[str, tuple[int, int]] = PVRS) -> dict[str, float]:
+    encode = sum(count * TASKS * EPISODES_PER_TASK * frames / IMAGES_PER_CORE_S[kind] for kind, (count, _) in pvrs.items())
+    policies = sum(count * TASKS * augmentations * SEEDS for count, augmentations in pvrs.values())
+    train = policies * TRAIN_STEPS * TRAIN_MS_PER_STEP / 1000
     evaluate = sum(
-        count * policies_per_pvr * EVAL_EPISODES * frames * (EVAL_STEP_OVERHEAD_MS / 1000 + 1 / IMAGES_PER_CORE_S[kind])
-        for kind, count in PVRS.items()
+        count * TASKS * augmentations * SEEDS * EVAL_EPISODES * frames * (EVAL_STEP_OVERHEAD_MS / 1000 + 1 / IMAGES_PER_CORE_S[kind])
+        for kind, (count, augmentations) in pvrs.items()
     )
     return {"encode": encode / 3600, "train": train / 3600, "evaluate": evaluate / 3600}
 
 
-def cpu_hours_of(frames: float, kind: str) -> float:
-    """The CPU-hours of one cost class's encode and evaluation (its training is the others')."""
-    count = PVRS[kind]
-    encode = count * TASKS * EPISODES_PER_TASK * frames / IMAGES_PER_CORE_S[kind]
-    evaluate = count * TASKS * AUGMENTATIONS * SEEDS * EVAL_EPISODES * frames * (
-        EVAL_STEP_OVERHEAD_MS / 1000 + 1 / IMAGES_PER_CORE_S[kind]
-    )
-    return (encode + evaluate) / 3600
+def policies_of(pvrs: dict[str, tuple[int, int]]) -> int:
+    return sum(count * TASKS * augmentations * SEEDS for count, augmentations in pvrs.values())
 
 
 def longest_chain_hours(frames: float, kind: str = "vivit") -> float:
@@ -75,16 +75,15 @@ def main() -> None:
     hours = cpu_hours(args.frames)
     total = sum(hours.values())
     chain = longest_chain_hours(args.frames)
-    policies = sum(PVRS.values()) * TASKS * AUGMENTATIONS * SEEDS
-    print(f"paper grid: {policies} policies, {args.frames:.0f} frames per episode on average\n")
-    print("| stage | CPU-hours |")
-    print("|---|---:|")
+    print(f"paper grid: {policies_of(PVRS)} policies, {args.frames:.0f} frames per episode on average\n")
+    print("| stage | " + " | ".join(STUDIES) + " | all |")
+    print("|---|" + "---:|" * (len(STUDIES) + 1))
+    per_study = {study: cpu_hours(args.frames, pvrs) for study, pvrs in STUDIES.items()}
+    print("| policies | " + " | ".join(f"{policies_of(p):,}" for p in STUDIES.values()) + f" | {policies_of(PVRS):,} |")
     for stage, value in hours.items():
-        print(f"| {stage} | {value:,.0f} |")
-    print(f"| **total** | **{total:,.0f}** |\n")
-    print(f"longest chain (ViViT's encode, one policy's training and evaluation): {chain:.1f} h")
-    video = sum(cpu_hours_of(args.frames, kind) for kind in ("timesformer", "videomae", "vivit"))
-    print(f"of the total, the three video PVRs: {video:,.0f} CPU-hours\n")
+        print(f"| {stage} | " + " | ".join(f"{h[stage]:,.0f}" for h in per_study.values()) + f" | {value:,.0f} |")
+    print("| **total** | " + " | ".join(f"**{sum(h.values()):,.0f}**" for h in per_study.values()) + f" | **{total:,.0f}** |\n")
+    print(f"longest chain (ViViT's encode, one policy's training and evaluation): {chain:.1f} h\n")
     print("| nodes x cores | wall hours (CPU-hours / cores, at least the longest chain) |")
     print("|---|---:|")
     for nodes, cores in [(1, 2), (1, 32), (4, 32), (8, 64), (32, 64)]:

@@ -34,7 +34,7 @@ pub const RENDER: &str = "default";
 /// The simulator suite of an archive whose metadata names none (every
 /// archive before suites existed): MetaWorld.
 pub const SUITE: &str = "metaworld";
-/// The Fetch suite's three tasks of the paper's Fig. 6 (gymnasium-robotics).
+/// The Fetch suite's three tasks of the paper's Fig. 7 (gymnasium-robotics).
 pub const FETCH_TASKS: [&str; 3] = ["push", "pick-and-place", "reach"];
 /// The Fetch suite's camera: a fixed free camera that sees arm, table, block
 /// and goals (python/collect/pvrkit_collect/suites/fetch.py).

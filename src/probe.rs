@@ -211,6 +211,7 @@ pub fn progression_probe(
             sampling: Sampling::Uniform,
             log_every: (config.steps / 50).max(1),
             transformer: None,
+            norm_width: None,
         })
         .collect();
     let trained = train_many(&data, &configs, observer)?;

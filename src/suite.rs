@@ -1,6 +1,6 @@
 //! The simulator suites an archive can be recorded in: MetaWorld (the paper's
 //! main experiments) and the OpenAI Robotics Fetch tasks of gymnasium-robotics
-//! (its Fig. 6). Both write the same archive format; an episode's metadata
+//! (its Fig. 7). Both write the same archive format; an episode's metadata
 //! names its suite (`suite`, absent before suites existed: MetaWorld). The
 //! Python recorder (python/collect/pvrkit_collect/suites/) owns each suite's
 //! tasks, cameras and experts; this side owns the defaults it is handed.

@@ -1,7 +1,7 @@
 //! The Fetch suite (gymnasium-robotics) through the real binary: a tiny
 //! archive of 2 tasks × (1 train + 1 test) episodes at 64×64 recorded with `pvrkit record
 //! --suite fetch`, validated, encoded with `pixels`, trained a few steps,
-//! evaluated in closed loop for one episode, and reported with Fig. 6.
+//! evaluated in closed loop for one episode, and reported with Fig. 7.
 //! The recorder's own checks (the independent MCAP reader, the experts on
 //! fixed seeds, determinism) are tests/python/test_fetch.py.
 
@@ -13,7 +13,7 @@ use common::{pvrkit, run_ok, scratch};
 use pvrkit::archive::{Archive, EpisodeSummary};
 
 #[test]
-fn a_fetch_archive_is_encoded_trained_evaluated_and_reported_with_fig_6() {
+fn a_fetch_archive_is_encoded_trained_evaluated_and_reported_with_fig_7() {
     // A results directory as a study lays it out, for the report at the end.
     let results = scratch("fetch-results");
     let archive = results.join("archive");
@@ -94,7 +94,7 @@ fn a_fetch_archive_is_encoded_trained_evaluated_and_reported_with_fig_6() {
             .arg(&report),
     );
     let markdown = std::fs::read_to_string(report.join("report.md")).unwrap();
-    assert!(markdown.contains("The Fetch tasks (Fig. 6)"), "{markdown}");
+    assert!(markdown.contains("The Fetch tasks (Fig. 7)"), "{markdown}");
     assert!(report.join("figures/fetch_success.png").is_file());
 }
 

@@ -11,8 +11,8 @@ fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/report/results")
 }
 
-/// The figures the fixture fills, with their pixel sizes (9 PVRs: three rows
-/// of up to four PCA panels).
+/// The figures the fixture fills, with their pixel sizes (11 caches: three
+/// rows of up to four PCA panels).
 const FIGURES: [(&str, u32, u32); 4] = [
     ("success_gains.png", 1400, 520),
     ("entanglement_vs_success.png", 2 * 560, 480),
@@ -97,7 +97,7 @@ fn the_report_of_the_fixture() {
 const VIT: [&str; 3] = ["dinov2-vitb14", "mae-vitb16", "vc1-vitb16"];
 
 #[test]
-fn subgroups_are_fitted_on_their_own_points_and_fig_3_leaves_out_the_other_resnets() {
+fn subgroups_are_fitted_on_their_own_points_and_fig_4_leaves_out_the_other_resnets() {
     use pvrkit::encoders::registry::Subgroup;
     use pvrkit::report::{self, Measure};
     let built = report::build(&fixture(), &report::Options::default()).unwrap();
@@ -107,7 +107,8 @@ fn subgroups_are_fitted_on_their_own_points_and_fig_3_leaves_out_the_other_resne
         .iter()
         .find(|c| (c.x, c.y) == (x, y))
         .unwrap();
-    assert_eq!(correlation.all.n, 9);
+    // The 9 Table I PVRs and the pixels baseline; never the video PVR.
+    assert_eq!(correlation.all.n, 10);
     let groups: Vec<(Subgroup, usize)> = correlation
         .subgroups
         .iter()
@@ -154,7 +155,7 @@ fn subgroups_are_fitted_on_their_own_points_and_fig_3_leaves_out_the_other_resne
         )
     );
 
-    // Fig. 3 draws the all-PVR line and the ViT and temporal-ResNet lines; Fig. 4 all four.
+    // Fig. 4 draws the all-PVR line and the ViT and temporal-ResNet lines; Fig. 6 all four.
     let figures = built.figures();
     let lines = |file: &str| -> Vec<Vec<Option<String>>> {
         let figure = figures.iter().find(|f| f.file == file).unwrap();
@@ -188,7 +189,7 @@ fn subgroups_are_fitted_on_their_own_points_and_fig_3_leaves_out_the_other_resne
 }
 
 #[test]
-fn fig_4_left_is_the_progression_loss_against_the_entanglement_product() {
+fn fig_6_left_is_the_progression_loss_against_the_entanglement_product() {
     use pvrkit::report::{self, Measure};
     let built = report::build(&fixture(), &report::Options::default()).unwrap();
     let product = built
@@ -202,7 +203,7 @@ fn fig_4_left_is_the_progression_loss_against_the_entanglement_product() {
         assert_eq!(*x, m.short_range.unwrap() * m.long_range.unwrap());
         assert_eq!(*y, m.progression_loss.unwrap());
     }
-    assert_eq!(product.points.len(), 9);
+    assert_eq!(product.points.len(), 10);
 }
 
 #[test]
@@ -258,7 +259,7 @@ fn the_pca_episode_can_be_chosen() {
     let out = scratch("report-pca-episode");
     report(&fixture(), &out, &["--pca-episode", "drawer-open/train/1"]);
     let markdown = std::fs::read_to_string(out.join("report.md")).unwrap();
-    assert_eq!(markdown.matches("| drawer-open/train/1 |").count(), 9);
+    assert_eq!(markdown.matches("| drawer-open/train/1 |").count(), 11);
 
     let out = scratch("report-pca-missing");
     report(&fixture(), &out, &["--pca-episode", "drawer-open/test/7"]);
@@ -341,50 +342,26 @@ fn a_study_file_reports_its_out_directory() {
 #[test]
 fn table_iii_shows_each_video_pvr_with_the_inference_time_its_encode_measured() {
     let dir = scratch("report-video");
-    let results = dir.join("results");
-    common::copy_dir(&fixture(), &results);
-    // A video PVR's metrics (the numbers of another, renamed) and its encode timing.
-    let metrics = std::fs::read_to_string(results.join("metrics/mae-vitb16.json")).unwrap();
-    std::fs::write(
-        results.join("metrics/timesformer-k400.json"),
-        metrics.replace("mae-vitb16", "timesformer-k400"),
-    )
-    .unwrap();
-    let timing = results.join("timing/encode");
-    std::fs::create_dir_all(&timing).unwrap();
-    let measured = pvrkit::encode::EncodeTiming {
-        pvr: "timesformer-k400".into(),
-        steps: 200,
-        window: 8,
-        encoder_seconds: 290.0,
-        batch_frames: 32,
-        batch_windows: 4,
-        device: "cpu".into(),
-        threads: 2,
-        matmul: "OpenBLAS 0.3.21".into(),
-        host: "bench-host".into(),
-    };
-    pvrkit::atomic::write_json(&timing.join("timesformer-k400.json"), &measured).unwrap();
-    let out = dir.join("report");
-    report(&results, &out, &[]);
-    let markdown = std::fs::read_to_string(out.join("report.md")).unwrap();
-    let table = &markdown[markdown
-        .find("## Video PVRs (Table III)")
-        .unwrap_or_else(|| panic!("no Table III in\n{markdown}"))..];
-    let row: Vec<&str> = table
-        .lines()
-        .map(|line| line.split('|').map(str::trim).collect::<Vec<_>>())
-        .find(|cells| cells.get(1) == Some(&"timesformer-k400"))
-        .unwrap_or_else(|| panic!("no Table III row in\n{table}"));
-    // T_p = 290 s / 200 steps; no evaluation of it, the paper's figures beside.
+    let markdown = std::fs::read_to_string(fixture_report_markdown(&dir)).unwrap();
+    let row = table_row(&markdown, "## Video PVRs (Table III)", "timesformer-k400");
+    // T_p = 290 s / 200 steps (the fixture's timing file); its success over
+    // the two tasks with none and TE; the paper's figures beside.
+    let built = pvrkit::report::build(&fixture(), &Default::default()).unwrap();
+    let video = built
+        .video
+        .iter()
+        .find(|v| v.pvr == "timesformer-k400")
+        .unwrap();
+    let success = |a| format!("{:.4}", video.success[&a]);
+    use pvrkit::augment::Augmentation;
     assert_eq!(
         row[2..10],
         [
             "8",
             "1.450 s",
             "cpu (2 threads, OpenBLAS 0.3.21), bench-host, 4 window(s) a pass",
-            "–",
-            "–",
+            &success(Augmentation::None),
+            &success(Augmentation::Te),
             "≈ 0.145 s",
             "56.9 %",
             "62.4 %"
@@ -392,8 +369,127 @@ fn table_iii_shows_each_video_pvr_with_the_inference_time_its_encode_measured() 
         "{row:?}"
     );
     // Without a video PVR there is no Table III.
-    let plain = std::fs::read_to_string(fixture_report_markdown(&dir)).unwrap();
+    let results = dir.join("results");
+    common::copy_dir(&fixture(), &results);
+    std::fs::remove_dir_all(results.join("cache/timesformer-k400")).unwrap();
+    std::fs::remove_dir_all(results.join("runs/timesformer-k400")).unwrap();
+    std::fs::remove_dir_all(results.join("timing")).unwrap();
+    for file in ["metrics/timesformer-k400.json", "metrics/timesformer-k400+te.json", "probe/timesformer-k400.json"] {
+        std::fs::remove_file(results.join(file)).unwrap();
+    }
+    let eval = pvrkit::evaluation::read_episodes(&results.join("eval/episodes.parquet")).unwrap();
+    let kept: Vec<_> = eval.into_iter().filter(|r| r.pvr != "timesformer-k400").collect();
+    pvrkit::evaluation::write_episodes(&kept, &results.join("eval/episodes.parquet")).unwrap();
+    let out = dir.join("no-video");
+    report(&results, &out, &[]);
+    let plain = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(!plain.contains("Table III"));
+}
+
+/// The cells of the row named `first` in the first table after `heading`.
+fn table_row(markdown: &str, heading: &str, first: &str) -> Vec<String> {
+    let table = &markdown[markdown
+        .find(heading)
+        .unwrap_or_else(|| panic!("no {heading} in\n{markdown}"))..];
+    table
+        .lines()
+        .map(|line| line.split('|').map(|c| c.trim().to_string()).collect::<Vec<_>>())
+        .find(|cells| cells.get(1).map(String::as_str) == Some(first))
+        .unwrap_or_else(|| panic!("no {first} row after {heading} in\n{table}"))
+}
+
+#[test]
+fn the_main_analyses_are_over_single_frame_pvrs_and_the_headline_over_table_i() {
+    use pvrkit::augment::Augmentation;
+    let built = pvrkit::report::build(&fixture(), &Default::default()).unwrap();
+    // 9 Table I PVRs, the pixels baseline and a video PVR (none and TE only).
+    let success = built.success.as_ref().unwrap();
+    assert_eq!(success.pvrs.len(), 10);
+    assert!(success.pvrs.contains(&"pixels".to_string()));
+    assert!(!success.pvrs.contains(&"timesformer-k400".to_string()));
+    assert!(built.measures.iter().all(|m| m.pvr != "timesformer-k400"));
+    let seed_pairs = |c: &pvrkit::report::Comparison| c.result.n;
+    // The paired tests over the single-frame PVRs: 10 PVRs × 2 tasks × 3 seeds.
+    assert_eq!(seed_pairs(&built.comparisons[0]), 10 * 2 * 3);
+    // The headline over Table I's 9: 54 policies a comparison, 27 a task.
+    let headline = built.headline.as_ref().unwrap();
+    assert!(headline.table_i);
+    assert_eq!(headline.pvrs.len(), 9);
+    assert!(!headline.pvrs.contains(&"pixels".to_string()));
+    let tests: Vec<(Augmentation, Augmentation, usize)> = headline
+        .tests
+        .iter()
+        .map(|c| (c.a, c.b, c.result.n))
+        .collect();
+    assert_eq!(
+        tests,
+        [
+            (Augmentation::Te, Augmentation::None, 54),
+            (Augmentation::Te, Augmentation::Flare, 54)
+        ]
+    );
+    assert_eq!(headline.per_task.len(), 2);
+    assert!(headline.per_task.iter().all(|(_, c)| c.result.n == 27));
+    // The average is the mean of the Table I cells' IQM, by hand.
+    let cells: Vec<f64> = headline
+        .pvrs
+        .iter()
+        .flat_map(|pvr| {
+            success
+                .tasks
+                .iter()
+                .map(|task| success.cell(pvr, task, Augmentation::Te).unwrap().iqm)
+        })
+        .collect();
+    let by_hand = cells.iter().sum::<f64>() / cells.len() as f64;
+    assert_eq!(headline.average[&Augmentation::Te], (by_hand, 18));
+
+    let dir = scratch("report-coverage");
+    let markdown = std::fs::read_to_string(fixture_report_markdown(&dir)).unwrap();
+    let none = table_row(&markdown, "## Against the paper", "none");
+    assert_eq!(
+        none[2..5],
+        [
+            format!("{:.2} %", 100.0 * headline.average[&Augmentation::None].0),
+            "18".to_string(),
+            "56.11 %".to_string()
+        ]
+    );
+    let te_none = table_row(&markdown, "## Against the paper", "TE vs none");
+    assert_eq!((te_none[2].as_str(), te_none[6].as_str()), ("54", "< 1e-30"));
+    let te_flare = table_row(&markdown, "## Against the paper", "TE vs FLARE");
+    assert_eq!(te_flare[6..8], ["≈ 4.38e-5", "≈ 1.47e-4"]);
+    assert!(
+        markdown.contains("are over the 9 Table I PVRs (densecl-resnet50, dinov2-vitb14,"),
+        "{markdown}"
+    );
+    assert!(markdown.contains("vip-resnet50) and 1 weight-free baseline (pixels)."));
+    assert!(markdown.contains("The video PVRs (timesformer-k400) are Table III's experiment"));
+    // §V-B: the paper's PVR+TE pair beside TE alone; features ⊕ TE over the 10, without it.
+    let te_alone = table_row(&markdown, "### Entanglement with the augmentations", "TE alone");
+    assert_eq!(te_alone[6..9], ["PVR+TE", "0.9334", "0.1520"]);
+    let pvr_te = table_row(&markdown, "### Entanglement with the augmentations", "PVR+TE");
+    assert_eq!(pvr_te[3], "10");
+    assert_eq!(pvr_te[6..9], ["–", "–", "–"]);
+    // Table II: the paper's average whatever the tasks, its per-task cells only on its four.
+    let paper = table_row(&markdown, "## Causal transformer (Table II)", "the paper (R3M)");
+    assert_eq!(paper[3..6], ["–", "–", "68.0 %"]);
+    // The paper's figure numbers, in order of appearance.
+    for caption in ["Fig. 3: IQM success", "Fig. 4: short- and long-range", "Fig. 6: left", "Fig. 1: each PVR"] {
+        assert!(markdown.contains(caption), "no caption {caption:?}");
+    }
+    assert!(!markdown.contains("Fig. 5"));
+    // Fig. 1: each title and the table carry the policy's success on the task.
+    let panel = built.pca.iter().find(|p| p.pvr == "dinov2-vitb14").unwrap();
+    let cell = success.cell("dinov2-vitb14", &panel.task, Augmentation::None).unwrap();
+    assert_eq!(panel.policy_success, Some((cell.iqm, 3)));
+    let row = table_row(&markdown, "## Feature trajectories (Fig. 1)", "dinov2-vitb14");
+    assert_eq!(row[2], format!("{:.4} (3)", cell.iqm));
+    let figures = built.figures();
+    let pca = figures.iter().find(|f| f.file == "pca_trajectories.png").unwrap();
+    let spec = serde_json::to_value(pca).unwrap();
+    let title = spec["panels"][0]["title"].as_str().unwrap().to_string();
+    assert!(title.contains("policy ") && title.contains("%\nexpert: "), "{title}");
 }
 
 /// The fixture's own report (no video PVR), written under `dir`.

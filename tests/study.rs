@@ -287,3 +287,35 @@ fn the_readme_describes_the_demo_study_as_it_is() {
         );
     }
 }
+
+/// `study status --items` on the paper's main study, before any checkpoint is
+/// in place: the training items of Table I's 14 PVRs × 3 augmentations, no
+/// video PVR, and one note on the missing checkpoints.
+#[test]
+fn the_paper_study_lists_its_design_before_its_checkpoints_are_in_place() {
+    let study = Path::new(env!("CARGO_MANIFEST_DIR")).join("studies/paper.toml");
+    let output = run_ok(
+        pvrkit()
+            .env_remove("PVRKIT_WEIGHTS")
+            .args(["study", "status", "--items"])
+            .arg(&study),
+    );
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    let trains: Vec<Vec<&str>> = stdout
+        .lines()
+        .filter_map(|line| line.strip_prefix("| train/"))
+        .map(|id| id.split(' ').next().unwrap().split('/').collect())
+        .collect();
+    assert_eq!(trains.len(), 14 * 10 * 3 * 5, "{stdout}");
+    let count = |column: usize, value: &str| trains.iter().filter(|t| t[column] == value).count();
+    for augmentation in ["none", "flare", "te"] {
+        assert_eq!(count(2, augmentation), 14 * 10 * 5);
+    }
+    for video in ["timesformer-k400", "videomae-k400", "vivit-k400"] {
+        assert!(!stdout.contains(video), "{video} in\n{stdout}");
+    }
+    assert!(
+        stdout.contains("note: no checkpoint found for clip-vitb16, densecl-resnet50,"),
+        "{stdout}"
+    );
+}

@@ -25,7 +25,7 @@ pub struct RecordArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// The simulator suite: MetaWorld v3, or gymnasium-robotics' Fetch tasks
-    /// (the paper's Fig. 6). The defaults of --tasks, --cameras and
+    /// (the paper's Fig. 7). The defaults of --tasks, --cameras and
     /// --max-steps are the suite's.
     #[arg(long, value_enum, default_value_t)]
     pub suite: Suite,

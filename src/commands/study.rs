@@ -389,6 +389,16 @@ fn status(args: StudyStatusArgs) -> anyhow::Result<ExitCode> {
         "{}",
         markdown_table(&["stage", "item", "progress", "state"], &rows)
     );
+    let without_weights = study.locate(false)?.without_weights;
+    if !without_weights.is_empty() {
+        let pvrs: Vec<&str> = without_weights.keys().map(String::as_str).collect();
+        println!(
+            "\nnote: no checkpoint found for {}, so none of their work is done yet: set \
+             $PVRKIT_WEIGHTS to a directory of <id>.pth files or give each [[pvr]] a weights \
+             path (`pvrkit pvr list` says where each is published)",
+            pvrs.join(", ")
+        );
+    }
     if args.items {
         let disk = pvrkit::study::DiskState::default();
         let mut rows = Vec::new();

@@ -10,7 +10,9 @@ use clap::Args;
 use pvrkit::augment::Augmentation;
 use pvrkit::cache::Cache;
 use pvrkit::defaults;
-use pvrkit::policy::train::{self, BcRequest, Hyperparameters, SeedOutcome, TaskConditioning};
+use pvrkit::policy::train::{
+    self, BcRequest, Hyperparameters, InputNorm, SeedOutcome, TaskConditioning,
+};
 use pvrkit::policy::{DeviceRequest, Engine, PolicyKind, TransformerShape};
 
 use super::progress;
@@ -70,6 +72,12 @@ pub struct TrainArgs {
     /// policy types have a fused CPU path and a candle one.
     #[arg(long, value_enum, default_value_t = DeviceRequest::Auto)]
     pub device: DeviceRequest,
+    /// What the MLP's input LayerNorm spans: the whole row [features, proprio,
+    /// augmentation] (pvrkit's default), or the PVR's features only, with proprio
+    /// and augmentation concatenated after it as they are (PVM-Robotics'
+    /// policy). docs/DEVIATIONS.md says why the default is the row.
+    #[arg(long, value_enum, default_value_t = InputNorm::Row)]
+    pub input_norm: InputNorm,
     #[command(flatten)]
     pub transformer: TransformerArgs,
 }
@@ -166,6 +174,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
             lr: args.lr,
             log_every: args.log_every,
             transformer,
+            input_norm: args.input_norm,
             ..defaults
         },
         overwrite: args.overwrite,

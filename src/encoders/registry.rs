@@ -50,7 +50,7 @@ impl Arch {
     }
 }
 
-/// The PVR subgroups the paper fits separately in Figs. 3 and 4.
+/// The PVR subgroups the paper fits separately in Figs. 4 and 6.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Subgroup {
@@ -71,6 +71,27 @@ impl Subgroup {
             Subgroup::Resnet => "ResNet-based",
             Subgroup::TemporalResnet => "temporal ResNets",
         }
+    }
+}
+
+/// What a PVR is to the paper's analyses: its main experiment is over Table
+/// I's image PVRs; the video PVRs are Table III's experiment of their own.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// A single-frame PVR of Table I (or another checkpoint of one of its methods).
+    TableI,
+    /// A single-frame encoder outside Table I: a weight-free baseline, or an
+    /// id the zoo does not know.
+    Baseline,
+    /// A video PVR: each feature sees a buffer of several frames (Table III).
+    Video,
+}
+
+impl Role {
+    /// The role of PVR `id`; an id the zoo lacks is a [`Role::Baseline`].
+    pub fn of(id: &str) -> Role {
+        entry(id).map_or(Role::Baseline, |entry| entry.role())
     }
 }
 
@@ -96,7 +117,7 @@ pub struct Entry {
     /// What the loaded checkpoint was trained on (and Table I's, where it differs).
     pub data: &'static str,
     pub arch: Arch,
-    /// The paper's subgroup for its correlation fits (Figs. 3, 4); `None` for the baselines.
+    /// The paper's subgroup for its correlation fits (Figs. 4, 6); `None` for the baselines.
     pub subgroup: Option<Subgroup>,
     pub preprocess: Option<Preprocess>,
     pub layout: Option<Layout>,
@@ -167,6 +188,18 @@ const PLAIN: Layout = Layout {
     drop: &[],
     rename: Rename::None,
 };
+
+impl Entry {
+    pub fn role(&self) -> Role {
+        if self.arch.family().window() > 1 {
+            Role::Video
+        } else if self.subgroup.is_some() {
+            Role::TableI
+        } else {
+            Role::Baseline
+        }
+    }
+}
 
 /// Every entry, in Table I order after the weight-free baselines; where the zoo
 /// has a second checkpoint of a Table I method (`-in1k`, `-openai`), it follows
@@ -575,4 +608,29 @@ pub fn entries() -> Vec<Entry> {
 /// The entry for `id`, if any.
 pub fn entry(id: &str) -> Option<Entry> {
     entries().into_iter().find(|e| e.id == id)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn roles_follow_table_i_and_table_iii() {
+        let ids = |role: Role| -> Vec<&'static str> {
+            entries()
+                .into_iter()
+                .filter(|e| e.role() == role)
+                .map(|e| e.id)
+                .collect()
+        };
+        assert_eq!(ids(Role::Baseline), ["pixels", "pixels16", "random-resnet18"]);
+        assert_eq!(
+            ids(Role::Video),
+            ["timesformer-k400", "videomae-k400", "vivit-k400"]
+        );
+        // Table I's 14 and the zoo's three other checkpoints of its methods.
+        assert_eq!(ids(Role::TableI).len(), 14 + 3);
+        assert_eq!(Role::of("mocov2-resnet50"), Role::TableI);
+        assert_eq!(Role::of("not-in-the-zoo"), Role::Baseline);
+    }
 }

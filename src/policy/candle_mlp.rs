@@ -91,8 +91,19 @@ impl CandleMlp {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         // Not candle_nn::LayerNorm: on contiguous inputs it runs a fused op
         // without a backward pass, and γ, β would get no gradient.
-        let mut h =
-            candle_nn::ops::layer_norm_slow(x, &self.norm_weight, &self.norm_bias, LAYER_NORM_EPS)?;
+        let (d, k) = (self.config.input_dim, self.config.normalised_inputs());
+        let mut h = if k == d {
+            candle_nn::ops::layer_norm_slow(x, &self.norm_weight, &self.norm_bias, LAYER_NORM_EPS)?
+        } else {
+            // The features standardised, the rest as they are (γ, β past k get no gradient).
+            let normed = candle_nn::ops::layer_norm_slow(
+                &x.narrow(1, 0, k)?,
+                &self.norm_weight.narrow(0, 0, k)?,
+                &self.norm_bias.narrow(0, 0, k)?,
+                LAYER_NORM_EPS,
+            )?;
+            Tensor::cat(&[&normed, &x.narrow(1, k, d - k)?], 1)?
+        };
         let last = self.layers.len() - 1;
         for (l, layer) in self.layers.iter().enumerate() {
             h = layer.forward(&h)?;
@@ -201,6 +212,7 @@ mod tests {
             hidden: vec![64, 32],
             output_dim: 4,
             output_activation: OutputActivation::Tanh,
+            norm_width: None,
         }
     }
 
@@ -236,15 +248,23 @@ mod tests {
             sampling: Sampling::Uniform,
             log_every: 1,
             transformer: None,
+            norm_width: None,
         }
     }
 
     /// Both engines from the same initial weights through the same batches
     /// (the engine's own sampler, from the same seed).
-    fn both(lr: f32) -> ((Mlp, Vec<f32>), (Mlp, Vec<f32>)) {
+    fn both(lr: f32, norm_width: Option<usize>) -> ((Mlp, Vec<f32>), (Mlp, Vec<f32>)) {
         let (x, y) = problem();
         let data = Dataset::new(&x, 40, &y, 4).unwrap();
-        let initial = Mlp::seeded(config(), 5).unwrap();
+        let initial = Mlp::seeded(
+            MlpConfig {
+                norm_width,
+                ..config()
+            },
+            5,
+        )
+        .unwrap();
         let run = |learner_is_candle: bool| {
             let mut rng = ChaCha8Rng::seed_from_u64(5);
             rng.set_stream(1);
@@ -272,10 +292,19 @@ mod tests {
 
     #[test]
     fn candle_and_the_fused_path_agree_after_200_steps() {
-        for lr in [1e-4f32, 1e-3] {
-            let ((fused, fused_curve), (candle, candle_curve)) = both(lr);
+        // The whole row normalised, and (--input-norm features) its first 32 inputs only.
+        for (lr, norm_width) in [(1e-4f32, None), (1e-3, None), (1e-3, Some(32))] {
+            let ((fused, fused_curve), (candle, candle_curve)) = both(lr, norm_width);
             assert_eq!(fused.config(), candle.config());
-            let initial = Mlp::seeded(config(), 5).unwrap();
+            let initial = Mlp::seeded(fused.config().clone(), 5).unwrap();
+            if let Some(width) = norm_width {
+                // γ, β past the normalised inputs stay 1 and 0 on both paths.
+                for trained in [&fused, &candle] {
+                    let p = trained.parameters();
+                    assert!(p[width..40].iter().all(|&g| g == 1.0));
+                    assert!(p[40 + width..80].iter().all(|&b| b == 0.0));
+                }
+            }
             let moved = max_scaled_difference(initial.parameters(), fused.parameters());
             assert!(
                 moved > 1e-3,

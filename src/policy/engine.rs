@@ -126,6 +126,9 @@ pub struct TrainConfig {
     /// The causal transformer's shape (`None` for the MLP, which `hidden` describes).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub transformer: Option<super::TransformerShape>,
+    /// The MLP's LayerNorm over the first this many inputs only (`MlpConfig::norm_width`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub norm_width: Option<usize>,
 }
 
 impl TrainConfig {
@@ -254,6 +257,7 @@ fn train_one(
         hidden: config.hidden.clone(),
         output_dim: data.output_dim,
         output_activation: config.output_activation,
+        norm_width: config.norm_width,
     };
     let mut init_rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut sample_rng = ChaCha8Rng::seed_from_u64(config.seed);
@@ -493,6 +497,7 @@ mod tests {
             sampling,
             log_every: 100,
             transformer: None,
+            norm_width: None,
         }
     }
 
@@ -515,6 +520,7 @@ mod tests {
                 hidden: config.hidden.clone(),
                 output_dim: 2,
                 output_activation: config.output_activation,
+                norm_width: None,
             };
             let untrained = mse(&Mlp::seeded(architecture, config.seed).unwrap());
             let trained = train_regressor(&data, &config, 1, &|_, _, _| {}).unwrap();

@@ -62,6 +62,11 @@ pub struct MlpConfig {
     pub hidden: Vec<usize>,
     pub output_dim: usize,
     pub output_activation: OutputActivation,
+    /// The LayerNorm standardises the first `norm_width` inputs only (the
+    /// PVR's features, as PVM-Robotics does); the rest enter the first linear
+    /// layer as they are, their γ, β held at 1, 0. `None`: the whole row.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub norm_width: Option<usize>,
 }
 
 impl MlpConfig {
@@ -72,6 +77,7 @@ impl MlpConfig {
             hidden: vec![512, 256, 128],
             output_dim: actions,
             output_activation: OutputActivation::Tanh,
+            norm_width: None,
         }
     }
 
@@ -82,7 +88,20 @@ impl MlpConfig {
                 self.input_dim, self.hidden, self.output_dim
             )));
         }
+        if let Some(width) = self.norm_width {
+            if width == 0 || width > self.input_dim {
+                return Err(Error::InvalidArgument(format!(
+                    "MLP LayerNorm over the first {width} of {} inputs: expected 1 to {}",
+                    self.input_dim, self.input_dim
+                )));
+            }
+        }
         Ok(())
+    }
+
+    /// How many leading inputs the LayerNorm standardises.
+    pub fn normalised_inputs(&self) -> usize {
+        self.norm_width.unwrap_or(self.input_dim)
     }
 
     /// (in, out) of each linear layer.
@@ -359,6 +378,7 @@ fn forward(
     parallelism: Parallelism,
 ) {
     let d = layout.input_dim;
+    let k = config.normalised_inputs();
     acts.xhat.resize(rows * d, 0.0);
     acts.normed.resize(rows * d, 0.0);
     acts.layers.resize_with(layout.layers.len(), Vec::new);
@@ -369,20 +389,32 @@ fn forward(
         || {
             for r in 0..rows {
                 let x = &inputs[r * d..(r + 1) * d];
-                let mean = lane_sum(x.iter().copied()) / d as f32;
-                let var = lane_sum(x.iter().map(|v| (v - mean) * (v - mean))) / d as f32;
+                // The statistics of the normalised part; past it x̂ = x (γ, β held at 1, 0).
+                let head = &x[..k];
+                let mean = lane_sum(head.iter().copied()) / k as f32;
+                let var = lane_sum(head.iter().map(|v| (v - mean) * (v - mean))) / k as f32;
                 let rstd = 1.0 / (var + LAYER_NORM_EPS).sqrt();
                 let xhat = &mut xhat_all[r * d..(r + 1) * d];
                 let normed = &mut normed_all[r * d..(r + 1) * d];
-                for ((((xh, n), &x), &g), &b) in xhat
+                for ((((xh, n), &x), &g), &b) in xhat[..k]
                     .iter_mut()
-                    .zip(normed.iter_mut())
-                    .zip(x)
-                    .zip(gamma)
-                    .zip(beta)
+                    .zip(normed[..k].iter_mut())
+                    .zip(head)
+                    .zip(&gamma[..k])
+                    .zip(&beta[..k])
                 {
                     *xh = (x - mean) * rstd;
                     *n = *xh * g + b;
+                }
+                for ((((xh, n), &x), &g), &b) in xhat[k..]
+                    .iter_mut()
+                    .zip(normed[k..].iter_mut())
+                    .zip(&x[k..])
+                    .zip(&gamma[k..])
+                    .zip(&beta[k..])
+                {
+                    *xh = x;
+                    *n = x * g + b;
                 }
             }
         },
@@ -654,6 +686,10 @@ impl Trainer {
                 let d = layout.input_dim;
                 let (gamma, beta) = (&params[..d], &params[d..2 * d]);
                 first_layer_gradients(lower, grad_weight, grad_bias, weight, gamma, beta, threads);
+                // Inputs past the normalised ones have no γ, β to learn.
+                let k = mlp.config.normalised_inputs();
+                lower[k..d].fill(0.0);
+                lower[d + k..2 * d].fill(0.0);
             }
         }
         Ok((loss / f64::from(n)) as f32)
@@ -832,6 +868,7 @@ mod tests {
             hidden: vec![7, 6],
             output_dim: 3,
             output_activation,
+            norm_width: None,
         };
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         let mut mlp = Mlp::new(config, &mut rng).unwrap();
@@ -888,6 +925,59 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_features_only_norm_trains_the_features_norm_alone() {
+        // The first 3 of 5 inputs are the features: the LayerNorm is theirs.
+        let mut mlp = tiny(OutputActivation::Tanh);
+        mlp.config.norm_width = Some(3);
+        let (x, y) = batch(4, &mlp, 3);
+        let mut trainer = Trainer::new(mlp.clone(), 1e-3, 1);
+        trainer.gradients(&x, &y).unwrap();
+        let analytic = trainer.grads.clone();
+        let held = [3, 4, 5 + 3, 5 + 4];
+        let h = 1e-3f32;
+        for i in 0..mlp.params.len() {
+            if held.contains(&i) {
+                assert_eq!(analytic[i], 0.0, "γ, β past the features are not learned");
+                continue;
+            }
+            let (mut plus, mut minus) = (mlp.clone(), mlp.clone());
+            plus.params[i] += h;
+            minus.params[i] -= h;
+            let numeric = (loss(&plus, &x, &y) - loss(&minus, &x, &y)) / (2.0 * f64::from(h));
+            let a = f64::from(analytic[i]);
+            assert!(
+                (numeric - a).abs() <= 2e-4 + 1e-2 * a.abs(),
+                "parameter {i}: analytic {a}, numeric {numeric}"
+            );
+        }
+        // Scaling the features leaves the output alone; scaling the rest does not.
+        let scaled = |from: usize, to: usize| -> Vec<f32> {
+            x.chunks(5)
+                .flat_map(|row| {
+                    row.iter().enumerate().map(move |(j, v)| {
+                        if (from..to).contains(&j) {
+                            v * 3.0
+                        } else {
+                            *v
+                        }
+                    })
+                })
+                .collect()
+        };
+        let out = mlp.predict(&x).unwrap();
+        let features = mlp.predict(&scaled(0, 3)).unwrap();
+        let rest = mlp.predict(&scaled(3, 5)).unwrap();
+        assert!(out.iter().zip(&features).all(|(a, b)| (a - b).abs() < 1e-4));
+        assert!(out.iter().zip(&rest).any(|(a, b)| (a - b).abs() > 1e-3));
+        let mut whole = mlp.clone();
+        whole.config.norm_width = None;
+        let rest_whole = whole.predict(&scaled(3, 5)).unwrap();
+        assert_ne!(rest, rest_whole, "the two norms differ");
+        mlp.config.norm_width = Some(6);
+        assert!(mlp.config.check().is_err());
     }
 
     #[test]

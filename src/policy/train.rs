@@ -49,6 +49,28 @@ pub struct Hyperparameters {
     /// The causal transformer's shape; absent for the MLP (`hidden` is its shape).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub transformer: Option<TransformerShape>,
+    /// What the MLP's input LayerNorm spans; absent: the whole row.
+    #[serde(default, skip_serializing_if = "InputNorm::is_row")]
+    pub input_norm: InputNorm,
+}
+
+/// What the MLP's input LayerNorm spans (`--input-norm`).
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum InputNorm {
+    /// The whole row [features, proprio, augmentation] (pvrkit's default).
+    #[default]
+    Row,
+    /// The PVR's features only; proprio and augmentation enter as they are (PVM-Robotics).
+    Features,
+}
+
+impl InputNorm {
+    fn is_row(&self) -> bool {
+        *self == InputNorm::Row
+    }
 }
 
 impl Hyperparameters {
@@ -69,6 +91,7 @@ impl Hyperparameters {
             init: "orthogonal weights, zero biases, LayerNorm 1/0 (PVM-Robotics)".into(),
             log_every: crate::defaults::TRAIN_LOG_EVERY,
             transformer: None,
+            input_norm: InputNorm::Row,
         }
     }
 
@@ -104,7 +127,7 @@ impl Hyperparameters {
         }
     }
 
-    fn engine_config(&self, seed: u64) -> TrainConfig {
+    fn engine_config(&self, seed: u64, input: &InputLayout) -> TrainConfig {
         TrainConfig {
             hidden: self.hidden.clone(),
             output_activation: self.output_activation,
@@ -115,6 +138,10 @@ impl Hyperparameters {
             sampling: self.sampling,
             log_every: self.log_every.min(self.steps).max(1),
             transformer: self.transformer,
+            norm_width: match self.input_norm {
+                InputNorm::Row => None,
+                InputNorm::Features => Some(input.feature_dim),
+            },
         }
     }
 }
@@ -680,6 +707,12 @@ impl BcRequest {
             }
             (PolicyKind::Mlp, None) => {}
         }
+        if self.policy == PolicyKind::Ct && h.input_norm != InputNorm::Row {
+            return Err(Error::InvalidArgument(
+                "--input-norm features is the MLP's; the transformer normalises its whole token"
+                    .into(),
+            ));
+        }
         Ok(())
     }
 
@@ -859,7 +892,7 @@ pub fn execute(plan: Plan, observer: Observer) -> Result<Vec<SeedOutcome>> {
     let dataset = data.dataset()?;
     let configs: Vec<TrainConfig> = pending
         .iter()
-        .map(|(_, info)| info.hyperparameters.engine_config(info.seed))
+        .map(|(_, info)| info.hyperparameters.engine_config(info.seed, &info.input))
         .collect();
     // Each seed is written as soon as it is trained: a crash later loses only the seeds still running.
     let write = |index: usize, trained: TrainedPolicy| -> Result<SeedOutcome> {

@@ -1015,6 +1015,7 @@ mod tests {
             sampling: Sampling::Uniform,
             log_every: 50,
             transformer: Some(small(6).shape),
+            norm_width: None,
         }
     }
 

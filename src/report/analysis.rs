@@ -6,7 +6,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use crate::augment::Augmentation;
 use crate::cache::read_episode_file;
-use crate::encoders::registry::Subgroup;
+use crate::encoders::registry::{Role, Subgroup};
 use crate::stats::{
     compare_paired, pearson, spearman, BootstrapConfig, CorrelationResult, PairedComparison,
 };
@@ -47,6 +47,130 @@ impl Success {
     pub fn cell(&self, pvr: &str, task: &str, augmentation: Augmentation) -> Option<&Cell> {
         self.cells
             .get(&(pvr.to_string(), task.to_string(), augmentation))
+    }
+
+    /// The cells of the (PVR, task) pairs `keep` keeps; `None` if none is kept.
+    pub fn restricted(&self, keep: impl Fn(&str, &str) -> bool) -> Option<Success> {
+        let cells: BTreeMap<CellKey, Cell> = self
+            .cells
+            .iter()
+            .filter(|((pvr, task, _), _)| keep(pvr, task))
+            .map(|(key, cell)| (key.clone(), cell.clone()))
+            .collect();
+        if cells.is_empty() {
+            return None;
+        }
+        let present: BTreeSet<Augmentation> = cells.keys().map(|k| k.2).collect();
+        Some(Success {
+            pvrs: self
+                .pvrs
+                .iter()
+                .filter(|pvr| cells.keys().any(|k| &k.0 == *pvr))
+                .cloned()
+                .collect(),
+            tasks: self
+                .tasks
+                .iter()
+                .filter(|task| cells.keys().any(|k| &k.1 == *task))
+                .cloned()
+                .collect(),
+            augmentations: ORDER.into_iter().filter(|a| present.contains(a)).collect(),
+            cells,
+        })
+    }
+
+    /// The cells of the PVRs of `role`.
+    pub fn of_role(&self, role: Role) -> Option<Success> {
+        self.restricted(|pvr, _| Role::of(pvr) == role)
+    }
+
+    /// The cells of the single-frame PVRs: the paper's main analyses.
+    pub fn single_frame(&self) -> Option<Success> {
+        self.restricted(|pvr, _| Role::of(pvr) != Role::Video)
+    }
+
+    /// The mean over cells of the IQM success with `augmentation`, and the number of cells.
+    pub fn average(&self, augmentation: Augmentation) -> Option<(f64, usize)> {
+        let values: Vec<f64> = self
+            .cells
+            .iter()
+            .filter(|(key, _)| key.2 == augmentation)
+            .map(|(_, cell)| cell.iqm)
+            .collect();
+        (!values.is_empty()).then(|| (mean(&values), values.len()))
+    }
+}
+
+/// The PVRs a report's main analyses cover: the single-frame ones, of which
+/// Table I's PVRs are the paper's and the rest weight-free baselines (or
+/// encoders outside the zoo).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Coverage {
+    pub table_i: Vec<String>,
+    pub baselines: Vec<String>,
+    /// Video PVRs found in the results, kept out of the main analyses.
+    pub video: Vec<String>,
+}
+
+impl Coverage {
+    pub fn of<'a>(pvrs: impl IntoIterator<Item = &'a String>) -> Coverage {
+        let mut coverage = Coverage::default();
+        for pvr in pvrs {
+            match Role::of(pvr) {
+                Role::TableI => coverage.table_i.push(pvr.clone()),
+                Role::Baseline => coverage.baselines.push(pvr.clone()),
+                Role::Video => coverage.video.push(pvr.clone()),
+            }
+        }
+        coverage
+    }
+
+    /// "9 Table I PVRs and 2 weight-free baselines": what a mean over the
+    /// single-frame PVRs is over (baselines are never called PVRs).
+    pub fn describe(&self) -> String {
+        self.parts(false)
+    }
+
+    /// [`Coverage::describe`] with each part's ids in brackets.
+    pub fn listed(&self) -> String {
+        self.parts(true)
+    }
+
+    fn parts(&self, with_ids: bool) -> String {
+        let part = |ids: &[String], one: &str, many: &str| {
+            let mut text = match ids.len() {
+                1 => format!("1 {one}"),
+                n => format!("{n} {many}"),
+            };
+            if with_ids {
+                text.push_str(&format!(" ({})", ids.join(", ")));
+            }
+            text
+        };
+        let mut parts = Vec::new();
+        if !self.table_i.is_empty() {
+            parts.push(part(&self.table_i, "Table I PVR", "Table I PVRs"));
+        }
+        if !self.baselines.is_empty() {
+            parts.push(part(
+                &self.baselines,
+                "weight-free baseline",
+                "weight-free baselines",
+            ));
+        }
+        if parts.is_empty() {
+            return "no encoder".into();
+        }
+        parts.join(" and ")
+    }
+
+    /// "PVRs" where every single-frame encoder is one of Table I's, else "encoders".
+    pub fn noun(&self) -> &'static str {
+        if self.baselines.is_empty() {
+            "PVRs"
+        } else {
+            "encoders"
+        }
     }
 }
 
@@ -182,7 +306,7 @@ pub fn transformer_table(eval: &[EpisodeRow]) -> Result<Vec<TransformerRow>> {
         .collect()
 }
 
-/// One row of a Fig. 5 summary: a task (over PVRs) or a PVR (over tasks).
+/// One row of a Fig. 3 summary: a task (over PVRs) or a PVR (over tasks).
 #[derive(Clone, Debug)]
 pub struct SummaryRow {
     pub name: String,
@@ -193,7 +317,7 @@ pub struct SummaryRow {
     pub gain: BTreeMap<Augmentation, f64>,
 }
 
-/// Fig. 5: per task (`by_task`) or per PVR, sorted by TE success, best first.
+/// Fig. 3: per task (`by_task`) or per PVR, sorted by TE success, best first.
 pub fn summary(success: &Success, by_task: bool) -> Vec<SummaryRow> {
     let names = if by_task {
         &success.tasks
@@ -269,8 +393,9 @@ pub const COMPARISONS: [(Augmentation, Augmentation); 3] = [
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PairUnit {
     /// One trained policy: the success rate of (PVR, task, seed) with a and
-    /// with b, seeds paired by number. The default: n = PVRs × tasks × seeds,
-    /// the only unit at which the paper's p-values (below 1e-24) are possible.
+    /// with b, seeds paired by number. The default, since a trained policy is
+    /// the unit that is drawn independently: n = PVRs × tasks × seeds (700 on
+    /// the paper's design).
     Seed,
     /// One (PVR, task) cell: its IQM over seeds with a and with b.
     Cell,
@@ -341,6 +466,76 @@ pub fn comparisons(success: &Success, notes: &mut Vec<String>) -> Result<Vec<Com
     Ok(out)
 }
 
+/// The headline against the paper (§V-B, Fig. 3): average success with each
+/// augmentation, TE against none and against FLARE, and TE against none per
+/// task, all at the default unit, over the Table I PVRs where the results
+/// have any, else over the single-frame encoders they have.
+pub struct Headline {
+    /// The PVRs averaged and tested.
+    pub pvrs: Vec<String>,
+    /// Whether they are Table I's (else baselines).
+    pub table_i: bool,
+    /// Mean over cells of the IQM success, and the number of cells, per augmentation.
+    pub average: BTreeMap<Augmentation, (f64, usize)>,
+    /// TE vs none and TE vs FLARE where both were evaluated.
+    pub tests: Vec<Comparison>,
+    /// Per task, TE vs none over its (PVR, seed) pairs.
+    pub per_task: Vec<(String, Comparison)>,
+}
+
+/// The comparisons of the headline, as (a, b).
+pub const HEADLINE_TESTS: [(Augmentation, Augmentation); 2] = [
+    (Augmentation::Te, Augmentation::None),
+    (Augmentation::Te, Augmentation::Flare),
+];
+
+/// The headline of `success` (the single-frame PVRs' cells).
+pub fn headline(success: &Success) -> Result<Headline> {
+    let coverage = Coverage::of(&success.pvrs);
+    let table_i = !coverage.table_i.is_empty();
+    let over = if table_i {
+        success.of_role(Role::TableI)
+    } else {
+        success.restricted(|_, _| true)
+    };
+    let over = over.ok_or_else(|| Error::InvalidArgument("no cell to report".into()))?;
+    let test = |success: &Success, a, b| -> Result<Option<Comparison>> {
+        let (xs, ys) = pairs(success, a, b, PairUnit::Seed);
+        if xs.is_empty() {
+            return Ok(None);
+        }
+        Ok(Some(Comparison {
+            a,
+            b,
+            unit: PairUnit::Seed,
+            result: compare_paired(&xs, &ys, None, &bootstrap())?,
+        }))
+    };
+    let mut tests = Vec::new();
+    for (a, b) in HEADLINE_TESTS {
+        tests.extend(test(&over, a, b)?);
+    }
+    let mut per_task = Vec::new();
+    for task in &over.tasks {
+        if let Some(one) = over.restricted(|_, t| t == task) {
+            if let Some(comparison) = test(&one, Augmentation::Te, Augmentation::None)? {
+                per_task.push((task.clone(), comparison));
+            }
+        }
+    }
+    Ok(Headline {
+        average: over
+            .augmentations
+            .iter()
+            .filter_map(|&a| Some((a, over.average(a)?)))
+            .collect(),
+        pvrs: over.pvrs.clone(),
+        table_i,
+        tests,
+        per_task,
+    })
+}
+
 /// The paired values of `a` and `b` at `unit`, in (PVR, task, seed) order.
 fn pairs(
     success: &Success,
@@ -388,10 +583,13 @@ pub struct Measures {
     pub progression_loss: Option<f64>,
 }
 
+/// The measures of the single-frame PVRs (a video PVR's are Table III's
+/// experiment, not the correlations').
 pub fn measures(results: &Results, success: Option<&Success>) -> Vec<Measures> {
     results
         .pvrs()
         .into_iter()
+        .filter(|pvr| Role::of(pvr) != Role::Video)
         .map(|pvr| {
             let average_success = success.and_then(|success| {
                 let values: Vec<f64> = success
@@ -420,7 +618,7 @@ pub fn measures(results: &Results, success: Option<&Success>) -> Vec<Measures> {
 pub enum Measure {
     ShortRange,
     LongRange,
-    /// Short- times long-range entanglement (Fig. 4 left).
+    /// Short- times long-range entanglement (Fig. 6 left).
     EntanglementProduct,
     ProgressionLoss,
     AverageSuccess,
@@ -448,7 +646,7 @@ impl Measure {
     }
 }
 
-/// The correlations the paper draws, as (x, y): Fig. 3 left and right, Fig. 4
+/// The correlations the paper draws, as (x, y): Fig. 4 left and right, Fig. 6
 /// left and right.
 pub const CORRELATIONS: [(Measure, Measure); 4] = [
     (Measure::ShortRange, Measure::AverageSuccess),
@@ -568,6 +766,11 @@ pub struct PcaPanel {
     pub explained: [f64; 2],
     /// The step of the episode's first success (`None`: the expert failed).
     pub first_success: Option<usize>,
+    /// The episode's task, and the IQM success over seeds (and the number of
+    /// seeds) of the PVR's policies on it without augmentation: what the
+    /// paper writes next to each PVR's name.
+    pub task: String,
+    pub policy_success: Option<(f64, usize)>,
 }
 
 /// The task Fig. 1 shows by default, as the paper does, when the results have it.
@@ -578,6 +781,7 @@ pub const PCA_TASK: &str = "bin-picking";
 pub fn pca(
     results: &Results,
     episode: Option<&EpisodeRef>,
+    success: Option<&Success>,
     notes: &mut Vec<String>,
 ) -> Result<Vec<PcaPanel>> {
     let mut panels = Vec::new();
@@ -624,6 +828,10 @@ pub fn pca(
             ],
             first_success: rows.success.iter().position(|&s| s),
             episode: rows.episode_id,
+            policy_success: success
+                .and_then(|s| s.cell(pvr, &chosen.task, Augmentation::None))
+                .map(|cell| (cell.iqm, cell.seeds.len())),
+            task: chosen.task.clone(),
         });
     }
     Ok(panels)
@@ -645,7 +853,7 @@ pub struct VideoRow {
 pub const TABLE_III_IMAGE_PVR: &str = "vit-vitb16";
 
 /// Table III, when the results hold a video PVR: each video PVR found, and
-/// the vanilla ViT-B/16 if found too. `by_pvr` is the per-PVR summary (Fig. 5's).
+/// the vanilla ViT-B/16 if found too. `by_pvr` is the per-PVR summary (Fig. 3's).
 pub fn video_table(results: &Results, by_pvr: &[SummaryRow]) -> Vec<VideoRow> {
     let window = |pvr: &str| {
         crate::encoders::entry(pvr)

@@ -117,8 +117,8 @@ pub const ENTANGLEMENT_FIGURE: &str = "entanglement_vs_success.png";
 pub const PROGRESSION_FIGURE: &str = "progression_vs_success.png";
 pub const PCA_FIGURE: &str = "pca_trajectories.png";
 
-/// Fig. 3 draws no line for the non-temporal ResNets: "no trend emerged" (the paper's caption).
-const FIG3_SUBGROUPS: [Subgroup; 2] = [Subgroup::Vit, Subgroup::TemporalResnet];
+/// Fig. 4 draws no line for the non-temporal ResNets: "no trend emerged" (the paper's caption).
+const FIG4_SUBGROUPS: [Subgroup; 2] = [Subgroup::Vit, Subgroup::TemporalResnet];
 
 /// A scatter of `correlation`'s points with the all-PVR line and those of `subgroups`.
 fn scatter_panel(correlation: &Correlation, subgroups: &[Subgroup]) -> Option<ScatterPanel> {
@@ -246,7 +246,7 @@ fn p_text(p: f64) -> String {
 }
 
 impl Report {
-    /// Fig. 6's bars: per task, none and TE, where the archive is of the Fetch suite.
+    /// Fig. 7's bars: per task, none and TE, where the archive is of the Fetch suite.
     fn fetch_panel(&self) -> Option<BarPanel> {
         let success = self.success.as_ref()?;
         let shown: Vec<Augmentation> = [Augmentation::None, Augmentation::Te]
@@ -257,7 +257,7 @@ impl Report {
             return None;
         }
         Some(success_panel(
-            "per Fetch task, mean over PVRs",
+            &format!("per Fetch task, mean over {}", self.coverage.describe()),
             &self.by_task,
             &shown,
         ))
@@ -278,14 +278,26 @@ impl Report {
                 title: "Success with each temporal augmentation (labels: gain over none)".into(),
                 plot: Plot::Bars {
                     panels: vec![
-                        panel("(a) per task, mean over PVRs", &self.by_task),
-                        panel("(b) per PVR, mean over tasks", &self.by_pvr),
+                        panel(
+                            &format!("(a) per task, mean over {}", self.coverage.describe()),
+                            &self.by_task,
+                        ),
+                        panel(
+                            &format!(
+                                "(b) per {}, mean over tasks",
+                                self.coverage.noun().trim_end_matches('s')
+                            ),
+                            &self.by_pvr,
+                        ),
                     ],
                 },
-                caption: "Fig. 5: IQM success per task (a) and per PVR (b) with each \
-                          augmentation, sorted by TE; the numbers above the FLARE and TE bars \
-                          are their gains over none."
-                    .into(),
+                caption: format!(
+                    "Fig. 3: IQM success per task (a) and per {} (b) with each augmentation, \
+                     over {}, sorted by TE; the numbers above the FLARE and TE bars are their \
+                     gains over none.",
+                    self.coverage.noun().trim_end_matches('s'),
+                    self.coverage.describe()
+                ),
             });
         }
         if let Some(panel) = self.fetch_panel() {
@@ -298,9 +310,11 @@ impl Report {
                 plot: Plot::Bars {
                     panels: vec![panel],
                 },
-                caption: "Fig. 6: IQM success per Fetch task, the mean over PVRs, without \
-                          augmentation and with TE; the number above the TE bar is its gain."
-                    .into(),
+                caption: format!(
+                    "Fig. 7: IQM success per Fetch task, the mean over {}, without \
+                     augmentation and with TE; the number above the TE bar is its gain.",
+                    self.coverage.describe()
+                ),
             });
         }
         let scatter = |x: Measure, y: Measure, subgroups: &[Subgroup]| {
@@ -309,7 +323,7 @@ impl Report {
         };
         let entanglement: Vec<ScatterPanel> = [Measure::ShortRange, Measure::LongRange]
             .into_iter()
-            .filter_map(|x| scatter(x, Measure::AverageSuccess, &FIG3_SUBGROUPS))
+            .filter_map(|x| scatter(x, Measure::AverageSuccess, &FIG4_SUBGROUPS))
             .collect();
         if !entanglement.is_empty() {
             figures.push(Figure {
@@ -321,7 +335,7 @@ impl Report {
                 plot: Plot::Scatter {
                     panels: entanglement,
                 },
-                caption: "Fig. 3: short- and long-range temporal entanglement of each PVR \
+                caption: "Fig. 4: short- and long-range temporal entanglement of each PVR \
                           against its average success, with the least-squares line over all \
                           PVRs (grey) and over the ViT-based and the temporal ResNets (R3M, \
                           VIP, VFS) subgroups; as in the paper, no line for the other ResNets \
@@ -346,7 +360,7 @@ impl Report {
                 plot: Plot::Scatter {
                     panels: progression,
                 },
-                caption: "Fig. 4: left, each PVR's task-progression probe test loss against \
+                caption: "Fig. 6: left, each PVR's task-progression probe test loss against \
                           the product of its short- and long-range entanglement; right, its \
                           average success against that loss; least-squares lines over all \
                           PVRs (grey) and per subgroup."
@@ -361,7 +375,12 @@ impl Report {
                 width: 320 * columns as u32 + 120,
                 height: 320 * rows + 60,
                 dpi: DPI,
-                title: "PCA of one expert episode's features".into(),
+                title: match self.pca.first() {
+                    Some(first) if self.pca.iter().all(|p| p.episode == first.episode) => {
+                        format!("PCA of one expert episode's features ({})", first.episode)
+                    }
+                    _ => "PCA of one expert episode's features".into(),
+                },
                 plot: Plot::Trajectories {
                     columns,
                     colour_label: "trajectory stage (progress)".into(),
@@ -370,9 +389,12 @@ impl Report {
                         .iter()
                         .map(|panel| TrajectoryPanel {
                             title: format!(
-                                "{}\n{} ({})",
+                                "{}: {}\nexpert: {}",
                                 panel.pvr,
-                                panel.episode,
+                                match panel.policy_success {
+                                    Some((iqm, _)) => format!("policy {:.0} %", 100.0 * iqm),
+                                    None => "policy not evaluated".into(),
+                                },
                                 match panel.first_success {
                                     Some(step) => format!("success at step {step}"),
                                     None => "failed".into(),
@@ -386,8 +408,10 @@ impl Report {
                 },
                 caption: "Fig. 1: each PVR's features of one expert episode on their first \
                           two principal components, coloured by trajectory stage (the \
-                          cache's progress label, start dark to end light); each title says \
-                          whether the expert succeeded, and at which step."
+                          cache's progress label, start dark to end light); each title gives \
+                          the success of the PVR's policy on that task (IQM over seeds, no \
+                          augmentation), as the paper does, and below it whether the expert \
+                          succeeded, and at which step."
                     .into(),
             });
         }

@@ -1,5 +1,5 @@
 //! `pvrkit report`: a study's results as Markdown and a self-contained HTML
-//! page with PNG figures (the paper's Figs. 1, 3, 4 and 5 and its tests).
+//! page with PNG figures (the paper's Figs. 1, 3, 4, 6 and 7 and its tests).
 //!
 //! The input is a study's output directory:
 //!
@@ -82,7 +82,12 @@ pub struct Options {
 /// Every number of the report.
 pub struct Report {
     pub results: Results,
+    /// The MLP's success over the single-frame PVRs: the paper's main analyses.
     pub success: Option<Success>,
+    /// Which PVRs those are.
+    pub coverage: analysis::Coverage,
+    /// The headline against the paper's averages and tests.
+    pub headline: Option<analysis::Headline>,
     pub by_task: Vec<SummaryRow>,
     pub by_pvr: Vec<SummaryRow>,
     pub comparisons: Vec<Comparison>,
@@ -110,7 +115,7 @@ pub fn build(dir: &Path, options: &Options) -> Result<Report> {
             .collect()
     });
     let transformer = analysis::transformer_table(results.eval.as_deref().unwrap_or(&[]))?;
-    let success = match &mlp_rows {
+    let every_pvr = match &mlp_rows {
         Some(eval) if eval.is_empty() && transformer.is_empty() => {
             notes.push(format!("{} holds no episode", load::EVAL_FILE));
             None
@@ -119,6 +124,11 @@ pub fn build(dir: &Path, options: &Options) -> Result<Report> {
         Some(eval) => Some(analysis::success(eval)?),
         None => None,
     };
+    // The main analyses never pool a video PVR (Table III is its experiment).
+    let success = every_pvr.as_ref().and_then(Success::single_frame);
+    let video_success = every_pvr
+        .as_ref()
+        .and_then(|s| s.of_role(crate::encoders::registry::Role::Video));
     let (by_task, by_pvr, comparisons) = match &success {
         Some(success) => {
             if !success.augmentations.contains(&Augmentation::None) {
@@ -135,6 +145,7 @@ pub fn build(dir: &Path, options: &Options) -> Result<Report> {
         }
         None => Default::default(),
     };
+    let headline = success.as_ref().map(analysis::headline).transpose()?;
     let measures = analysis::measures(&results, success.as_ref());
     for m in &measures {
         let missing: Vec<&str> = [
@@ -153,12 +164,31 @@ pub fn build(dir: &Path, options: &Options) -> Result<Report> {
         }
     }
     let correlations = analysis::correlations(&measures, &mut notes);
-    let video = analysis::video_table(&results, &by_pvr);
-    let pca = analysis::pca(&results, options.pca_episode.as_ref(), &mut notes)?;
+    let mut per_pvr = by_pvr.clone();
+    if let Some(video_success) = &video_success {
+        per_pvr.extend(analysis::summary(video_success, false));
+    }
+    let video = analysis::video_table(&results, &per_pvr);
+    let pca = analysis::pca(
+        &results,
+        options.pca_episode.as_ref(),
+        every_pvr.as_ref(),
+        &mut notes,
+    )?;
     check_keys(&results, &mut notes);
+    let everything = analysis::Coverage::of(&results.pvrs());
+    let coverage = match &success {
+        Some(success) => analysis::Coverage {
+            video: everything.video,
+            ..analysis::Coverage::of(&success.pvrs)
+        },
+        None => everything,
+    };
     Ok(Report {
+        coverage,
         results,
         success,
+        headline,
         by_task,
         by_pvr,
         comparisons,

@@ -5,7 +5,8 @@ use std::collections::BTreeMap;
 use crate::augment::Augmentation;
 use crate::stats::{CorrelationResult, Interval};
 
-use super::analysis::{bootstrap, SummaryRow};
+use super::analysis::{bootstrap, Coverage, SummaryRow};
+use crate::encoders::registry::Role;
 use super::document::Document;
 use super::figures::Figure;
 use super::{load, Report, FIGURES_DIR};
@@ -53,6 +54,41 @@ const PAPER_TABLE_III: [(&str, usize, f64, Option<(f64, f64)>); 4] = [
     ("vivit-k400", 32, 0.550, Some((18.8, 24.9))),
 ];
 
+/// The paper's average success over its 14 PVRs and 10 tasks (§V-B), in percent.
+const PAPER_AVERAGE: [(Augmentation, f64); 3] = [
+    (Augmentation::None, 56.11),
+    (Augmentation::Flare, 58.34),
+    (Augmentation::Te, 63.35),
+];
+
+/// The paper's p-values (§V-B) of the headline tests: (a, b, Wilcoxon, t-test).
+const PAPER_TESTS: [(Augmentation, Augmentation, &str, &str); 2] = [
+    (Augmentation::Te, Augmentation::None, "< 1e-30", "< 1e-26"),
+    (Augmentation::Te, Augmentation::Flare, "≈ 4.38e-5", "≈ 1.47e-4"),
+];
+
+/// "apart from the 'Pick and Place' and 'Shelf Place' tasks, TE significantly
+/// enhances the average task performance" (§V-B): the ten tasks, and whether
+/// the paper finds TE's gain significant on each.
+const PAPER_TASK_GAINS: [(&str, bool); 10] = [
+    ("assembly", true),
+    ("coffee-pull", true),
+    ("button-press-wall", true),
+    ("pick-place-wall", false),
+    ("bin-picking", true),
+    ("drawer-open", true),
+    ("peg-insert-side", true),
+    ("shelf-place", false),
+    ("disassemble", true),
+    ("box-close", true),
+];
+
+/// The augmentations of the paper's headline, in its order.
+const ORDER_HEADLINE: [Augmentation; 3] = [Augmentation::None, Augmentation::Flare, Augmentation::Te];
+
+/// The level at which the report calls a per-task gain significant.
+const SIGNIFICANCE: f64 = 0.05;
+
 /// Augmentation names as the paper writes them.
 fn name(augmentation: Augmentation) -> String {
     match augmentation {
@@ -87,6 +123,8 @@ impl Report {
             crate::VERSION
         ));
 
+        self.headline_section(&mut doc);
+
         doc.heading(2, "Success");
         match &self.success {
             None if !self.transformer.is_empty() => doc.paragraph(
@@ -99,13 +137,14 @@ impl Report {
                 load::EVAL_FILE
             )),
             Some(success) => {
-                doc.paragraph(
-                    "Success of a run (one training seed) is the mean success over its \
+                doc.paragraph(format!(
+                    "{} Success of a run (one training seed) is the mean success over its \
                      evaluation episodes. Each cell is the IQM over seeds (interquartile mean, \
                      `scipy.stats.trim_mean(x, 0.25)`), with the number of seeds in brackets; \
                      a gain is the IQM with the augmentation minus the IQM with none, of the \
                      same PVR and task.",
-                );
+                    self.coverage_sentence()
+                ));
                 let augmentations = &success.augmentations;
                 let gains: Vec<Augmentation> = augmentations
                     .iter()
@@ -139,24 +178,28 @@ impl Report {
                 let header: Vec<&str> = header.iter().map(String::as_str).collect();
                 doc.table(&header, rows);
 
-                doc.heading(3, "Gains per task and per PVR (Fig. 5)");
-                doc.paragraph(
-                    "Per task: the mean over PVRs of the cells' IQM success; per PVR: the mean \
-                     over tasks. A gain is the mean, over the cells that have both, of IQM with \
-                     the augmentation minus IQM with none. Rows sorted by TE success, best first.",
-                );
+                doc.heading(3, "Gains per task and per PVR (Fig. 3)");
+                doc.paragraph(format!(
+                    "Per task: the mean over the {} of the cells' IQM success; per {}: the \
+                     mean over tasks. A gain is the mean, over the cells that have both, of IQM \
+                     with the augmentation minus IQM with none. Rows sorted by TE success, best \
+                     first.",
+                    self.coverage.describe(),
+                    self.coverage.noun().trim_end_matches('s')
+                ));
                 summary_table(&mut doc, "task", &self.by_task, augmentations, &gains);
                 summary_table(&mut doc, "PVR", &self.by_pvr, augmentations, &gains);
                 figure(&mut doc, super::figures::SUCCESS_FIGURE);
 
                 if self.results.suite == crate::suite::Suite::Fetch {
-                    doc.heading(3, "The Fetch tasks (Fig. 6)");
-                    doc.paragraph(
+                    doc.heading(3, "The Fetch tasks (Fig. 7)");
+                    doc.paragraph(format!(
                         "The archive is of the Fetch suite (gymnasium-robotics; the paper's \
-                         Fig. 6: TE more than doubles success on Push and Pick and Place): per \
-                         task, the mean over PVRs of the IQM success without augmentation and \
-                         with TE, as in the table above.",
-                    );
+                         Fig. 7: TE more than doubles success on Push and Pick and Place): per \
+                         task, the mean over the {} of the IQM success without augmentation \
+                         and with TE, as in the table above.",
+                        self.coverage.describe()
+                    ));
                     figure(&mut doc, super::figures::FETCH_FIGURE);
                 }
 
@@ -320,7 +363,8 @@ impl Report {
              of its tasks' demonstrations and rolled out on each task. A cell is the mean \
              success over seeds ± its standard deviation, with the number of seeds in \
              brackets; the average is, per seed, the mean over tasks, then over seeds. The \
-             paper (R3M, four tasks): CT 68.0 %, CT + TE 86.3 % on average.",
+             paper (R3M, four tasks): CT 68.0 %, CT + TE 86.3 % on average; its per-task \
+             cells are shown where this study's tasks are the paper's four.",
         );
         let tasks: std::collections::BTreeSet<&String> = self
             .transformer
@@ -369,19 +413,161 @@ impl Report {
                 or_dash(
                     PAPER_TABLE_II
                         .iter()
-                        .find(|(t, _, _)| t == task)
+                        .find(|(t, _, _)| same_tasks && t == task)
                         .map(|row| format!("{:.0} %", [row.1, row.2][column])),
                 )
             }));
-            cells.push(if same_tasks {
-                format!("{average:.1} %")
-            } else {
-                "–".into()
-            });
+            cells.push(format!("{average:.1} %"));
             rows.push(cells);
         }
         let header: Vec<&str> = header.iter().map(String::as_str).collect();
         doc.table(&header, rows);
+    }
+
+    /// Which PVRs the main analyses cover, and where the video PVRs are.
+    fn coverage_sentence(&self) -> String {
+        let coverage = &self.coverage;
+        let mut text = format!(
+            "The main analyses (this section, the tests, the correlations and §V-B) are over \
+             the {}",
+            coverage.listed()
+        );
+        text.push('.');
+        if !coverage.video.is_empty() {
+            text.push_str(&format!(
+                " The video PVRs ({}) are Table III's experiment and enter none of them.",
+                coverage.video.join(", ")
+            ));
+        }
+        text
+    }
+
+    /// The paper's headline numbers beside this study's (§V-B).
+    fn headline_section(&self, doc: &mut Document) {
+        let Some(headline) = &self.headline else {
+            return;
+        };
+        doc.heading(2, "Against the paper");
+        let over = Coverage::of(&headline.pvrs).listed();
+        doc.paragraph(format!(
+            "The paper's headline numbers (§V-B) beside this study's, over its {over}{}. Average success is the mean over (PVR, task) cells of the IQM success \
+             over seeds; the paper's is over its 14 PVRs and 10 tasks. The tests pair one \
+             trained policy's success rate with each augmentation, per (PVR, task, seed).",
+            if headline.table_i {
+                ""
+            } else {
+                ": the study has no Table I PVR, so these are not the paper's quantities"
+            }
+        ));
+        let rows = ORDER_HEADLINE
+            .iter()
+            .map(|&a| {
+                let paper = PAPER_AVERAGE.iter().find(|p| p.0 == a).map(|p| p.1);
+                let ours = headline.average.get(&a);
+                vec![
+                    name(a),
+                    or_dash(ours.map(|(v, _)| format!("{:.2} %", 100.0 * v))),
+                    or_dash(ours.map(|(_, n)| n.to_string())),
+                    or_dash(paper.map(|v| format!("{v:.2} %"))),
+                ]
+            })
+            .collect();
+        doc.table(
+            &["augmentation", "average success", "cells", "the paper"],
+            rows,
+        );
+        let p_of = |c: &super::Comparison| {
+            (
+                c.result
+                    .wilcoxon
+                    .as_ref()
+                    .map_or("n/a".into(), |w| p_value(w.pvalue)),
+                c.result
+                    .ttest
+                    .as_ref()
+                    .map_or("n/a".into(), |t| p_value(t.pvalue)),
+            )
+        };
+        let rows = PAPER_TESTS
+            .iter()
+            .map(|&(a, b, paper_w, paper_t)| {
+                let found = headline.tests.iter().find(|c| (c.a, c.b) == (a, b));
+                let (w, t) = found.map(p_of).unzip();
+                vec![
+                    format!("{} vs {}", name(a), name(b)),
+                    or_dash(found.map(|c| c.result.n.to_string())),
+                    or_dash(found.map(|c| signed(c.result.mean_difference))),
+                    or_dash(w),
+                    or_dash(t),
+                    paper_w.to_string(),
+                    paper_t.to_string(),
+                ]
+            })
+            .collect();
+        doc.table(
+            &[
+                "a vs b",
+                "n",
+                "mean a − b",
+                "p (Wilcoxon)",
+                "p (t-test)",
+                "the paper: p (Wilcoxon)",
+                "p (t-test)",
+            ],
+            rows,
+        );
+        if headline.per_task.is_empty() {
+            return;
+        }
+        doc.paragraph(format!(
+            "TE against none per task, over its (PVR, seed) pairs: a gain is called \
+             significant where TE's mean is higher and both tests give p < {SIGNIFICANCE}. The \
+             paper: \"apart from the 'Pick and Place' and 'Shelf Place' tasks, TE \
+             significantly enhances the average task performance\" (pvrkit's pick-place-wall \
+             is its Pick and Place)."
+        ));
+        let rows = headline
+            .per_task
+            .iter()
+            .map(|(task, c)| {
+                let (w, t) = p_of(c);
+                let significant = c.result.mean_difference > 0.0
+                    && [
+                        c.result.wilcoxon.as_ref().map(|w| w.pvalue).ok(),
+                        c.result.ttest.as_ref().map(|t| t.pvalue).ok(),
+                    ]
+                    .iter()
+                    .all(|p| p.is_some_and(|p| p < SIGNIFICANCE));
+                let paper = PAPER_TASK_GAINS.iter().find(|(t, _)| t == task);
+                vec![
+                    task.clone(),
+                    c.result.n.to_string(),
+                    rate(c.result.mean_b),
+                    rate(c.result.mean_a),
+                    signed(c.result.mean_difference),
+                    w,
+                    t,
+                    if significant { "yes" } else { "no" }.into(),
+                    or_dash(paper.map(|(_, yes)| {
+                        if *yes { "significant" } else { "not significant" }.to_string()
+                    })),
+                ]
+            })
+            .collect();
+        doc.table(
+            &[
+                "task",
+                "n",
+                "mean none",
+                "mean TE",
+                "TE − none",
+                "p (Wilcoxon)",
+                "p (t-test)",
+                "significant gain",
+                "the paper",
+            ],
+            rows,
+        );
     }
 
     fn tests(&self, doc: &mut Document) {
@@ -457,7 +643,7 @@ impl Report {
     fn measures_section(&self, doc: &mut Document, figure: &dyn Fn(&mut Document, &str)) {
         doc.heading(
             2,
-            "Temporal entanglement, task progression and success (Figs. 3, 4)",
+            "Temporal entanglement, task progression and success (Figs. 4, 6)",
         );
         doc.paragraph(
             "Average success of a PVR is the mean over tasks of its IQM success with \
@@ -470,7 +656,7 @@ impl Report {
              computes them (Spearman's from the t approximation: 0 for a perfect rank order, \
              and unreliable below about 10 PVRs). Each is fitted over all PVRs and within each \
              of the paper's subgroups (ViT-based, ResNet-based, and the temporal ResNets R3M, \
-             VIP and VFS; the weight-free baselines belong to none). Fig. 4 left is the \
+             VIP and VFS; the weight-free baselines belong to none). Fig. 6 left is the \
              progression loss against the product of short- and long-range entanglement.",
         );
         let rows = self
@@ -562,8 +748,13 @@ impl Report {
              differences appended (PVR+FLARE: [z_t, z_t − z_{t−1}, z_{t−1} − z_{t−2}]), the \
              features with the 64-d timestep encoding appended (PVR+TE), and the encoding \
              alone (TE alone, the same for every PVR). Rows of the first table are means over \
-             the PVRs that have each, beside the paper's numbers (its averages, §V-B); cosines \
-             with a zero vector (FLARE's differences at step 0) are left out and counted.",
+             the single-frame PVRs that have each (never a video PVR), beside the paper's \
+             averages (§V-B); cosines with a zero vector (FLARE's differences at step 0) are \
+             left out and counted. The paper's PVR+TE pair (0.9334, 0.1520) stands beside TE \
+             alone, which reproduces it: appended to a PVR's features, the 64-d encoding \
+             (squared norm 32) barely moves the cosines of features whose squared norms are \
+             in the hundreds, so features ⊕ TE keeps about the PVR's own long-range \
+             similarity, and its row has no paper numbers beside it.",
         );
         // (label, definition) of each kind of input, in the paper's order.
         let kind = |m: &load::MetricsFile| -> (String, &'static str) {
@@ -580,15 +771,23 @@ impl Report {
                 (a, true) => (format!("{} alone", name(a)), "the augmentation vector only"),
             }
         };
+        // The paper's pairs, beside the input that reproduces each: its PVR+TE
+        // numbers are those of the encoding alone (docs/DEVIATIONS.md).
         let paper = |label: &str| match label {
-            "PVR" => ("0.9686", "0.9426"),
-            "PVR+FLARE" => ("0.8904", "0.9377"),
-            "PVR+TE" => ("0.9334", "0.1520"),
-            _ => ("–", "–"),
+            "PVR" => ("PVR", "0.9686", "0.9426"),
+            "PVR+FLARE" => ("PVR+FLARE", "0.8904", "0.9377"),
+            "TE alone" | "TE (paper eq.) alone" => ("PVR+TE", "0.9334", "0.1520"),
+            _ => ("–", "–", "–"),
+        };
+        let single_frame = |m: &&load::MetricsFile| {
+            m.only_augmentation || Role::of(&m.pvr) != Role::Video
         };
         let mut groups: Vec<(String, &'static str, Vec<&load::MetricsFile>)> = Vec::new();
         let plain = self.results.metrics.values().map(|(_, m)| m);
-        for m in plain.chain(augmented.iter().map(|(_, m)| m)) {
+        for m in plain
+            .chain(augmented.iter().map(|(_, m)| m))
+            .filter(single_frame)
+        {
             let (label, definition) = kind(m);
             match groups.iter_mut().find(|g| g.0 == label) {
                 Some(group) => group.2.push(m),
@@ -601,13 +800,14 @@ impl Report {
         let rows = groups
             .iter()
             .map(|(label, definition, values)| {
-                let (paper_short, paper_long) = paper(label);
+                let (paper_row, paper_short, paper_long) = paper(label);
                 vec![
                     label.clone(),
                     definition.to_string(),
                     values.len().to_string(),
                     rate(mean(values, |m| m.short_range)),
                     rate(mean(values, |m| m.long_range)),
+                    paper_row.into(),
                     paper_short.into(),
                     paper_long.into(),
                 ]
@@ -620,6 +820,7 @@ impl Report {
                 "PVRs",
                 "short-range",
                 "long-range",
+                "the paper's row",
                 "paper short-range",
                 "paper long-range",
             ],
@@ -627,6 +828,7 @@ impl Report {
         );
         let rows = augmented
             .iter()
+            .filter(|(_, m)| single_frame(&m))
             .map(|(path, m)| {
                 vec![
                     kind(m).0,
@@ -656,7 +858,9 @@ impl Report {
         };
         doc.paragraph(format!(
             "The features of {which} in each PVR's cache, on their first two principal \
-             components (`pvrkit::pca`), coloured by the cache's progress label n / (L − 1)."
+             components (`pvrkit::pca`), coloured by the cache's progress label n / (L − 1). \
+             Beside each PVR, as in the paper, the success of its policies on the episode's \
+             task: the IQM over seeds without augmentation (seeds in brackets)."
         ));
         if self.pca.is_empty() {
             doc.paragraph("No cache holds the episode (see the notes).");
@@ -668,6 +872,10 @@ impl Report {
             .map(|p| {
                 vec![
                     p.pvr.clone(),
+                    or_dash(
+                        p.policy_success
+                            .map(|(iqm, seeds)| format!("{} ({seeds})", rate(iqm))),
+                    ),
                     p.episode.clone(),
                     p.coords.len().to_string(),
                     match p.first_success {
@@ -682,6 +890,7 @@ impl Report {
         doc.table(
             &[
                 "PVR",
+                "policy success (none)",
                 "episode",
                 "frames",
                 "expert",

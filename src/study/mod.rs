@@ -94,6 +94,9 @@ pub struct PvrSettings {
     pub id: String,
     /// The checkpoint, for PVRs that have one (relative to the study file).
     pub weights: Option<PathBuf>,
+    /// The MLP's augmentations for this PVR [default: `[train] augmentations`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub augmentations: Option<Vec<Augmentation>>,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]
@@ -375,9 +378,14 @@ impl Study {
             }
             ct.shape().check().map_err(|e| bad(format!("[ct] {e}")))?;
         }
-        if train.augmentations.is_empty() && parsed.ct.is_none() {
+        let mlp_runs = pvrs
+            .iter()
+            .any(|pvr| !pvr.augmentations.as_ref().unwrap_or(&train.augmentations).is_empty());
+        if !mlp_runs && parsed.ct.is_none() {
             return Err(bad(
-                "[train] augmentations is empty and there is no [ct]: nothing to train".into(),
+                "[train] augmentations is empty (and so is every [[pvr]] augmentations) and \
+                 there is no [ct]: nothing to train"
+                    .into(),
             ));
         }
         let probe: ProbeSettings = parsed
@@ -477,14 +485,36 @@ impl Study {
         };
         let archive_id = identity.map(|identity| identity.id);
         let mut caches = BTreeMap::new();
+        let mut without_weights = BTreeMap::new();
         for pvr in &self.pvrs {
-            let key = self.cache_key(pvr)?;
-            caches.insert(
-                pvr.id.clone(),
-                crate::cache::store_dir(&self.cache_root(), &key, archive_id.as_deref()),
-            );
+            let dir = match crate::encoders::identify(&pvr.id, pvr.weights.as_deref()) {
+                Ok(identity) => crate::cache::store_dir(
+                    &self.cache_root(),
+                    &self.cache_key_of(pvr, identity),
+                    archive_id.as_deref(),
+                ),
+                // Only looking: a PVR whose checkpoint is not in place yet has no
+                // cache, and its work is still listed (run needs the weights).
+                Err(error @ Error::WeightsNotFound { .. }) if !make_identity => {
+                    without_weights.insert(pvr.id.clone(), error.to_string());
+                    self.cache_root().join(format!("{}-no-weights", pvr.id))
+                }
+                Err(error) => return Err(self.pvr_error(pvr, error)),
+            };
+            caches.insert(pvr.id.clone(), dir);
         }
-        Ok(Located { archive_id, caches })
+        Ok(Located {
+            archive_id,
+            caches,
+            without_weights,
+        })
+    }
+
+    fn pvr_error(&self, pvr: &PvrSettings, error: Error) -> Error {
+        Error::BadStudy {
+            path: self.file.clone(),
+            reason: format!("[[pvr]] {}: {error}", pvr.id),
+        }
     }
 
     /// The key of the features `encode` will make for `pvr` from this
@@ -492,21 +522,24 @@ impl Study {
     /// camera, size and render).
     pub fn cache_key(&self, pvr: &PvrSettings) -> Result<crate::cache::CacheKey> {
         // The weights named (or found) for the entry: an error names the study too.
-        let identity =
-            crate::encoders::identify(&pvr.id, pvr.weights.as_deref()).map_err(|error| {
-                Error::BadStudy {
-                    path: self.file.clone(),
-                    reason: format!("[[pvr]] {}: {error}", pvr.id),
-                }
-            })?;
-        Ok(crate::cache::CacheKey {
+        let identity = crate::encoders::identify(&pvr.id, pvr.weights.as_deref())
+            .map_err(|error| self.pvr_error(pvr, error))?;
+        Ok(self.cache_key_of(pvr, identity))
+    }
+
+    fn cache_key_of(
+        &self,
+        pvr: &PvrSettings,
+        identity: crate::encoders::PvrIdentity,
+    ) -> crate::cache::CacheKey {
+        crate::cache::CacheKey {
             pvr: pvr.id.clone(),
             weights_sha256: identity.weights_sha256,
             preprocessing: identity.preprocessing,
             camera: self.archive.camera.clone(),
             image_size: (self.archive.image_size, self.archive.image_size),
             render_quality: self.archive.render.clone(),
-        })
+        }
     }
 
     /// The metrics of the PVR's own features.
@@ -539,13 +572,33 @@ impl Study {
         self.out.join("inspect")
     }
 
+    /// The MLP's augmentations of `pvr`: its own, else `[train] augmentations`.
+    pub fn augmentations_of<'a>(&'a self, pvr: &'a PvrSettings) -> &'a [Augmentation] {
+        pvr.augmentations
+            .as_deref()
+            .unwrap_or(&self.train.augmentations)
+    }
+
+    /// Every augmentation some PVR's MLP is trained with, in the order first listed.
+    pub fn all_augmentations(&self) -> Vec<Augmentation> {
+        let mut all = Vec::new();
+        for pvr in &self.pvrs {
+            for &augmentation in self.augmentations_of(pvr) {
+                if !all.contains(&augmentation) {
+                    all.push(augmentation);
+                }
+            }
+        }
+        all
+    }
+
     /// Every training cell: (PVR, task, augmentation, seed) of the MLP, then
     /// (PVR, task set, augmentation, seed) of the causal transformer.
     pub fn train_cells(&self) -> Vec<TrainCell> {
         let mut cells = Vec::new();
         for pvr in &self.pvrs {
             for task in &self.archive.tasks {
-                for &augmentation in &self.train.augmentations {
+                for &augmentation in self.augmentations_of(pvr) {
                     for seed in 0..self.train.seeds {
                         cells.push(TrainCell {
                             pvr: pvr.id.clone(),
@@ -660,6 +713,10 @@ pub struct Located {
     pub archive_id: Option<String>,
     /// Each PVR's cache directory.
     pub caches: BTreeMap<String, PathBuf>,
+    /// PVRs whose checkpoint was not found (when only looking): why. Their
+    /// cache directories cannot exist.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub without_weights: BTreeMap<String, String>,
 }
 
 impl Located {
@@ -838,6 +895,61 @@ mod tests {
         seeds = 2
         steps = 100
     "#;
+
+    #[test]
+    fn the_committed_studies_hold_the_papers_designs() {
+        use crate::encoders::registry::Role;
+        let load = |name: &str| {
+            Study::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("studies").join(name))
+                .unwrap()
+        };
+        let roles = |study: &Study| -> Vec<Role> {
+            study.pvrs.iter().map(|pvr| Role::of(&pvr.id)).collect()
+        };
+        let mlp_cells = |study: &Study| -> Vec<TrainCell> {
+            study
+                .train_cells()
+                .into_iter()
+                .filter(|cell| cell.policy == PolicyKind::Mlp)
+                .collect()
+        };
+        // The main experiment: Table I's 14 PVRs × 10 tasks × 3 augmentations × 5 seeds.
+        let paper = load("paper.toml");
+        assert_eq!(roles(&paper), [Role::TableI; 14]);
+        assert_eq!(mlp_cells(&paper).len(), 14 * 10 * 3 * 5);
+        // Table III: the three video PVRs × 10 tasks × {none, TE} × 5 seeds, and the
+        // image ViT-B/16 encoded for its inference time but not trained again.
+        let video = load("video.toml");
+        assert_eq!(
+            roles(&video),
+            [Role::Video, Role::Video, Role::Video, Role::TableI]
+        );
+        let cells = mlp_cells(&video);
+        assert_eq!(cells.len(), 3 * 10 * 2 * 5);
+        assert!(cells.iter().all(|c| Role::of(&c.pvr) == Role::Video
+            && [Augmentation::None, Augmentation::Te].contains(&c.augmentation)));
+        assert_eq!(video.archive_dir(), paper.archive_dir());
+        assert_eq!(video.cache_root(), paper.cache_root());
+        // Fetch: Table I's PVRs (the paper names none).
+        assert_eq!(roles(&load("fetch.toml")), [Role::TableI; 14]);
+    }
+
+    #[test]
+    fn a_pvr_can_have_augmentations_of_its_own() {
+        let text = SMALL.replace(
+            "[[pvr]]\n        id = \"r3m\"",
+            "augmentations = [\"te\"]\n        [[pvr]]\n        id = \"r3m\"\n        augmentations = []",
+        );
+        let study = Study::parse(&text, Path::new("s.toml")).unwrap();
+        let cells = study.train_cells();
+        // pixels: TE only, 2 tasks × 2 seeds; r3m: none.
+        assert_eq!(cells.len(), 2 * 2);
+        assert!(cells.iter().all(|c| c.pvr == "pixels" && c.augmentation == Augmentation::Te));
+        assert_eq!(study.all_augmentations(), [Augmentation::Te]);
+        let nothing = text.replace("augmentations = [\"te\"]", "augmentations = []");
+        let error = Study::parse(&nothing, Path::new("s.toml")).unwrap_err().to_string();
+        assert!(error.contains("nothing to train"), "{error}");
+    }
 
     #[test]
     fn counts_that_become_lists_are_bounded() {

@@ -442,14 +442,13 @@ impl Study {
         // Each PVR's features, and (§V-B) the policy's inputs with each
         // augmentation; a timestep encoding alone (it depends on the episode lengths
         // only, so the first PVR's cache serves).
-        let augmented = self
-            .train
-            .augmentations
-            .iter()
-            .copied()
-            .filter(|a| *a != Augmentation::None);
         for pvr in &self.pvrs {
-            for augmentation in std::iter::once(Augmentation::None).chain(augmented.clone()) {
+            let augmented = self
+                .augmentations_of(pvr)
+                .iter()
+                .copied()
+                .filter(|a| *a != Augmentation::None);
+            for augmentation in std::iter::once(Augmentation::None).chain(augmented) {
                 let measured = Measured {
                     augmentation,
                     only_augmentation: false,
@@ -463,7 +462,8 @@ impl Study {
             }
         }
         if let Some(first) = self.pvrs.first() {
-            for augmentation in augmented.filter(|a| a.is_timestep_encoding()) {
+            let encodings = self.all_augmentations().into_iter();
+            for augmentation in encodings.filter(|a| a.is_timestep_encoding()) {
                 let measured = Measured {
                     augmentation,
                     only_augmentation: true,
@@ -718,6 +718,7 @@ mod tests {
                 .iter()
                 .map(|p| (p.id.clone(), study.cache_root().join(&p.id)))
                 .collect(),
+            ..Located::default()
         }
     }
 

@@ -99,7 +99,8 @@ def _draw(plt, figure: dict, path: Path) -> None:
             _scatter(fig, figure["panels"])
         else:
             _trajectories(fig, figure)
-        fig.suptitle(figure["title"])
+        # The trajectory panels' two-line titles reach into the top margin.
+        fig.suptitle(figure["title"], y=0.995 if kind == "trajectories" else 0.98)
         _save(fig, path, dpi)
     except (KeyError, TypeError, ValueError) as error:
         raise UsageError(f"figure {figure['file']}: bad panel data ({error!r})") from None
