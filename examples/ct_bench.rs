@@ -13,8 +13,9 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use anyhow::Context;
-use pvrkit::policy::engine::run_steps;
-use pvrkit::policy::transformer::{chunk_targets, FusedLearner, TransformerConfig};
+use pvrkit::policy::training::run_steps;
+use pvrkit::policy::chunks::chunk_targets;
+use pvrkit::policy::transformer::{FusedLearner, TransformerConfig};
 use pvrkit::policy::{
     CausalTransformer, Dataset, OutputActivation, Policy, Sampling, TrainConfig, TransformerShape,
 };
@@ -60,7 +61,7 @@ fn main() -> anyhow::Result<()> {
     let shape = TransformerShape::paper();
     let targets = chunk_targets(&actions, 4, &episodes, shape.chunk);
     // As `pvrkit train` does once per run, before its steps.
-    let standardised = pvrkit::policy::transformer_fused::standardise(&inputs, input_dim);
+    let standardised = pvrkit::policy::transformer::fused::standardise(&inputs, input_dim);
     let data = Dataset::new(&standardised, input_dim, &targets, shape.chunk * 5)?
         .with_episodes(&episodes)?;
     let config = TransformerConfig {
@@ -78,6 +79,7 @@ fn main() -> anyhow::Result<()> {
         sampling: Sampling::Uniform,
         log_every: 1,
         transformer: Some(shape),
+        norm_width: None,
     };
     let initial = CausalTransformer::seeded(config, 0)?;
     let learner = FusedLearner::new(&initial, train.lr, 0, threads).on_standardised_inputs();

@@ -56,7 +56,7 @@ fn main() -> anyhow::Result<()> {
             "images_per_s": (batch * iters) as f64 / secs,
             "rayon_threads": rayon::current_num_threads(),
             // What ran the large matmuls (PVRKIT_SGEMM): OpenBLAS or the gemm crate.
-            "matmul": pvrkit::sgemm::Backend::current().describe(),
+            "matmul": pvrkit::kernels::gemm::Backend::current().describe(),
         })
     );
     Ok(())

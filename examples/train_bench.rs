@@ -56,6 +56,7 @@ fn main() -> anyhow::Result<()> {
             sampling: Sampling::Uniform,
             log_every: WARMUP,
             transformer: None,
+            norm_width: None,
         })
         .collect();
     // The clock of each seed starts at its first loss point (after WARMUP steps).

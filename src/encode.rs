@@ -117,7 +117,7 @@ pub struct EncodeTiming {
     pub device: String,
     /// CPU threads the forward passes ran on.
     pub threads: usize,
-    /// What ran the large matmuls on the CPU (`sgemm::Backend`):
+    /// What ran the large matmuls on the CPU (`kernels::gemm::Backend`):
     /// OpenBLAS's build string or `gemm crate`; empty in files written before
     /// it was recorded.
     #[serde(default)]
@@ -145,7 +145,7 @@ impl EncodeTiming {
             matmul: if request.cuda {
                 String::new()
             } else {
-                crate::sgemm::Backend::current().describe()
+                crate::kernels::gemm::Backend::current().describe()
             },
             host: crate::cache::hostname(),
         })

@@ -137,10 +137,10 @@ fn check_complete(dir: &Path) -> Vec<String> {
                         .map(|_| ())
                         .map_err(|e| e.to_string())
                 }),
-            "jsonl" => pvrkit::evaluation::read_log(&path)
+            "jsonl" => pvrkit::evaluate::episodes::read_log(&path)
                 .map(|_| ())
                 .map_err(|e| e.to_string()),
-            "parquet" if name == "episodes.parquet" => pvrkit::evaluation::read_episodes(&path)
+            "parquet" if name == "episodes.parquet" => pvrkit::evaluate::episodes::read_episodes(&path)
                 .map(|_| ())
                 .map_err(|e| e.to_string()),
             "parquet" => read_parquet(&path),
@@ -234,10 +234,10 @@ fn compared(root: &Path, output: &Path) -> BTreeMap<String, Vec<u8>> {
         let bytes = std::fs::read(&path).unwrap_or_default();
         let name = name_of(&path);
         let value = if name.ends_with(".jsonl") {
-            let rows = pvrkit::evaluation::read_log(&path).unwrap_or_default();
+            let rows = pvrkit::evaluate::episodes::read_log(&path).unwrap_or_default();
             rows_without_seconds(rows)
         } else if name == "episodes.parquet" {
-            rows_without_seconds(pvrkit::evaluation::read_episodes(&path).unwrap_or_default())
+            rows_without_seconds(pvrkit::evaluate::episodes::read_episodes(&path).unwrap_or_default())
         } else if let Ok(text) = String::from_utf8(bytes.clone()) {
             text.replace(&root_text, "<root>").into_bytes()
         } else {
@@ -248,7 +248,7 @@ fn compared(root: &Path, output: &Path) -> BTreeMap<String, Vec<u8>> {
     content
 }
 
-fn rows_without_seconds(rows: Vec<pvrkit::evaluation::EpisodeRow>) -> Vec<u8> {
+fn rows_without_seconds(rows: Vec<pvrkit::evaluate::episodes::EpisodeRow>) -> Vec<u8> {
     let mut lines: Vec<String> = rows
         .into_iter()
         .map(|mut row| {

@@ -377,9 +377,9 @@ fn table_iii_shows_each_video_pvr_with_the_inference_time_its_encode_measured() 
     for file in ["metrics/timesformer-k400.json", "metrics/timesformer-k400+te.json", "probe/timesformer-k400.json"] {
         std::fs::remove_file(results.join(file)).unwrap();
     }
-    let eval = pvrkit::evaluation::read_episodes(&results.join("eval/episodes.parquet")).unwrap();
+    let eval = pvrkit::evaluate::episodes::read_episodes(&results.join("eval/episodes.parquet")).unwrap();
     let kept: Vec<_> = eval.into_iter().filter(|r| r.pvr != "timesformer-k400").collect();
-    pvrkit::evaluation::write_episodes(&kept, &results.join("eval/episodes.parquet")).unwrap();
+    pvrkit::evaluate::episodes::write_episodes(&kept, &results.join("eval/episodes.parquet")).unwrap();
     let out = dir.join("no-video");
     report(&results, &out, &[]);
     let plain = std::fs::read_to_string(out.join("report.md")).unwrap();

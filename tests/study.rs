@@ -170,7 +170,7 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     }
     // One log per run (eval/logs/<pvr>/<task>/<augmentation>/seed<k>.jsonl), none shared.
     assert!(!out.join("eval/episodes.jsonl").exists());
-    let log: String = pvrkit::evaluation::log_files(&out.join("eval"))
+    let log: String = pvrkit::evaluate::episodes::log_files(&out.join("eval"))
         .iter()
         .map(|log| std::fs::read_to_string(log).unwrap())
         .collect();
@@ -184,7 +184,7 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
 
     // A lock that a run killed between an output's last write and its unlock left:
     // no item takes it over (each is skipped), so the next run removes it.
-    let leftover = pvrkit::evaluation::log_files(&out.join("eval"))[0].with_extension("jsonl.lock");
+    let leftover = pvrkit::evaluate::episodes::log_files(&out.join("eval"))[0].with_extension("jsonl.lock");
     let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap();
     std::fs::write(
         &leftover,

@@ -386,12 +386,12 @@ fn two_evaluations_into_one_log_at_once_leave_each_episode_once() {
     // Whole lines, one per episode seed: neither doubled nor interleaved.
     let log = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
     assert!(log.ends_with('\n'));
-    let rows = pvrkit::evaluation::read_log(&out.join("episodes.jsonl")).unwrap();
+    let rows = pvrkit::evaluate::episodes::read_log(&out.join("episodes.jsonl")).unwrap();
     let mut seeds: Vec<u64> = rows.iter().map(|r| r.episode_seed).collect();
     seeds.sort();
     assert_eq!(seeds, [1_000_000, 1_000_001], "{log}");
     assert_eq!(
-        pvrkit::evaluation::read_episodes(&out.join("episodes.parquet"))
+        pvrkit::evaluate::episodes::read_episodes(&out.join("episodes.parquet"))
             .unwrap()
             .len(),
         2

@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use clap::Args;
 use pvrkit::defaults;
 use pvrkit::evaluate::{self, EvaluateRequest};
-use pvrkit::evaluation;
+use pvrkit::evaluate::episodes;
 use pvrkit::policy::ChunkExecution;
 
 #[derive(Args)]
@@ -98,7 +98,7 @@ pub fn run_request(request: EvaluateRequest) -> anyhow::Result<ExitCode> {
         eprintln!(
             "wrote {} episodes to {}",
             outcome.rows.len(),
-            out.join(evaluation::EPISODES_FILE).display()
+            out.join(episodes::EPISODES_FILE).display()
         );
     }
     Ok(ExitCode::from(outcome.exit_code))

@@ -260,7 +260,7 @@ fn evaluation_tables(request: &EvaluateRequest) -> anyhow::Result<ExitCode> {
                 "wrote {rows} episodes to {}",
                 request
                     .out
-                    .join(pvrkit::evaluation::EPISODES_FILE)
+                    .join(pvrkit::evaluate::episodes::EPISODES_FILE)
                     .display()
             );
         }

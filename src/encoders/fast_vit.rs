@@ -11,9 +11,9 @@ use rayon::prelude::*;
 
 use gemm::Parallelism;
 
-use super::vecmath;
+use crate::kernels::vecmath;
 use super::vit::Activation;
-use crate::sgemm;
+use crate::kernels::gemm as sgemm;
 
 /// `[rows, cols]` row-major.
 pub(crate) struct Dense {

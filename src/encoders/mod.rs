@@ -17,7 +17,6 @@ pub mod preprocess;
 pub mod registry;
 pub mod resnet;
 pub mod timesformer;
-pub(crate) mod vecmath;
 pub mod video;
 pub mod videomae;
 pub mod vit;

@@ -21,9 +21,9 @@
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Linear, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 
-use super::engine::Batch;
-use super::mlp::{Mlp, MlpConfig, OutputActivation, LAYER_NORM_EPS};
-use super::Learner;
+use super::mlp::{Mlp, MlpConfig, OutputActivation};
+use super::training::{Batch, Learner};
+use crate::kernels::LAYER_NORM_EPS;
 use crate::{Error, Result};
 
 /// The MLP being trained with candle.
@@ -199,7 +199,7 @@ fn candle_error(context: &str, source: candle_core::Error) -> Error {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::policy::engine::{run_steps, Dataset, Sampling, TrainConfig};
+    use crate::policy::training::{run_steps, Dataset, Sampling, TrainConfig};
     use crate::policy::mlp::Trainer;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;

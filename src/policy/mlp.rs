@@ -32,15 +32,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use super::engine::Batch;
+use super::seam::Policy;
 use super::weights_file::{self, WeightsFile};
-use super::{Learner, Policy, PolicyKind};
 use crate::cache::ACTION_DIM;
-use crate::sgemm::gemm_crate;
+use crate::kernels::gemm::gemm_crate;
+use crate::kernels::{lane_sum, simd, Adam, LAYER_NORM_EPS};
 use crate::{Error, Result};
-
-/// PyTorch's `nn.LayerNorm` default.
-pub const LAYER_NORM_EPS: f32 = 1e-5;
 
 /// The safetensors metadata entry holding the [`MlpConfig`] as JSON.
 pub const CONFIG_METADATA_KEY: &str = "pvrkit.mlp";
@@ -287,11 +284,16 @@ impl Mlp {
 
     /// Reads weights written by [`Mlp::save`], with the file's metadata.
     pub fn load(path: &Path) -> Result<(Self, HashMap<String, String>)> {
-        let other = [(
-            super::transformer::CONFIG_METADATA_KEY,
-            "a ct (causal transformer) policy, not an MLP",
-        )];
-        let file = WeightsFile::read(path, CONFIG_METADATA_KEY, &other)?;
+        Self::load_naming(path, &[])
+    }
+
+    /// [`Mlp::load`]; a file whose header holds one of `others`' entries
+    /// instead is said to hold what it names.
+    pub fn load_naming(
+        path: &Path,
+        others: &[(&str, String)],
+    ) -> Result<(Self, HashMap<String, String>)> {
+        let file = WeightsFile::read(path, CONFIG_METADATA_KEY, others)?;
         let config: MlpConfig = file.config(CONFIG_METADATA_KEY)?;
         config.check()?;
         let layout = Layout::new(&config);
@@ -453,73 +455,6 @@ fn forward(
             out.iter_mut().for_each(|v| *v = v.tanh());
         }
         acts.layers[l] = out;
-    }
-}
-
-/// Adam as PyTorch implements it (`torch.optim.Adam`, no weight decay, no
-/// amsgrad), over the flat parameter buffer.
-#[derive(Clone, Debug)]
-pub struct Adam {
-    pub lr: f32,
-    pub beta1: f32,
-    pub beta2: f32,
-    pub eps: f32,
-    step: i32,
-    m: Vec<f32>,
-    v: Vec<f32>,
-}
-
-impl Adam {
-    /// β = (0.9, 0.999), ε = 1e-8: PyTorch's defaults.
-    pub fn new(lr: f32, parameters: usize) -> Self {
-        Adam {
-            lr,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            step: 0,
-            m: vec![0.0; parameters],
-            v: vec![0.0; parameters],
-        }
-    }
-
-    pub(super) fn update(&mut self, params: &mut [f32], grads: &[f32], threads: usize) {
-        self.step += 1;
-        let bias1 = 1.0 - self.beta1.powi(self.step);
-        let bias2_sqrt = (1.0 - self.beta2.powi(self.step)).sqrt();
-        let step_size = self.lr / bias1;
-        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
-        // Zipped iterators (no bounds checks) so the loop vectorises.
-        let update = |p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| {
-            for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
-                *p -= step_size * *m / (v.sqrt() / bias2_sqrt + eps);
-            }
-        };
-        if threads > 1 {
-            // Element-wise: the chunking cannot change a single bit of the result.
-            const CHUNK: usize = 1 << 14;
-            params
-                .par_chunks_mut(CHUNK)
-                .zip(grads.par_chunks(CHUNK))
-                .zip(
-                    self.m
-                        .par_chunks_mut(CHUNK)
-                        .zip(self.v.par_chunks_mut(CHUNK)),
-                )
-                .for_each(|((p, g), (m, v))| {
-                    simd(
-                        #[inline(always)]
-                        || update(p, g, m, v),
-                    )
-                });
-        } else {
-            simd(
-                #[inline(always)]
-                || update(params, grads, &mut self.m, &mut self.v),
-            );
-        }
     }
 }
 
@@ -696,29 +631,8 @@ impl Trainer {
     }
 }
 
-impl Learner for Trainer {
-    type Trained = Mlp;
-
-    fn window(&self) -> usize {
-        1
-    }
-
-    fn step(&mut self, batch: &Batch) -> Result<f32> {
-        let (inputs, targets) = batch.single_steps("the MLP")?;
-        Trainer::step(self, inputs, targets)
-    }
-
-    fn finish(self) -> Result<Mlp> {
-        Ok(self.mlp)
-    }
-}
-
 /// The MLP acts on each step's input alone: it has no history to keep.
 impl Policy for Mlp {
-    fn kind(&self) -> PolicyKind {
-        PolicyKind::Mlp
-    }
-
     fn input_dim(&self) -> usize {
         self.config.input_dim
     }
@@ -822,40 +736,6 @@ fn first_layer_block(
         }
     }
     partial
-}
-
-/// Runs `kernel` compiled for AVX-512 when the CPU has it. The crate is
-/// built for baseline x86-64, where the element-wise loops would vectorise
-/// with 4-wide SSE only; the matmuls (gemm) dispatch on their own. Only
-/// element-wise code and fixed-order sums run here (no contraction into FMA,
-/// no reassociation), so the bits are the same on every CPU.
-#[inline(always)]
-pub(super) fn simd<R>(kernel: impl FnOnce() -> R) -> R {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx512f,avx512vl,avx2")]
-        unsafe fn avx512<R>(kernel: impl FnOnce() -> R) -> R {
-            kernel()
-        }
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512vl")
-        {
-            // SAFETY: the CPU has the features the function is compiled for.
-            return unsafe { avx512(kernel) };
-        }
-    }
-    kernel()
-}
-
-/// A sum in 16 interleaved lanes, then the lanes in order: a fixed order
-/// (deterministic) that vectorises, unlike a plain left-to-right sum.
-#[inline(always)]
-pub(super) fn lane_sum(values: impl Iterator<Item = f32>) -> f32 {
-    let mut lanes = [0.0f32; 16];
-    for (i, v) in values.enumerate() {
-        lanes[i % 16] += v;
-    }
-    lanes.iter().sum()
 }
 
 #[cfg(test)]
@@ -1069,27 +949,5 @@ mod tests {
         let header = u64::from_le_bytes(bytes[..8].try_into().unwrap());
         assert_eq!(header % 8, 0);
         assert!(safetensors::SafeTensors::deserialize(&bytes).is_ok());
-    }
-
-    #[test]
-    fn adam_matches_the_pytorch_update() {
-        // Step 1 moves every parameter by exactly lr against its gradient's sign (m̂/√v̂ = ±1).
-        let mut adam = Adam::new(0.1, 2);
-        let mut p = vec![1.0f32, -2.0];
-        adam.update(&mut p, &[0.5, -0.25], 1);
-        assert!(
-            (p[0] - 0.9).abs() < 1e-6 && (p[1] + 1.9).abs() < 1e-6,
-            "{p:?}"
-        );
-        adam.update(&mut p, &[0.1, 0.3], 1);
-        // Step 2 by hand: m = 0.9 m + 0.1 g, v = 0.999 v + 0.001 g², p -= lr m̂ / (√v̂ + ε).
-        let by_hand = |g1: f64, g2: f64, p0: f64| {
-            let m = 0.9 * (0.1 * g1) + 0.1 * g2;
-            let v = 0.999 * (0.001 * g1 * g1) + 0.001 * g2 * g2;
-            let (mh, vh) = (m / (1.0 - 0.81), v / (1.0 - 0.999f64.powi(2)));
-            p0 - 0.1 * g1.signum() - 0.1 * mh / (vh.sqrt() + 1e-8)
-        };
-        assert!((f64::from(p[0]) - by_hand(0.5, 0.1, 1.0)).abs() < 1e-6);
-        assert!((f64::from(p[1]) - by_hand(-0.25, 0.3, -2.0)).abs() < 1e-6);
     }
 }

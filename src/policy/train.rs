@@ -11,10 +11,12 @@ use std::collections::HashMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use super::engine::{Dataset, LossPoint, Observer, Sampling, TrainConfig};
+use super::device::Engine;
 use super::mlp::{Mlp, OutputActivation};
-use super::transformer::TransformerShape;
-use super::{Engine, Policy, PolicyKind, TrainedPolicy};
+use super::registry::PolicyKind;
+use super::seam::Policy;
+use super::training::{Dataset, LossPoint, Observer, Sampling, TrainConfig, TrainedPolicy};
+use super::transformer::config::TransformerShape;
 use crate::augment::{Augmentation, OnlineAugmenter};
 use crate::cache::{Cache, CacheKey, Selection, WriterLock, ACTION_DIM, PROPRIO_DIM};
 use crate::{Error, Result};

@@ -54,7 +54,7 @@ pub(super) struct WeightsFile<'a> {
 impl<'a> WeightsFile<'a> {
     /// Reads `path`, whose architecture must be under `config_key`; `other`
     /// names what a file with another policy type's key holds instead.
-    pub fn read(path: &'a Path, config_key: &str, other: &[(&str, &str)]) -> Result<Self> {
+    pub fn read(path: &'a Path, config_key: &str, other: &[(&str, String)]) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|source| Error::io(path, source))?;
         let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| bad_weights(path, e))?;
         let mut metadata = header.metadata().clone().unwrap_or_default();

@@ -14,7 +14,7 @@ use crate::{Error, Result};
 
 use super::load::Results;
 use super::EpisodeRef;
-use crate::evaluation::EpisodeRow;
+use crate::evaluate::episodes::EpisodeRow;
 
 /// The augmentations in the order the report shows them.
 pub const ORDER: [Augmentation; 4] = [
@@ -175,9 +175,9 @@ impl Coverage {
 }
 
 /// Success = mean over a run's episodes; IQM over the seeds of each cell
-/// (`evaluation::summarize`, the numbers `pvrkit evaluate` prints).
+/// (`episodes::summarize`, the numbers `pvrkit evaluate` prints).
 pub fn success(eval: &[EpisodeRow]) -> Result<Success> {
-    let summary = crate::evaluation::summarize(eval)?;
+    let summary = crate::evaluate::episodes::summarize(eval)?;
     let augmentation = |text: &str| {
         <Augmentation as clap::ValueEnum>::from_str(text, false)
             .map_err(|_| Error::InvalidArgument(format!("unknown augmentation {text:?}")))
@@ -256,7 +256,7 @@ pub struct TransformerRow {
 /// Table II from the evaluation rows of the causal-transformer runs.
 pub fn transformer_table(eval: &[EpisodeRow]) -> Result<Vec<TransformerRow>> {
     let rows: Vec<EpisodeRow> = eval.iter().filter(|r| r.policy == "ct").cloned().collect();
-    let summary = crate::evaluation::summarize(&rows)?;
+    let summary = crate::evaluate::episodes::summarize(&rows)?;
     type Condition = (String, String, Option<String>);
     // Per condition, per seed: task → success rate.
     let mut conditions: BTreeMap<Condition, BTreeMap<u64, BTreeMap<String, f64>>> = BTreeMap::new();

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use crate::augment::Augmentation;
 use crate::cache::Cache;
-use crate::evaluation::EpisodeRow;
+use crate::evaluate::episodes::EpisodeRow;
 use crate::policy::train::{RunInfo, RUN_FILE};
 use crate::{Error, Result};
 
@@ -158,7 +158,7 @@ pub fn load(dir: &Path) -> Result<Results> {
     }
     let eval = dir.join(EVAL_FILE);
     if eval.is_file() {
-        results.eval = Some(crate::evaluation::read_episodes(&eval)?);
+        results.eval = Some(crate::evaluate::episodes::read_episodes(&eval)?);
     } else {
         results.notes.push(format!(
             "no {EVAL_FILE} (run `pvrkit evaluate`): success, gains, tests and correlations are left out"

@@ -26,7 +26,7 @@ mod tables;
 use std::path::{Path, PathBuf};
 
 use crate::augment::Augmentation;
-use crate::evaluation::EpisodeRow;
+use crate::evaluate::episodes::EpisodeRow;
 use crate::policy::PolicyKind;
 use crate::{Error, Result};
 

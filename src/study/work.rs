@@ -23,7 +23,8 @@ use crate::policy::train::{read_run, BcRequest};
 use crate::probe::ProbeRequest;
 use crate::record::RecordRequest;
 use crate::report::ReportRequest;
-use crate::{evaluation, Result};
+use crate::evaluate::episodes;
+use crate::Result;
 
 /// The stages of a study, in data-flow order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, clap::ValueEnum)]
@@ -201,7 +202,7 @@ impl DiskState {
         let stale = logs.get(log).is_none_or(|(seen, _)| *seen != stamp);
         if stale {
             let mut index: HashMap<(String, String), HashSet<Logged>> = HashMap::new();
-            for row in evaluation::read_log(log).unwrap_or_default() {
+            for row in episodes::read_log(log).unwrap_or_default() {
                 index
                     .entry((row.run, row.policy_sha256))
                     .or_default()
@@ -284,8 +285,8 @@ impl WorkItem {
                     let own = request
                         .per_run_logs
                         .as_ref()
-                        .and_then(|root| evaluation::run_log(root, run).ok());
-                    std::iter::once(request.out.join(evaluation::LOG_FILE))
+                        .and_then(|root| episodes::run_log(root, run).ok());
+                    std::iter::once(request.out.join(episodes::LOG_FILE))
                         .chain(own.map(|log| request.out.join(log)))
                         .collect::<Vec<PathBuf>>()
                 };
@@ -322,10 +323,10 @@ impl WorkItem {
                 }
             }
             Work::EvaluationTables(request) => {
-                let logs = evaluation::log_files(&request.out);
+                let logs = episodes::log_files(&request.out);
                 Progress::file(
-                    up_to_date(&request.out.join(evaluation::EPISODES_FILE), &logs)
-                        && up_to_date(&request.out.join(evaluation::SUMMARY_MARKDOWN_FILE), &logs),
+                    up_to_date(&request.out.join(episodes::EPISODES_FILE), &logs)
+                        && up_to_date(&request.out.join(episodes::SUMMARY_MARKDOWN_FILE), &logs),
                 )
             }
             Work::Report(_) | Work::Inspect(_) => {
@@ -537,8 +538,8 @@ impl Study {
                 needs: vec![train_id],
                 inputs: vec![self.run_dir(cell)],
                 outputs: vec![self.eval_dir().join(
-                    evaluation::run_log(&self.runs_dir(), &self.run_dir(cell))
-                        .unwrap_or_else(|_| evaluation::LOG_FILE.into()),
+                    episodes::run_log(&self.runs_dir(), &self.run_dir(cell))
+                        .unwrap_or_else(|_| episodes::LOG_FILE.into()),
                 )],
                 work: Work::Evaluate(evaluation(vec![self.run_dir(cell)], false)),
             });
@@ -549,11 +550,11 @@ impl Study {
             stage: Stage::Evaluate,
             group: "tables".into(),
             needs: evaluated,
-            inputs: vec![self.eval_dir().join(evaluation::LOGS_DIR)],
+            inputs: vec![self.eval_dir().join(episodes::LOGS_DIR)],
             outputs: vec![
-                self.eval_dir().join(evaluation::EPISODES_FILE),
-                self.eval_dir().join(evaluation::SUMMARY_FILE),
-                self.eval_dir().join(evaluation::SUMMARY_MARKDOWN_FILE),
+                self.eval_dir().join(episodes::EPISODES_FILE),
+                self.eval_dir().join(episodes::SUMMARY_FILE),
+                self.eval_dir().join(episodes::SUMMARY_MARKDOWN_FILE),
             ],
             work: Work::EvaluationTables(evaluation(all_runs, true)),
         });

@@ -196,6 +196,7 @@ fn read_study(path: &Path) -> Result<(), String> {
     let located = Located {
         archive_id: None,
         caches,
+        ..Located::default()
     };
     study.work_items(&located, None);
     Ok(())

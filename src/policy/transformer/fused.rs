@@ -16,10 +16,10 @@ use std::ops::Range;
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use super::mlp::{lane_sum, simd, Adam, LAYER_NORM_EPS};
-use super::transformer::TransformerConfig;
-use crate::encoders::vecmath;
-use crate::sgemm::gemm_crate;
+use super::config::TransformerConfig;
+use crate::kernels::gemm::gemm_crate;
+use crate::kernels::vecmath;
+use crate::kernels::{lane_sum, simd, Adam, LAYER_NORM_EPS};
 
 /// Where each parameter lies in the flat buffer (the order of
 /// `TransformerConfig::parameter_shapes`).

@@ -3,7 +3,7 @@
 //!
 //! [`plan`] checks everything before any rollout — each run, its cache, the
 //! archive the cache came from and that archive's rendering, the PVR's
-//! encoder against the cache key (see `pvrkit::evaluation`). [`execute`] hands
+//! encoder against the cache key (see `episodes`). [`execute`] hands
 //! the runs to the Python rollouts (`python -m pvrkit_collect evaluate`,
 //! MetaWorld stepping, the Rust policy through pyo3), which append one row per
 //! finished episode to the log; an interrupted evaluation resumes from it.
@@ -16,7 +16,9 @@ use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use crate::cache::WriterLock;
-use crate::evaluation::{self, EpisodeRow, RunSpec, Summary};
+pub mod episodes;
+
+use self::episodes::{EpisodeRow, RunSpec, Summary};
 use crate::policy::ChunkExecution;
 use crate::{defaults, Error, Result};
 
@@ -42,7 +44,7 @@ pub struct EvaluateRequest {
     /// How transformer policies execute their action chunks (the MLP has none).
     pub chunk_execution: ChunkExecution,
     /// `Some(runs root)`: each run's rows go to its own log
-    /// (`evaluation::run_log`), as a study's evaluations do; `None`: all to
+    /// (`episodes::run_log`), as a study's evaluations do; `None`: all to
     /// `episodes.jsonl`. The tables read both.
     pub per_run_logs: Option<PathBuf>,
 }
@@ -130,12 +132,12 @@ fn seeds(request: &EvaluateRequest) -> Result<Vec<u64>> {
 fn prepare(request: &EvaluateRequest, check_encoders: bool) -> Result<Vec<RunSpec>> {
     let mut specs = Vec::new();
     let mut checked_encoders = HashSet::new();
-    let mut preparer = evaluation::RunPreparer::default();
-    for dir in &evaluation::find_runs(&request.runs)? {
+    let mut preparer = episodes::RunPreparer::default();
+    for dir in &episodes::find_runs(&request.runs)? {
         let (info, mut run_specs) =
             preparer.prepare(dir, &request.weights, request.chunk_execution)?;
         if let Some(root) = &request.per_run_logs {
-            let log = evaluation::run_log(root, dir)?;
+            let log = episodes::run_log(root, dir)?;
             for spec in &mut run_specs {
                 spec.log.clone_from(&log);
             }
@@ -234,7 +236,7 @@ pub fn rows_asked_for(out: &Path, specs: &[RunSpec], seeds: &[u64]) -> Result<Ve
     let seeds: HashSet<u64> = seeds.iter().copied().collect();
     type Key = (String, String, Option<String>, u64);
     let mut rows: BTreeMap<Key, EpisodeRow> = BTreeMap::new();
-    for row in evaluation::read_logs(out)? {
+    for row in episodes::read_logs(out)? {
         let key = (
             row.run.as_str(),
             row.policy_sha256.as_str(),
@@ -256,10 +258,10 @@ pub fn rows_asked_for(out: &Path, specs: &[RunSpec], seeds: &[u64]) -> Result<Ve
 
 /// `episodes.parquet`, `summary.json` and `summary.md` of `rows` in `out`.
 pub fn write_tables(out: &Path, rows: &[EpisodeRow]) -> Result<Summary> {
-    evaluation::write_episodes(rows, &out.join(evaluation::EPISODES_FILE))?;
-    let summary = evaluation::summarize(rows)?;
+    episodes::write_episodes(rows, &out.join(episodes::EPISODES_FILE))?;
+    let summary = episodes::summarize(rows)?;
     crate::atomic::write_json(
-        &out.join(evaluation::SUMMARY_FILE),
+        &out.join(episodes::SUMMARY_FILE),
         &serde_json::json!({
             "pvrkit_version": crate::VERSION,
             "episodes": rows.len(),
@@ -268,7 +270,7 @@ pub fn write_tables(out: &Path, rows: &[EpisodeRow]) -> Result<Summary> {
         }),
     )?;
     crate::atomic::write_atomically(
-        &out.join(evaluation::SUMMARY_MARKDOWN_FILE),
+        &out.join(episodes::SUMMARY_MARKDOWN_FILE),
         summary_markdown(&summary).as_bytes(),
     )?;
     Ok(summary)
@@ -339,7 +341,7 @@ pub fn policy_label(policy: &str, chunk_execution: Option<&str>) -> String {
 
 /// For runs rolled out on several tasks (multi-task policies): the mean
 /// over their tasks of each condition's IQM success; empty when there are none.
-fn task_averages(summary: &evaluation::Summary) -> String {
+fn task_averages(summary: &episodes::Summary) -> String {
     use crate::report::markdown_table;
     let mut tasks_of_run: BTreeMap<&str, HashSet<&str>> = BTreeMap::new();
     for run in &summary.runs {

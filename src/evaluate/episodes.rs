@@ -1,5 +1,6 @@
-//! Closed-loop evaluation of trained policies: which runs, in which
-//! rendering, and what their episodes came to.
+//! The evaluate stage's runs and episodes: which runs to roll out, in which
+//! rendering, and what their episodes came to (the log, `episodes.parquet`,
+//! the summary).
 //!
 //! The rollouts themselves run in Python (`pvrkit_collect.evaluate`: MetaWorld
 //! steps, the Rust policy through pyo3). This side prepares each run — its

@@ -8,10 +8,10 @@
 use candle_core::{Device, Module, Tensor, Var, D};
 use candle_nn::{Linear, Optimizer};
 
-use super::engine::Batch;
-use super::mlp::LAYER_NORM_EPS;
-use super::transformer::{check_windows, CausalTransformer, DropoutDraws, TransformerConfig};
-use super::Learner;
+use super::config::{check_windows, DropoutDraws, TransformerConfig};
+use super::network::CausalTransformer;
+use crate::kernels::LAYER_NORM_EPS;
+use crate::policy::training::{Batch, Learner};
 use crate::{Error, Result};
 
 /// An additive attention bias that no real score overcomes (exp underflows to 0).
@@ -173,7 +173,7 @@ impl CandleTransformer {
             .map_err(|e| model_error("copying the parameters to the device", e))?;
         let vars = parameters.iter().map(|(_, v)| v.clone()).collect();
         let optimiser =
-            super::candle_mlp::adam(vars, lr).map_err(|e| model_error("creating Adam", e))?;
+            crate::policy::candle_mlp::adam(vars, lr).map_err(|e| model_error("creating Adam", e))?;
         Ok(CandleTransformer {
             config: *initial.config(),
             device: device.clone(),

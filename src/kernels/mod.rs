@@ -1,0 +1,15 @@
+//! The numeric kernels the encoders and the policies' learners share: element-wise
+//! code compiled for AVX-512 where the CPU has it ([`simd`]), vectorised exp, erf,
+//! GELU, softmax and LayerNorm rows ([`vecmath`]), the f32 matmuls ([`gemm`]) and
+//! Adam ([`adam`]). Nothing here imports its users.
+
+pub mod adam;
+pub mod gemm;
+mod simd;
+pub mod vecmath;
+
+pub use adam::Adam;
+pub use simd::{lane_sum, simd};
+
+/// PyTorch's `nn.LayerNorm` default.
+pub const LAYER_NORM_EPS: f32 = 1e-5;
