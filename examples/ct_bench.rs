@@ -13,8 +13,8 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use anyhow::Context;
-use pvrkit::policy::training::run_steps;
 use pvrkit::policy::chunks::chunk_targets;
+use pvrkit::policy::training::run_steps;
 use pvrkit::policy::transformer::{FusedLearner, TransformerConfig};
 use pvrkit::policy::{
     CausalTransformer, Dataset, OutputActivation, Policy, Sampling, TrainConfig, TransformerShape,

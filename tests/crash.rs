@@ -140,9 +140,11 @@ fn check_complete(dir: &Path) -> Vec<String> {
             "jsonl" => pvrkit::evaluate::episodes::read_log(&path)
                 .map(|_| ())
                 .map_err(|e| e.to_string()),
-            "parquet" if name == "episodes.parquet" => pvrkit::evaluate::episodes::read_episodes(&path)
-                .map(|_| ())
-                .map_err(|e| e.to_string()),
+            "parquet" if name == "episodes.parquet" => {
+                pvrkit::evaluate::episodes::read_episodes(&path)
+                    .map(|_| ())
+                    .map_err(|e| e.to_string())
+            }
             "parquet" => read_parquet(&path),
             "safetensors" => std::fs::read(&path)
                 .map_err(|e| e.to_string())
@@ -237,7 +239,9 @@ fn compared(root: &Path, output: &Path) -> BTreeMap<String, Vec<u8>> {
             let rows = pvrkit::evaluate::episodes::read_log(&path).unwrap_or_default();
             rows_without_seconds(rows)
         } else if name == "episodes.parquet" {
-            rows_without_seconds(pvrkit::evaluate::episodes::read_episodes(&path).unwrap_or_default())
+            rows_without_seconds(
+                pvrkit::evaluate::episodes::read_episodes(&path).unwrap_or_default(),
+            )
         } else if let Ok(text) = String::from_utf8(bytes.clone()) {
             text.replace(&root_text, "<root>").into_bytes()
         } else {

@@ -374,12 +374,21 @@ fn table_iii_shows_each_video_pvr_with_the_inference_time_its_encode_measured() 
     std::fs::remove_dir_all(results.join("cache/timesformer-k400")).unwrap();
     std::fs::remove_dir_all(results.join("runs/timesformer-k400")).unwrap();
     std::fs::remove_dir_all(results.join("timing")).unwrap();
-    for file in ["metrics/timesformer-k400.json", "metrics/timesformer-k400+te.json", "probe/timesformer-k400.json"] {
+    for file in [
+        "metrics/timesformer-k400.json",
+        "metrics/timesformer-k400+te.json",
+        "probe/timesformer-k400.json",
+    ] {
         std::fs::remove_file(results.join(file)).unwrap();
     }
-    let eval = pvrkit::evaluate::episodes::read_episodes(&results.join("eval/episodes.parquet")).unwrap();
-    let kept: Vec<_> = eval.into_iter().filter(|r| r.pvr != "timesformer-k400").collect();
-    pvrkit::evaluate::episodes::write_episodes(&kept, &results.join("eval/episodes.parquet")).unwrap();
+    let eval =
+        pvrkit::evaluate::episodes::read_episodes(&results.join("eval/episodes.parquet")).unwrap();
+    let kept: Vec<_> = eval
+        .into_iter()
+        .filter(|r| r.pvr != "timesformer-k400")
+        .collect();
+    pvrkit::evaluate::episodes::write_episodes(&kept, &results.join("eval/episodes.parquet"))
+        .unwrap();
     let out = dir.join("no-video");
     report(&results, &out, &[]);
     let plain = std::fs::read_to_string(out.join("report.md")).unwrap();
@@ -393,7 +402,11 @@ fn table_row(markdown: &str, heading: &str, first: &str) -> Vec<String> {
         .unwrap_or_else(|| panic!("no {heading} in\n{markdown}"))..];
     table
         .lines()
-        .map(|line| line.split('|').map(|c| c.trim().to_string()).collect::<Vec<_>>())
+        .map(|line| {
+            line.split('|')
+                .map(|c| c.trim().to_string())
+                .collect::<Vec<_>>()
+        })
         .find(|cells| cells.get(1).map(String::as_str) == Some(first))
         .unwrap_or_else(|| panic!("no {first} row after {heading} in\n{table}"))
 }
@@ -456,7 +469,10 @@ fn the_main_analyses_are_over_single_frame_pvrs_and_the_headline_over_table_i() 
         ]
     );
     let te_none = table_row(&markdown, "## Against the paper", "TE vs none");
-    assert_eq!((te_none[2].as_str(), te_none[6].as_str()), ("54", "< 1e-30"));
+    assert_eq!(
+        (te_none[2].as_str(), te_none[6].as_str()),
+        ("54", "< 1e-30")
+    );
     let te_flare = table_row(&markdown, "## Against the paper", "TE vs FLARE");
     assert_eq!(te_flare[6..8], ["≈ 4.38e-5", "≈ 1.47e-4"]);
     assert!(
@@ -466,30 +482,59 @@ fn the_main_analyses_are_over_single_frame_pvrs_and_the_headline_over_table_i() 
     assert!(markdown.contains("vip-resnet50) and 1 weight-free baseline (pixels)."));
     assert!(markdown.contains("The video PVRs (timesformer-k400) are Table III's experiment"));
     // §V-B: the paper's PVR+TE pair beside TE alone; features ⊕ TE over the 10, without it.
-    let te_alone = table_row(&markdown, "### Entanglement with the augmentations", "TE alone");
+    let te_alone = table_row(
+        &markdown,
+        "### Entanglement with the augmentations",
+        "TE alone",
+    );
     assert_eq!(te_alone[6..9], ["PVR+TE", "0.9334", "0.1520"]);
-    let pvr_te = table_row(&markdown, "### Entanglement with the augmentations", "PVR+TE");
+    let pvr_te = table_row(
+        &markdown,
+        "### Entanglement with the augmentations",
+        "PVR+TE",
+    );
     assert_eq!(pvr_te[3], "10");
     assert_eq!(pvr_te[6..9], ["–", "–", "–"]);
     // Table II: the paper's average whatever the tasks, its per-task cells only on its four.
-    let paper = table_row(&markdown, "## Causal transformer (Table II)", "the paper (R3M)");
+    let paper = table_row(
+        &markdown,
+        "## Causal transformer (Table II)",
+        "the paper (R3M)",
+    );
     assert_eq!(paper[3..6], ["–", "–", "68.0 %"]);
     // The paper's figure numbers, in order of appearance.
-    for caption in ["Fig. 3: IQM success", "Fig. 4: short- and long-range", "Fig. 6: left", "Fig. 1: each PVR"] {
+    for caption in [
+        "Fig. 3: IQM success",
+        "Fig. 4: short- and long-range",
+        "Fig. 6: left",
+        "Fig. 1: each PVR",
+    ] {
         assert!(markdown.contains(caption), "no caption {caption:?}");
     }
     assert!(!markdown.contains("Fig. 5"));
     // Fig. 1: each title and the table carry the policy's success on the task.
     let panel = built.pca.iter().find(|p| p.pvr == "dinov2-vitb14").unwrap();
-    let cell = success.cell("dinov2-vitb14", &panel.task, Augmentation::None).unwrap();
+    let cell = success
+        .cell("dinov2-vitb14", &panel.task, Augmentation::None)
+        .unwrap();
     assert_eq!(panel.policy_success, Some((cell.iqm, 3)));
-    let row = table_row(&markdown, "## Feature trajectories (Fig. 1)", "dinov2-vitb14");
+    let row = table_row(
+        &markdown,
+        "## Feature trajectories (Fig. 1)",
+        "dinov2-vitb14",
+    );
     assert_eq!(row[2], format!("{:.4} (3)", cell.iqm));
     let figures = built.figures();
-    let pca = figures.iter().find(|f| f.file == "pca_trajectories.png").unwrap();
+    let pca = figures
+        .iter()
+        .find(|f| f.file == "pca_trajectories.png")
+        .unwrap();
     let spec = serde_json::to_value(pca).unwrap();
     let title = spec["panels"][0]["title"].as_str().unwrap().to_string();
-    assert!(title.contains("policy ") && title.contains("%\nexpert: "), "{title}");
+    assert!(
+        title.contains("policy ") && title.contains("%\nexpert: "),
+        "{title}"
+    );
 }
 
 /// The fixture's own report (no video PVR), written under `dir`.

@@ -184,7 +184,8 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
 
     // A lock that a run killed between an output's last write and its unlock left:
     // no item takes it over (each is skipped), so the next run removes it.
-    let leftover = pvrkit::evaluate::episodes::log_files(&out.join("eval"))[0].with_extension("jsonl.lock");
+    let leftover =
+        pvrkit::evaluate::episodes::log_files(&out.join("eval"))[0].with_extension("jsonl.lock");
     let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap();
     std::fs::write(
         &leftover,

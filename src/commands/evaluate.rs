@@ -6,8 +6,8 @@ use std::process::ExitCode;
 
 use clap::Args;
 use pvrkit::defaults;
-use pvrkit::evaluate::{self, EvaluateRequest};
 use pvrkit::evaluate::episodes;
+use pvrkit::evaluate::{self, EvaluateRequest};
 use pvrkit::policy::ChunkExecution;
 
 #[derive(Args)]

@@ -15,6 +15,8 @@ pub mod report;
 pub mod schema;
 pub mod stats;
 pub mod study;
+pub mod study_run;
+pub mod study_status;
 pub mod train;
 
 /// Writes `value` as pretty JSON to `path` (atomically).

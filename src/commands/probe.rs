@@ -105,6 +105,21 @@ pub fn run_request(request: &ProbeRequest, json: Option<&Path>) -> anyhow::Resul
         result.train_frames,
         report.train_split,
     );
+    print!("{}", loss_table(result));
+    if report.failed_left_out > 0 {
+        println!(
+            "\nleft out: {} episode(s) whose expert failed (--include-failed keeps them)",
+            report.failed_left_out
+        );
+    }
+    if let Some(path) = json {
+        write_json(path, &report)?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// A row per task and one over all of them: the probe's loss beside the constant predictor's.
+fn loss_table(result: &probe::ProbeResult) -> String {
     let mut rows: Vec<Vec<String>> = result
         .tasks
         .iter()
@@ -135,27 +150,14 @@ pub fn run_request(request: &ProbeRequest, json: Option<&Path>) -> anyhow::Resul
         format!("{:.4} ± {:.4}", result.mean, result.std),
         format!("{:.4}", result.constant),
     ]);
-    print!(
-        "{}",
-        markdown_table(
-            &[
-                "task",
-                "test episodes",
-                "test frames",
-                "probe MSE (mean ± sd over seeds)",
-                "constant predictor MSE"
-            ],
-            &rows
-        )
-    );
-    if report.failed_left_out > 0 {
-        println!(
-            "\nleft out: {} episode(s) whose expert failed (--include-failed keeps them)",
-            report.failed_left_out
-        );
-    }
-    if let Some(path) = json {
-        write_json(path, &report)?;
-    }
-    Ok(ExitCode::SUCCESS)
+    markdown_table(
+        &[
+            "task",
+            "test episodes",
+            "test frames",
+            "probe MSE (mean ± sd over seeds)",
+            "constant predictor MSE",
+        ],
+        &rows,
+    )
 }

@@ -141,6 +141,38 @@ fn inspect(file: &Path, only: Option<&str>, max_keys: usize) -> anyhow::Result<E
         checkpoint.format,
         checkpoint.entries.len()
     );
+    print_tensors(&checkpoint, max_keys);
+    let candidates: Vec<registry::Entry> = match only {
+        Some(id) => vec![encoders::entry(id)?],
+        None => registry::entries()
+            .into_iter()
+            .filter(|e| e.layout.is_some())
+            .collect(),
+    };
+    println!("\nlayouts:");
+    let mut fits = Vec::new();
+    for entry in &candidates {
+        match encoders::read_weights(entry, file) {
+            Ok(t) => {
+                println!("  {:<18} fits ({} tensors)", entry.id, t.len());
+                fits.push(entry.id);
+            }
+            Err(e) if only.is_some() => println!("  {:<18} does not fit: {e}", entry.id),
+            Err(_) => {}
+        }
+    }
+    if fits.is_empty() && only.is_none() {
+        println!("  no PVR layout fits (use --pvr ID to see why one does not)");
+    }
+    Ok(if fits.is_empty() {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+/// Each state dict of the checkpoint with up to `max_keys` of its tensors (0: all).
+fn print_tensors(checkpoint: &Checkpoint, max_keys: usize) {
     for (nesting, count) in checkpoint.nestings() {
         let shown = if nesting.is_empty() {
             "<root>"
@@ -170,33 +202,6 @@ fn inspect(file: &Path, only: Option<&str>, max_keys: usize) -> anyhow::Result<E
             println!("  … {} more (--keys 0 lists all)", entries.len() - limit);
         }
     }
-    let candidates: Vec<registry::Entry> = match only {
-        Some(id) => vec![encoders::entry(id)?],
-        None => registry::entries()
-            .into_iter()
-            .filter(|e| e.layout.is_some())
-            .collect(),
-    };
-    println!("\nlayouts:");
-    let mut fits = Vec::new();
-    for entry in &candidates {
-        match encoders::read_weights(entry, file) {
-            Ok(t) => {
-                println!("  {:<18} fits ({} tensors)", entry.id, t.len());
-                fits.push(entry.id);
-            }
-            Err(e) if only.is_some() => println!("  {:<18} does not fit: {e}", entry.id),
-            Err(_) => {}
-        }
-    }
-    if fits.is_empty() && only.is_none() {
-        println!("  no PVR layout fits (use --pvr ID to see why one does not)");
-    }
-    Ok(if fits.is_empty() {
-        ExitCode::FAILURE
-    } else {
-        ExitCode::SUCCESS
-    })
 }
 
 fn convert(file: &Path, id: &str, out: &Path, python: Option<String>) -> anyhow::Result<ExitCode> {

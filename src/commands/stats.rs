@@ -187,35 +187,7 @@ fn markdown(
     out += "|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|\n";
     let mut notes = Vec::new();
     for row in rows {
-        let c = &row.comparison;
-        let name = row_name(row);
-        let (w, p_w) = match &c.wilcoxon {
-            Ok(w) => (
-                format_number(w.statistic),
-                format!("{} ({})", format_p(w.pvalue), w.method.describe()),
-            ),
-            Err(e) => {
-                notes.push(format!("{name}: {e}"));
-                ("n/a".into(), "n/a".into())
-            }
-        };
-        let (t, p_t) = match &c.ttest {
-            Ok(t) => (format!("{:.3}", t.statistic), format_p(t.pvalue)),
-            Err(e) => {
-                notes.push(format!("{name}: {e}"));
-                ("n/a".into(), "n/a".into())
-            }
-        };
-        out += &format!(
-            "| {name} | {} | {:.4} | {:.4} | {:+.4} | {} | {} | {} | {w} | {p_w} | {t} | {p_t} |\n",
-            c.n,
-            c.mean_a,
-            c.mean_b,
-            c.mean_difference,
-            with_interval(c.iqm_a, &c.intervals.iqm_a, false),
-            with_interval(c.iqm_b, &c.intervals.iqm_b, false),
-            with_interval(c.iqm_difference, &c.intervals.iqm_difference, true),
-        );
+        out += &markdown_row(row, &mut notes);
     }
     let within = if args.by.is_empty() {
         String::new()
@@ -233,6 +205,39 @@ fn markdown(
         }
     }
     out
+}
+
+/// One comparison's row; a test that is undefined for it becomes a note.
+fn markdown_row(row: &Row, notes: &mut Vec<String>) -> String {
+    let c = &row.comparison;
+    let name = row_name(row);
+    let (w, p_w) = match &c.wilcoxon {
+        Ok(w) => (
+            format_number(w.statistic),
+            format!("{} ({})", format_p(w.pvalue), w.method.describe()),
+        ),
+        Err(e) => {
+            notes.push(format!("{name}: {e}"));
+            ("n/a".into(), "n/a".into())
+        }
+    };
+    let (t, p_t) = match &c.ttest {
+        Ok(t) => (format!("{:.3}", t.statistic), format_p(t.pvalue)),
+        Err(e) => {
+            notes.push(format!("{name}: {e}"));
+            ("n/a".into(), "n/a".into())
+        }
+    };
+    format!(
+        "| {name} | {} | {:.4} | {:.4} | {:+.4} | {} | {} | {} | {w} | {p_w} | {t} | {p_t} |\n",
+        c.n,
+        c.mean_a,
+        c.mean_b,
+        c.mean_difference,
+        with_interval(c.iqm_a, &c.intervals.iqm_a, false),
+        with_interval(c.iqm_b, &c.intervals.iqm_b, false),
+        with_interval(c.iqm_difference, &c.intervals.iqm_difference, true),
+    )
 }
 
 fn with_interval(estimate: f64, interval: &Interval, signed: bool) -> String {
@@ -282,40 +287,7 @@ fn json_report(
         }
         _ => json!({"kind": "wide"}),
     };
-    let groups: Vec<Value> = rows
-        .iter()
-        .map(|row| {
-            let c = &row.comparison;
-            let group = match &row.label {
-                None => Value::Null,
-                Some(label) => Value::Object(
-                    args.by
-                        .iter()
-                        .cloned()
-                        .zip(label.iter().map(|v| Value::String(v.clone())))
-                        .collect(),
-                ),
-            };
-            let outcome = |result: Result<Value, String>| match result {
-                Ok(value) => value,
-                Err(error) => json!({"error": error}),
-            };
-            json!({
-                "label": row_name(row),
-                "group": group,
-                "n": c.n,
-                "mean_a": c.mean_a,
-                "mean_b": c.mean_b,
-                "mean_difference": c.mean_difference,
-                "iqm_a": c.iqm_a,
-                "iqm_b": c.iqm_b,
-                "iqm_difference": c.iqm_difference,
-                "bootstrap_intervals": c.intervals,
-                "wilcoxon": outcome(c.wilcoxon.as_ref().map(|w| json!(w)).map_err(|e| e.to_string())),
-                "ttest_rel": outcome(c.ttest.as_ref().map(|t| json!(t)).map_err(|e| e.to_string())),
-            })
-        })
-        .collect();
+    let groups: Vec<Value> = rows.iter().map(|row| json_group(args, row)).collect();
     json!({
         "pvrkit_version": pvrkit::VERSION,
         "input": args.input.display().to_string(),
@@ -334,5 +306,38 @@ fn json_report(
             "resampled": if args.by.is_empty() { "pairs" } else { "pairs, within each group for the pooled row" },
         },
         "groups": groups,
+    })
+}
+
+/// One comparison as JSON; a test that is undefined for it is `{"error": …}`.
+fn json_group(args: &StatsArgs, row: &Row) -> Value {
+    let c = &row.comparison;
+    let group = match &row.label {
+        None => Value::Null,
+        Some(label) => Value::Object(
+            args.by
+                .iter()
+                .cloned()
+                .zip(label.iter().map(|v| Value::String(v.clone())))
+                .collect(),
+        ),
+    };
+    let outcome = |result: Result<Value, String>| match result {
+        Ok(value) => value,
+        Err(error) => json!({"error": error}),
+    };
+    json!({
+        "label": row_name(row),
+        "group": group,
+        "n": c.n,
+        "mean_a": c.mean_a,
+        "mean_b": c.mean_b,
+        "mean_difference": c.mean_difference,
+        "iqm_a": c.iqm_a,
+        "iqm_b": c.iqm_b,
+        "iqm_difference": c.iqm_difference,
+        "bootstrap_intervals": c.intervals,
+        "wilcoxon": outcome(c.wilcoxon.as_ref().map(|w| json!(w)).map_err(|e| e.to_string())),
+        "ttest_rel": outcome(c.ttest.as_ref().map(|t| json!(t)).map_err(|e| e.to_string())),
     })
 }

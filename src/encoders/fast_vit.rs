@@ -11,9 +11,9 @@ use rayon::prelude::*;
 
 use gemm::Parallelism;
 
-use crate::kernels::vecmath;
 use super::vit::Activation;
 use crate::kernels::gemm as sgemm;
+use crate::kernels::vecmath;
 
 /// `[rows, cols]` row-major.
 pub(crate) struct Dense {

@@ -623,7 +623,10 @@ mod tests {
                 .map(|e| e.id)
                 .collect()
         };
-        assert_eq!(ids(Role::Baseline), ["pixels", "pixels16", "random-resnet18"]);
+        assert_eq!(
+            ids(Role::Baseline),
+            ["pixels", "pixels16", "random-resnet18"]
+        );
         assert_eq!(
             ids(Role::Video),
             ["timesformer-k400", "videomae-k400", "vivit-k400"]

@@ -31,6 +31,10 @@ pub trait Observer {
     fn started(&mut self, items: &[&WorkItem]);
     /// `items` finished.
     fn finished(&mut self, items: &[&WorkItem]);
+    /// The items a run hands to the executor named, before any runs.
+    fn planned(&mut self, _items: &[WorkItem], _executor: &str) {}
+    /// Something the user should know that is no item's outcome.
+    fn note(&mut self, _text: &str) {}
 }
 
 /// What an execution did.
@@ -69,12 +73,46 @@ impl ExecutorKind {
             ExecutorKind::Ray => "ray",
         }
     }
+}
 
-    /// The executor; `ray` is what the Ray executor needs (the others ignore it).
-    pub fn executor(self, ray: Ray) -> Box<dyn Executor> {
-        match self {
+/// Which executor runs a study's items, and each executor's own options
+/// (flattened into `pvrkit study run`'s arguments).
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct ExecutorOptions {
+    /// What runs the study's work items: `local`, one after the other in
+    /// this process; `ray`, each item a Ray task (items whose inputs are
+    /// ready run at once, as many as the cluster's CPUs allow; a failed item
+    /// is reported and the others go on). With `ray`, `--workers` is per
+    /// record or evaluate item [default 1].
+    #[arg(long, value_enum, default_value_t)]
+    pub executor: ExecutorKind,
+    #[command(flatten)]
+    pub ray: ray::RayOptions,
+}
+
+/// What every executor may need of the study it runs.
+#[derive(Clone, Debug)]
+pub struct Context {
+    /// The study file, as the user named it.
+    pub study_file: std::path::PathBuf,
+    /// Its output directory.
+    pub out: std::path::PathBuf,
+    /// `--workers`, if given.
+    pub workers: Option<u32>,
+}
+
+impl ExecutorOptions {
+    /// The executor these options choose, set up for the study of `context`.
+    pub fn executor(&self, context: &Context) -> Result<Box<dyn Executor>> {
+        Ok(match self.executor {
             ExecutorKind::Local => Box::new(Local),
-            ExecutorKind::Ray => Box::new(ray),
-        }
+            ExecutorKind::Ray => Box::new(Ray::new(&self.ray, context)?),
+        })
     }
+}
+
+/// What a running study's executors say of its progress beyond the items'
+/// done-checks (`study status` shows it), read from the output directory.
+pub fn live_status(out: &std::path::Path) -> Option<String> {
+    ray::live_status(out)
 }

@@ -22,12 +22,12 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::io::BufRead;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use serde::{Deserialize, Serialize};
 
-use super::{Executor, Observer, Runner, Summary};
+use super::{Context, Executor, Observer, Runner, Summary};
 use crate::study::{DiskState, Stage, Work, WorkItem};
 use crate::{Error, Result};
 
@@ -58,6 +58,90 @@ pub struct Ray {
     pub item_workers: u32,
     /// Retries of an item whose worker or node died.
     pub max_retries: u32,
+}
+
+/// The Ray executor's options (`pvrkit study run --executor ray`).
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct RayOptions {
+    /// The Ray cluster (`--executor ray`): `auto` for the one `ray start
+    /// --head` made on this machine, or HOST:PORT of its head; without it,
+    /// a local Ray is started for the run and stopped after it.
+    #[arg(long, value_name = "ADDRESS")]
+    pub address: Option<String>,
+    /// CPUs of the local Ray started without --address [default: all].
+    #[arg(long, value_name = "N")]
+    pub ray_cpus: Option<u32>,
+}
+
+impl Ray {
+    /// The executor for the study of `context`, run from this directory.
+    pub fn new(options: &RayOptions, context: &Context) -> Result<Ray> {
+        let cwd = std::env::current_dir().map_err(|e| Error::io(".", e))?;
+        Ok(Ray {
+            study_file: context.study_file.clone(),
+            out: std::path::absolute(&context.out).map_err(|e| Error::io(&context.out, e))?,
+            cwd,
+            address: options.address.clone(),
+            local_cpus: options.ray_cpus,
+            item_workers: context.workers.unwrap_or(1),
+            max_retries: 3,
+        })
+    }
+}
+
+/// The Ray run's progress from the driver's status file: per stage, how many
+/// items are done, running, failed and left, and which node runs what.
+pub fn live_status(out: &Path) -> Option<String> {
+    let path = out.join(STATUS_FILE);
+    let status: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()?;
+    let items = status.get("items")?.as_object()?;
+    const STATES: [&str; 5] = ["done", "running", "submitted", "failed", "left"];
+    let mut per_stage: std::collections::BTreeMap<String, [usize; 5]> = Default::default();
+    let mut running = Vec::new();
+    for (id, item) in items {
+        let stage = item["stage"].as_str().unwrap_or("?").to_string();
+        let state = match item["state"].as_str().unwrap_or("left") {
+            "blocked" | "cancelled" => "failed",
+            other => other,
+        };
+        if let Some(k) = STATES.iter().position(|s| *s == state) {
+            per_stage.entry(stage).or_default()[k] += 1;
+        }
+        if state == "running" {
+            running.push(format!(
+                "  {id} on {}",
+                item["node"].as_str().unwrap_or("?")
+            ));
+        }
+    }
+    let rows: Vec<Vec<String>> = per_stage
+        .into_iter()
+        .map(|(stage, counts)| {
+            std::iter::once(stage)
+                .chain(counts.iter().map(usize::to_string))
+                .collect()
+        })
+        .collect();
+    let mut text = format!(
+        "ray run (nodes: {}):\n{}",
+        status["nodes"]
+            .as_array()
+            .map(|nodes| nodes
+                .iter()
+                .filter_map(|n| n.as_str())
+                .collect::<Vec<_>>()
+                .join(", "))
+            .unwrap_or_default(),
+        crate::report::markdown_table(
+            &["stage", "done", "running", "queued", "failed", "left"],
+            &rows
+        )
+    );
+    if !running.is_empty() {
+        text += &format!("running now:\n{}\n", running.join("\n"));
+    }
+    Some(text)
 }
 
 #[derive(Serialize)]

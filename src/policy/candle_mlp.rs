@@ -199,8 +199,8 @@ fn candle_error(context: &str, source: candle_core::Error) -> Error {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::policy::training::{run_steps, Dataset, Sampling, TrainConfig};
     use crate::policy::mlp::Trainer;
+    use crate::policy::training::{run_steps, Dataset, Sampling, TrainConfig};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 

@@ -37,7 +37,6 @@ impl std::fmt::Display for ChunkExecution {
     }
 }
 
-
 /// The training targets of every row: the actions of the next `chunk` steps
 /// from the row's own (row-major `chunk × action_dim`), then `chunk` flags
 /// of which lie inside the row's episode (zero actions past its end).

@@ -834,19 +834,20 @@ mod tests {
             );
         }
         // Scaling the features leaves the output alone; scaling the rest does not.
-        let scaled = |from: usize, to: usize| -> Vec<f32> {
-            x.chunks(5)
-                .flat_map(|row| {
-                    row.iter().enumerate().map(move |(j, v)| {
-                        if (from..to).contains(&j) {
-                            v * 3.0
-                        } else {
-                            *v
-                        }
+        let scaled =
+            |from: usize, to: usize| -> Vec<f32> {
+                x.chunks(5)
+                    .flat_map(|row| {
+                        row.iter().enumerate().map(move |(j, v)| {
+                            if (from..to).contains(&j) {
+                                v * 3.0
+                            } else {
+                                *v
+                            }
+                        })
                     })
-                })
-                .collect()
-        };
+                    .collect()
+            };
         let out = mlp.predict(&x).unwrap();
         let features = mlp.predict(&scaled(0, 3)).unwrap();
         let rest = mlp.predict(&scaled(3, 5)).unwrap();

@@ -10,8 +10,8 @@ use super::mlp_engine::train_each_on;
 use super::seam::Policy;
 use super::training::{Dataset, Observer, TrainConfig, TrainedPolicy};
 use super::transformer::config::TransformerShape;
-use super::transformer::network::{self, CausalTransformer};
 use super::transformer::learn;
+use super::transformer::network::{self, CausalTransformer};
 use crate::Result;
 
 /// The policy types, as `run.json` names them. Every type is registered here,

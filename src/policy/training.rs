@@ -31,7 +31,6 @@ pub trait Learner {
     fn finish(self) -> Result<Self::Trained>;
 }
 
-
 /// A trained policy of any kind and how it got there.
 #[derive(Debug)]
 pub struct TrainedPolicy {
@@ -297,7 +296,12 @@ impl Batch {
     }
 
     /// Draws the next batch.
-    pub(crate) fn fill(&mut self, data: &Dataset, sampler: &mut WindowSampler, rng: &mut ChaCha8Rng) {
+    pub(crate) fn fill(
+        &mut self,
+        data: &Dataset,
+        sampler: &mut WindowSampler,
+        rng: &mut ChaCha8Rng,
+    ) {
         let (di, dt, w) = (data.input_dim, data.output_dim, self.window);
         for b in 0..self.samples {
             let rows = sampler.next(rng);

@@ -10,10 +10,13 @@ use crate::augment::Augmentation;
 use crate::cache::Cache;
 use crate::evaluate::episodes::EpisodeRow;
 use crate::policy::train::{RunInfo, RUN_FILE};
+use crate::study::layout::{
+    Layout, ARCHIVE_DIR, CACHE_DIR, ENCODE_TIMING_DIR, EVAL_DIR, METRICS_DIR, PROBE_DIR, RUNS_DIR,
+};
 use crate::{Error, Result};
 
 /// The evaluation episodes file, relative to the results directory.
-pub const EVAL_FILE: &str = "eval/episodes.parquet";
+pub use crate::study::layout::EVAL_FILE;
 
 /// The parts of `pvrkit metrics --json` the report uses.
 #[derive(Clone, Debug, serde::Deserialize)]
@@ -121,7 +124,14 @@ pub fn load(dir: &Path) -> Result<Results> {
             dir.display()
         )));
     }
-    let parts = ["archive", "cache", "metrics", "probe", "runs", "eval"];
+    let parts = [
+        ARCHIVE_DIR,
+        CACHE_DIR,
+        METRICS_DIR,
+        PROBE_DIR,
+        RUNS_DIR,
+        EVAL_DIR,
+    ];
     if !parts.iter().any(|part| dir.join(part).exists()) {
         return Err(Error::InvalidArgument(format!(
             "{}: not a study's results directory (it has none of {})",
@@ -144,7 +154,8 @@ pub fn load(dir: &Path) -> Result<Results> {
         notes: Vec::new(),
     };
     // A study's archive may lie outside its directory (a shared one).
-    let inside = dir.join("archive");
+    let layout = Layout::new(dir);
+    let inside = layout.archive_dir();
     let archive = match crate::study::StudyRecord::read(dir)? {
         Some(record) if std::path::absolute(&inside).ok() != Some(record.archive.clone()) => {
             record.archive
@@ -156,7 +167,7 @@ pub fn load(dir: &Path) -> Result<Results> {
         results.archive_id = crate::archive::identity::read(archive)?.map(|i| i.id);
         results.suite = archive_suite(archive);
     }
-    let eval = dir.join(EVAL_FILE);
+    let eval = layout.eval_file();
     if eval.is_file() {
         results.eval = Some(crate::evaluate::episodes::read_episodes(&eval)?);
     } else {
@@ -165,19 +176,19 @@ pub fn load(dir: &Path) -> Result<Results> {
         ));
     }
     let (plain, augmented): (Vec<_>, Vec<_>) =
-        read_json_dir::<MetricsFile>(&dir.join("metrics"), "metrics", &mut results.notes)?
+        read_json_dir::<MetricsFile>(&layout.metrics_dir(), METRICS_DIR, &mut results.notes)?
             .into_iter()
             .partition(|(_, m)| m.augment == Augmentation::None && !m.only_augmentation);
-    results.metrics = by_pvr(plain, "metrics", &mut results.notes);
+    results.metrics = by_pvr(plain, METRICS_DIR, &mut results.notes);
     results.augmented_metrics = augmented;
-    let probe = read_json_dir(&dir.join("probe"), "probe", &mut results.notes)?;
-    results.probe = by_pvr(probe, "probe", &mut results.notes);
+    let probe = read_json_dir(&layout.probe_dir(), PROBE_DIR, &mut results.notes)?;
+    results.probe = by_pvr(probe, PROBE_DIR, &mut results.notes);
     read_caches(&mut results)?;
     read_runs(&mut results)?;
-    let timing = dir.join(crate::study::ENCODE_TIMING_DIR);
+    let timing = layout.encode_timing_dir();
     if timing.is_dir() {
         let files = read_json_dir(&timing, "encode", &mut results.notes)?;
-        results.encode_timing = by_pvr(files, crate::study::ENCODE_TIMING_DIR, &mut results.notes);
+        results.encode_timing = by_pvr(files, ENCODE_TIMING_DIR, &mut results.notes);
     }
     Ok(results)
 }
@@ -277,7 +288,7 @@ fn read_caches(results: &mut Results) -> Result<()> {
         }
         return Ok(());
     }
-    let dir = results.dir.join("cache");
+    let dir = Layout::new(&results.dir).cache_dir();
     if !dir.is_dir() {
         results.notes.push(
             "no cache/ directory: the PCA figure and the caches' keys are left out".to_string(),
@@ -301,7 +312,7 @@ fn read_caches(results: &mut Results) -> Result<()> {
 
 /// `runs/<pvr>/<task>/<augmentation>/seed<k>/run.json`.
 fn read_runs(results: &mut Results) -> Result<()> {
-    let dir = results.dir.join("runs");
+    let dir = Layout::new(&results.dir).runs_dir();
     if !dir.is_dir() {
         results
             .notes

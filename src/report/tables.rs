@@ -6,10 +6,10 @@ use crate::augment::Augmentation;
 use crate::stats::{CorrelationResult, Interval};
 
 use super::analysis::{bootstrap, Coverage, SummaryRow};
-use crate::encoders::registry::Role;
 use super::document::Document;
 use super::figures::Figure;
 use super::{load, Report, FIGURES_DIR};
+use crate::encoders::registry::Role;
 
 fn rate(value: f64) -> String {
     format!("{value:.4}")
@@ -64,7 +64,12 @@ const PAPER_AVERAGE: [(Augmentation, f64); 3] = [
 /// The paper's p-values (§V-B) of the headline tests: (a, b, Wilcoxon, t-test).
 const PAPER_TESTS: [(Augmentation, Augmentation, &str, &str); 2] = [
     (Augmentation::Te, Augmentation::None, "< 1e-30", "< 1e-26"),
-    (Augmentation::Te, Augmentation::Flare, "≈ 4.38e-5", "≈ 1.47e-4"),
+    (
+        Augmentation::Te,
+        Augmentation::Flare,
+        "≈ 4.38e-5",
+        "≈ 1.47e-4",
+    ),
 ];
 
 /// "apart from the 'Pick and Place' and 'Shelf Place' tasks, TE significantly
@@ -84,7 +89,8 @@ const PAPER_TASK_GAINS: [(&str, bool); 10] = [
 ];
 
 /// The augmentations of the paper's headline, in its order.
-const ORDER_HEADLINE: [Augmentation; 3] = [Augmentation::None, Augmentation::Flare, Augmentation::Te];
+const ORDER_HEADLINE: [Augmentation; 3] =
+    [Augmentation::None, Augmentation::Flare, Augmentation::Te];
 
 /// The level at which the report calls a per-task gain significant.
 const SIGNIFICANCE: f64 = 0.05;
@@ -549,7 +555,12 @@ impl Report {
                     t,
                     if significant { "yes" } else { "no" }.into(),
                     or_dash(paper.map(|(_, yes)| {
-                        if *yes { "significant" } else { "not significant" }.to_string()
+                        if *yes {
+                            "significant"
+                        } else {
+                            "not significant"
+                        }
+                        .to_string()
                     })),
                 ]
             })
@@ -779,9 +790,8 @@ impl Report {
             "TE alone" | "TE (paper eq.) alone" => ("PVR+TE", "0.9334", "0.1520"),
             _ => ("–", "–", "–"),
         };
-        let single_frame = |m: &&load::MetricsFile| {
-            m.only_augmentation || Role::of(&m.pvr) != Role::Video
-        };
+        let single_frame =
+            |m: &&load::MetricsFile| m.only_augmentation || Role::of(&m.pvr) != Role::Video;
         let mut groups: Vec<(String, &'static str, Vec<&load::MetricsFile>)> = Vec::new();
         let plain = self.results.metrics.values().map(|(_, m)| m);
         for m in plain

@@ -4,23 +4,20 @@
 //! output directory. `pvrkit study run` executes it, `pvrkit study status`
 //! reads back what is done, and `pvrkit report` reads the same layout.
 //!
-//! ```text
-//! OUT/archive/ (or [archive] path)              pvrkit record
-//! OUT/cache/<pvr>-<id>/ (or [cache] root)       pvrkit encode
-//! OUT/metrics/<pvr>.json, OUT/probe/<pvr>.json  pvrkit metrics, pvrkit probe
-//! OUT/runs/<pvr>/<task>/<augmentation>/seed<k>/ pvrkit train (the MLP)
-//! OUT/runs/<pvr>/<t1+t2…>/ct-<augmentation>/seed<k>/  pvrkit train --policy ct ([ct])
-//! OUT/eval/                                     pvrkit evaluate
-//! OUT/report/, OUT/inspect/                     pvrkit report, pvrkit inspect
-//! ```
+//! The output layout is [`layout`]'s.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+pub mod layout;
+mod run;
 mod work;
 
+pub use layout::{Layout, ENCODE_TIMING_DIR, LOCK_FILE, STAGE_FILE, STUDY_FILE};
+
+pub use run::{run, run_items, RunOutcome, RunRequest};
 pub use work::{folded_work, DiskState, Progress, Stage, StageStatus, Work, WorkItem};
 
 use crate::augment::Augmentation;
@@ -378,9 +375,12 @@ impl Study {
             }
             ct.shape().check().map_err(|e| bad(format!("[ct] {e}")))?;
         }
-        let mlp_runs = pvrs
-            .iter()
-            .any(|pvr| !pvr.augmentations.as_ref().unwrap_or(&train.augmentations).is_empty());
+        let mlp_runs = pvrs.iter().any(|pvr| {
+            !pvr.augmentations
+                .as_ref()
+                .unwrap_or(&train.augmentations)
+                .is_empty()
+        });
         if !mlp_runs && parsed.ct.is_none() {
             return Err(bad(
                 "[train] augmentations is empty (and so is every [[pvr]] augmentations) and \
@@ -444,7 +444,7 @@ impl Study {
         self.archive
             .path
             .clone()
-            .unwrap_or_else(|| self.out.join("archive"))
+            .unwrap_or_else(|| self.layout().archive_dir())
     }
 
     /// `[cache] root`, else `OUT/cache`.
@@ -452,7 +452,7 @@ impl Study {
         self.cache
             .root
             .clone()
-            .unwrap_or_else(|| self.out.join("cache"))
+            .unwrap_or_else(|| self.layout().cache_dir())
     }
 
     /// Finds the archive's identity and each PVR's cache directory in the
@@ -542,34 +542,39 @@ impl Study {
         }
     }
 
+    /// The paths under the study's output directory.
+    pub fn layout(&self) -> Layout<'_> {
+        Layout::new(&self.out)
+    }
+
     /// The metrics of the PVR's own features.
     pub fn metrics_file(&self, pvr: &str) -> PathBuf {
-        self.out.join("metrics").join(format!("{pvr}.json"))
+        self.layout().metrics_file(pvr)
     }
 
     /// The inference time of the run that encoded `pvr`'s cache for this study.
     pub fn encode_timing_file(&self, pvr: &str) -> PathBuf {
-        self.out.join(ENCODE_TIMING_DIR).join(format!("{pvr}.json"))
+        self.layout().encode_timing_file(pvr)
     }
 
     pub fn probe_file(&self, pvr: &str) -> PathBuf {
-        self.out.join("probe").join(format!("{pvr}.json"))
+        self.layout().probe_file(pvr)
     }
 
     pub fn runs_dir(&self) -> PathBuf {
-        self.out.join("runs")
+        self.layout().runs_dir()
     }
 
     pub fn eval_dir(&self) -> PathBuf {
-        self.out.join("eval")
+        self.layout().eval_dir()
     }
 
     pub fn report_dir(&self) -> PathBuf {
-        self.out.join("report")
+        self.layout().report_dir()
     }
 
     pub fn inspect_dir(&self) -> PathBuf {
-        self.out.join("inspect")
+        self.layout().inspect_dir()
     }
 
     /// The MLP's augmentations of `pvr`: its own, else `[train] augmentations`.
@@ -695,9 +700,6 @@ impl Study {
 /// The name of a metrics file under `OUT/metrics/`: `<pvr>` for the plain
 /// features, `<pvr>+<augmentation>` with one appended, `<augmentation>-alone`
 /// for the augmentation vector alone.
-/// Where a study keeps its encode runs' inference times, under its `out`.
-pub const ENCODE_TIMING_DIR: &str = "timing/encode";
-
 pub fn metrics_name(pvr: &str, measured: crate::metrics::Measured) -> String {
     match (measured.augmentation, measured.only_augmentation) {
         (Augmentation::None, _) => pvr.to_string(),
@@ -724,10 +726,6 @@ impl Located {
         self.caches.get(pvr).cloned().unwrap_or_default()
     }
 }
-
-/// `OUT/study.json`: the study as `study run` last ran it, with where its
-/// archive and caches are (the report reads them from it).
-pub const STUDY_FILE: &str = "study.json";
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct StudyRecord {
@@ -761,7 +759,7 @@ impl StudyRecord {
 
     /// `dir/study.json`, if there is one.
     pub fn read(dir: &Path) -> Result<Option<StudyRecord>> {
-        let path = dir.join(STUDY_FILE);
+        let path = Layout::new(dir).study_file();
         let Some(text) = crate::atomic::read_if_exists(&path)? else {
             return Ok(None);
         };
@@ -795,11 +793,6 @@ fn normalize(path: &Path) -> PathBuf {
     }
     out
 }
-
-/// The lock a running `pvrkit study run` holds in the output directory, and
-/// the file naming the stage it is at.
-pub const LOCK_FILE: &str = ".study.lock";
-pub const STAGE_FILE: &str = ".study-stage";
 
 /// The newest modification time of the files under `dir` (None: no files),
 /// leaving out what records use rather than content (locks, which their
@@ -900,8 +893,12 @@ mod tests {
     fn the_committed_studies_hold_the_papers_designs() {
         use crate::encoders::registry::Role;
         let load = |name: &str| {
-            Study::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("studies").join(name))
-                .unwrap()
+            Study::load(
+                &Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("studies")
+                    .join(name),
+            )
+            .unwrap()
         };
         let roles = |study: &Study| -> Vec<Role> {
             study.pvrs.iter().map(|pvr| Role::of(&pvr.id)).collect()
@@ -944,10 +941,14 @@ mod tests {
         let cells = study.train_cells();
         // pixels: TE only, 2 tasks × 2 seeds; r3m: none.
         assert_eq!(cells.len(), 2 * 2);
-        assert!(cells.iter().all(|c| c.pvr == "pixels" && c.augmentation == Augmentation::Te));
+        assert!(cells
+            .iter()
+            .all(|c| c.pvr == "pixels" && c.augmentation == Augmentation::Te));
         assert_eq!(study.all_augmentations(), [Augmentation::Te]);
         let nothing = text.replace("augmentations = [\"te\"]", "augmentations = []");
-        let error = Study::parse(&nothing, Path::new("s.toml")).unwrap_err().to_string();
+        let error = Study::parse(&nothing, Path::new("s.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(error.contains("nothing to train"), "{error}");
     }
 

@@ -16,6 +16,7 @@ use serde::Serialize;
 use super::{up_to_date, Located, Study};
 use crate::augment::Augmentation;
 use crate::encode::EncodeRequest;
+use crate::evaluate::episodes;
 use crate::evaluate::EvaluateRequest;
 use crate::inspect::InspectRequest;
 use crate::metrics::{Measured, MetricsRequest};
@@ -23,7 +24,6 @@ use crate::policy::train::{read_run, BcRequest};
 use crate::probe::ProbeRequest;
 use crate::record::RecordRequest;
 use crate::report::ReportRequest;
-use crate::evaluate::episodes;
 use crate::Result;
 
 /// The stages of a study, in data-flow order.
@@ -573,8 +573,8 @@ impl Study {
             needs: before_report,
             inputs: vec![
                 self.eval_dir(),
-                self.out.join("metrics"),
-                self.out.join("probe"),
+                self.layout().metrics_dir(),
+                self.layout().probe_dir(),
             ],
             outputs: vec![
                 report_dir.join(crate::report::MARKDOWN_FILE),
@@ -621,7 +621,7 @@ impl Study {
         tasks: &[String],
     ) -> WorkItem {
         let name = super::metrics_name(pvr, measured);
-        let out = self.out.join("metrics").join(format!("{name}.json"));
+        let out = self.layout().metrics_file(&name);
         WorkItem {
             id: format!("metrics/{name}"),
             stage: Stage::Metrics,

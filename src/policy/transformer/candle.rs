@@ -172,8 +172,8 @@ impl CandleTransformer {
             .collect::<candle_core::Result<Vec<_>>>()
             .map_err(|e| model_error("copying the parameters to the device", e))?;
         let vars = parameters.iter().map(|(_, v)| v.clone()).collect();
-        let optimiser =
-            crate::policy::candle_mlp::adam(vars, lr).map_err(|e| model_error("creating Adam", e))?;
+        let optimiser = crate::policy::candle_mlp::adam(vars, lr)
+            .map_err(|e| model_error("creating Adam", e))?;
         Ok(CandleTransformer {
             config: *initial.config(),
             device: device.clone(),

@@ -52,8 +52,8 @@ struct Fixture {
 /// tests/fixtures/policy/ct_parity.safetensors, made by
 /// scripts/fixtures/make_transformer_fixture.py with PyTorch.
 fn fixture() -> Fixture {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/policy/ct_parity.safetensors");
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/policy/ct_parity.safetensors");
     let bytes = std::fs::read(&path).unwrap();
     let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
     let meta: serde_json::Value =
@@ -374,8 +374,7 @@ fn a_batch_of_several_shards_gives_the_same_bits_on_any_thread_count() {
     }
     // The shards' summed gradient is the whole batch's: candle's one step agrees.
     let mut fused = FusedLearner::new(&network, 1e-3, 0, 2);
-    let mut candle =
-        CandleTransformer::new(&network, 1e-3, 0, &candle_core::Device::Cpu).unwrap();
+    let mut candle = CandleTransformer::new(&network, 1e-3, 0, &candle_core::Device::Cpu).unwrap();
     let fused_loss = fused.step_on(&inputs, &targets, &mask).unwrap();
     let candle_loss = candle.step_on(&inputs, &targets, &mask).unwrap();
     assert!((fused_loss - candle_loss).abs() <= 1e-5 * candle_loss);
