@@ -52,6 +52,7 @@ pub struct StudyRunArgs {
 pub fn run(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
     let study = Study::load(&args.study)?;
     let mut progress = Announcer {
+        study: &study.name,
         out: &study.out,
         skipped: Vec::new(),
     };
@@ -138,6 +139,7 @@ fn evaluation_tables(request: &EvaluateRequest) -> anyhow::Result<ExitCode> {
 /// Prints each piece of work as it starts (and writes it to the stage file
 /// `study status` shows), and what was done already, a line per status row.
 pub struct Announcer<'a> {
+    pub study: &'a str,
     pub out: &'a Path,
     /// Consecutive skipped items, not yet printed.
     pub skipped: Vec<WorkItem>,
@@ -183,7 +185,8 @@ impl Observer for Announcer<'_> {
 
     fn planned(&mut self, items: &[WorkItem], executor: &str) {
         eprintln!(
-            "study -> {} ({} items, {executor} executor)",
+            "study {} -> {} ({} items, {executor} executor)",
+            self.study,
             self.out.display(),
             items.len()
         );
