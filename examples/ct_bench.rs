@@ -16,9 +16,7 @@ use anyhow::Context;
 use pvrkit::policy::chunks::chunk_targets;
 use pvrkit::policy::training::run_steps;
 use pvrkit::policy::transformer::{FusedLearner, TransformerConfig};
-use pvrkit::policy::{
-    CausalTransformer, Dataset, OutputActivation, Policy, Sampling, TrainConfig, TransformerShape,
-};
+use pvrkit::policy::{CausalTransformer, Dataset, Policy, Sampling, TrainConfig, TransformerShape};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -70,16 +68,12 @@ fn main() -> anyhow::Result<()> {
         shape,
     };
     let train = TrainConfig {
-        hidden: Vec::new(),
-        output_activation: OutputActivation::Tanh,
         steps: WARMUP + steps,
         batch: BATCH,
         lr: 1e-4,
         seed: 0,
         sampling: Sampling::Uniform,
         log_every: 1,
-        transformer: Some(shape),
-        norm_width: None,
     };
     let initial = CausalTransformer::seeded(config, 0)?;
     let learner = FusedLearner::new(&initial, train.lr, 0, threads).on_standardised_inputs();

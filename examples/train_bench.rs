@@ -12,7 +12,7 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use anyhow::Context;
-use pvrkit::policy::{train_many, Dataset, Mlp, OutputActivation, Sampling, TrainConfig};
+use pvrkit::policy::{train_many, Dataset, Mlp, MlpShape, OutputActivation, Sampling, TrainConfig};
 
 /// Steps before the clock starts (buffers allocated, caches warm).
 const WARMUP: usize = 20;
@@ -47,16 +47,12 @@ fn main() -> anyhow::Result<()> {
 
     let configs: Vec<TrainConfig> = (0..seeds)
         .map(|seed| TrainConfig {
-            hidden: vec![512, 256, 128],
-            output_activation: OutputActivation::Tanh,
             steps: WARMUP + steps,
             batch: 128,
             lr: 1e-4,
             seed,
             sampling: Sampling::Uniform,
             log_every: WARMUP,
-            transformer: None,
-            norm_width: None,
         })
         .collect();
     // The clock of each seed starts at its first loss point (after WARMUP steps).
@@ -72,7 +68,12 @@ fn main() -> anyhow::Result<()> {
             }
         }
     };
-    let trained = train_many(&data, &configs, &observer)?;
+    let shape = MlpShape {
+        hidden: vec![512, 256, 128],
+        output_activation: OutputActivation::Tanh,
+        norm_width: None,
+    };
+    let trained = train_many(&data, &shape, &configs, &observer)?;
     let end = Instant::now();
     // With one seed on one thread, every step ran on this thread: its CPU time is the work done.
     let single = seeds == 1 && rayon::current_num_threads() == 1;

@@ -9,7 +9,7 @@
 //! task and averaged over tasks, as the entanglement metrics are.
 
 use crate::cache::Features;
-use crate::policy::{train_many, Dataset, OutputActivation, Sampling, TrainConfig};
+use crate::policy::{train_many, Dataset, MlpShape, OutputActivation, Sampling, TrainConfig};
 use crate::{Error, Result};
 
 /// The probe's training settings.
@@ -202,19 +202,20 @@ pub fn progression_probe(
         .seeds
         .iter()
         .map(|&seed| TrainConfig {
-            hidden: config.hidden.clone(),
-            output_activation: OutputActivation::Identity,
             steps: config.steps,
             batch: config.batch,
             lr: config.lr,
             seed,
             sampling: Sampling::Uniform,
             log_every: (config.steps / 50).max(1),
-            transformer: None,
-            norm_width: None,
         })
         .collect();
-    let trained = train_many(&data, &configs, observer)?;
+    let shape = MlpShape {
+        hidden: config.hidden.clone(),
+        output_activation: OutputActivation::Identity,
+        norm_width: None,
+    };
+    let trained = train_many(&data, &shape, &configs, observer)?;
     let predictions: Vec<Vec<f32>> = trained
         .iter()
         .map(|t| t.mlp.predict(&test.values))

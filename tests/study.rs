@@ -265,9 +265,11 @@ fn the_readme_describes_the_demo_study_as_it_is() {
     let size = number("archive", "image_size");
     let pvrs = study["pvr"].as_array().unwrap().len();
     let augmentations = study["train"]["augmentations"].as_array().unwrap().len();
-    let ct_runs = study["ct"]["pvrs"].as_array().unwrap().len()
-        * study["ct"]["augmentations"].as_array().unwrap().len()
-        * number("ct", "seeds") as usize;
+    let ct = &study["policy"][0];
+    assert_eq!(ct["kind"].as_str(), Some("ct"));
+    let ct_runs = ct["pvrs"].as_array().unwrap().len()
+        * ct["augmentations"].as_array().unwrap().len()
+        * ct["seeds"].as_integer().unwrap() as usize;
     let runs = pvrs * augmentations * number("train", "seeds") as usize * tasks + ct_runs;
     for quoted in [
         format!(

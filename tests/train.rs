@@ -360,7 +360,7 @@ fn an_mlp_run_json_names_no_policy_or_engine_and_reads_as_the_mlp() {
         "{text}"
     );
     let run = Run::load(&dir).unwrap();
-    assert_eq!(run.info.policy, pvrkit::policy::PolicyKind::Mlp);
+    assert_eq!(run.info.policy, pvrkit::policy::PolicyKind::default());
     assert!(run.mlp().is_some());
 
     // Naming the MLP (as other policy types will name theirs) reads the same.
@@ -400,7 +400,7 @@ fn candle_on_the_cpu_trains_the_run_the_fused_path_trains() {
     // The whole library path (plan, engine, run directory) on candle's
     // autograd, as --device cuda takes it, only on the CPU.
     use pvrkit::policy::train::{BcRequest, Hyperparameters};
-    use pvrkit::policy::Engine;
+    use pvrkit::policy::{Engine, PolicyKind};
     let cache = Cache::open(pixels_cache()).unwrap();
     let out = scratch("train-candle-cpu");
     let mut dirs = Vec::new();
@@ -410,7 +410,7 @@ fn candle_on_the_cpu_trains_the_run_the_fused_path_trains() {
             hyperparameters: Hyperparameters {
                 steps: 40,
                 log_every: 10,
-                ..Hyperparameters::paper()
+                ..PolicyKind::default().defaults()
             },
             engine,
             ..BcRequest::new(TASK, Augmentation::Te, out.join(name))

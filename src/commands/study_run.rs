@@ -51,6 +51,11 @@ pub struct StudyRunArgs {
 
 pub fn run(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
     let study = Study::load(&args.study)?;
+    if args.items.is_empty() {
+        for note in &study.notes {
+            eprintln!("note: {note}");
+        }
+    }
     let mut progress = Announcer {
         study: &study.name,
         out: &study.out,

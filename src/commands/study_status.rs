@@ -21,6 +21,9 @@ pub struct StudyStatusArgs {
 
 pub fn run(args: StudyStatusArgs) -> anyhow::Result<ExitCode> {
     let study = Study::load(&args.study)?;
+    for note in &study.notes {
+        eprintln!("note: {note}");
+    }
     let stages = study.status()?;
     println!(
         "study {} ({}) -> {}\n",

@@ -10,10 +10,8 @@ use clap::Args;
 use pvrkit::augment::Augmentation;
 use pvrkit::cache::Cache;
 use pvrkit::defaults;
-use pvrkit::policy::train::{
-    self, BcRequest, Hyperparameters, InputNorm, SeedOutcome, TaskConditioning,
-};
-use pvrkit::policy::{DeviceRequest, Engine, PolicyKind, TransformerShape};
+use pvrkit::policy::train::{self, BcRequest, Hyperparameters, SeedOutcome, TaskConditioning};
+use pvrkit::policy::{DeviceRequest, Engine, PolicyArgs, PolicyKind};
 
 use super::progress;
 
@@ -33,9 +31,8 @@ pub struct TrainArgs {
     /// --task b`) train one multi-task policy on the union of their demos.
     #[arg(long, required = true, num_args = 1.., value_delimiter = ',')]
     pub task: Vec<String>,
-    /// The policy: the paper's MLP on single steps, or the causal transformer
-    /// over windows of steps predicting action chunks (Table II).
-    #[arg(long, value_enum, default_value_t = PolicyKind::Mlp)]
+    /// The policy type; its own options are under its heading below.
+    #[arg(long, value_enum, default_value_t = PolicyKind::default())]
     pub policy: PolicyKind,
     /// Whether a multi-task policy is told its task: `none` (the paper) or a
     /// one-hot of the task appended to every input.
@@ -72,56 +69,9 @@ pub struct TrainArgs {
     /// policy types have a fused CPU path and a candle one.
     #[arg(long, value_enum, default_value_t = DeviceRequest::Auto)]
     pub device: DeviceRequest,
-    /// What the MLP's input LayerNorm spans: the whole row [features, proprio,
-    /// augmentation] (pvrkit's default), or the PVR's features only, with proprio
-    /// and augmentation concatenated after it as they are (PVM-Robotics'
-    /// policy). docs/DEVIATIONS.md says why the default is the row.
-    #[arg(long, value_enum, default_value_t = InputNorm::Row)]
-    pub input_norm: InputNorm,
+    /// Each policy type's own options (its architecture, …), under its heading.
     #[command(flatten)]
-    pub transformer: TransformerArgs,
-}
-
-/// The causal transformer's sizes. The paper states context and chunk (12);
-/// width, heads, MLP ratio and dropout it leaves open: these defaults are
-/// pvrkit's (docs/DEVIATIONS.md).
-#[derive(Args)]
-#[command(next_help_heading = "Causal transformer (--policy ct)")]
-pub struct TransformerArgs {
-    #[arg(long, value_name = "STEPS", help = format!("Steps per window: the current one and the ones before it [default: {}, the paper's]", defaults::CT_CONTEXT))]
-    pub context: Option<usize>,
-    #[arg(long, value_name = "ACTIONS", help = format!("Actions predicted at every position, the step's own first [default: {}, the paper's]", defaults::CT_CHUNK))]
-    pub chunk: Option<usize>,
-    #[arg(long, help = format!("Token width [default: {}; the paper does not say]", defaults::CT_WIDTH))]
-    pub width: Option<usize>,
-    #[arg(long, help = format!("Attention heads [default: {}; the paper does not say]", defaults::CT_HEADS))]
-    pub heads: Option<usize>,
-    #[arg(long, help = format!("Hidden width of the block's MLP over the token width [default: {}; the paper does not say]", defaults::CT_MLP_RATIO))]
-    pub mlp_ratio: Option<usize>,
-    #[arg(long, help = format!("Dropout on the residual branches while training [default: {}; the paper does not say]", defaults::CT_DROPOUT))]
-    pub dropout: Option<f32>,
-}
-
-impl TransformerArgs {
-    /// The shape asked for (`None`: no transformer option given).
-    fn shape(&self) -> Option<TransformerShape> {
-        let given = self.context.is_some()
-            || self.chunk.is_some()
-            || self.width.is_some()
-            || self.heads.is_some()
-            || self.mlp_ratio.is_some()
-            || self.dropout.is_some();
-        given.then(|| {
-            TransformerShape::paper_with(
-                self.context,
-                self.chunk,
-                self.width,
-                self.heads,
-                self.mlp_ratio,
-                self.dropout,
-            )
-        })
-    }
+    pub options: PolicyArgs,
 }
 
 /// A set of seeds, in the order given, without repeats.
@@ -156,13 +106,7 @@ fn parse_seeds(text: &str) -> Result<Seeds, String> {
 }
 
 pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
-    let defaults = Hyperparameters::for_policy(args.policy);
-    let transformer = match (args.policy, args.transformer.shape()) {
-        // The MLP refuses a shape (BcRequest::check says which options are the CT's).
-        (_, Some(shape)) => Some(shape),
-        (_, None) => defaults.transformer,
-    };
-    let engine = Engine::for_device(args.device)?;
+    let defaults = args.policy.defaults();
     let request = BcRequest {
         tasks: args.task,
         policy: args.policy,
@@ -173,12 +117,11 @@ pub fn run(args: TrainArgs) -> anyhow::Result<ExitCode> {
             batch: args.batch,
             lr: args.lr,
             log_every: args.log_every,
-            transformer,
-            input_norm: args.input_norm,
+            settings: args.policy.settings_from(&args.options)?,
             ..defaults
         },
         overwrite: args.overwrite,
-        engine,
+        engine: Engine::for_device(args.device)?,
         ..BcRequest::new("", args.augment, args.out)
     };
     run_request(&args.cache, &request)

@@ -209,7 +209,9 @@ impl RunPreparer {
                 augmentation: info.augmentation.to_string(),
                 seed: info.seed,
                 policy: info.policy.to_string(),
-                chunk_execution: (info.policy == PolicyKind::Ct)
+                chunk_execution: info
+                    .policy
+                    .acts_in_chunks()
                     .then(|| chunk_execution.to_string()),
                 cache_key_hash: info.cache.key_hash.clone(),
                 camera: rendering.camera,
@@ -345,7 +347,7 @@ pub struct EpisodeRow {
 }
 
 fn mlp() -> String {
-    PolicyKind::Mlp.to_string()
+    PolicyKind::default().to_string()
 }
 
 /// The rows of the log (a cut-off last line is ignored: it is rewritten by

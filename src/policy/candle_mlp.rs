@@ -239,16 +239,12 @@ mod tests {
 
     fn train_config(lr: f32) -> TrainConfig {
         TrainConfig {
-            hidden: config().hidden,
-            output_activation: OutputActivation::Tanh,
             steps: STEPS,
             batch: 16,
             lr,
             seed: 5,
             sampling: Sampling::Uniform,
             log_every: 1,
-            transformer: None,
-            norm_width: None,
         }
     }
 
@@ -350,9 +346,21 @@ mod tests {
         tc.steps = 50;
         tc.log_every = 10;
         let run = |engine| {
-            crate::policy::train_each_on(&data, &[tc.clone()], engine, &|_, _, _| {}, &|_, t| Ok(t))
-                .unwrap()
-                .remove(0)
+            let shape = crate::policy::MlpShape {
+                hidden: config().hidden,
+                output_activation: OutputActivation::Tanh,
+                norm_width: None,
+            };
+            crate::policy::train_each_on(
+                &data,
+                &shape,
+                &[tc.clone()],
+                engine,
+                &|_, _, _| {},
+                &|_, t| Ok(t),
+            )
+            .unwrap()
+            .remove(0)
         };
         let fused = run(crate::policy::Engine::FusedCpu);
         let candle = run(crate::policy::Engine::CandleCpu);

@@ -66,6 +66,28 @@ pub struct MlpConfig {
     pub norm_width: Option<usize>,
 }
 
+/// The architecture apart from its input and output widths, which the data
+/// give: what a trainer is asked for.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct MlpShape {
+    pub hidden: Vec<usize>,
+    pub output_activation: OutputActivation,
+    /// See [`MlpConfig::norm_width`].
+    pub norm_width: Option<usize>,
+}
+
+impl MlpShape {
+    pub fn config(&self, input_dim: usize, output_dim: usize) -> MlpConfig {
+        MlpConfig {
+            input_dim,
+            hidden: self.hidden.clone(),
+            output_dim,
+            output_activation: self.output_activation,
+            norm_width: self.norm_width,
+        }
+    }
+}
+
 impl MlpConfig {
     /// The paper's BC policy head for `input_dim` inputs and `actions` outputs.
     pub fn paper_policy(input_dim: usize, actions: usize) -> Self {

@@ -14,7 +14,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::candle_mlp::CandleMlp;
 use super::device::Engine;
-use super::mlp::{Mlp, MlpConfig, Trainer};
+use super::mlp::{Mlp, MlpShape, Trainer};
 use super::training::{
     for_each_config, run_steps, Batch, Dataset, Learner, LossPoint, Observer, TrainConfig,
 };
@@ -31,11 +31,12 @@ pub struct Trained {
 /// Trains one network, using up to `threads` cores for each step.
 pub fn train_regressor(
     data: &Dataset,
+    shape: &MlpShape,
     config: &TrainConfig,
     threads: usize,
     observer: Observer,
 ) -> Result<Trained> {
-    train_one(data, config, threads, 0, observer, None)
+    train_one(data, shape, config, threads, 0, observer, None)
 }
 
 /// Trains one network per config (typically one per seed). With at least as
@@ -44,21 +45,23 @@ pub fn train_regressor(
 /// with every core. The results are the same either way.
 pub fn train_many(
     data: &Dataset,
+    shape: &MlpShape,
     configs: &[TrainConfig],
     observer: Observer,
 ) -> Result<Vec<Trained>> {
-    train_each(data, configs, observer, &|_, trained| Ok(trained))
+    train_each(data, shape, configs, observer, &|_, trained| Ok(trained))
 }
 
 /// [`train_many`], handing each network to `finish` (with its config's
 /// index) as soon as it is trained — e.g. to save it before the others end.
 pub fn train_each<T: Send>(
     data: &Dataset,
+    shape: &MlpShape,
     configs: &[TrainConfig],
     observer: Observer,
     finish: &(dyn Fn(usize, Trained) -> Result<T> + Sync),
 ) -> Result<Vec<T>> {
-    train_each_on(data, configs, Engine::FusedCpu, observer, finish)
+    train_each_on(data, shape, configs, Engine::FusedCpu, observer, finish)
 }
 
 /// [`train_each`] with the given engine: the fused CPU path, or candle's
@@ -66,6 +69,7 @@ pub fn train_each<T: Send>(
 /// and fed the same batches from the seed; see `candle_mlp`).
 pub fn train_each_on<T: Send>(
     data: &Dataset,
+    shape: &MlpShape,
     configs: &[TrainConfig],
     engine: Engine,
     observer: Observer,
@@ -73,7 +77,15 @@ pub fn train_each_on<T: Send>(
 ) -> Result<Vec<T>> {
     let device = engine.candle_device()?;
     let one = |index: usize, config: &TrainConfig, threads: usize| {
-        let trained = train_one(data, config, threads, index, observer, device.as_ref())?;
+        let trained = train_one(
+            data,
+            shape,
+            config,
+            threads,
+            index,
+            observer,
+            device.as_ref(),
+        )?;
         finish(index, trained)
     };
     // One GPU: the seeds take turns on it.
@@ -84,6 +96,7 @@ pub fn train_each_on<T: Send>(
 /// Trains one MLP from its seed, with the fused path (`device` None) or candle on `device`.
 fn train_one(
     data: &Dataset,
+    shape: &MlpShape,
     config: &TrainConfig,
     threads: usize,
     index: usize,
@@ -92,13 +105,7 @@ fn train_one(
 ) -> Result<Trained> {
     config.check()?;
     let started = Instant::now();
-    let architecture = MlpConfig {
-        input_dim: data.input_dim,
-        hidden: config.hidden.clone(),
-        output_dim: data.output_dim,
-        output_activation: config.output_activation,
-        norm_width: config.norm_width,
-    };
+    let architecture = shape.config(data.input_dim, data.output_dim);
     let mut init_rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut sample_rng = ChaCha8Rng::seed_from_u64(config.seed);
     sample_rng.set_stream(1);
@@ -160,18 +167,22 @@ mod tests {
         (x, y)
     }
 
-    fn config(seed: u64, sampling: Sampling) -> TrainConfig {
-        TrainConfig {
+    fn shape() -> MlpShape {
+        MlpShape {
             hidden: vec![32, 16],
             output_activation: OutputActivation::Tanh,
+            norm_width: None,
+        }
+    }
+
+    fn config(seed: u64, sampling: Sampling) -> TrainConfig {
+        TrainConfig {
             steps: 600,
             batch: 32,
             lr: 3e-3,
             seed,
             sampling,
             log_every: 100,
-            transformer: None,
-            norm_width: None,
         }
     }
 
@@ -189,15 +200,8 @@ mod tests {
         };
         for sampling in [Sampling::Uniform, Sampling::Shuffled] {
             let config = config(0, sampling);
-            let architecture = MlpConfig {
-                input_dim: 6,
-                hidden: config.hidden.clone(),
-                output_dim: 2,
-                output_activation: config.output_activation,
-                norm_width: None,
-            };
-            let untrained = mse(&Mlp::seeded(architecture, config.seed).unwrap());
-            let trained = train_regressor(&data, &config, 1, &|_, _, _| {}).unwrap();
+            let untrained = mse(&Mlp::seeded(shape().config(6, 2), config.seed).unwrap());
+            let trained = train_regressor(&data, &shape(), &config, 1, &|_, _, _| {}).unwrap();
             assert_eq!(trained.curve.len(), 6);
             let (first, last) = (trained.curve[0].loss, trained.curve[5].loss);
             assert!(last < first, "{sampling:?}: curve {first} → {last}");
@@ -218,8 +222,8 @@ mod tests {
             config(4, Sampling::Uniform),
             config(3, Sampling::Uniform),
         ];
-        let side_by_side = train_many(&data, &configs, &|_, _, _| {}).unwrap();
-        let alone = train_regressor(&data, &configs[0], 2, &|_, _, _| {}).unwrap();
+        let side_by_side = train_many(&data, &shape(), &configs, &|_, _, _| {}).unwrap();
+        let alone = train_regressor(&data, &shape(), &configs[0], 2, &|_, _, _| {}).unwrap();
         assert_eq!(
             side_by_side[0].mlp.parameters(),
             side_by_side[2].mlp.parameters()
@@ -344,6 +348,6 @@ mod tests {
         let data = Dataset::new(&x, 6, &y, 2).unwrap();
         let mut bad = config(0, Sampling::Uniform);
         bad.lr = f32::NAN;
-        assert!(train_regressor(&data, &bad, 1, &|_, _, _| {}).is_err());
+        assert!(train_regressor(&data, &shape(), &bad, 1, &|_, _, _| {}).is_err());
     }
 }

@@ -16,9 +16,13 @@
 //!   and its training.
 //! - [`training`]: the loop every [`Learner`] shares, on an in-memory dataset
 //!   of rows or windows of consecutive steps, deterministic for a seed.
+//! - [`recipe`]: what a run trains with ([`Hyperparameters`]: the shared
+//!   recipe around a type's own [`PolicySettings`]) and on ([`InputLayout`]).
 //! - [`mlp_engine`]: the MLP's trainer, one seed or several side by side.
-//! - [`registry`]: the policy types ([`PolicyKind`]): how each trains and is
-//!   read back.
+//! - [`kind`]: the seam of policy types ([`PolicyType`], and [`PolicyKind`],
+//!   the handle the rest of pvrkit holds).
+//! - [`types`]: the registry of policy types, one file each (`mlp`, `ct`):
+//!   lookups by name, every type's CLI options ([`PolicyArgs`]).
 //! - [`train`]: behaviour cloning from the feature cache (`pvrkit train`):
 //!   the policy inputs, run directories, `run.json`, and a trained policy
 //!   acting step by step from features.
@@ -28,21 +32,25 @@ pub mod act;
 pub mod candle_mlp;
 pub mod chunks;
 pub mod device;
+pub mod kind;
 pub mod mlp;
 pub mod mlp_engine;
-pub mod registry;
+pub mod recipe;
 pub mod seam;
 pub mod train;
 pub mod training;
 pub mod transformer;
+pub mod types;
 mod weights_file;
 
 pub use chunks::ChunkExecution;
 pub use device::{DeviceRequest, Engine};
-pub use mlp::{Mlp, MlpConfig, OutputActivation, Trainer};
+pub use kind::{PolicyKind, PolicyType};
+pub use mlp::{Mlp, MlpConfig, MlpShape, OutputActivation, Trainer};
 pub use mlp_engine::{train_each, train_each_on, train_many, train_regressor, Trained};
-pub use registry::PolicyKind;
+pub use recipe::{Hyperparameters, InputLayout, PolicySettings};
 pub use seam::Policy;
 pub use train::{check_cache, FeaturePolicy, Run, RunInfo};
 pub use training::{Batch, Dataset, Learner, LossPoint, Sampling, TrainConfig, TrainedPolicy};
 pub use transformer::{CausalTransformer, TransformerShape};
+pub use types::PolicyArgs;

@@ -11,12 +11,15 @@ use std::collections::HashMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
+use std::sync::Mutex;
+
 use super::device::Engine;
-use super::mlp::{Mlp, OutputActivation};
-use super::registry::PolicyKind;
+use super::kind::PolicyKind;
+use super::mlp::Mlp;
+pub use super::recipe::{Hyperparameters, InputLayout, PolicySettings};
 use super::seam::Policy;
-use super::training::{Dataset, LossPoint, Observer, Sampling, TrainConfig, TrainedPolicy};
-use super::transformer::config::TransformerShape;
+use super::training::{Dataset, LossPoint, Observer, TrainConfig, TrainedPolicy};
+pub use super::types::mlp::InputNorm;
 use crate::augment::{Augmentation, OnlineAugmenter};
 use crate::cache::{Cache, CacheKey, Selection, WriterLock, ACTION_DIM, PROPRIO_DIM};
 use crate::{Error, Result};
@@ -31,164 +34,15 @@ pub const RUN_LOCK_FILE: &str = "_run.lock";
 /// The split a policy trains on.
 pub const TRAIN_SPLIT: &str = "train";
 
-/// The paper's recipe, and whatever a user changes of it.
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct Hyperparameters {
-    pub steps: usize,
-    pub batch: usize,
-    pub lr: f32,
-    pub hidden: Vec<usize>,
-    pub output_activation: OutputActivation,
-    pub sampling: Sampling,
-    /// Fixed; recorded so a reader of run.json needs no source code.
-    pub optimizer: String,
-    pub adam_betas: (f32, f32),
-    pub adam_eps: f32,
-    pub weight_decay: f32,
-    pub loss: String,
-    pub init: String,
-    pub log_every: usize,
-    /// The causal transformer's shape; absent for the MLP (`hidden` is its shape).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub transformer: Option<TransformerShape>,
-    /// What the MLP's input LayerNorm spans; absent: the whole row.
-    #[serde(default, skip_serializing_if = "InputNorm::is_row")]
-    pub input_norm: InputNorm,
-}
-
-/// What the MLP's input LayerNorm spans (`--input-norm`).
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    serde::Serialize,
-    serde::Deserialize,
-    clap::ValueEnum,
-)]
-#[serde(rename_all = "kebab-case")]
-pub enum InputNorm {
-    /// The whole row [features, proprio, augmentation] (pvrkit's default).
-    #[default]
-    Row,
-    /// The PVR's features only; proprio and augmentation enter as they are (PVM-Robotics).
-    Features,
-}
-
-impl InputNorm {
-    fn is_row(&self) -> bool {
-        *self == InputNorm::Row
-    }
-}
-
-impl Hyperparameters {
-    /// The paper's: LayerNorm → 512 → 256 → 128 → tanh, Adam 1e-4, batch 128, 80K steps.
-    pub fn paper() -> Self {
-        Hyperparameters {
-            steps: crate::defaults::TRAIN_STEPS,
-            batch: crate::defaults::TRAIN_BATCH,
-            lr: crate::defaults::TRAIN_LR,
-            hidden: vec![512, 256, 128],
-            output_activation: OutputActivation::Tanh,
-            sampling: Sampling::Uniform,
-            optimizer: "adam".into(),
-            adam_betas: (0.9, 0.999),
-            adam_eps: 1e-8,
-            weight_decay: 0.0,
-            loss: "mse (fixed-std Gaussian, sigma 0.1: the NLL is the MSE up to constants)".into(),
-            init: "orthogonal weights, zero biases, LayerNorm 1/0 (PVM-Robotics)".into(),
-            log_every: crate::defaults::TRAIN_LOG_EVERY,
-            transformer: None,
-            input_norm: InputNorm::Row,
-        }
-    }
-
-    /// The paper's causal transformer (§V-C): Adam 1e-4, batch 128 windows,
-    /// 0.8M steps, context and chunk 12; the sizes it leaves open are pvrkit's
-    /// (`TransformerShape::paper`).
-    pub fn transformer() -> Self {
-        Hyperparameters {
-            steps: crate::defaults::CT_STEPS,
-            hidden: Vec::new(),
-            loss: "mse over every real position and every chunk element inside the episode".into(),
-            init: "xavier-uniform matrices, zero biases, LayerNorm 1/0, positions uniform \
-                   (std 0.02)"
-                .into(),
-            transformer: Some(TransformerShape::paper()),
-            ..Hyperparameters::paper()
-        }
-    }
-
-    /// The defaults of a policy type.
-    pub fn for_policy(policy: PolicyKind) -> Self {
-        match policy {
-            PolicyKind::Mlp => Hyperparameters::paper(),
-            PolicyKind::Ct => Hyperparameters::transformer(),
-        }
-    }
-
-    /// The settings that change the weights (the loss-curve interval does not).
-    pub fn without_logging(&self) -> Hyperparameters {
-        Hyperparameters {
-            log_every: 0,
-            ..self.clone()
-        }
-    }
-
-    fn engine_config(&self, seed: u64, input: &InputLayout) -> TrainConfig {
-        TrainConfig {
-            hidden: self.hidden.clone(),
-            output_activation: self.output_activation,
-            steps: self.steps,
-            batch: self.batch,
-            lr: self.lr,
-            seed,
-            sampling: self.sampling,
-            log_every: self.log_every.min(self.steps).max(1),
-            transformer: self.transformer,
-            norm_width: match self.input_norm {
-                InputNorm::Row => None,
-                InputNorm::Features => Some(input.feature_dim),
-            },
-        }
-    }
-}
-
-/// What the policy's input is made of, in order: `[features, proprio, extra]`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub struct InputLayout {
-    pub feature_dim: usize,
-    pub proprio_dim: usize,
-    /// The augmentation vector (TE 64, FLARE 2 × feature_dim, none 0).
-    pub extra_dim: usize,
-    /// A one-hot of the task, after the augmentation (`--task-conditioning
-    /// onehot`); absent (0) otherwise.
-    #[serde(default, skip_serializing_if = "is_zero")]
-    pub task_dim: usize,
-    pub input_dim: usize,
-}
-
-fn is_zero(n: &usize) -> bool {
-    *n == 0
-}
-
-impl InputLayout {
-    pub fn new(feature_dim: usize, augmentation: Augmentation) -> Self {
-        Self::with_tasks(feature_dim, augmentation, 0)
-    }
-
-    /// The layout with a one-hot of `task_dim` tasks at the end.
-    pub fn with_tasks(feature_dim: usize, augmentation: Augmentation, task_dim: usize) -> Self {
-        let extra_dim = augmentation.extra_dim(feature_dim);
-        InputLayout {
-            feature_dim,
-            proprio_dim: PROPRIO_DIM,
-            extra_dim,
-            task_dim,
-            input_dim: feature_dim + PROPRIO_DIM + extra_dim + task_dim,
-        }
+/// The settings of a run for seed `seed`, as the trainers take them.
+fn engine_config(h: &Hyperparameters, seed: u64) -> TrainConfig {
+    TrainConfig {
+        steps: h.steps,
+        batch: h.batch,
+        lr: h.lr,
+        seed,
+        sampling: h.sampling,
+        log_every: h.log_every.min(h.steps).max(1),
     }
 }
 
@@ -254,7 +108,7 @@ pub struct RunInfo {
     /// The policy type. Written only for types other than the MLP, so an MLP
     /// run's run.json is what it was before there were other types (and older
     /// files, which have no such field, read as the MLP).
-    #[serde(default, skip_serializing_if = "PolicyKind::is_mlp")]
+    #[serde(default, skip_serializing_if = "PolicyKind::is_default")]
     pub policy: PolicyKind,
     pub hyperparameters: Hyperparameters,
     pub input: InputLayout,
@@ -314,7 +168,7 @@ pub fn run_dir(
         out,
         pvr,
         task,
-        PolicyKind::Mlp,
+        PolicyKind::default(),
         augmentation,
         TaskConditioning::None,
         seed,
@@ -331,10 +185,7 @@ pub fn policy_run_dir(
     conditioning: TaskConditioning,
     seed: u64,
 ) -> PathBuf {
-    let mut condition = match policy {
-        PolicyKind::Mlp => augmentation.to_string(),
-        PolicyKind::Ct => format!("ct-{augmentation}"),
-    };
+    let mut condition = policy.condition(augmentation);
     if conditioning == TaskConditioning::Onehot {
         condition.push_str("-onehot");
     }
@@ -668,11 +519,11 @@ impl BcRequest {
     pub fn new(task: &str, augmentation: Augmentation, out: PathBuf) -> Self {
         BcRequest {
             tasks: vec![task.to_string()],
-            policy: PolicyKind::Mlp,
+            policy: PolicyKind::default(),
             task_conditioning: TaskConditioning::None,
             augmentation,
             seeds: (0..crate::defaults::TRAIN_SEEDS).collect(),
-            hyperparameters: Hyperparameters::paper(),
+            hyperparameters: PolicyKind::default().defaults(),
             out,
             overwrite: false,
             engine: Engine::FusedCpu,
@@ -701,28 +552,7 @@ impl BcRequest {
                 self.tasks.join(",")
             )));
         }
-        match (self.policy, &h.transformer) {
-            (PolicyKind::Ct, Some(shape)) => shape.check()?,
-            (PolicyKind::Ct, None) => {
-                return Err(Error::InvalidArgument(
-                    "a transformer policy needs its shape (Hyperparameters::transformer)".into(),
-                ))
-            }
-            (PolicyKind::Mlp, Some(_)) => {
-                return Err(Error::InvalidArgument(
-                    "the MLP has no transformer shape; --context, --chunk, --width, --heads, \
-                     --mlp-ratio and --dropout are for --policy ct"
-                        .into(),
-                ))
-            }
-            (PolicyKind::Mlp, None) => {}
-        }
-        if self.policy == PolicyKind::Ct && h.input_norm != InputNorm::Row {
-            return Err(Error::InvalidArgument(
-                "--input-norm features is the MLP's; the transformer normalises its whole token"
-                    .into(),
-            ));
-        }
+        self.policy.check(&h.settings)?;
         Ok(())
     }
 
@@ -760,9 +590,10 @@ pub fn plan(cache: &Cache, request: &BcRequest) -> Result<Plan> {
         request.augmentation,
         request.task_conditioning,
     )?;
-    if let Some(shape) = &request.hyperparameters.transformer {
-        check_chunk(cache, &data, shape)?;
-    }
+    let longest = data.episode_rows.iter().map(|r| r.len()).max().unwrap_or(0);
+    request
+        .policy
+        .check_episodes(&request.hyperparameters.settings, longest, &cache.dir)?;
     let pvr = &cache.manifest.key.pvr;
     // The locks come first: what the directories hold is read under them, so
     // a second trainer finds the first one's runs finished, or is refused.
@@ -837,23 +668,6 @@ pub fn plan(cache: &Cache, request: &BcRequest) -> Result<Plan> {
     })
 }
 
-/// Refuses a chunk or context longer than every demonstration: no
-/// training window or target could be filled, so the step budget of the
-/// episodes they come from is too short for it.
-fn check_chunk(cache: &Cache, data: &BcData, shape: &TransformerShape) -> Result<()> {
-    let longest = data.episode_rows.iter().map(|r| r.len()).max().unwrap_or(0);
-    for (what, length) in [("--chunk", shape.chunk), ("--context", shape.context)] {
-        if length > longest {
-            return Err(Error::InvalidArgument(format!(
-                "{what} {length} is longer than every demonstration in {} (the longest has \
-                 {longest} steps)",
-                cache.dir.display()
-            )));
-        }
-    }
-    Ok(())
-}
-
 fn describe_difference(existing: &RunInfo, wanted: &RunInfo) -> String {
     let mut parts = Vec::new();
     if existing.cache.key_hash != wanted.cache.key_hash {
@@ -902,23 +716,36 @@ pub fn execute(plan: Plan, observer: Observer) -> Result<Vec<SeedOutcome>> {
     let dataset = data.dataset()?;
     let configs: Vec<TrainConfig> = pending
         .iter()
-        .map(|(_, info)| info.hyperparameters.engine_config(info.seed, &info.input))
+        .map(|(_, info)| engine_config(&info.hyperparameters, info.seed))
         .collect();
     // Each seed is written as soon as it is trained: a crash later loses only the seeds still running.
-    let write = |index: usize, trained: TrainedPolicy| -> Result<SeedOutcome> {
+    let trained_now = Mutex::new(vec![None; pending.len()]);
+    let write = |index: usize, trained: TrainedPolicy| -> Result<()> {
         let (dir, mut info) = pending[index].clone();
         info.loss_curve = trained.curve;
         info.wall_seconds = trained.seconds;
         write_run(&dir, &info, trained.policy.as_ref())?;
-        Ok(SeedOutcome::Trained { dir, info })
+        if let Ok(mut outcomes) = trained_now.lock() {
+            outcomes[index] = Some(SeedOutcome::Trained { dir, info });
+        }
+        Ok(())
     };
-    // One plan trains one policy type on one engine (`plan` sets them for every seed).
-    let (kind, engine) = pending
-        .first()
-        .map(|(_, info)| (info.policy, info.engine))
-        .unwrap_or_default();
-    let outcomes = kind.train_each(&dataset, &configs, engine, observer, &write)?;
-    finished.extend(outcomes);
+    // One plan trains one policy type with one recipe on one engine (`plan`
+    // sets them for every seed; only the seed differs).
+    let (_, first) = &pending[0];
+    first.policy.train_each(
+        &dataset,
+        &first.hyperparameters.settings,
+        &first.input,
+        &configs,
+        first.engine,
+        observer,
+        &write,
+    )?;
+    let trained_now = trained_now
+        .into_inner()
+        .map_err(|_| Error::InvalidArgument("a training thread panicked".into()))?;
+    finished.extend(trained_now.into_iter().flatten());
     Ok(finished)
 }
 

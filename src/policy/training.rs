@@ -14,9 +14,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use super::mlp::OutputActivation;
 use super::seam::Policy;
-use super::transformer::config::TransformerShape;
 use crate::{Error, Result};
 
 /// A policy being trained: one optimiser step per batch, then the trained
@@ -139,8 +137,6 @@ pub enum Sampling {
 /// Everything that determines a training run besides the data.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrainConfig {
-    pub hidden: Vec<usize>,
-    pub output_activation: OutputActivation,
     pub steps: usize,
     pub batch: usize,
     pub lr: f32,
@@ -148,12 +144,6 @@ pub struct TrainConfig {
     pub sampling: Sampling,
     /// A loss-curve point every this many steps.
     pub log_every: usize,
-    /// The causal transformer's shape (`None` for the MLP, which `hidden` describes).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub transformer: Option<TransformerShape>,
-    /// The MLP's LayerNorm over the first this many inputs only (`MlpConfig::norm_width`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub norm_width: Option<usize>,
 }
 
 impl TrainConfig {

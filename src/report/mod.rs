@@ -110,7 +110,7 @@ pub fn build(dir: &Path, options: &Options) -> Result<Report> {
     // The paper's main analyses are of the MLP; the transformer has Table II.
     let mlp_rows: Option<Vec<EpisodeRow>> = results.eval.as_ref().map(|eval| {
         eval.iter()
-            .filter(|row| row.policy == PolicyKind::Mlp.to_string())
+            .filter(|row| row.policy == PolicyKind::default().to_string())
             .cloned()
             .collect()
     });

@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub mod layout;
+pub mod policies;
 mod run;
 mod work;
 
@@ -20,10 +21,11 @@ pub use layout::{Layout, ENCODE_TIMING_DIR, LOCK_FILE, STAGE_FILE, STUDY_FILE};
 pub use run::{run, run_items, RunOutcome, RunRequest};
 pub use work::{folded_work, DiskState, Progress, Stage, StageStatus, Work, WorkItem};
 
+pub use self::policies::PolicyEntry;
 use crate::augment::Augmentation;
 use crate::defaults;
-use crate::policy::train::{task_set_name, BcRequest, Hyperparameters, TaskConditioning};
-use crate::policy::{ChunkExecution, PolicyKind, TransformerShape};
+use crate::policy::train::{task_set_name, BcRequest, TaskConditioning};
+use crate::policy::{ChunkExecution, PolicyKind};
 use crate::suite::Suite;
 use crate::{Error, Result};
 
@@ -42,6 +44,17 @@ pub struct Study {
     pub train: TrainSettings,
     /// The causal-transformer runs (Table II), if any.
     pub ct: Option<TransformerSettings>,
+    /// The `[[policy]]` entries of the file.
+    #[serde(rename = "policy", skip_serializing_if = "Vec::is_empty")]
+    pub listed: Vec<PolicyEntry>,
+    /// Every policy the study trains: `[train]`'s MLP (unless the file lists
+    /// `[[policy]]` entries and no `[train]`), `[ct]`'s transformer, then the
+    /// `[[policy]]` entries.
+    #[serde(skip)]
+    pub policies: Vec<PolicyEntry>,
+    /// What the file should say otherwise (one line each), for the CLI to print.
+    #[serde(skip)]
+    pub notes: Vec<String>,
     pub probe: ProbeSettings,
     pub evaluate: EvaluateSettings,
     pub inspect: InspectSettings,
@@ -91,7 +104,8 @@ pub struct PvrSettings {
     pub id: String,
     /// The checkpoint, for PVRs that have one (relative to the study file).
     pub weights: Option<PathBuf>,
-    /// The MLP's augmentations for this PVR [default: `[train] augmentations`].
+    /// The augmentations of the single-task policies (the paper's MLP grid)
+    /// for this PVR [default: their own, e.g. `[train] augmentations`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub augmentations: Option<Vec<Augmentation>>,
 }
@@ -135,26 +149,13 @@ pub struct TransformerSettings {
     pub task_conditioning: TaskConditioning,
     #[serde(default)]
     pub chunk_execution: ChunkExecution,
-    /// The network's sizes [default: TransformerShape::paper()].
+    /// The network's sizes [default: the paper's and pvrkit's, `policy/types/ct.rs`].
     pub context: Option<usize>,
     pub chunk: Option<usize>,
     pub width: Option<usize>,
     pub heads: Option<usize>,
     pub mlp_ratio: Option<usize>,
     pub dropout: Option<f32>,
-}
-
-impl TransformerSettings {
-    pub fn shape(&self) -> TransformerShape {
-        TransformerShape::paper_with(
-            self.context,
-            self.chunk,
-            self.width,
-            self.heads,
-            self.mlp_ratio,
-            self.dropout,
-        )
-    }
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]
@@ -266,6 +267,7 @@ struct StudyFile {
     pvr: Vec<PvrSettings>,
     train: Option<TrainSettings>,
     ct: Option<TransformerSettings>,
+    policy: Option<Vec<toml::Table>>,
     probe: Option<ProbeSettings>,
     evaluate: Option<EvaluateSettings>,
     inspect: Option<InspectSettings>,
@@ -351,40 +353,51 @@ impl Study {
             }
             pvr.weights = pvr.weights.as_deref().map(resolve);
         }
+        let train_written = parsed.train.is_some();
         let train = parsed
             .train
             .unwrap_or_else(|| toml::from_str("").expect("every [train] field has a default"));
         if train.seeds == 0 {
             return Err(bad("[train] needs at least one seed".into()));
         }
-        if let Some(ct) = &parsed.ct {
-            let tasks = ct.tasks.as_ref().unwrap_or(&archive.tasks);
-            if let Some(task) = tasks.iter().find(|t| !archive.tasks.contains(t)) {
-                return Err(bad(format!(
-                    "[ct] task {task:?} is not among [archive] tasks ({})",
-                    archive.tasks.join(", ")
-                )));
-            }
-            if let Some(pvr) = ct.pvrs.iter().flatten().find(|id| !seen.contains(*id)) {
-                return Err(bad(format!("[ct] PVR {pvr:?} has no [[pvr]] entry")));
-            }
-            if ct.seeds == 0 || ct.augmentations.is_empty() || tasks.is_empty() {
-                return Err(bad(
-                    "[ct] needs at least one seed, one augmentation and one task".into(),
-                ));
-            }
-            ct.shape().check().map_err(|e| bad(format!("[ct] {e}")))?;
+        let listed = parsed
+            .policy
+            .unwrap_or_default()
+            .into_iter()
+            .enumerate()
+            .map(|(index, table)| PolicyEntry::parse(table, index + 1, &archive))
+            .collect::<std::result::Result<Vec<_>, String>>()
+            .map_err(bad)?;
+        let mut policies = Vec::new();
+        if train_written || listed.is_empty() {
+            policies.push(PolicyEntry::of_train(&train, &archive));
         }
-        let mlp_runs = pvrs.iter().any(|pvr| {
-            !pvr.augmentations
-                .as_ref()
-                .unwrap_or(&train.augmentations)
-                .is_empty()
+        let mut notes = Vec::new();
+        if let Some(ct) = &parsed.ct {
+            policies.push(PolicyEntry::of_ct(ct, &archive).map_err(bad)?);
+            notes.push(format!(
+                "{}: [ct] is read as [[policy]] kind = \"ct\", multi_task = true (its keys as they are)",
+                file.display()
+            ));
+        }
+        policies.extend(listed.iter().cloned());
+        let ids: Vec<String> = pvrs.iter().map(|pvr| pvr.id.clone()).collect();
+        let problems: Vec<String> = policies
+            .iter()
+            .flat_map(|entry| entry.problems(&archive, &ids))
+            .collect();
+        if !problems.is_empty() {
+            return Err(bad(problems.join("; ")));
+        }
+        let trains_something = policies.iter().any(|entry| {
+            pvrs.iter()
+                .filter(|pvr| entry.covers(&pvr.id))
+                .any(|pvr| !augmentations_for(entry, pvr).is_empty())
         });
-        if !mlp_runs && parsed.ct.is_none() {
+        if !trains_something {
             return Err(bad(
                 "[train] augmentations is empty (and so is every [[pvr]] augmentations) and \
-                 there is no [ct]: nothing to train"
+                 there is no [ct] or [[policy]]: nothing to train"
                     .into(),
             ));
         }
@@ -414,11 +427,6 @@ impl Study {
             ),
             ("[train] seeds", train.seeds, MAX_SEEDS),
             ("[probe] seeds", probe.seeds, MAX_SEEDS),
-            (
-                "[ct] seeds",
-                parsed.ct.as_ref().map_or(1, |ct| ct.seeds),
-                MAX_SEEDS,
-            ),
         ];
         if let Some((what, count, most)) = counts.iter().find(|(_, count, most)| count > most) {
             return Err(bad(format!("{what} = {count}: at most {most}")));
@@ -433,6 +441,9 @@ impl Study {
             pvrs,
             train,
             ct: parsed.ct,
+            listed,
+            policies,
+            notes,
             probe,
             evaluate,
             inspect: parsed.inspect.unwrap_or(InspectSettings { episodes: None }),
@@ -577,18 +588,16 @@ impl Study {
         self.layout().inspect_dir()
     }
 
-    /// The MLP's augmentations of `pvr`: its own, else `[train] augmentations`.
-    pub fn augmentations_of<'a>(&'a self, pvr: &'a PvrSettings) -> &'a [Augmentation] {
-        pvr.augmentations
-            .as_deref()
-            .unwrap_or(&self.train.augmentations)
-    }
-
-    /// Every augmentation some PVR's MLP is trained with, in the order first listed.
-    pub fn all_augmentations(&self) -> Vec<Augmentation> {
+    /// The augmentations the single-task policies use on `pvr` (the paper's
+    /// grid, whose inputs the metrics measure), in the order first listed.
+    pub fn augmentations_of(&self, pvr: &PvrSettings) -> Vec<Augmentation> {
         let mut all = Vec::new();
-        for pvr in &self.pvrs {
-            for &augmentation in self.augmentations_of(pvr) {
+        for entry in self
+            .policies
+            .iter()
+            .filter(|e| e.pvr_augmentations && e.covers(&pvr.id))
+        {
+            for &augmentation in augmentations_for(entry, pvr) {
                 if !all.contains(&augmentation) {
                     all.push(augmentation);
                 }
@@ -597,39 +606,42 @@ impl Study {
         all
     }
 
-    /// Every training cell: (PVR, task, augmentation, seed) of the MLP, then
-    /// (PVR, task set, augmentation, seed) of the causal transformer.
-    pub fn train_cells(&self) -> Vec<TrainCell> {
-        let mut cells = Vec::new();
+    /// Every augmentation some PVR's single-task policies are trained with, in the order first listed.
+    pub fn all_augmentations(&self) -> Vec<Augmentation> {
+        let mut all = Vec::new();
         for pvr in &self.pvrs {
-            for task in &self.archive.tasks {
-                for &augmentation in self.augmentations_of(pvr) {
-                    for seed in 0..self.train.seeds {
-                        cells.push(TrainCell {
-                            pvr: pvr.id.clone(),
-                            task: task.clone(),
-                            augmentation,
-                            seed,
-                            policy: PolicyKind::Mlp,
-                        });
-                    }
+            for augmentation in self.augmentations_of(pvr) {
+                if !all.contains(&augmentation) {
+                    all.push(augmentation);
                 }
             }
         }
-        if let Some(ct) = &self.ct {
-            for pvr in &self.pvrs {
-                if ct.pvrs.as_ref().is_some_and(|ids| !ids.contains(&pvr.id)) {
-                    continue;
-                }
-                for &augmentation in &ct.augmentations {
-                    for seed in 0..ct.seeds {
-                        cells.push(TrainCell {
-                            pvr: pvr.id.clone(),
-                            task: task_set_name(&self.ct_tasks()),
-                            augmentation,
-                            seed,
-                            policy: PolicyKind::Ct,
-                        });
+        all
+    }
+
+    /// Every training cell, entry by entry: (PVR, task — a multi-task
+    /// entry's task set —, augmentation, seed).
+    pub fn train_cells(&self) -> Vec<TrainCell> {
+        let mut cells = Vec::new();
+        for (index, entry) in self.policies.iter().enumerate() {
+            let tasks = if entry.multi_task {
+                vec![task_set_name(&entry.tasks)]
+            } else {
+                entry.tasks.clone()
+            };
+            for pvr in self.pvrs.iter().filter(|pvr| entry.covers(&pvr.id)) {
+                for task in &tasks {
+                    for &augmentation in augmentations_for(entry, pvr) {
+                        for seed in 0..entry.seeds {
+                            cells.push(TrainCell {
+                                pvr: pvr.id.clone(),
+                                task: task.clone(),
+                                augmentation,
+                                seed,
+                                policy: entry.kind,
+                                entry: index,
+                            });
+                        }
                     }
                 }
             }
@@ -637,58 +649,18 @@ impl Study {
         cells
     }
 
-    /// The task set of the `[ct]` runs, sorted.
-    fn ct_tasks(&self) -> Vec<String> {
-        let mut tasks = self
-            .ct
-            .as_ref()
-            .and_then(|ct| ct.tasks.clone())
-            .unwrap_or_else(|| self.archive.tasks.clone());
-        tasks.sort();
-        tasks.dedup();
-        tasks
-    }
-
     /// What `pvrkit train` is asked for to make the cell's run.
     pub fn train_request(&self, cell: &TrainCell) -> BcRequest {
-        let (tasks, hyperparameters, conditioning) = match (cell.policy, &self.ct) {
-            (PolicyKind::Ct, Some(ct)) => (
-                self.ct_tasks(),
-                Hyperparameters {
-                    steps: ct.steps,
-                    batch: ct.batch,
-                    lr: ct.lr,
-                    transformer: Some(ct.shape()),
-                    ..Hyperparameters::transformer()
-                },
-                ct.task_conditioning,
-            ),
-            _ => (
-                vec![cell.task.clone()],
-                Hyperparameters {
-                    steps: self.train.steps,
-                    batch: self.train.batch,
-                    lr: self.train.lr,
-                    ..Hyperparameters::paper()
-                },
-                TaskConditioning::None,
-            ),
-        };
-        BcRequest {
-            tasks,
-            policy: cell.policy,
-            task_conditioning: conditioning,
-            seeds: vec![cell.seed],
-            hyperparameters,
-            ..BcRequest::new(&cell.task, cell.augmentation, self.runs_dir())
-        }
+        self.policies[cell.entry].request(&cell.task, cell.augmentation, cell.seed, self.runs_dir())
     }
 
-    /// How the cell's runs execute their action chunks when evaluated.
+    /// How the runs that act in chunks execute them when evaluated (the
+    /// first such entry's setting: one evaluation takes one).
     pub fn chunk_execution(&self) -> ChunkExecution {
-        self.ct
-            .as_ref()
-            .map(|ct| ct.chunk_execution)
+        self.policies
+            .iter()
+            .find(|entry| entry.kind.acts_in_chunks())
+            .map(|entry| entry.chunk_execution)
             .unwrap_or_default()
     }
 
@@ -865,6 +837,17 @@ pub struct TrainCell {
     pub augmentation: Augmentation,
     pub seed: u64,
     pub policy: PolicyKind,
+    /// Its entry in `Study::policies`.
+    pub entry: usize,
+}
+
+/// The augmentations `entry` trains on `pvr` with: a single-task entry takes
+/// the PVR's own (`[[pvr]] augmentations`) where it has them.
+fn augmentations_for<'a>(entry: &'a PolicyEntry, pvr: &'a PvrSettings) -> &'a [Augmentation] {
+    match &pvr.augmentations {
+        Some(own) if entry.pvr_augmentations => own,
+        _ => &entry.augmentations,
+    }
 }
 
 #[cfg(test)]
@@ -907,7 +890,7 @@ mod tests {
             study
                 .train_cells()
                 .into_iter()
-                .filter(|cell| cell.policy == PolicyKind::Mlp)
+                .filter(|cell| cell.policy == PolicyKind::default())
                 .collect()
         };
         // The main experiment: Table I's 14 PVRs × 10 tasks × 3 augmentations × 5 seeds.
@@ -1036,6 +1019,75 @@ mod tests {
     }
 
     #[test]
+    fn policy_entries_list_any_type_with_its_own_settings_and_ct_is_one_of_them() {
+        let pixels_only = SMALL
+            .replace("[[pvr]]\n        id = \"r3m\"", "")
+            .replace("weights = \"weights/r3m.pt\"", "");
+        let base = pixels_only.replace(
+            "[train]\n        augmentations = [\"none\", \"te\"]\n        seeds = 2\n        steps = 100\n",
+            "",
+        );
+        assert!(!base.contains("[train]"));
+        let entries = "[[policy]]\nkind = \"mlp\"\ntasks = [\"drawer-open\"]\naugmentations = [\"te\"]\n\
+                       seeds = 1\nhidden = [64]\ninput_norm = \"features\"\n\n\
+                       [[policy]]\nkind = \"ct\"\nmulti_task = true\nseeds = 2\nsteps = 50\nwidth = 32\n";
+        let study = Study::parse(&format!("{base}\n{entries}"), Path::new("s.toml")).unwrap();
+        assert!(study.notes.is_empty());
+        let cells = study.train_cells();
+        // No [train]: the entries alone. The MLP: 1 task × te × 1 seed; the CT: (none, flare, te) × 2.
+        assert_eq!(cells.len(), 1 + 3 * 2);
+        let mlp = study.train_request(&cells[0]);
+        assert_eq!(
+            (mlp.tasks.as_slice(), mlp.hyperparameters.steps),
+            (&["drawer-open".to_string()][..], 80_000)
+        );
+        let own: crate::policy::types::mlp::MlpSettings =
+            mlp.hyperparameters.settings.read("mlp").unwrap();
+        assert_eq!(own.hidden, [64]);
+        assert_eq!(own.input_norm, crate::policy::train::InputNorm::Features);
+        let ct = study.train_request(&cells[1]);
+        assert_eq!(ct.tasks, ["button-press-wall", "drawer-open"]);
+
+        // [ct] is the same entry, and says how to write it now.
+        let legacy = format!("{base}\n[ct]\naugmentations = [\"none\", \"flare\", \"te\"]\nseeds = 2\nsteps = 50\nwidth = 32\n");
+        let legacy = Study::parse(&legacy, Path::new("s.toml")).unwrap();
+        assert_eq!(legacy.notes.len(), 1, "{:?}", legacy.notes);
+        // (Without [[policy]] entries, the MLP of [train]'s defaults comes first.)
+        let legacy_cells: Vec<TrainCell> = legacy
+            .train_cells()
+            .into_iter()
+            .filter(|cell| cell.policy.acts_in_chunks())
+            .collect();
+        assert_eq!(legacy_cells.len(), 3 * 2);
+        assert_eq!(
+            legacy.train_request(&legacy_cells[0]).hyperparameters,
+            ct.hyperparameters
+        );
+        assert_eq!(legacy.run_dir(&legacy_cells[0]), study.run_dir(&cells[1]));
+
+        // A type's unknown key, an unknown type and a study mistake, each named.
+        for (from, to, says) in [
+            (
+                "width = 32",
+                "widht = 32",
+                "[[policy]] 2 (ct): unknown field `widht`",
+            ),
+            ("kind = \"ct\"", "kind = \"cnn\"", "no policy type \"cnn\""),
+            (
+                "tasks = [\"drawer-open\"]",
+                "tasks = [\"drawer-opn\"]",
+                "[[policy]] 1 (mlp) task \"drawer-opn\"",
+            ),
+        ] {
+            let text = format!("{base}\n{}", entries.replace(from, to));
+            let error = Study::parse(&text, Path::new("s.toml"))
+                .unwrap_err()
+                .to_string();
+            assert!(error.contains(says), "{error}");
+        }
+    }
+
+    #[test]
     fn a_ct_section_adds_one_multi_task_transformer_per_pvr_augmentation_and_seed() {
         // Without r3m, whose weights file (and so cache key) does not exist here.
         let pixels_only = SMALL
@@ -1049,7 +1101,7 @@ mod tests {
         let cells: Vec<TrainCell> = study
             .train_cells()
             .into_iter()
-            .filter(|c| c.policy == PolicyKind::Ct)
+            .filter(|c| c.policy.acts_in_chunks())
             .collect();
         // pixels × (none, te) × 2 seeds, each on both tasks at once.
         assert_eq!(cells.len(), 4);
@@ -1063,10 +1115,9 @@ mod tests {
         let request = study.train_request(&cells[0]);
         assert_eq!(request.tasks, ["button-press-wall", "drawer-open"]);
         assert_eq!(request.hyperparameters.steps, 50);
-        assert_eq!(
-            request.hyperparameters.transformer.map(|s| s.width),
-            Some(32)
-        );
+        let own: crate::policy::types::ct::CtSettings =
+            request.hyperparameters.settings.read("ct").unwrap();
+        assert_eq!(own.transformer.width, 32);
         assert_eq!(study.chunk_execution(), ChunkExecution::OpenLoop);
         let ids: Vec<String> = study
             .work_items(&study.locate(false).unwrap(), None)

@@ -306,7 +306,9 @@ impl WorkItem {
                         .iter()
                         .flat_map(|log| disk.logged(log, &run.display().to_string(), &sha256))
                         .collect();
-                    let chunk = (info.policy == crate::policy::PolicyKind::Ct)
+                    let chunk = info
+                        .policy
+                        .acts_in_chunks()
                         .then(|| request.chunk_execution.to_string());
                     for task in info.task_list() {
                         total += seeds.len();
@@ -446,8 +448,7 @@ impl Study {
         for pvr in &self.pvrs {
             let augmented = self
                 .augmentations_of(pvr)
-                .iter()
-                .copied()
+                .into_iter()
                 .filter(|a| *a != Augmentation::None);
             for augmentation in std::iter::once(Augmentation::None).chain(augmented) {
                 let measured = Measured {

@@ -15,8 +15,7 @@ use crate::cache::ACTION_DIM;
 use crate::encoders::closed_form;
 use crate::policy::chunks::{chunk_targets, ChunkExecution};
 use crate::policy::device::Engine;
-use crate::policy::mlp::OutputActivation;
-use crate::policy::registry::PolicyKind;
+use crate::policy::kind::PolicyKind;
 use crate::policy::seam::Policy;
 use crate::policy::training::{Dataset, Sampling, TrainConfig, TrainedPolicy};
 
@@ -239,16 +238,12 @@ fn episodes() -> (Vec<f32>, Vec<f32>, Vec<Range<usize>>) {
 
 fn train_config(seed: u64, steps: usize) -> TrainConfig {
     TrainConfig {
-        hidden: Vec::new(),
-        output_activation: OutputActivation::Tanh,
         steps,
         batch: 16,
         lr: 3e-3,
         seed,
         sampling: Sampling::Uniform,
         log_every: 50,
-        transformer: Some(small(6).shape),
-        norm_width: None,
     }
 }
 
@@ -485,7 +480,7 @@ fn weights_files_round_trip_and_the_mlp_reader_names_them() {
         std::fs::read(&path).unwrap(),
         "same weights, same bytes"
     );
-    let error = PolicyKind::Mlp.load(&path).unwrap_err().to_string();
+    let error = PolicyKind::default().load(&path).unwrap_err().to_string();
     assert!(
         error.contains("weights.safetensors") && error.contains("ct"),
         "{error}"
