@@ -1,9 +1,13 @@
 //! Action chunks: the next steps' actions a policy predicts at once, how its
 //! training targets are laid out, and how an acting policy executes them.
 
+use std::collections::VecDeque;
 use std::ops::Range;
 
-/// How an acting transformer turns its chunks into one action per step.
+use crate::cache::ACTION_DIM;
+use crate::{Error, Result};
+
+/// How an acting policy that predicts chunks turns them into one action per step.
 #[derive(
     Clone,
     Copy,
@@ -63,4 +67,83 @@ pub fn chunk_targets(
         }
     }
     out
+}
+
+/// What an acting policy remembers of the chunks it predicted in an episode,
+/// and how it turns them into the step's action ([`ChunkExecution`]).
+#[derive(Clone, Debug, Default)]
+pub struct ChunkActor {
+    pub execution: ChunkExecution,
+    /// Open loop: the rest of the chunk being executed.
+    queued: VecDeque<[f32; ACTION_DIM]>,
+    /// Temporal ensemble: the chunks that still cover a coming step, oldest
+    /// first, each with the step it was predicted at.
+    chunks: VecDeque<(usize, Vec<f32>)>,
+    step: usize,
+}
+
+impl ChunkActor {
+    /// Forgets the episode (keeps the execution).
+    pub fn reset(&mut self) {
+        *self = ChunkActor {
+            execution: self.execution,
+            ..ChunkActor::default()
+        };
+    }
+
+    /// The action of the episode's next step; `plan` predicts a chunk of
+    /// `chunk` actions (row-major) from the policy's state at this step,
+    /// called only when the execution needs one.
+    pub fn act(
+        &mut self,
+        chunk: usize,
+        plan: impl FnOnce() -> Result<Vec<f32>>,
+    ) -> Result<[f32; ACTION_DIM]> {
+        let step = self.step;
+        self.step += 1;
+        match self.execution {
+            ChunkExecution::Receding => Ok(action_of(&plan()?, 0)),
+            ChunkExecution::OpenLoop => {
+                if self.queued.is_empty() {
+                    let planned = plan()?;
+                    self.queued
+                        .extend((0..chunk).map(|k| action_of(&planned, k)));
+                }
+                self.queued.pop_front().ok_or_else(|| {
+                    Error::InvalidArgument("the policy planned an empty chunk".into())
+                })
+            }
+            ChunkExecution::TemporalEnsemble => {
+                let planned = plan()?;
+                self.chunks.push_back((step, planned));
+                while self
+                    .chunks
+                    .front()
+                    .is_some_and(|(made, _)| made + chunk <= step)
+                {
+                    self.chunks.pop_front();
+                }
+                let mut action = [0.0f32; ACTION_DIM];
+                let mut total = 0.0f32;
+                for (i, (made, planned)) in self.chunks.iter().enumerate() {
+                    let weight = (-crate::defaults::CT_ENSEMBLE_WEIGHT * i as f32).exp();
+                    let own = action_of(planned, step - made);
+                    action
+                        .iter_mut()
+                        .zip(own)
+                        .for_each(|(a, o)| *a += weight * o);
+                    total += weight;
+                }
+                action.iter_mut().for_each(|a| *a /= total);
+                Ok(action)
+            }
+        }
+    }
+}
+
+/// The `k`-th action of a row-major chunk.
+fn action_of(chunk: &[f32], k: usize) -> [f32; ACTION_DIM] {
+    let mut action = [0.0; ACTION_DIM];
+    action.copy_from_slice(&chunk[k * ACTION_DIM..(k + 1) * ACTION_DIM]);
+    action
 }

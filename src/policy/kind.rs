@@ -23,6 +23,10 @@ pub trait PolicyType: Sync {
     fn name(&self) -> &'static str {
         self.about().name
     }
+    /// As tables title it.
+    fn title(&self) -> &'static str {
+        self.about().title
+    }
     /// One line for `--policy`'s help.
     fn help(&self) -> &'static str {
         self.about().help
@@ -43,6 +47,10 @@ pub trait PolicyType: Sync {
     fn settings_from_options(&self, matches: &clap::ArgMatches) -> Result<PolicySettings>;
     /// Its CLI options that were given (`--context`, …), to refuse them for another type.
     fn options_given(&self, matches: &clap::ArgMatches) -> Vec<&'static str>;
+    /// Whether it takes an option another type adds (e.g. `--chunk`).
+    fn accepts_option(&self, _option: &str) -> bool {
+        false
+    }
     /// Its own settings from the keys of a study file's `[[policy]]` entry
     /// that are not the study's (an unknown key is an error).
     fn settings_from_table(
@@ -99,6 +107,8 @@ pub trait PolicyType: Sync {
 /// What names and describes a policy type.
 pub struct About {
     pub name: &'static str,
+    /// As tables title it (the paper's "CT").
+    pub title: &'static str,
     pub help: &'static str,
     pub describe: &'static str,
     pub metadata_key: &'static str,

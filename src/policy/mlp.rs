@@ -296,12 +296,24 @@ impl Mlp {
     /// Writes the weights as safetensors (PyTorch state_dict names), with the
     /// architecture and `metadata` in the header, atomically.
     pub fn save(&self, path: &Path, metadata: &HashMap<String, String>) -> Result<()> {
+        self.save_under(path, CONFIG_METADATA_KEY, &self.config, metadata)
+    }
+
+    /// [`Mlp::save`] with `header` under the entry `key` in place of the
+    /// architecture (for policy types built on the MLP, whose header says more).
+    pub(super) fn save_under(
+        &self,
+        path: &Path,
+        key: &str,
+        header: &impl serde::Serialize,
+        metadata: &HashMap<String, String>,
+    ) -> Result<()> {
         let tensors = self
             .layout
             .tensors()
             .into_iter()
             .map(|(name, shape, range)| (name, shape, &self.params[range]));
-        weights_file::write(path, CONFIG_METADATA_KEY, &self.config, metadata, tensors)
+        weights_file::write(path, key, header, metadata, tensors)
     }
 
     /// Reads weights written by [`Mlp::save`], with the file's metadata.
@@ -317,20 +329,22 @@ impl Mlp {
     ) -> Result<(Self, HashMap<String, String>)> {
         let file = WeightsFile::read(path, CONFIG_METADATA_KEY, others)?;
         let config: MlpConfig = file.config(CONFIG_METADATA_KEY)?;
+        Ok((Self::from_file(&file, config)?, file.metadata))
+    }
+
+    /// The tensors of an MLP of `config` in a weights file.
+    pub(super) fn from_file(file: &WeightsFile, config: MlpConfig) -> Result<Self> {
         config.check()?;
         let layout = Layout::new(&config);
         let mut params = vec![0.0f32; layout.len];
         for (name, shape, range) in layout.tensors() {
             params[range].copy_from_slice(&file.tensor(&name, &shape)?);
         }
-        Ok((
-            Mlp {
-                config,
-                layout,
-                params,
-            },
-            file.metadata,
-        ))
+        Ok(Mlp {
+            config,
+            layout,
+            params,
+        })
     }
 }
 
@@ -528,7 +542,24 @@ impl Trainer {
     /// One Adam step on the batch (`inputs` rows × input_dim, `targets`
     /// rows × output_dim); returns the batch's loss before the update.
     pub fn step(&mut self, inputs: &[f32], targets: &[f32]) -> Result<f32> {
-        let loss = self.gradients(inputs, targets)?;
+        let loss = self.gradients(inputs, targets, None)?;
+        self.adam
+            .update(&mut self.mlp.params, &self.grads, self.threads);
+        Ok(loss)
+    }
+
+    /// [`Trainer::step`] with the mean squared error over the target values
+    /// whose `mask` (one value per target, 0 or 1) is 1 only — e.g. the
+    /// elements of an action chunk inside the episode.
+    pub fn step_masked(&mut self, inputs: &[f32], targets: &[f32], mask: &[f32]) -> Result<f32> {
+        if mask.len() != targets.len() {
+            return Err(Error::InvalidArgument(format!(
+                "a mask of {} values for {} targets",
+                mask.len(),
+                targets.len()
+            )));
+        }
+        let loss = self.gradients(inputs, targets, Some(mask))?;
         self.adam
             .update(&mut self.mlp.params, &self.grads, self.threads);
         Ok(loss)
@@ -536,7 +567,7 @@ impl Trainer {
 
     /// The loss of a batch and its gradient w.r.t. every parameter (in
     /// `self.grads`, laid out as the parameters).
-    fn gradients(&mut self, inputs: &[f32], targets: &[f32]) -> Result<f32> {
+    fn gradients(&mut self, inputs: &[f32], targets: &[f32], mask: Option<&[f32]>) -> Result<f32> {
         let rows = self.mlp.rows_of(inputs)?;
         let outputs = self.mlp.config.output_dim;
         if rows == 0 || targets.len() != rows * outputs {
@@ -560,12 +591,18 @@ impl Trainer {
         forward(layout, &mlp.config, params, inputs, rows, acts, parallelism);
 
         // Loss and its gradient w.r.t. the last pre-activation.
-        let n = (rows * outputs) as f32;
+        let n = match mask {
+            None => (rows * outputs) as f32,
+            Some(mask) => mask.iter().sum::<f32>().max(1.0),
+        };
         let prediction = acts.output();
         let mut loss = 0.0f64;
         delta.resize(rows * outputs, 0.0);
-        for ((d, &y), &t) in delta.iter_mut().zip(prediction).zip(targets) {
-            let error = y - t;
+        for (k, ((d, &y), &t)) in delta.iter_mut().zip(prediction).zip(targets).enumerate() {
+            let error = match mask {
+                None => y - t,
+                Some(mask) => mask[k] * (y - t),
+            };
             loss += f64::from(error * error);
             *d = 2.0 * error / n;
             if mlp.config.output_activation == OutputActivation::Tanh {
@@ -808,7 +845,7 @@ mod tests {
                 let mlp = tiny(activation);
                 let (x, y) = batch(4, &mlp, 3);
                 let mut trainer = Trainer::new(mlp.clone(), 1e-3, threads);
-                let reported = trainer.gradients(&x, &y).unwrap();
+                let reported = trainer.gradients(&x, &y, None).unwrap();
                 assert!((f64::from(reported) - loss(&mlp, &x, &y)).abs() < 1e-5);
                 let analytic = trainer.grads.clone();
                 let h = 1e-3f32;
@@ -830,13 +867,52 @@ mod tests {
     }
 
     #[test]
+    fn a_masked_step_learns_from_the_masked_in_targets_only() {
+        let mlp = tiny(OutputActivation::Tanh);
+        let (x, y) = batch(4, &mlp, 5);
+        let step = |targets: &[f32], mask: Option<&[f32]>| {
+            let mut trainer = Trainer::new(mlp.clone(), 1e-2, 1);
+            let loss = match mask {
+                None => trainer.step(&x, targets).unwrap(),
+                Some(mask) => trainer.step_masked(&x, targets, mask).unwrap(),
+            };
+            (loss, trainer.into_mlp().params)
+        };
+        // All ones: the plain step, bit for bit.
+        assert_eq!(step(&y, Some(&vec![1.0; y.len()])), step(&y, None));
+        // The third output masked out: its targets do not matter, the others do.
+        let mask: Vec<f32> = (0..y.len())
+            .map(|k| if k % 3 == 2 { 0.0 } else { 1.0 })
+            .collect();
+        let mut other = y.clone();
+        other.iter_mut().skip(2).step_by(3).for_each(|t| *t = -*t);
+        let (loss, params) = step(&y, Some(&mask));
+        assert_eq!(step(&other, Some(&mask)), (loss, params.clone()));
+        assert_ne!(step(&other, None).1, step(&y, None).1);
+        let out = mlp.predict(&x).unwrap();
+        let masked_mse = out
+            .iter()
+            .zip(&y)
+            .zip(&mask)
+            .map(|((a, b), m)| f64::from(m * (a - b)).powi(2))
+            .sum::<f64>()
+            / 8.0;
+        assert!(
+            (f64::from(loss) - masked_mse).abs() < 1e-6,
+            "{loss} vs {masked_mse}"
+        );
+        let mut trainer = Trainer::new(mlp.clone(), 1e-2, 1);
+        assert!(trainer.step_masked(&x, &y, &mask[1..]).is_err());
+    }
+
+    #[test]
     fn a_features_only_norm_trains_the_features_norm_alone() {
         // The first 3 of 5 inputs are the features: the LayerNorm is theirs.
         let mut mlp = tiny(OutputActivation::Tanh);
         mlp.config.norm_width = Some(3);
         let (x, y) = batch(4, &mlp, 3);
         let mut trainer = Trainer::new(mlp.clone(), 1e-3, 1);
-        trainer.gradients(&x, &y).unwrap();
+        trainer.gradients(&x, &y, None).unwrap();
         let analytic = trainer.grads.clone();
         let held = [3, 4, 5 + 3, 5 + 4];
         let h = 1e-3f32;

@@ -241,10 +241,13 @@ impl Spread {
     }
 }
 
-/// Table II: one causal-transformer condition (PVR, augmentation, chunk
-/// execution), its success per task and averaged over tasks, over seeds.
+/// Table II: one condition of a policy other than the paper's MLP (policy
+/// type, PVR, augmentation, chunk execution), its success per task and
+/// averaged over tasks, over seeds.
 #[derive(Clone, Debug, PartialEq)]
-pub struct TransformerRow {
+pub struct PolicyRow {
+    /// The policy type, as run.json names it.
+    pub policy: String,
     pub pvr: String,
     pub augmentation: Augmentation,
     pub chunk_execution: Option<String>,
@@ -253,15 +256,17 @@ pub struct TransformerRow {
     pub average: Spread,
 }
 
-/// Table II from the evaluation rows of the causal-transformer runs.
-pub fn transformer_table(eval: &[EpisodeRow]) -> Result<Vec<TransformerRow>> {
-    let rows: Vec<EpisodeRow> = eval.iter().filter(|r| r.policy == "ct").cloned().collect();
+/// Table II from the evaluation rows of every policy but the paper's MLP
+/// (`paper`: its name; the causal transformer and any other type).
+pub fn table_ii(eval: &[EpisodeRow], paper: &str) -> Result<Vec<PolicyRow>> {
+    let rows: Vec<EpisodeRow> = eval.iter().filter(|r| r.policy != paper).cloned().collect();
     let summary = crate::evaluate::episodes::summarize(&rows)?;
-    type Condition = (String, String, Option<String>);
+    type Condition = (String, String, String, Option<String>);
     // Per condition, per seed: task → success rate.
     let mut conditions: BTreeMap<Condition, BTreeMap<u64, BTreeMap<String, f64>>> = BTreeMap::new();
     for run in &summary.runs {
         let key = (
+            run.policy.clone(),
             run.pvr.clone(),
             run.augmentation.clone(),
             run.chunk_execution.clone(),
@@ -275,7 +280,7 @@ pub fn transformer_table(eval: &[EpisodeRow]) -> Result<Vec<TransformerRow>> {
     }
     conditions
         .into_iter()
-        .map(|((pvr, augmentation, chunk_execution), seeds)| {
+        .map(|((policy, pvr, augmentation, chunk_execution), seeds)| {
             let tasks: BTreeSet<&String> = seeds.values().flat_map(|t| t.keys()).collect();
             let per_task = tasks
                 .into_iter()
@@ -292,7 +297,8 @@ pub fn transformer_table(eval: &[EpisodeRow]) -> Result<Vec<TransformerRow>> {
                 .values()
                 .map(|tasks| crate::stats::mean(&tasks.values().copied().collect::<Vec<_>>()))
                 .collect();
-            Ok(TransformerRow {
+            Ok(PolicyRow {
+                policy,
                 pvr,
                 augmentation: <Augmentation as clap::ValueEnum>::from_str(&augmentation, false)
                     .map_err(|_| {
@@ -928,7 +934,7 @@ mod tests {
         let mut mlp = ct_row("none", 0, "a", 0, true);
         (mlp.policy, mlp.chunk_execution) = ("mlp".into(), None);
         rows.push(mlp);
-        let table = transformer_table(&rows).unwrap();
+        let table = table_ii(&rows, "mlp").unwrap();
         assert_eq!(table.len(), 1);
         let row = &table[0];
         assert_eq!(row.augmentation, Augmentation::Te);

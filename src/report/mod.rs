@@ -95,8 +95,9 @@ pub struct Report {
     pub correlations: Vec<Correlation>,
     pub pca: Vec<PcaPanel>,
     pub pca_episode: Option<EpisodeRef>,
-    /// Table II: the causal-transformer runs (empty when the study has none).
-    pub transformer: Vec<analysis::TransformerRow>,
+    /// Table II: the runs of every policy but the paper's MLP — the causal
+    /// transformer's, … — (empty when the study has none).
+    pub table_ii: Vec<analysis::PolicyRow>,
     /// Table III: the video PVRs (empty when the study has none).
     pub video: Vec<analysis::VideoRow>,
     /// What is missing or could not be computed, in the order found.
@@ -107,16 +108,18 @@ pub struct Report {
 pub fn build(dir: &Path, options: &Options) -> Result<Report> {
     let results = load::load(dir)?;
     let mut notes = results.notes.clone();
-    // The paper's main analyses are of the MLP; the transformer has Table II.
+    // The paper's main analyses are of its MLP (the first policy type); every
+    // other policy is in Table II.
+    let paper = PolicyKind::default().name();
     let mlp_rows: Option<Vec<EpisodeRow>> = results.eval.as_ref().map(|eval| {
         eval.iter()
-            .filter(|row| row.policy == PolicyKind::default().to_string())
+            .filter(|row| row.policy == paper)
             .cloned()
             .collect()
     });
-    let transformer = analysis::transformer_table(results.eval.as_deref().unwrap_or(&[]))?;
+    let table_ii = analysis::table_ii(results.eval.as_deref().unwrap_or(&[]), paper)?;
     let every_pvr = match &mlp_rows {
-        Some(eval) if eval.is_empty() && transformer.is_empty() => {
+        Some(eval) if eval.is_empty() && table_ii.is_empty() => {
             notes.push(format!("{} holds no episode", load::EVAL_FILE));
             None
         }
@@ -196,7 +199,7 @@ pub fn build(dir: &Path, options: &Options) -> Result<Report> {
         correlations,
         pca,
         pca_episode: options.pca_episode.clone(),
-        transformer,
+        table_ii,
         video,
         notes,
     })

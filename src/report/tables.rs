@@ -10,6 +10,7 @@ use super::document::Document;
 use super::figures::Figure;
 use super::{load, Report, FIGURES_DIR};
 use crate::encoders::registry::Role;
+use crate::policy::PolicyKind;
 
 fn rate(value: f64) -> String {
     format!("{value:.4}")
@@ -133,7 +134,7 @@ impl Report {
 
         doc.heading(2, "Success");
         match &self.success {
-            None if !self.transformer.is_empty() => doc.paragraph(
+            None if !self.table_ii.is_empty() => doc.paragraph(
                 "No MLP run was evaluated, so no success per cell, gains or tests; the causal \
                  transformer's success is in its own section (Table II).",
             ),
@@ -360,7 +361,7 @@ impl Report {
 
     /// Table II: the multi-task causal transformer with and without TE.
     fn transformer_section(&self, doc: &mut Document) {
-        if self.transformer.is_empty() {
+        if self.table_ii.is_empty() {
             return;
         }
         doc.heading(2, "Causal transformer (Table II)");
@@ -372,8 +373,25 @@ impl Report {
              paper (R3M, four tasks): CT 68.0 %, CT + TE 86.3 % on average; its per-task \
              cells are shown where this study's tasks are the paper's four.",
         );
+        let title = |policy: &str| {
+            PolicyKind::named(policy).map_or(policy.to_string(), |kind| kind.title().to_string())
+        };
+        let policies: std::collections::BTreeSet<&str> = self
+            .table_ii
+            .iter()
+            .map(|row| row.policy.as_str())
+            .collect();
+        if policies.len() > 1 {
+            let titles: Vec<String> = policies.iter().map(|p| title(p)).collect();
+            doc.paragraph(format!(
+                "The table holds the runs of {} policy types, each trained and evaluated as \
+                 the CT's are (`pvrkit train --help` describes them): {}.",
+                policies.len(),
+                titles.join(", ")
+            ));
+        }
         let tasks: std::collections::BTreeSet<&String> = self
-            .transformer
+            .table_ii
             .iter()
             .flat_map(|row| row.per_task.keys())
             .collect();
@@ -389,12 +407,12 @@ impl Report {
             )
         };
         let mut rows: Vec<Vec<String>> = self
-            .transformer
+            .table_ii
             .iter()
             .map(|row| {
                 let mut policy = match row.augmentation {
-                    Augmentation::None => "CT".to_string(),
-                    other => format!("CT + {}", name(other)),
+                    Augmentation::None => title(&row.policy),
+                    other => format!("{} + {}", title(&row.policy), name(other)),
                 };
                 if let Some(mode) = &row.chunk_execution {
                     policy.push_str(&format!(" ({mode})"));

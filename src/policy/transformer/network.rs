@@ -9,10 +9,10 @@ use rand_chacha::ChaCha8Rng;
 use super::config::{window_count, TransformerConfig};
 use super::fused::{self, Activations, Folded, Inputs, Offsets};
 use crate::cache::ACTION_DIM;
-use crate::policy::chunks::ChunkExecution;
+use crate::policy::chunks::{ChunkActor, ChunkExecution};
 use crate::policy::seam::Policy;
 use crate::policy::weights_file::{self, bad_weights, WeightsFile};
-use crate::{defaults, Error, Result};
+use crate::{Error, Result};
 
 /// The header entry of a weights file that holds the architecture.
 pub const CONFIG_METADATA_KEY: &str = "pvrkit.transformer";
@@ -26,7 +26,6 @@ pub struct CausalTransformer {
     pub(super) params: Vec<f32>,
     /// The embedding as the forward pass uses it (computed once: acting does not change it).
     folded: Folded,
-    execution: ChunkExecution,
     acting: ActingState,
 }
 
@@ -35,12 +34,8 @@ pub struct CausalTransformer {
 struct ActingState {
     /// The last `context` input rows, oldest first.
     window: VecDeque<Vec<f32>>,
-    /// Open loop: the rest of the chunk being executed.
-    queued: VecDeque<[f32; ACTION_DIM]>,
-    /// Temporal ensemble: the chunks that still cover a coming step, oldest
-    /// first, each with the step it was predicted at.
-    chunks: VecDeque<(usize, Vec<f32>)>,
-    step: usize,
+    /// The chunks predicted so far, executed as its `execution` says.
+    chunks: ChunkActor,
     /// The forward pass's buffers, kept from step to step.
     scratch: Activations,
 }
@@ -115,7 +110,6 @@ impl CausalTransformer {
             config,
             offsets,
             params,
-            execution: ChunkExecution::default(),
             acting: ActingState::default(),
         }
     }
@@ -224,12 +218,6 @@ impl CausalTransformer {
         self.acting.scratch = scratch;
         outcome.map(|()| chunk)
     }
-
-    fn action_of(chunk: &[f32], k: usize) -> [f32; ACTION_DIM] {
-        let mut action = [0.0; ACTION_DIM];
-        action.copy_from_slice(&chunk[k * ACTION_DIM..(k + 1) * ACTION_DIM]);
-        action
-    }
 }
 
 impl Policy for CausalTransformer {
@@ -246,19 +234,16 @@ impl Policy for CausalTransformer {
     }
 
     fn reset(&mut self) {
-        let scratch = std::mem::take(&mut self.acting.scratch);
-        self.acting = ActingState {
-            scratch,
-            ..ActingState::default()
-        };
+        self.acting.window.clear();
+        self.acting.chunks.reset();
     }
 
     fn chunk_execution(&self) -> Option<ChunkExecution> {
-        Some(self.execution)
+        Some(self.acting.chunks.execution)
     }
 
     fn set_chunk_execution(&mut self, execution: ChunkExecution) {
-        self.execution = execution;
+        self.acting.chunks.execution = execution;
     }
 
     fn act(&mut self, input: &[f32]) -> Result<[f32; ACTION_DIM]> {
@@ -274,48 +259,11 @@ impl Policy for CausalTransformer {
             self.acting.window.pop_front();
         }
         self.acting.window.push_back(input.to_vec());
-        let step = self.acting.step;
-        self.acting.step += 1;
         let chunk = self.config.shape.chunk;
-        match self.execution {
-            ChunkExecution::Receding => Ok(Self::action_of(&self.plan_chunk()?, 0)),
-            ChunkExecution::OpenLoop => {
-                if self.acting.queued.is_empty() {
-                    let planned = self.plan_chunk()?;
-                    self.acting
-                        .queued
-                        .extend((0..chunk).map(|k| Self::action_of(&planned, k)));
-                }
-                self.acting.queued.pop_front().ok_or_else(|| {
-                    Error::InvalidArgument("the transformer planned an empty chunk".into())
-                })
-            }
-            ChunkExecution::TemporalEnsemble => {
-                let planned = self.plan_chunk()?;
-                self.acting.chunks.push_back((step, planned));
-                while self
-                    .acting
-                    .chunks
-                    .front()
-                    .is_some_and(|(made, _)| made + chunk <= step)
-                {
-                    self.acting.chunks.pop_front();
-                }
-                let mut action = [0.0f32; ACTION_DIM];
-                let mut total = 0.0f32;
-                for (i, (made, planned)) in self.acting.chunks.iter().enumerate() {
-                    let weight = (-defaults::CT_ENSEMBLE_WEIGHT * i as f32).exp();
-                    let own = Self::action_of(planned, step - made);
-                    action
-                        .iter_mut()
-                        .zip(own)
-                        .for_each(|(a, o)| *a += weight * o);
-                    total += weight;
-                }
-                action.iter_mut().for_each(|a| *a /= total);
-                Ok(action)
-            }
-        }
+        let mut chunks = std::mem::take(&mut self.acting.chunks);
+        let action = chunks.act(chunk, || self.plan_chunk());
+        self.acting.chunks = chunks;
+        action
     }
 
     fn clone_box(&self) -> Box<dyn Policy> {

@@ -24,6 +24,7 @@ const NAME: &str = "ct";
 
 static ABOUT: About = About {
     name: NAME,
+    title: "CT",
     help: "The causal transformer over windows of steps, predicting action chunks (Table II)",
     describe: "a ct (causal transformer) policy",
     metadata_key: CONFIG_METADATA_KEY,

@@ -20,6 +20,7 @@ const NAME: &str = "mlp";
 
 static ABOUT: About = About {
     name: NAME,
+    title: "MLP",
     help: "The paper's MLP on single steps",
     describe: "an mlp policy",
     metadata_key: CONFIG_METADATA_KEY,
@@ -58,7 +59,8 @@ impl MlpSettings {
         }
     }
 
-    fn shape(&self, layout: &InputLayout) -> MlpShape {
+    /// The network asked for, on inputs of `layout`.
+    pub fn shape(&self, layout: &InputLayout) -> MlpShape {
         MlpShape {
             hidden: self.hidden.clone(),
             output_activation: self.output_activation,

@@ -46,7 +46,8 @@ impl PolicyKind {
     /// This type's settings from `pvrkit train`'s options, refusing the options of other types.
     pub fn settings_from(self, options: &PolicyArgs) -> Result<super::recipe::PolicySettings> {
         for other in ALL.iter().filter(|&&other| other != self) {
-            let given = other.options_given(&options.0);
+            let mut given = other.options_given(&options.0);
+            given.retain(|option| !self.accepts_option(option));
             if !given.is_empty() {
                 return Err(Error::InvalidArgument(format!(
                     "{} {} for --policy {}, not {}",
