@@ -5,6 +5,7 @@
 
 pub mod ct;
 pub mod mlp;
+pub mod mlp_chunk;
 
 use std::path::Path;
 
@@ -13,7 +14,11 @@ use super::seam::Policy;
 use crate::{Error, Result};
 
 /// Every policy type; the first is the default (`--policy`, run.json without a `policy`).
-static ALL: [PolicyKind; 2] = [PolicyKind(&mlp::MlpType), PolicyKind(&ct::CtType)];
+static ALL: [PolicyKind; 3] = [
+    PolicyKind(&mlp::MlpType),
+    PolicyKind(&ct::CtType),
+    PolicyKind(&mlp_chunk::MlpChunkType),
+];
 
 impl PolicyKind {
     /// Every registered type, the default first.
