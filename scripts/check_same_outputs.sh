@@ -5,6 +5,9 @@
 #
 #   bash scripts/check_same_outputs.sh OLD_REV NEW_REV [STUDY]
 #
+# STUDY is a path inside each worktree (each revision's own file), or an
+# absolute path: that one file, copied into each worktree's studies/ (for a
+# study file that changed between the revisions, e.g. the old demo.toml).
 # Each revision is checked out in a worktree under $WORK (default: a new
 # temporary directory), built there (binary and Python module, reusing this
 # checkout's compiled dependencies), and runs the study with its own binary,
@@ -13,7 +16,7 @@
 # random ids by design are listed in SKIP below and compared by presence only,
 # and JSON files are compared with each worktree's path replaced.
 set -euo pipefail
-[ $# -ge 2 ] || { sed -n 2,13p "$0"; exit 2; }
+[ $# -ge 2 ] || { sed -n 2,17p "$0"; exit 2; }
 old=$1 new=$2 study=${3:-studies/demo.toml}
 root=$(git rev-parse --show-toplevel)
 work=${WORK:-$(mktemp -d)}
@@ -43,6 +46,10 @@ run_at() { # label rev
         mkdir -p pymodule
         cp target/release/libpvrkit.so "pymodule/pvrkit$ext"
         local started=$SECONDS
+        if [[ $study = /* ]]; then
+            cp "$study" studies/.check-same-outputs.toml
+            study=studies/.check-same-outputs.toml
+        fi
         PYTHONPATH=$dir/pymodule:$dir/python/collect target/release/pvrkit study run "$study" \
             >"$work/$label.log" 2>&1 || { tail -20 "$work/$label.log" >&2; exit 1; }
         echo "   study ran in $((SECONDS - started)) s (log: $work/$label.log)" >&2

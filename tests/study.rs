@@ -103,7 +103,7 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     child.wait().unwrap();
     let before = finished_runs(&out.join("runs"));
     assert!(
-        !before.is_empty() && before.len() < 38,
+        !before.is_empty() && before.len() < 40,
         "{} runs",
         before.len()
     );
@@ -141,8 +141,9 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     let after = finished_runs(&out.join("runs"));
     assert_eq!(
         after.len(),
-        3 * 2 * 3 * 2 + 2,
-        "every (PVR, task, augmentation, seed) of the MLP, and the two multi-task transformers"
+        3 * 2 * 3 * 2 + 2 + 2,
+        "every (PVR, task, augmentation, seed) of the MLP, the two multi-task transformers and \
+         the two chunked MLPs"
     );
     for (path, modified) in &before {
         let now = after
@@ -176,8 +177,8 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
         .collect();
     assert_eq!(
         log.lines().count(),
-        36 + 2 * 2,
-        "one episode per run, a transformer's on each of its two tasks"
+        36 + 2 * 2 + 2 * 2,
+        "one episode per run, a multi-task one's (CT, chunked MLP) on each of its two tasks"
     );
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(stdout.contains("report/report.html"), "{stdout}");
@@ -203,7 +204,7 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
     for skipped in [
         "record archive: 2 items up to date, skipped",
         "train pixels: 12 items up to date, skipped",
-        "evaluate random-resnet18: 14 items up to date, skipped",
+        "evaluate random-resnet18: 16 items up to date, skipped",
         "evaluate tables: up to date, skipped",
         "report report.md: up to date, skipped",
     ] {
@@ -224,9 +225,17 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
             && report.contains("| PVR+FLARE | pixels"),
         "{report}"
     );
+    // Table II's cells, with the padding of its columns squeezed out.
+    let squeezed: String = report
+        .split(' ')
+        .filter(|word| !word.is_empty())
+        .collect::<Vec<_>>()
+        .join(" ");
     assert!(
         report.contains("## Causal transformer (Table II)")
-            && report.contains("| random-resnet18 | CT + TE (receding) |"),
+            && squeezed.contains("| random-resnet18 | CT + TE (receding) |")
+            && squeezed.contains("| random-resnet18 | Chunked MLP + TE (receding) |")
+            && report.contains("the runs of 2 policy types"),
         "{report}"
     );
     assert_eq!(finished_runs(&out.join("runs")), after);
@@ -265,11 +274,18 @@ fn the_readme_describes_the_demo_study_as_it_is() {
     let size = number("archive", "image_size");
     let pvrs = study["pvr"].as_array().unwrap().len();
     let augmentations = study["train"]["augmentations"].as_array().unwrap().len();
-    let ct = &study["policy"][0];
-    assert_eq!(ct["kind"].as_str(), Some("ct"));
-    let ct_runs = ct["pvrs"].as_array().unwrap().len()
-        * ct["augmentations"].as_array().unwrap().len()
-        * ct["seeds"].as_integer().unwrap() as usize;
+    // The [[policy]] entries: one multi-task policy per PVR, augmentation and seed.
+    let ct_runs: usize = study["policy"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|entry| {
+            assert_eq!(entry["multi_task"].as_bool(), Some(true));
+            entry["pvrs"].as_array().unwrap().len()
+                * entry["augmentations"].as_array().unwrap().len()
+                * entry["seeds"].as_integer().unwrap() as usize
+        })
+        .sum();
     let runs = pvrs * augmentations * number("train", "seeds") as usize * tasks + ct_runs;
     for quoted in [
         format!(

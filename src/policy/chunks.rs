@@ -41,6 +41,25 @@ impl std::fmt::Display for ChunkExecution {
     }
 }
 
+/// Refuses a chunk (or a window) of `length` steps longer than every
+/// demonstration (`longest` steps, in the cache `source`): no training target
+/// or window could be filled. `what`: the option that sets it.
+pub fn check_fits(
+    what: &str,
+    length: usize,
+    longest: usize,
+    source: &std::path::Path,
+) -> Result<()> {
+    if length > longest {
+        return Err(Error::InvalidArgument(format!(
+            "{what} {length} is longer than every demonstration in {} (the longest has \
+             {longest} steps)",
+            source.display()
+        )));
+    }
+    Ok(())
+}
+
 /// The training targets of every row: the actions of the next `chunk` steps
 /// from the row's own (row-major `chunk × action_dim`), then `chunk` flags
 /// of which lie inside the row's episode (zero actions past its end).

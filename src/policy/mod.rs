@@ -21,7 +21,7 @@
 //! - [`mlp_engine`]: the MLP's trainer, one seed or several side by side.
 //! - [`kind`]: the seam of policy types ([`PolicyType`], and [`PolicyKind`],
 //!   the handle the rest of pvrkit holds).
-//! - [`types`]: the registry of policy types, one file each (`mlp`, `ct`):
+//! - [`types`]: the registry of policy types, one file each (listed in its `ALL`):
 //!   lookups by name, every type's CLI options ([`PolicyArgs`]).
 //! - [`train`]: behaviour cloning from the feature cache (`pvrkit train`):
 //!   the policy inputs, run directories, `run.json`, and a trained policy

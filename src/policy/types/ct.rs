@@ -7,6 +7,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::defaults;
+use crate::policy::chunks::check_fits;
 use crate::policy::device::Engine;
 use crate::policy::kind::{options_of, About, PolicyType};
 use crate::policy::mlp::OutputActivation;
@@ -16,7 +17,7 @@ use crate::policy::training::{Dataset, Observer, TrainConfig, TrainedPolicy};
 use crate::policy::transformer::config::TransformerShape;
 use crate::policy::transformer::learn;
 use crate::policy::transformer::network::{CausalTransformer, CONFIG_METADATA_KEY};
-use crate::{Error, Result};
+use crate::Result;
 
 pub struct CtType;
 
@@ -158,16 +159,8 @@ impl PolicyType for CtType {
         source: &Path,
     ) -> Result<()> {
         let shape = settings.read::<CtSettings>(NAME)?.transformer;
-        for (what, length) in [("--chunk", shape.chunk), ("--context", shape.context)] {
-            if length > longest {
-                return Err(Error::InvalidArgument(format!(
-                    "{what} {length} is longer than every demonstration in {} (the longest has \
-                     {longest} steps)",
-                    source.display()
-                )));
-            }
-        }
-        Ok(())
+        check_fits("--chunk", shape.chunk, longest, source)?;
+        check_fits("--context", shape.context, longest, source)
     }
 
     fn acts_in_chunks(&self) -> bool {

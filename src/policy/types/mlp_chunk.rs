@@ -12,7 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::cache::ACTION_DIM;
-use crate::policy::chunks::{chunk_targets, ChunkActor, ChunkExecution};
+use crate::policy::chunks::{check_fits, chunk_targets, ChunkActor, ChunkExecution};
 use crate::policy::device::Engine;
 use crate::policy::kind::{options_of, About, PolicyType};
 use crate::policy::mlp::{Mlp, MlpConfig, Trainer};
@@ -234,14 +234,7 @@ impl PolicyType for MlpChunkType {
         source: &Path,
     ) -> Result<()> {
         let chunk = settings.read::<Settings>(NAME)?.chunk;
-        if chunk > longest {
-            return Err(Error::InvalidArgument(format!(
-                "--chunk {chunk} is longer than every demonstration in {} (the longest has \
-                 {longest} steps)",
-                source.display()
-            )));
-        }
-        Ok(())
+        check_fits("--chunk", chunk, longest, source)
     }
 
     fn acts_in_chunks(&self) -> bool {
