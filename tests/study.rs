@@ -273,11 +273,14 @@ fn the_readme_describes_the_demo_study_as_it_is() {
     let tasks = archive["tasks"].as_array().unwrap().len();
     let size = number("archive", "image_size");
     let pvrs = study["pvr"].as_array().unwrap().len();
-    let augmentations = study["train"]["augmentations"].as_array().unwrap().len();
-    // The [[policy]] entries: one multi-task policy per PVR, augmentation and seed.
-    let ct_runs: usize = study["policy"]
-        .as_array()
-        .unwrap()
+    // The [[policy]] entries: the paper's MLP, one per task; then multi-task
+    // policies, one per PVR, augmentation and seed.
+    let entries = study["policy"].as_array().unwrap();
+    let mlp = &entries[0];
+    assert_eq!(mlp["kind"].as_str(), Some("mlp"));
+    let entry_number = |key: &str| mlp[key].as_integer().unwrap();
+    let augmentations = mlp["augmentations"].as_array().unwrap().len();
+    let multi_task_runs: usize = entries[1..]
         .iter()
         .map(|entry| {
             assert_eq!(entry["multi_task"].as_bool(), Some(true));
@@ -286,7 +289,7 @@ fn the_readme_describes_the_demo_study_as_it_is() {
                 * entry["seeds"].as_integer().unwrap() as usize
         })
         .sum();
-    let runs = pvrs * augmentations * number("train", "seeds") as usize * tasks + ct_runs;
+    let runs = pvrs * augmentations * entry_number("seeds") as usize * tasks + multi_task_runs;
     for quoted in [
         format!(
             "{tasks}\ntasks, {} train + {} test episodes, {size}×{size}",
@@ -295,8 +298,8 @@ fn the_readme_describes_the_demo_study_as_it_is() {
         ),
         format!(
             "({} seeds × {} steps)",
-            number("train", "seeds"),
-            number("train", "steps")
+            entry_number("seeds"),
+            entry_number("steps")
         ),
         format!("evaluates all {runs} policies"),
     ] {

@@ -41,7 +41,10 @@ pub struct Study {
     pub archive: ArchiveSettings,
     pub cache: CacheSettings,
     pub pvrs: Vec<PvrSettings>,
-    pub train: TrainSettings,
+    /// `[train]`, when the study trains the paper's MLP from it (written, or
+    /// implied by a file without `[[policy]]` entries).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub train: Option<TrainSettings>,
     /// The causal-transformer runs (Table II), if any.
     pub ct: Option<TransformerSettings>,
     /// The `[[policy]]` entries of the file.
@@ -369,8 +372,9 @@ impl Study {
             .collect::<std::result::Result<Vec<_>, String>>()
             .map_err(bad)?;
         let mut policies = Vec::new();
-        if train_written || listed.is_empty() {
-            policies.push(PolicyEntry::of_train(&train, &archive));
+        let train = (train_written || listed.is_empty()).then_some(train);
+        if let Some(train) = &train {
+            policies.push(PolicyEntry::of_train(train, &archive));
         }
         let mut notes = Vec::new();
         if let Some(ct) = &parsed.ct {
@@ -425,7 +429,11 @@ impl Study {
                 evaluate.episodes as u64,
                 MAX_EPISODES,
             ),
-            ("[train] seeds", train.seeds, MAX_SEEDS),
+            (
+                "[train] seeds",
+                train.as_ref().map_or(1, |t| t.seeds),
+                MAX_SEEDS,
+            ),
             ("[probe] seeds", probe.seeds, MAX_SEEDS),
         ];
         if let Some((what, count, most)) = counts.iter().find(|(_, count, most)| count > most) {
@@ -978,7 +986,7 @@ mod tests {
             study.pvrs[1].weights.as_deref(),
             Some(Path::new("studies/weights/r3m.pt"))
         );
-        assert_eq!(study.train.batch, 128);
+        assert_eq!(study.train.as_ref().map(|t| t.batch), Some(128));
         assert_eq!(study.evaluate.episodes, 50);
         let cells = study.train_cells();
         assert_eq!(cells.len(), 2 * 2 * 2 * 2);
