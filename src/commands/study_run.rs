@@ -23,11 +23,11 @@ A study file (see studies/demo.toml, studies/paper.toml and studies/video.toml):
              max_steps, render, path, record
   [[pvr]]    id (pvrkit pvr list), weights (for PVRs with a checkpoint), augmentations (the
              single-task policies' for this PVR; [] trains nothing on it); one table per PVR
-  [[policy]] kind (mlp, ct, mlp-chunk: pvrkit train --help), pvrs, tasks, multi_task (one
-             policy over the tasks' union), augmentations (none, flare, te, te-paper-eq),
+  [[policy]] kind (a policy type; pvrkit train --help lists them), pvrs, tasks, multi_task
+             (one policy over the tasks' union), augmentations (none, flare, te, te-paper-eq),
              seeds (0..seeds), steps, batch, lr, task_conditioning, chunk_execution, and the
-             type's own keys (mlp: hidden, input_norm; ct: context, chunk, width, heads,
-             mlp_ratio, dropout; mlp-chunk: the mlp's and chunk); one table per policy
+             type's own keys (its pvrkit train options, e.g. input_norm, width; data/README.md
+             lists them); one table per policy
   [train]    the paper's MLP in short: augmentations, seeds, steps, batch, lr
   [probe]    seeds, steps
   [evaluate] episodes (per run, on the test seeds)
