@@ -77,11 +77,6 @@ pub trait PolicyType: Sync {
     fn acts_in_chunks(&self) -> bool {
         false
     }
-    /// A short label of a run's settings for the report's tables (its name
-    /// unless a setting makes another policy of the same type).
-    fn label(&self, _settings: &PolicySettings) -> String {
-        self.name().to_string()
-    }
     /// Trains one policy per config (typically one per seed) on `engine`,
     /// handing each to `finish` (with its config's index) as soon as it is trained.
     #[allow(clippy::too_many_arguments)]
