@@ -12,9 +12,9 @@
 # temporary directory), built there (binary and Python module, reusing this
 # checkout's compiled dependencies), and runs the study with its own binary,
 # its own pvrkit module and its own Python collector, on this checkout's venv.
-# Exits 1 and lists the files that differ; files that hold wall-clock times or
-# random ids by design are listed in SKIP below and compared by presence only,
-# and JSON files are compared with each worktree's path replaced.
+# Exits 1 and lists the files that differ (scripts/compare_outputs.py: the
+# archive's random identity and the cache directories named by it mapped, files
+# of wall-clock times and random ids left out, evaluation logs compared as rows).
 set -euo pipefail
 [ $# -ge 2 ] || { sed -n 2,17p "$0"; exit 2; }
 old=$1 new=$2 study=${3:-studies/demo.toml}
@@ -24,10 +24,6 @@ python=$root/.venv/bin/python
 [ -x "$python" ] || { echo "no $python: run scripts/setup.sh first" >&2; exit 2; }
 ext=$("$python" -c "import sysconfig; print(sysconfig.get_config_var('EXT_SUFFIX'))")
 export MUJOCO_GL=${MUJOCO_GL:-egl} PVRKIT_PYTHON=$python
-# Wall-clock times (timing.json), rerun recordings (a random recording id and
-# wall-clock log times) and the evaluation log, whose rows arrive in the order
-# the workers finish (episodes.parquet holds the same rows sorted).
-SKIP='(/timing\.json|\.rrd|/episodes\.jsonl|/\.study-stage|/\.study\.lock)$'
 
 run_at() { # label rev
     local label=$1 rev=$2 dir=$work/$1
@@ -54,27 +50,10 @@ run_at() { # label rev
             >"$work/$label.log" 2>&1 || { tail -20 "$work/$label.log" >&2; exit 1; }
         echo "   study ran in $((SECONDS - started)) s (log: $work/$label.log)" >&2
         out=$(target/release/pvrkit study status "$study" | sed -n '1s/.* -> //p')
-        cd "$out"
-        # JSON files name absolute paths (a run's cache): compared with the
-        # worktree's own path written as <worktree>.
-        find . -type f | LC_ALL=C sort | while read -r file; do
-            if [[ $file =~ $SKIP ]]; then
-                echo "present  $file"
-            elif [[ $file == *.json ]]; then
-                echo "$(sed "s|$dir|<worktree>|g" "$file" | sha256sum | cut -d' ' -f1)  $file"
-            else
-                sha256sum "$file"
-            fi
-        done >"$work/$label.sha256"
+        ln -sfn "$(cd "$out" && pwd)" "$work/$label.out"
     )
 }
 
 run_at old "$old"
 run_at new "$new"
-if diff "$work/old.sha256" "$work/new.sha256" >"$work/differences"; then
-    echo "identical: $(wc -l <"$work/new.sha256") files of $study ($work/new.sha256)"
-else
-    echo "outputs differ between $old and $new:" >&2
-    cat "$work/differences" >&2
-    exit 1
-fi
+"$python" "$root/scripts/compare_outputs.py" "$work/old.out" "$work/new.out" "$work/old" "$work/new"
