@@ -73,7 +73,7 @@ impl Bench {
         use encoders::registry::Arch;
         use encoders::{resnet::ResNet, timesformer::Timesformer, videomae::VideoMae};
         use encoders::{vit::VisionTransformer, vivit::Vivit};
-        let cpu = Device::Cpu;
+        let cpu = encoders::Placement::cpu();
         Ok(match &entry.arch {
             Arch::Resnet(c) => bench(ResNet::new(c, w, &cpu)?, ResNet::forward),
             Arch::Vit(c) => bench(c.build(w, &cpu)?, VisionTransformer::forward),

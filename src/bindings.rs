@@ -22,6 +22,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use crate::cache::{Cache, Selection, ACTION_DIM, PROPRIO_DIM};
+use crate::device::DeviceRequest;
 use crate::image::RgbImage;
 use crate::policy::act::ImagePolicy;
 use crate::policy::ChunkExecution;
@@ -46,14 +47,24 @@ impl Policy {
     /// weights file for PVRs that have one [default: as `pvrkit encode` finds it].
     /// `chunk_execution`: how a causal transformer executes its action chunks
     /// (`receding`, `open-loop`, `temporal-ensemble`; ignored by the MLP).
+    /// `device`: where the PVR encoder runs (`cpu`, `cuda`, `auto`; default `cpu`).
     #[staticmethod]
-    #[pyo3(signature = (run_dir, weights = None, chunk_execution = None))]
+    #[pyo3(signature = (run_dir, weights = None, chunk_execution = None, device = None))]
     fn load(
         run_dir: PathBuf,
         weights: Option<PathBuf>,
         chunk_execution: Option<String>,
+        device: Option<String>,
     ) -> PyResult<Self> {
-        let mut inner = ImagePolicy::load(&run_dir, weights.as_deref()).map_err(to_py)?;
+        let device = match device {
+            None => DeviceRequest::default(),
+            Some(name) => {
+                <DeviceRequest as clap::ValueEnum>::from_str(&name, false).map_err(|_| {
+                    PyValueError::new_err(format!("device {name:?}: expected cpu, cuda or auto"))
+                })?
+            }
+        };
+        let mut inner = ImagePolicy::load(&run_dir, weights.as_deref(), device).map_err(to_py)?;
         if let Some(mode) = chunk_execution {
             let mode =
                 <ChunkExecution as clap::ValueEnum>::from_str(&mode, false).map_err(|_| {

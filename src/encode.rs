@@ -17,7 +17,8 @@ use sha2::{Digest, Sha256};
 
 use crate::archive::{Archive, Episode, EpisodeFile, EpisodeSummary};
 use crate::cache::{self, Cache, CacheKey, EpisodeRows, Rendering, Source, WriterLock};
-use crate::encoders::{self, LoadedPvr, RgbImage};
+use crate::device::DeviceRequest;
+use crate::encoders::{self, LoadedPvr, Placement, Precision, RgbImage};
 use crate::{defaults, Error, Result};
 
 /// What to encode, with what, into which cache.
@@ -39,8 +40,10 @@ pub struct EncodeRequest {
     pub tasks: Vec<String>,
     /// Skip cut-off archive files instead of encoding the steps they still hold.
     pub skip_damaged: bool,
-    /// Run the encoder on the first CUDA GPU.
-    pub cuda: bool,
+    /// Where the encoder runs (`--device`).
+    pub device: DeviceRequest,
+    /// The encoder's precision (`--dtype`); part of the cache key unless f32.
+    pub precision: Precision,
     /// Wait while another process writes the cache, instead of refusing.
     pub wait_for_lock: bool,
     pub cache: PathBuf,
@@ -67,6 +70,8 @@ pub struct Plan {
     episodes: Vec<Planned>,
     camera: String,
     pub pvr: LoadedPvr,
+    /// The device and precision the encoder runs at.
+    pub placement: Placement,
     pub cache: Cache,
     /// Steps of the planned episodes, as their metadata says (for progress).
     pub total_steps: u64,
@@ -115,6 +120,9 @@ pub struct EncodeTiming {
     pub batch_frames: usize,
     pub batch_windows: usize,
     pub device: String,
+    /// The encoder's precision (f32 in files written before it was recorded).
+    #[serde(default)]
+    pub precision: Precision,
     /// CPU threads the forward passes ran on.
     pub threads: usize,
     /// What ran the large matmuls on the CPU (`kernels::gemm::Backend`):
@@ -132,7 +140,8 @@ impl EncodeTiming {
     }
 
     /// The timing of `plan`'s run that ended with `outcome`; `None` when it encoded nothing.
-    fn of(pvr: &LoadedPvr, request: &EncodeRequest, outcome: &Outcome) -> Option<Self> {
+    fn of(plan: &Plan, outcome: &Outcome) -> Option<Self> {
+        let (pvr, request, at) = (&plan.pvr, &plan.request, &plan.placement);
         (outcome.frames > 0 && outcome.encoded > 0).then(|| EncodeTiming {
             pvr: pvr.id.clone(),
             steps: outcome.frames,
@@ -140,12 +149,13 @@ impl EncodeTiming {
             encoder_seconds: outcome.encoder_seconds,
             batch_frames: request.batch,
             batch_windows: windows_per_pass(request.batch, pvr.window()),
-            device: if request.cuda { "cuda:0" } else { "cpu" }.to_string(),
+            device: crate::device::name(&at.device).to_string(),
+            precision: at.precision,
             threads: rayon::current_num_threads(),
-            matmul: if request.cuda {
-                String::new()
-            } else {
+            matmul: if at.fast_cpu() {
                 crate::kernels::gemm::Backend::current().describe()
+            } else {
+                String::new()
             },
             host: crate::cache::hostname(),
         })
@@ -195,18 +205,6 @@ pub fn shard_of(episode_id: &str, shards: u64) -> u64 {
     u64::from_le_bytes(first) % shards + 1
 }
 
-fn device(cuda: bool) -> Result<candle_core::Device> {
-    if cuda {
-        candle_core::Device::new_cuda(0).map_err(|error| {
-            Error::InvalidArgument(format!(
-                "--cuda: no CUDA device (is this a build with `--features cuda`?): {error}"
-            ))
-        })
-    } else {
-        Ok(candle_core::Device::Cpu)
-    }
-}
-
 impl EncodeRequest {
     /// Every episode of `archive` through `pvr` into `cache`, with the defaults
     /// of `pvrkit encode` for the rest.
@@ -224,7 +222,8 @@ impl EncodeRequest {
                 .collect(),
             tasks: Vec::new(),
             skip_damaged: false,
-            cuda: false,
+            device: DeviceRequest::Cpu,
+            precision: Precision::F32,
             wait_for_lock: false,
             cache,
         }
@@ -290,11 +289,8 @@ pub fn plan(request: EncodeRequest) -> Result<Plan> {
         }
     }
 
-    let pvr = encoders::load(
-        &request.pvr,
-        request.weights.as_deref(),
-        &device(request.cuda)?,
-    )?;
+    let placement = Placement::new(request.device.candle()?, request.precision)?;
+    let pvr = encoders::load(&request.pvr, request.weights.as_deref(), &placement)?;
     let key = CacheKey {
         pvr: pvr.id.clone(),
         weights_sha256: pvr.weights_sha256.clone(),
@@ -325,6 +321,7 @@ pub fn plan(request: EncodeRequest) -> Result<Plan> {
         request,
         episodes,
         pvr,
+        placement,
         cache,
         total_steps,
         _lock: lock,
@@ -421,7 +418,7 @@ pub fn execute(plan: Plan, observer: &mut dyn Observer) -> Result<Outcome> {
         .cloned()
         .collect();
     outcome.leftover.sort();
-    outcome.timing = EncodeTiming::of(&plan.pvr, &plan.request, &outcome);
+    outcome.timing = EncodeTiming::of(&plan, &outcome);
     Ok(outcome)
 }
 

@@ -13,6 +13,7 @@ pub mod augment;
 mod bindings;
 pub mod cache;
 pub mod defaults;
+pub mod device;
 pub mod digest;
 pub mod encode;
 pub mod encoders;

@@ -383,3 +383,89 @@ fn a_truncated_episode_is_encoded_as_far_as_it_goes_or_skipped() {
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(stdout.contains("1 skipped"), "{stdout}");
 }
+
+/// `--dtype f16` features go to a cache of their own key, never mixed with
+/// f32 ones (`encoders::tests` checks the numbers of the f16 path); bf16 on the
+/// CPU, and `--device cuda` in a build without CUDA, say what to do instead.
+#[test]
+fn f16_features_have_a_key_of_their_own_and_missing_paths_say_so() {
+    let dir = scratch("encode-f16");
+    let (f32_dir, f16_dir) = (dir.join("f32"), dir.join("f16"));
+    let split = ["--splits", "test", "--device", "cpu"];
+    encode(&f32_dir, "pixels16", &split);
+    encode(
+        &f16_dir,
+        "pixels16",
+        &[&split[..], &["--dtype", "f16"]].concat(),
+    );
+    let (f32_cache, f16_cache) = (
+        Cache::open(&f32_dir).unwrap(),
+        Cache::open(&f16_dir).unwrap(),
+    );
+    assert_eq!(f16_cache.manifest.key.preprocessing["precision"], "f16");
+    assert!(f32_cache
+        .manifest
+        .key
+        .preprocessing
+        .get("precision")
+        .is_none());
+    assert_ne!(f16_cache.manifest.key.hash(), f32_cache.manifest.key.hash());
+    let compared = run_ok(
+        pvrkit()
+            .args(["cache", "compare", "--json"])
+            .args([&f32_dir, &f16_dir]),
+    );
+    let compared: serde_json::Value = serde_json::from_slice(&compared.stdout).unwrap();
+    assert_eq!(
+        compared["rows"],
+        f32_cache.load(&Selection::split("test")).unwrap().rows()
+    );
+    assert_eq!(compared["missing"], 0);
+
+    let refused = |extra: &[&str], cache: &Path| -> String {
+        let output = pvrkit()
+            .args(["encode", "--archive", &tiny_archive().display().to_string()])
+            .args(["--splits", "test"])
+            .args(extra)
+            .arg("--cache")
+            .arg(cache)
+            .output()
+            .unwrap();
+        assert!(!output.status.success(), "{extra:?} was not refused");
+        String::from_utf8_lossy(&output.stderr).into_owned()
+    };
+    // f16 features into the f32 cache: another key.
+    let mixed = refused(&["--pvr", "pixels16", "--dtype", "f16"], &f32_dir);
+    assert!(mixed.contains(&f32_dir.display().to_string()), "{mixed}");
+    let bf16 = refused(
+        &[
+            "--pvr",
+            "random-resnet18",
+            "--dtype",
+            "bf16",
+            "--device",
+            "cpu",
+        ],
+        &dir.join("bf16"),
+    );
+    assert!(
+        bf16.contains("--device cpu: bf16 is a GPU precision"),
+        "{bf16}"
+    );
+
+    if !cfg!(feature = "cuda") {
+        let output = pvrkit()
+            .args(["encode", "--archive", &tiny_archive().display().to_string()])
+            .args(["--pvr", "pixels", "--device", "cuda"])
+            .args(["--cache", &dir.join("cuda").display().to_string()])
+            .output()
+            .unwrap();
+        assert_eq!(output.status.code(), Some(1));
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(
+            stderr.contains("cuda") && stderr.contains("built without CUDA"),
+            "{stderr}"
+        );
+        assert!(!stderr.contains("panicked"), "{stderr}");
+    }
+}

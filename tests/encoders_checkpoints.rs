@@ -105,7 +105,7 @@ fn check_layout(id: &str, name: &str) -> BTreeMap<String, Tensor> {
         );
     }
     // The reduced model builds and runs on its normalised weights.
-    let encoder = encoders::build(&entry, &tensors, &Device::Cpu).unwrap();
+    let encoder = encoders::build(&entry, &tensors, &pvrkit::encoders::Placement::cpu()).unwrap();
     let frame = RgbImage {
         width: 40,
         height: 30,
@@ -195,7 +195,9 @@ fn dinov2_keeps_layer_scale_and_resizes_its_pos_embed() {
         unreachable!()
     };
     // 7x7 → 4x4 at build time; the model runs on 16-px inputs.
-    let model = config.build(&t, &Device::Cpu).unwrap();
+    let model = config
+        .build(&t, &pvrkit::encoders::Placement::cpu())
+        .unwrap();
     let x = Tensor::zeros((1, 3, 16, 16), candle_core::DType::F32, &Device::Cpu).unwrap();
     assert_eq!(model.forward(&x).unwrap().dims(), &[1, 16]);
 }
@@ -333,7 +335,11 @@ fn nestings_are_listed() {
 
 #[test]
 fn unknown_ids_list_the_valid_ones() {
-    let msg = error_text(encoders::load("resnet-9000", None, &Device::Cpu));
+    let msg = error_text(encoders::load(
+        "resnet-9000",
+        None,
+        &pvrkit::encoders::Placement::cpu(),
+    ));
     assert!(
         msg.contains("resnet-9000")
             && msg.contains("mocov2-resnet50")
@@ -346,7 +352,11 @@ fn unknown_ids_list_the_valid_ones() {
 fn missing_weights_say_where_we_looked_and_where_authors_publish() {
     let dir = tempfile::tempdir().unwrap();
     let missing = dir.path().join("nope.pth");
-    let msg = error_text(encoders::load("mae-vitb16", Some(&missing), &Device::Cpu));
+    let msg = error_text(encoders::load(
+        "mae-vitb16",
+        Some(&missing),
+        &pvrkit::encoders::Placement::cpu(),
+    ));
     assert!(msg.contains("nope.pth"), "{msg}");
     let candidates = encoders::weight_candidates("mae-vitb16", Some(dir.path()));
     // <id>.safetensors, .pth, .pt and .bin (the Hugging Face hub's pytorch_model.bin).
@@ -381,14 +391,14 @@ fn baselines_need_no_files_and_are_deterministic() {
         })
         .collect();
     for (id, dim) in [("pixels", 3072), ("random-resnet18", 512)] {
-        let a = encoders::load(id, None, &Device::Cpu).unwrap();
+        let a = encoders::load(id, None, &pvrkit::encoders::Placement::cpu()).unwrap();
         assert_eq!(a.encoder.feature_dim(), dim);
         assert!(a.weights_sha256.is_none() && a.weights_path.is_none());
         assert_eq!(a.preprocessing["pvr"], id);
         let x = a.encoder.encode(&frames).unwrap();
         assert_eq!(x.len(), 3 * dim);
         assert!(x.iter().all(|v| v.is_finite()));
-        let b = encoders::load(id, None, &Device::Cpu).unwrap();
+        let b = encoders::load(id, None, &pvrkit::encoders::Placement::cpu()).unwrap();
         assert_eq!(
             x,
             b.encoder.encode(&frames).unwrap(),
@@ -407,7 +417,7 @@ fn baselines_need_no_files_and_are_deterministic() {
     let msg = error_text(encoders::load(
         "pixels",
         Some(Path::new("w.pth")),
-        &Device::Cpu,
+        &pvrkit::encoders::Placement::cpu(),
     ));
     assert!(msg.contains("takes no weights"), "{msg}");
 }

@@ -124,7 +124,7 @@ fn resnet_parity(fixture: &str, config: ResNetConfig) {
         .filter(|(k, _)| !k.starts_with("fc."))
         .collect();
     check_names(fixture, &config.expected(), &w);
-    let model = ResNet::new(&config, &w, &Device::Cpu).unwrap();
+    let model = ResNet::new(&config, &w, &pvrkit::encoders::Placement::cpu()).unwrap();
     let x = model_input(2, 224);
     let stages = model.stage_means(&x).unwrap();
     for (name, got) in ["maxpool", "layer1", "layer2", "layer3", "layer4"]
@@ -158,7 +158,9 @@ fn vit_b16_matches_timm() {
     let config = VitConfig::base16();
     let w = f.weights();
     check_names("vit_b16", &config.expected(), &w);
-    let model = config.build(&w, &Device::Cpu).unwrap();
+    let model = config
+        .build(&w, &pvrkit::encoders::Placement::cpu())
+        .unwrap();
     let x = model_input(2, 224);
     assert_close(
         "vit_b16 (CPU fast path)",
@@ -202,7 +204,9 @@ fn dinov2_b14_matches_timm_with_resized_pos_embed() {
         f.tensor("pos_embed.timm.channels0to15"),
         1e-5,
     );
-    let model = config.build(&w, &Device::Cpu).unwrap();
+    let model = config
+        .build(&w, &pvrkit::encoders::Placement::cpu())
+        .unwrap();
     let x = model_input(2, 224);
     assert_close(
         "dinov2_b14",
@@ -222,7 +226,9 @@ fn clip_b16_matches_transformers() {
     // HF names → OpenAI's, as a user's HF safetensors file would be loaded.
     let (w, _) = layout.normalise(String::new(), f.weights()).unwrap();
     check_names("clip_b16", &config.expected(), &w);
-    let model = config.build(&w, &Device::Cpu).unwrap();
+    let model = config
+        .build(&w, &pvrkit::encoders::Placement::cpu())
+        .unwrap();
     let x = model_input(2, 224);
     assert_close(
         "clip_b16 (CPU fast path)",
@@ -255,7 +261,9 @@ fn openclip_b16_matches_open_clip() {
         .normalise(String::new(), f.weights())
         .unwrap();
     check_names("clip_b16_openclip", &config.expected(), &w);
-    let model = config.build(&w, &Device::Cpu).unwrap();
+    let model = config
+        .build(&w, &pvrkit::encoders::Placement::cpu())
+        .unwrap();
     let x = model_input(2, 224);
     for (what, got) in [
         ("CPU fast path", model.forward(&x).unwrap()),
@@ -270,7 +278,9 @@ fn openclip_b16_matches_open_clip() {
         );
     }
     // QuickGELU in its place is measurably not this model.
-    let quick = ClipConfig::base16().build(&w, &Device::Cpu).unwrap();
+    let quick = ClipConfig::base16()
+        .build(&w, &pvrkit::encoders::Placement::cpu())
+        .unwrap();
     let (err, scale) = errors(&quick.forward(&x).unwrap(), f.tensor("output"));
     assert!(
         err > 1e-2 * scale,
@@ -466,7 +476,7 @@ fn video_forward_on(
     x: &Tensor,
     candle_only: bool,
 ) -> (Tensor, Tensor) {
-    let cpu = Device::Cpu;
+    let cpu = pvrkit::encoders::Placement::cpu();
     let run = || -> candle_core::Result<(Tensor, Tensor)> {
         match arch {
             Arch::Timesformer(c) => {
@@ -679,13 +689,92 @@ fn a_video_checkpoint_of_another_model_or_frame_count_and_frames_of_another_size
     );
     // Clips of another frame count or size are an error, not a panic.
     let (_, w) = tiny_video_weights("timesformer-k400", "timesformer_tiny.safetensors");
-    let model = tiny.build(&w, &Device::Cpu).unwrap();
+    let model = tiny.build(&w, &pvrkit::encoders::Placement::cpu()).unwrap();
     for dims in [(1, 3, 3, 32, 32), (1, 4, 3, 40, 40)] {
         let x = Tensor::zeros(dims, candle_core::DType::F32, &Device::Cpu).unwrap();
         let error = model.forward(&x).unwrap_err().to_string();
         assert!(
             error.contains("expected clips of [B, 4, 3, 32, 32]"),
             "{error}"
+        );
+    }
+}
+
+/// The GPU's path on the CPU: each family's model in candle ops at f16 (what
+/// `encode --dtype` runs on a GPU; candle's CPU kernels have no bf16 matmul,
+/// so bf16 is checked on a GPU by scripts/gpu_check.sh), against the
+/// reference output. f32 on the CPU is checked to 1e-4 by the tests above.
+#[test]
+fn every_family_at_f16_stays_near_the_reference() {
+    use pvrkit::encoders::{Placement, Precision};
+    let at = Placement::new(Device::Cpu, Precision::F16).unwrap();
+    let low = |x: &Tensor| x.to_dtype(candle_core::DType::F16).unwrap();
+    let high = |y: Tensor| y.to_dtype(candle_core::DType::F32).unwrap();
+    // f16 keeps 11 bits of mantissa: over a network's depth the error grows
+    // to a few tenths of a percent of the output's scale.
+    let bound = 2e-2;
+
+    let f = Fixture::open("resnet18.safetensors");
+    let w: BTreeMap<String, Tensor> = f
+        .weights()
+        .into_iter()
+        .filter(|(k, _)| !k.starts_with("fc."))
+        .collect();
+    let x = model_input(1, 224);
+    let want = f.tensor("output").narrow(0, 0, 1).unwrap();
+    let model = ResNet::new(&ResNetConfig::resnet18(), &w, &at).unwrap();
+    assert_close(
+        "resnet18 at f16",
+        &high(model.forward(&low(&x)).unwrap()),
+        &want,
+        bound,
+    );
+
+    let f = Fixture::open("vit_b16.safetensors");
+    let want = f.tensor("output").narrow(0, 0, 1).unwrap();
+    let model = VitConfig::base16().build(&f.weights(), &at).unwrap();
+    assert_close(
+        "vit_b16 at f16",
+        &high(model.forward(&low(&x)).unwrap()),
+        &want,
+        bound,
+    );
+
+    let f = Fixture::open("clip_b16.safetensors");
+    let layout = registry::entry("clip-vitb16-openai")
+        .unwrap()
+        .layout
+        .unwrap();
+    let (w, _) = layout.normalise(String::new(), f.weights()).unwrap();
+    let want = f.tensor("output").narrow(0, 0, 1).unwrap();
+    let model = ClipConfig::base16().build(&w, &at).unwrap();
+    assert_close(
+        "clip_b16 at f16",
+        &high(model.forward(&low(&x)).unwrap()),
+        &want,
+        bound,
+    );
+
+    for (id, model) in [
+        ("timesformer-k400", "timesformer"),
+        ("videomae-k400", "videomae"),
+        ("vivit-k400", "vivit"),
+    ] {
+        let (entry, w) = tiny_video_weights(id, &format!("{model}_tiny.safetensors"));
+        let f = Fixture::open(&format!("video/{model}_tiny_reference.safetensors"));
+        let x = low(f.tensor("pixel_values"));
+        let got = match &entry.arch {
+            Arch::Timesformer(c) => c.build(&w, &at).and_then(|m| m.forward(&x)),
+            Arch::Videomae(c) => c.build(&w, &at).and_then(|m| m.forward(&x)),
+            Arch::Vivit(c) => c.build(&w, &at).and_then(|m| m.forward(&x)),
+            _ => unreachable!("video families only"),
+        };
+        let got = high(got.unwrap());
+        assert_close(
+            &format!("{model} tiny at f16"),
+            &got,
+            f.tensor("output"),
+            bound,
         );
     }
 }

@@ -153,9 +153,32 @@ fn a_closed_loop_evaluation_writes_its_rows_and_resumes() {
 }
 
 #[test]
-fn runs_whose_cache_changed_or_that_do_not_exist_are_refused() {
+fn runs_whose_cache_changed_or_that_do_not_exist_or_a_missing_gpu_are_refused() {
     let dir = scratch("evaluate-refused");
     let run = trained_run(&dir.join("runs"));
+
+    // A GPU asked for in a build without CUDA: said before any rollout.
+    if !cfg!(feature = "cuda") {
+        let output = pvrkit()
+            .args([
+                "evaluate",
+                "--runs",
+                &run.display().to_string(),
+                "--device",
+                "cuda",
+            ])
+            .arg("--out")
+            .arg(dir.join("eval"))
+            .output()
+            .unwrap();
+        assert!(!output.status.success());
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(
+            stderr.contains("--device cuda: this pvrkit was built without CUDA"),
+            "{stderr}"
+        );
+        assert!(!dir.join("eval").join("episodes.jsonl").exists());
+    }
 
     // run.json names a cache key the cache no longer holds.
     let path = run.join("run.json");

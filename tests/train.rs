@@ -296,7 +296,9 @@ fn acting_from_frames_reproduces_the_cache_and_the_feature_policy() {
         &["--seeds", "0", "--steps", "30", "--augment", "flare"],
     );
     let dir = seed_dir(&out, Augmentation::Flare, 0);
-    let mut from_frames = pvrkit::policy::act::ImagePolicy::load(&dir, None).unwrap();
+    let mut from_frames =
+        pvrkit::policy::act::ImagePolicy::load(&dir, None, pvrkit::device::DeviceRequest::Cpu)
+            .unwrap();
     let mut from_features = FeaturePolicy::new(Run::load(&dir).unwrap());
 
     let cache = Cache::open(pixels_cache()).unwrap();

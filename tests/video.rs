@@ -125,7 +125,8 @@ fn a_video_pvr_encodes_frame_buffers_and_acting_sees_the_same_ones() {
     ]));
     phase("refused and trained");
     let run_dir = train::run_dir(&runs, PVR, TASK, Augmentation::Te, 0);
-    let mut from_frames = ImagePolicy::load(&run_dir, Some(&weights)).unwrap();
+    let mut from_frames =
+        ImagePolicy::load(&run_dir, Some(&weights), pvrkit::device::DeviceRequest::Cpu).unwrap();
     let mut from_features = FeaturePolicy::new(Run::load(&run_dir).unwrap());
 
     let file = pvrkit::archive::Archive::open(&archive)

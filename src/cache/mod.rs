@@ -12,6 +12,7 @@
 mod key;
 mod lock;
 pub(crate) use lock::hostname;
+pub mod compare;
 pub mod store;
 mod table;
 

@@ -1,12 +1,13 @@
-//! `pvrkit cache info|ls|gc`: what a feature cache holds; the caches of a
-//! cache store and which studies use them; removing those none uses.
+//! `pvrkit cache info|ls|gc|compare`: what a feature cache holds; the caches
+//! of a cache store and which studies use them; removing those none uses;
+//! how far two caches' features are apart.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Subcommand;
-use pvrkit::cache::{store, Cache};
+use pvrkit::cache::{compare, store, Cache};
 
 use super::markdown_table;
 
@@ -37,6 +38,16 @@ pub enum CacheCommand {
         #[arg(long)]
         delete: bool,
     },
+    /// How far OTHER's features are from REFERENCE's, over the episode steps
+    /// both hold (e.g. a GPU's or a bf16 encode against the CPU's f32 one):
+    /// max abs error, relative to the reference's scale, least cosine.
+    Compare {
+        reference: PathBuf,
+        other: PathBuf,
+        /// Print the result as JSON.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn run(command: CacheCommand) -> anyhow::Result<ExitCode> {
@@ -48,6 +59,29 @@ pub fn run(command: CacheCommand) -> anyhow::Result<ExitCode> {
             keep_used_by,
             delete,
         } => gc(&root, &keep_used_by, delete),
+        CacheCommand::Compare {
+            reference,
+            other,
+            json,
+        } => {
+            let found = compare::compare(&reference, &other)?;
+            if json {
+                println!("{}", serde_json::to_string(&found)?);
+            } else {
+                println!(
+                    "{} rows of {} episodes ({} missing from the other): max abs error {:.3e} \
+                     (relative to the reference's scale {:.3}: {:.3e}), least cosine {:.6}",
+                    found.rows,
+                    found.episodes,
+                    found.missing,
+                    found.max_abs_error,
+                    found.reference_scale,
+                    found.relative_error,
+                    found.min_cosine
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
     }
 }
 

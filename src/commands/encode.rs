@@ -6,7 +6,9 @@ use std::process::ExitCode;
 
 use clap::Args;
 use pvrkit::defaults;
+use pvrkit::device::DeviceRequest;
 use pvrkit::encode::{self, EncodeRequest, Observer};
+use pvrkit::encoders::Precision;
 
 use super::progress;
 
@@ -42,8 +44,17 @@ pub struct EncodeArgs {
     /// Skip cut-off archive files instead of encoding the frames they still hold.
     #[arg(long)]
     pub skip_damaged: bool,
-    /// Run the encoder on the first CUDA GPU (needs a build with `--features cuda`).
-    #[arg(long)]
+    /// Where the encoder runs: `cuda` (GPU 0; needs a build with `--features
+    /// cuda`), `cpu`, or `auto` (the GPU where there is one).
+    #[arg(long, value_enum, default_value_t = DeviceRequest::Auto)]
+    pub device: DeviceRequest,
+    /// Precision of the encoder's weights and activations. Features of
+    /// bf16 or f16 go to a cache of their own (the precision is part of the
+    /// cache key); f32 on the CPU takes the fast CPU kernels.
+    #[arg(long = "dtype", value_enum, default_value_t = Precision::F32)]
+    pub precision: Precision,
+    /// The same as `--device cuda` (kept for scripts written before `--device`).
+    #[arg(long, hide = true, conflicts_with = "device")]
     pub cuda: bool,
     /// The cache directory of this PVR/weights/camera (created if missing).
     #[arg(long)]
@@ -80,7 +91,12 @@ impl From<EncodeArgs> for EncodeRequest {
             splits: args.splits,
             tasks: args.tasks,
             skip_damaged: args.skip_damaged,
-            cuda: args.cuda,
+            device: if args.cuda {
+                DeviceRequest::Cuda
+            } else {
+                args.device
+            },
+            precision: args.precision,
             wait_for_lock: false,
             cache: args.cache,
         }

@@ -6,6 +6,7 @@ use std::process::ExitCode;
 
 use clap::Args;
 use pvrkit::defaults;
+use pvrkit::device::DeviceRequest;
 use pvrkit::evaluate::episodes;
 use pvrkit::evaluate::{self, EvaluateRequest};
 use pvrkit::policy::ChunkExecution;
@@ -55,6 +56,11 @@ pub struct EvaluateArgs {
     /// in every row; MLP policies have no chunks.
     #[arg(long, value_enum, default_value_t = ChunkExecution::Receding)]
     pub chunk_execution: ChunkExecution,
+    /// Where the workers run the PVR encoders: `cuda` (GPU 0; a build with
+    /// `--features cuda`), `cpu`, or `auto` (the GPU where there is one). The
+    /// encoders run at the precision of each run's cache; policies act on the CPU.
+    #[arg(long, value_enum, default_value_t = DeviceRequest::Auto)]
+    pub device: DeviceRequest,
     /// Evaluation directory.
     #[arg(long)]
     pub out: PathBuf,
@@ -77,6 +83,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<ExitCode> {
         weights: args.weights.into_iter().collect(),
         record: args.record,
         chunk_execution: args.chunk_execution,
+        device: args.device,
         ..EvaluateRequest::new(args.runs, args.out)
     })
 }
@@ -85,12 +92,13 @@ pub fn run_request(request: EvaluateRequest) -> anyhow::Result<ExitCode> {
     let out = request.out.clone();
     let plan = evaluate::plan(request)?;
     eprintln!(
-        "evaluating {} (run, task) pairs x {} episodes ({} seeds {}..={})",
+        "evaluating {} (run, task) pairs x {} episodes ({} seeds {}..={}), encoders on the {}",
         plan.specs.len(),
         plan.seeds.len(),
         plan.request.split,
         plan.seeds[0],
-        plan.seeds[plan.seeds.len() - 1]
+        plan.seeds[plan.seeds.len() - 1],
+        plan.device
     );
     let outcome = evaluate::execute(&plan)?;
     if let Some(summary) = &outcome.summary {

@@ -1,4 +1,5 @@
-//! `pvrkit pvr list|inspect|convert|synth-weights`: the PVR zoo and its checkpoint files.
+//! `pvrkit pvr list|inspect|convert|synth-weights|bench`: the PVR zoo, its
+//! checkpoint files and its speed here.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -6,9 +7,11 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context};
 use clap::Subcommand;
+use pvrkit::device::DeviceRequest;
 use pvrkit::encoders::checkpoint::Checkpoint;
 use pvrkit::encoders::registry::{self, Weights};
-use pvrkit::encoders::{self, closed_form};
+use pvrkit::encoders::throughput::{self, ThroughputRequest};
+use pvrkit::encoders::{self, closed_form, Placement, Precision};
 
 /// The converter, embedded so that an installed binary needs no source tree.
 const CONVERTER: &str = include_str!("../../scripts/convert_checkpoint.py");
@@ -58,6 +61,35 @@ pub enum PvrCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Time a PVR on this machine: batches of synthetic frames through the
+    /// encoder as `encode` runs them (preprocessing, upload, forward pass,
+    /// features back); prints the median pass and features per second.
+    Bench(BenchArgs),
+}
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    #[arg(long)]
+    pvr: String,
+    /// The PVR's weights file [default: as `pvrkit encode` finds it].
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = DeviceRequest::Auto)]
+    device: DeviceRequest,
+    #[arg(long = "dtype", value_enum, default_value_t = Precision::F32)]
+    precision: Precision,
+    /// Features per forward pass (windows of N_f frames for a video PVR).
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Timed passes, after two untimed ones.
+    #[arg(long, default_value_t = 10)]
+    iterations: usize,
+    /// Side of the square synthetic frames.
+    #[arg(long, default_value_t = 224)]
+    size: u32,
+    /// Print the result as JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 pub fn run(command: PvrCommand) -> anyhow::Result<ExitCode> {
@@ -71,7 +103,37 @@ pub fn run(command: PvrCommand) -> anyhow::Result<ExitCode> {
             python,
         } => convert(&file, &pvr, &out, python),
         PvrCommand::SynthWeights { pvr, out } => synth(&pvr, &out),
+        PvrCommand::Bench(args) => bench(args),
     }
+}
+
+fn bench(args: BenchArgs) -> anyhow::Result<ExitCode> {
+    let at = Placement::new(args.device.candle()?, args.precision)?;
+    let pvr = encoders::load(&args.pvr, args.weights.as_deref(), &at)?;
+    let request = ThroughputRequest {
+        batch: args.batch,
+        iterations: args.iterations,
+        warmup: 2,
+        size: args.size,
+    };
+    let measured = throughput::measure(&pvr, &at, &request)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&measured)?);
+    } else {
+        println!(
+            "{} on {} at {}: batch {} ({}x{} px, {} frame(s) each): median {:.2} ms, {:.1} features/s",
+            measured.pvr,
+            measured.device,
+            measured.precision,
+            measured.batch,
+            measured.size,
+            measured.size,
+            measured.window,
+            measured.median_seconds * 1e3,
+            measured.features_per_second
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn list(dir: Option<&Path>, json: bool) -> anyhow::Result<ExitCode> {

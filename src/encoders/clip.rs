@@ -8,7 +8,8 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{Device, Tensor};
+use super::placement::Placement;
+use candle_core::Tensor;
 use serde::Serialize;
 
 use super::preprocess::Preprocess;
@@ -63,28 +64,24 @@ impl ClipConfig {
     pub fn build(
         &self,
         w: &BTreeMap<String, Tensor>,
-        device: &Device,
+        at: &Placement,
     ) -> candle_core::Result<VisionTransformer> {
         let get = |n: &str| get(w, n);
         let mut blocks = Vec::with_capacity(self.depth);
         for i in 0..self.depth {
             let b = |n: &str| get(&format!("transformer.resblocks.{i}.{n}"));
             blocks.push(Block {
-                norm1: LayerNorm::new(b("ln_1.weight")?, b("ln_1.bias")?, EPS, device)?,
-                qkv: Linear::new(
-                    b("attn.in_proj_weight")?,
-                    Some(b("attn.in_proj_bias")?),
-                    device,
-                )?,
+                norm1: LayerNorm::new(b("ln_1.weight")?, b("ln_1.bias")?, EPS, at)?,
+                qkv: Linear::new(b("attn.in_proj_weight")?, Some(b("attn.in_proj_bias")?), at)?,
                 proj: Linear::new(
                     b("attn.out_proj.weight")?,
                     Some(b("attn.out_proj.bias")?),
-                    device,
+                    at,
                 )?,
                 ls1: None,
-                norm2: LayerNorm::new(b("ln_2.weight")?, b("ln_2.bias")?, EPS, device)?,
-                fc1: Linear::new(b("mlp.c_fc.weight")?, Some(b("mlp.c_fc.bias")?), device)?,
-                fc2: Linear::new(b("mlp.c_proj.weight")?, Some(b("mlp.c_proj.bias")?), device)?,
+                norm2: LayerNorm::new(b("ln_2.weight")?, b("ln_2.bias")?, EPS, at)?,
+                fc1: Linear::new(b("mlp.c_fc.weight")?, Some(b("mlp.c_fc.bias")?), at)?,
+                fc2: Linear::new(b("mlp.c_proj.weight")?, Some(b("mlp.c_proj.bias")?), at)?,
                 ls2: None,
             });
         }
@@ -101,10 +98,10 @@ impl ClipConfig {
                     get("ln_pre.weight")?,
                     get("ln_pre.bias")?,
                     EPS,
-                    device,
+                    at,
                 )?),
                 blocks,
-                norm: LayerNorm::new(get("ln_post.weight")?, get("ln_post.bias")?, EPS, device)?,
+                norm: LayerNorm::new(get("ln_post.weight")?, get("ln_post.bias")?, EPS, at)?,
                 proj: Some(get("proj")?),
                 act: if self.quick_gelu {
                     Activation::QuickGelu
@@ -112,7 +109,7 @@ impl ClipConfig {
                     Activation::Gelu
                 },
             },
-            device,
+            at,
         )
     }
 }
@@ -167,13 +164,11 @@ impl Family for ClipConfig {
         id: &str,
         tensors: &BTreeMap<String, Tensor>,
         preprocess: Option<&Preprocess>,
-        device: &Device,
+        at: &Placement,
     ) -> crate::Result<Box<dyn Encoder>> {
         let model = self
-            .build(tensors, device)
+            .build(tensors, at)
             .map_err(|e| model_error(id, "building CLIP", e))?;
-        network(id, preprocess, self.proj_dim, device, move |x| {
-            model.forward(x)
-        })
+        network(id, preprocess, self.proj_dim, at, move |x| model.forward(x))
     }
 }

@@ -13,9 +13,11 @@ mod fast_resnet;
 mod fast_vit;
 mod ops;
 pub mod pixels;
+pub mod placement;
 pub mod preprocess;
 pub mod registry;
 pub mod resnet;
+pub mod throughput;
 pub mod timesformer;
 pub mod video;
 pub mod videomae;
@@ -25,10 +27,11 @@ pub mod vivit;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 
 pub use crate::image::RgbImage;
 use crate::{Error, Result};
+pub use placement::{Placement, Precision};
 use preprocess::Preprocess;
 use registry::{Entry, Weights};
 
@@ -80,7 +83,7 @@ pub trait Family {
         id: &str,
         tensors: &BTreeMap<String, Tensor>,
         preprocess: Option<&Preprocess>,
-        device: &Device,
+        at: &Placement,
     ) -> Result<Box<dyn Encoder>>;
 
     /// The tensors of a [`Weights::Seeded`] entry `id`, from the project's
@@ -124,6 +127,15 @@ pub struct LoadedPvr {
 }
 
 impl LoadedPvr {
+    /// What identifies its outputs, as [`identify`] finds it without building.
+    pub fn identity(&self) -> PvrIdentity {
+        PvrIdentity {
+            weights_path: self.weights_path.clone(),
+            weights_sha256: self.weights_sha256.clone(),
+            preprocessing: self.preprocessing.clone(),
+        }
+    }
+
     /// Frames one feature is computed from (1 for image PVRs).
     pub fn window(&self) -> usize {
         self.encoder.window()
@@ -198,9 +210,9 @@ pub struct PvrIdentity {
     pub preprocessing: serde_json::Value,
 }
 
-/// The identity of PVR `id` with `weights` (as [`load`] finds them): hashes
-/// the weights file, builds nothing.
-pub fn identify(id: &str, weights: Option<&Path>) -> Result<PvrIdentity> {
+/// The identity of PVR `id` with `weights` (as [`load`] finds them) at
+/// `precision`: hashes the weights file, builds nothing.
+pub fn identify(id: &str, weights: Option<&Path>, precision: Precision) -> Result<PvrIdentity> {
     let entry = entry(id)?;
     let weights_path = weights_file(&entry, weights)?;
     Ok(PvrIdentity {
@@ -209,7 +221,7 @@ pub fn identify(id: &str, weights: Option<&Path>) -> Result<PvrIdentity> {
             .map(crate::digest::file_sha256)
             .transpose()?,
         weights_path,
-        preprocessing: describe(&entry),
+        preprocessing: precision.mark(describe(&entry)),
     })
 }
 
@@ -243,9 +255,9 @@ fn weights_file(entry: &Entry, weights: Option<&Path>) -> Result<Option<PathBuf>
     }
 }
 
-/// Loads PVR `id` onto `device`, with weights from `weights` or else
-/// `$PVRKIT_WEIGHTS/<id>.{safetensors,pth,pt,bin}`.
-pub fn load(id: &str, weights: Option<&Path>, device: &Device) -> Result<LoadedPvr> {
+/// Loads PVR `id` onto `at` (a device and precision), with weights from
+/// `weights` or else `$PVRKIT_WEIGHTS/<id>.{safetensors,pth,pt,bin}`.
+pub fn load(id: &str, weights: Option<&Path>, at: &Placement) -> Result<LoadedPvr> {
     let entry = entry(id)?;
     let path = weights_file(&entry, weights)?;
     let tensors = match (&path, &entry.weights) {
@@ -253,7 +265,7 @@ pub fn load(id: &str, weights: Option<&Path>, device: &Device) -> Result<LoadedP
         (None, Weights::Seeded { seed }) => entry.arch.family().seeded(id, *seed)?,
         (None, _) => BTreeMap::new(),
     };
-    let encoder = build(&entry, &tensors, device)?;
+    let encoder = build(&entry, &tensors, at)?;
     let weights_sha256 = path
         .as_deref()
         .map(crate::digest::file_sha256)
@@ -263,7 +275,7 @@ pub fn load(id: &str, weights: Option<&Path>, device: &Device) -> Result<LoadedP
         encoder,
         weights_sha256,
         weights_path: path,
-        preprocessing: describe(&entry),
+        preprocessing: at.precision.mark(describe(&entry)),
     })
 }
 
@@ -296,12 +308,12 @@ pub fn read_weights(entry: &Entry, path: &Path) -> Result<BTreeMap<String, Tenso
 pub fn build(
     entry: &Entry,
     tensors: &BTreeMap<String, Tensor>,
-    device: &Device,
+    at: &Placement,
 ) -> Result<Box<dyn Encoder>> {
     entry
         .arch
         .family()
-        .encoder(entry.id, tensors, entry.preprocess.as_ref(), device)
+        .encoder(entry.id, tensors, entry.preprocess.as_ref(), at)
 }
 
 /// What identifies an entry's outputs besides its weights.
@@ -338,7 +350,7 @@ pub(crate) fn network(
     id: &str,
     preprocess: Option<&Preprocess>,
     dim: usize,
-    device: &Device,
+    at: &Placement,
     forward: impl Fn(&Tensor) -> candle_core::Result<Tensor> + Send + Sync + 'static,
 ) -> Result<Box<dyn Encoder>> {
     let preprocess = preprocess
@@ -348,7 +360,7 @@ pub(crate) fn network(
         id: id.to_string(),
         preprocess,
         forward: Box::new(forward),
-        device: device.clone(),
+        at: at.clone(),
         dim,
     }))
 }
@@ -360,7 +372,7 @@ struct Network {
     id: String,
     preprocess: Preprocess,
     forward: Forward,
-    device: Device,
+    at: Placement,
     dim: usize,
 }
 
@@ -378,8 +390,9 @@ impl Encoder for Network {
             let x = Tensor::from_vec(
                 data,
                 (frames.len(), 3, h as usize, w as usize),
-                &self.device,
-            )?;
+                &self.at.device,
+            )?
+            .to_dtype(self.at.dtype())?;
             let y = (self.forward)(&x)?;
             y.to_dtype(DType::F32)?.flatten_all()?.to_vec1()
         };
@@ -466,6 +479,28 @@ mod tests {
         assert_eq!(tensors.len(), resnet.arch.family().expected().len());
     }
 
+    #[test]
+    fn an_encoder_at_f16_runs_its_model_at_f16_and_returns_f32_features_near_the_f32_ones() {
+        // What `encode --dtype f16` runs: frames in, the network in candle ops at f16.
+        let f32 = load("random-resnet18", None, &Placement::cpu()).unwrap();
+        let at = Placement::new(candle_core::Device::Cpu, Precision::F16).unwrap();
+        let f16 = load("random-resnet18", None, &at).unwrap();
+        assert_eq!(f16.preprocessing["precision"], "f16");
+        let frames = vec![RgbImage {
+            width: 32,
+            height: 32,
+            data: (0..32 * 32 * 3).map(|i| (i * 7 % 256) as u8).collect(),
+        }];
+        let (full, half) = (f32.encode(&frames).unwrap(), f16.encode(&frames).unwrap());
+        let scale = full.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let error = full
+            .iter()
+            .zip(&half)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(error > 0.0, "the same features: f16 did not run");
+        assert!(error < 1e-2 * scale, "f16 error {error} of scale {scale}");
+    }
+
     /// An encoder of 2-frame windows that returns one value too few.
     struct Broken;
     impl Encoder for Broken {
@@ -498,7 +533,7 @@ mod tests {
         let partial = pvr.encode(&frames[..3]).unwrap_err().to_string();
         assert!(partial.contains("windows of 2 frames, got 3"), "{partial}");
 
-        let pixels = load("pixels", None, &Device::Cpu).unwrap();
+        let pixels = load("pixels", None, &Placement::cpu()).unwrap();
         let frames: Vec<RgbImage> = (0..2u8)
             .map(|v| RgbImage {
                 width: 64,

@@ -1,7 +1,8 @@
 //! The few tensor operations the encoders share, in one place so that their
 //! CPU fast paths can be swapped in without touching the models.
 
-use candle_core::{Device, Tensor, D};
+use super::placement::{Place, Placement};
+use candle_core::{Tensor, D};
 
 /// A 2-D convolution (square kernel, no dilation or groups) with optional bias,
 /// fused with a residual add and a ReLU where the models need them.
@@ -18,13 +19,13 @@ impl Conv2d {
         bias: Option<Tensor>,
         stride: usize,
         padding: usize,
-        device: &Device,
+        at: &Placement,
     ) -> candle_core::Result<Self> {
         let out = weight.dim(0)?;
         Ok(Conv2d {
-            weight: weight.to_device(device)?,
+            weight: weight.place(at)?,
             bias: bias
-                .map(|b| b.reshape((1, out, 1, 1))?.to_device(device))
+                .map(|b| b.reshape((1, out, 1, 1))?.place(at))
                 .transpose()?,
             stride,
             padding,

@@ -9,7 +9,8 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{Device, Tensor};
+use super::placement::Placement;
+use candle_core::Tensor;
 use serde::Serialize;
 
 use crate::image::RgbImage;
@@ -66,7 +67,7 @@ impl Family for PixelsConfig {
         _id: &str,
         _tensors: &BTreeMap<String, Tensor>,
         _preprocess: Option<&Preprocess>,
-        _device: &Device,
+        _at: &Placement,
     ) -> Result<Box<dyn Encoder>> {
         Ok(Box::new(Pixels { side: self.side }))
     }

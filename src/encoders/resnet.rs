@@ -6,6 +6,7 @@
 
 use std::collections::BTreeMap;
 
+use super::placement::{Place, Placement};
 use candle_core::{DType, Device, Module, Tensor};
 use serde::Serialize;
 
@@ -190,11 +191,11 @@ impl Family for ResNetConfig {
         id: &str,
         tensors: &BTreeMap<String, Tensor>,
         preprocess: Option<&Preprocess>,
-        device: &Device,
+        at: &Placement,
     ) -> crate::Result<Box<dyn Encoder>> {
-        let model = ResNet::new(self, tensors, device)
-            .map_err(|e| model_error(id, "building ResNet", e))?;
-        network(id, preprocess, self.feature_dim(), device, move |x| {
+        let model =
+            ResNet::new(self, tensors, at).map_err(|e| model_error(id, "building ResNet", e))?;
+        network(id, preprocess, self.feature_dim(), at, move |x| {
             model.forward(x)
         })
     }
@@ -248,7 +249,7 @@ impl ConvBn {
     fn load(
         spec: &ConvSpec,
         w: &BTreeMap<String, Tensor>,
-        device: &Device,
+        at: &Placement,
     ) -> candle_core::Result<Self> {
         let get = |name: String| {
             w.get(&name)
@@ -265,7 +266,7 @@ impl ConvBn {
         let weight = weight.broadcast_mul(&scale.reshape((spec.out, 1, 1, 1))?)?;
         let bias = (beta - (mean * &scale)?)?;
         let (weight, bias) = (weight.to_dtype(DType::F32)?, bias.to_dtype(DType::F32)?);
-        let fast = if device.is_cpu() {
+        let fast = if at.fast_cpu() {
             Some(FastConv::new(
                 &weight.flatten_all()?.to_vec1::<f32>()?,
                 bias.to_vec1::<f32>()?,
@@ -277,7 +278,7 @@ impl ConvBn {
         } else {
             None
         };
-        let conv = ops::Conv2d::new(weight, Some(bias), spec.stride, spec.padding, device)?;
+        let conv = ops::Conv2d::new(weight, Some(bias), spec.stride, spec.padding, at)?;
         Ok(ConvBn { conv, fast })
     }
 }
@@ -344,14 +345,14 @@ impl ResNet {
     pub fn new(
         config: &ResNetConfig,
         w: &BTreeMap<String, Tensor>,
-        device: &Device,
+        at: &Placement,
     ) -> candle_core::Result<Self> {
         let specs = config.convs();
         let find = |name: &str| specs.iter().find(|s| s.conv == name);
         let load = |name: &str| -> candle_core::Result<ConvBn> {
             let spec = find(name)
                 .ok_or_else(|| candle_core::Error::Msg(format!("no convolution {name}")))?;
-            ConvBn::load(spec, w, device)
+            ConvBn::load(spec, w, at)
         };
         let stem = load("conv1")?;
         let mut blocks = Vec::new();
@@ -381,7 +382,7 @@ impl ResNet {
                 let get = |n: &str| {
                     w.get(n)
                         .ok_or_else(|| candle_core::Error::Msg(format!("missing tensor {n}")))?
-                        .to_device(device)
+                        .place(at)
                 };
                 Some(candle_nn::Linear::new(
                     get("fc.weight")?,
@@ -397,7 +398,7 @@ impl ResNet {
             fc,
             fast: None,
         };
-        if device.is_cpu() {
+        if at.fast_cpu() {
             resnet.fast = Some(resnet.fast_copy());
         }
         Ok(resnet)
@@ -531,7 +532,7 @@ mod tests {
     /// every convolution and the pooling hit their padded borders).
     fn fast_matches_candle(config: ResNetConfig) {
         let w = seeded_init(&config, 7).unwrap();
-        let model = ResNet::new(&config, &w, &Device::Cpu).unwrap();
+        let model = ResNet::new(&config, &w, &Placement::cpu()).unwrap();
         let x = Tensor::randn(0f32, 1f32, (2, 3, 67, 61), &Device::Cpu).unwrap();
         let got: Vec<f32> = model
             .forward(&x)

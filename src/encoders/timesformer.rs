@@ -9,7 +9,8 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{Device, IndexOp, Tensor};
+use super::placement::{Place, Placement};
+use candle_core::{IndexOp, Tensor};
 use serde::Serialize;
 
 use super::fast_vit::{self, LastBlock};
@@ -53,37 +54,31 @@ impl TimesformerConfig {
     pub fn build(
         &self,
         w: &BTreeMap<String, Tensor>,
-        device: &Device,
+        at: &Placement,
     ) -> candle_core::Result<Timesformer> {
         let e = |n: &str| get(w, &format!("embeddings.{n}"));
         let (d, n) = (self.dim, self.patches());
-        let pos = e("position_embeddings")?
-            .reshape((n + 1, d))?
-            .to_device(device)?;
+        let pos = e("position_embeddings")?.reshape((n + 1, d))?.place(at)?;
         let layers = (0..self.depth)
             .map(|i| {
                 let l = format!("encoder.layer.{i}");
-                let (temporal_qkv, temporal_proj) = video::attention(
-                    w,
-                    &format!("{l}.temporal_attention"),
-                    QkvNames::Fused,
-                    device,
-                )?;
+                let (temporal_qkv, temporal_proj) =
+                    video::attention(w, &format!("{l}.temporal_attention"), QkvNames::Fused, at)?;
                 Ok(Layer {
                     temporal_norm: video::layer_norm(
                         w,
                         &format!("{l}.temporal_layernorm"),
                         self.eps,
-                        device,
+                        at,
                     )?,
                     temporal_qkv,
                     temporal_proj,
-                    temporal_dense: video::linear(w, &format!("{l}.temporal_dense"), device)?,
-                    spatial: video::layer_block(w, &l, QkvNames::Fused, self.eps, device)?,
+                    temporal_dense: video::linear(w, &format!("{l}.temporal_dense"), at)?,
+                    spatial: video::layer_block(w, &l, QkvNames::Fused, self.eps, at)?,
                 })
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
-        let fast = if device.is_cpu() {
+        let fast = if at.fast_cpu() {
             Some(
                 layers
                     .iter()
@@ -109,15 +104,13 @@ impl TimesformerConfig {
                 e("patch_embeddings.projection.bias")?,
                 1,
                 self.patch,
-                device,
+                at,
             )?,
-            cls_pos: (e("cls_token")?.reshape(d)?.to_device(device)? + pos.i(0)?)?,
+            cls_pos: (e("cls_token")?.reshape(d)?.place(at)? + pos.i(0)?)?,
             space: pos.narrow(0, 1, n)?.contiguous()?,
-            time: e("time_embeddings")?
-                .reshape((self.frames, d))?
-                .to_device(device)?,
+            time: e("time_embeddings")?.reshape((self.frames, d))?.place(at)?,
             layers,
-            norm: video::layer_norm(w, "layernorm", self.eps, device)?,
+            norm: video::layer_norm(w, "layernorm", self.eps, at)?,
         })
     }
 }
@@ -177,15 +170,15 @@ impl Family for TimesformerConfig {
         id: &str,
         tensors: &BTreeMap<String, Tensor>,
         preprocess: Option<&Preprocess>,
-        device: &Device,
+        at: &Placement,
     ) -> crate::Result<Box<dyn Encoder>> {
         video::encoder(
             id,
             self,
-            self.build(tensors, device),
+            self.build(tensors, at),
             Timesformer::forward,
             preprocess,
-            device,
+            at,
         )
     }
 }

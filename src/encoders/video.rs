@@ -7,7 +7,8 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{DType, Device, IndexOp, Tensor};
+use super::placement::Placement;
+use candle_core::{DType, IndexOp, Tensor};
 
 use super::fast_vit::{run_blocks as run_fast, FastBlock, LastBlock};
 use super::preprocess::Preprocess;
@@ -49,7 +50,7 @@ type VideoForward = Box<dyn Fn(&Tensor) -> candle_core::Result<Tensor> + Send + 
 struct VideoNetwork {
     id: String,
     preprocess: Preprocess,
-    device: Device,
+    at: Placement,
     frames: usize,
     dim: usize,
     forward: VideoForward,
@@ -63,7 +64,7 @@ pub(crate) fn encoder<M: Send + Sync + 'static>(
     built: candle_core::Result<M>,
     forward: fn(&M, &Tensor) -> candle_core::Result<Tensor>,
     preprocess: Option<&Preprocess>,
-    device: &Device,
+    at: &Placement,
 ) -> Result<Box<dyn Encoder>> {
     let model =
         built.map_err(|e| model_error(id, &format!("building {}", family.describe()), e))?;
@@ -73,7 +74,7 @@ pub(crate) fn encoder<M: Send + Sync + 'static>(
     Ok(Box::new(VideoNetwork {
         id: id.to_string(),
         preprocess,
-        device: device.clone(),
+        at: at.clone(),
         frames: family.window(),
         dim: family.feature_dim(),
         forward: Box::new(move |x| forward(&model, x)),
@@ -99,8 +100,9 @@ impl Encoder for VideoNetwork {
             let x = Tensor::from_vec(
                 data,
                 (windows, self.frames, 3, h as usize, w as usize),
-                &self.device,
-            )?;
+                &self.at.device,
+            )?
+            .to_dtype(self.at.dtype())?;
             let y = (self.forward)(&x)?;
             y.to_dtype(DType::F32)?.flatten_all()?.to_vec1()
         };
@@ -172,12 +174,12 @@ impl Tubelets {
         bias: Tensor,
         kt: usize,
         p: usize,
-        device: &Device,
+        at: &Placement,
     ) -> candle_core::Result<Self> {
         let dim = weight.dim(0)?;
         let weight = weight.reshape((dim, 3 * kt * p * p))?;
         Ok(Tubelets {
-            linear: Linear::new(weight, Some(bias), device)?,
+            linear: Linear::new(weight, Some(bias), at)?,
             kt,
             p,
         })
@@ -279,12 +281,12 @@ pub(crate) fn layer_expected(
 pub(crate) fn linear(
     w: &BTreeMap<String, Tensor>,
     prefix: &str,
-    device: &Device,
+    at: &Placement,
 ) -> candle_core::Result<Linear> {
     Linear::new(
         get(w, &format!("{prefix}.weight"))?,
         Some(get(w, &format!("{prefix}.bias"))?),
-        device,
+        at,
     )
 }
 
@@ -293,13 +295,13 @@ pub(crate) fn layer_norm(
     w: &BTreeMap<String, Tensor>,
     prefix: &str,
     eps: f64,
-    device: &Device,
+    at: &Placement,
 ) -> candle_core::Result<LayerNorm> {
     LayerNorm::new(
         get(w, &format!("{prefix}.weight"))?,
         get(w, &format!("{prefix}.bias"))?,
         eps,
-        device,
+        at,
     )
 }
 
@@ -308,11 +310,11 @@ pub(crate) fn attention(
     w: &BTreeMap<String, Tensor>,
     prefix: &str,
     qkv: QkvNames,
-    device: &Device,
+    at: &Placement,
 ) -> candle_core::Result<(Linear, Linear)> {
     let get = |n: &str| get(w, &format!("{prefix}.attention.{n}"));
     let fused = match qkv {
-        QkvNames::Fused => linear(w, &format!("{prefix}.attention.qkv"), device)?,
+        QkvNames::Fused => linear(w, &format!("{prefix}.attention.qkv"), at)?,
         QkvNames::Separate | QkvNames::SeparateQvBias => {
             let weight = Tensor::cat(
                 &[
@@ -332,10 +334,10 @@ pub(crate) fn attention(
                 let zeros = q.zeros_like()?;
                 Tensor::cat(&[q, zeros, get("v_bias")?], 0)?
             };
-            Linear::new(weight, Some(bias), device)?
+            Linear::new(weight, Some(bias), at)?
         }
     };
-    Ok((fused, linear(w, &format!("{prefix}.output.dense"), device)?))
+    Ok((fused, linear(w, &format!("{prefix}.output.dense"), at)?))
 }
 
 /// The pre-norm layer under `prefix` as an image ViT's [`Block`].
@@ -344,17 +346,17 @@ pub(crate) fn layer_block(
     prefix: &str,
     qkv: QkvNames,
     eps: f64,
-    device: &Device,
+    at: &Placement,
 ) -> candle_core::Result<Block> {
-    let (fused, proj) = attention(w, &format!("{prefix}.attention"), qkv, device)?;
+    let (fused, proj) = attention(w, &format!("{prefix}.attention"), qkv, at)?;
     Ok(Block {
-        norm1: layer_norm(w, &format!("{prefix}.layernorm_before"), eps, device)?,
+        norm1: layer_norm(w, &format!("{prefix}.layernorm_before"), eps, at)?,
         qkv: fused,
         proj,
         ls1: None,
-        norm2: layer_norm(w, &format!("{prefix}.layernorm_after"), eps, device)?,
-        fc1: linear(w, &format!("{prefix}.intermediate.dense"), device)?,
-        fc2: linear(w, &format!("{prefix}.output.dense"), device)?,
+        norm2: layer_norm(w, &format!("{prefix}.layernorm_after"), eps, at)?,
+        fc1: linear(w, &format!("{prefix}.intermediate.dense"), at)?,
+        fc2: linear(w, &format!("{prefix}.output.dense"), at)?,
         ls2: None,
     })
 }
@@ -365,10 +367,10 @@ pub(crate) fn encoder_blocks(
     depth: usize,
     qkv: QkvNames,
     eps: f64,
-    device: &Device,
+    at: &Placement,
 ) -> candle_core::Result<Vec<Block>> {
     (0..depth)
-        .map(|i| layer_block(w, &format!("encoder.layer.{i}"), qkv, eps, device))
+        .map(|i| layer_block(w, &format!("encoder.layer.{i}"), qkv, eps, at))
         .collect()
 }
 
@@ -386,9 +388,9 @@ impl Layers {
         blocks: Vec<Block>,
         heads: usize,
         act: Activation,
-        device: &Device,
+        at: &Placement,
     ) -> candle_core::Result<Self> {
-        let fast = if device.is_cpu() {
+        let fast = if at.fast_cpu() {
             Some(
                 blocks
                     .iter()
@@ -455,7 +457,7 @@ mod tests {
     #[test]
     fn tubelets_are_the_convolution_with_kernel_equal_to_stride() {
         // [D=2, 3, kt=2, 2, 2] weights, a [1, 2, 3, 4, 4] clip: 4 tokens.
-        let dev = Device::Cpu;
+        let dev = candle_core::Device::Cpu;
         let weight = Tensor::arange(0f32, 48.0, &dev)
             .unwrap()
             .reshape((2, 3, 2, 2, 2))
@@ -467,7 +469,7 @@ mod tests {
             .unwrap()
             .reshape((1, 2, 3, 4, 4))
             .unwrap();
-        let tokens = Tubelets::new(weight.clone(), bias.clone(), 2, 2, &dev)
+        let tokens = Tubelets::new(weight.clone(), bias.clone(), 2, 2, &Placement::cpu())
             .unwrap()
             .forward(&x)
             .unwrap();

@@ -8,6 +8,7 @@
 
 use std::collections::BTreeMap;
 
+use super::placement::{Place, Placement};
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 
@@ -58,21 +59,21 @@ impl VideoMaeConfig {
     pub fn build(
         &self,
         w: &BTreeMap<String, Tensor>,
-        device: &Device,
+        at: &Placement,
     ) -> candle_core::Result<VideoMae> {
         let e = |n: &str| get(w, &format!("embeddings.patch_embeddings.projection.{n}"));
         let pos = video::sinusoid_table(self.tokens(), self.dim);
         Ok(VideoMae {
             config: self.clone(),
-            embed: Tubelets::new(e("weight")?, e("bias")?, self.tubelet, self.patch, device)?,
-            pos: Tensor::from_vec(pos, (self.tokens(), self.dim), device)?,
+            embed: Tubelets::new(e("weight")?, e("bias")?, self.tubelet, self.patch, at)?,
+            pos: Tensor::from_vec(pos, (self.tokens(), self.dim), &Device::Cpu)?.place(at)?,
             layers: video::Layers::new(
-                video::encoder_blocks(w, self.depth, QkvNames::SeparateQvBias, self.eps, device)?,
+                video::encoder_blocks(w, self.depth, QkvNames::SeparateQvBias, self.eps, at)?,
                 self.heads,
                 Activation::Gelu,
-                device,
+                at,
             )?,
-            fc_norm: video::layer_norm(w, "fc_norm", self.fc_norm_eps, device)?,
+            fc_norm: video::layer_norm(w, "fc_norm", self.fc_norm_eps, at)?,
         })
     }
 }
@@ -118,15 +119,15 @@ impl Family for VideoMaeConfig {
         id: &str,
         tensors: &BTreeMap<String, Tensor>,
         preprocess: Option<&Preprocess>,
-        device: &Device,
+        at: &Placement,
     ) -> crate::Result<Box<dyn Encoder>> {
         video::encoder(
             id,
             self,
-            self.build(tensors, device),
+            self.build(tensors, at),
             VideoMae::forward,
             preprocess,
-            device,
+            at,
         )
     }
 }

@@ -6,6 +6,7 @@
 
 use std::collections::BTreeMap;
 
+use super::placement::{Place, Placement};
 use candle_core::{Device, IndexOp, Tensor};
 use serde::Serialize;
 
@@ -76,7 +77,7 @@ impl VitConfig {
     pub fn build(
         &self,
         w: &BTreeMap<String, Tensor>,
-        device: &Device,
+        at: &Placement,
     ) -> candle_core::Result<VisionTransformer> {
         let get = |n: &str| get(w, n);
         let grid = self.grid();
@@ -98,19 +99,19 @@ impl VitConfig {
         for i in 0..self.depth {
             let b = |n: &str| get(&format!("blocks.{i}.{n}"));
             blocks.push(Block {
-                norm1: LayerNorm::new(b("norm1.weight")?, b("norm1.bias")?, self.eps, device)?,
-                qkv: Linear::new(b("attn.qkv.weight")?, Some(b("attn.qkv.bias")?), device)?,
-                proj: Linear::new(b("attn.proj.weight")?, Some(b("attn.proj.bias")?), device)?,
+                norm1: LayerNorm::new(b("norm1.weight")?, b("norm1.bias")?, self.eps, at)?,
+                qkv: Linear::new(b("attn.qkv.weight")?, Some(b("attn.qkv.bias")?), at)?,
+                proj: Linear::new(b("attn.proj.weight")?, Some(b("attn.proj.bias")?), at)?,
                 ls1: if self.layer_scale {
-                    Some(b("ls1.gamma")?.to_device(device)?)
+                    Some(b("ls1.gamma")?.place(at)?)
                 } else {
                     None
                 },
-                norm2: LayerNorm::new(b("norm2.weight")?, b("norm2.bias")?, self.eps, device)?,
-                fc1: Linear::new(b("mlp.fc1.weight")?, Some(b("mlp.fc1.bias")?), device)?,
-                fc2: Linear::new(b("mlp.fc2.weight")?, Some(b("mlp.fc2.bias")?), device)?,
+                norm2: LayerNorm::new(b("norm2.weight")?, b("norm2.bias")?, self.eps, at)?,
+                fc1: Linear::new(b("mlp.fc1.weight")?, Some(b("mlp.fc1.bias")?), at)?,
+                fc2: Linear::new(b("mlp.fc2.weight")?, Some(b("mlp.fc2.bias")?), at)?,
                 ls2: if self.layer_scale {
-                    Some(b("ls2.gamma")?.to_device(device)?)
+                    Some(b("ls2.gamma")?.place(at)?)
                 } else {
                     None
                 },
@@ -127,11 +128,11 @@ impl VitConfig {
                 pos: pos.reshape((grid * grid + 1, self.dim))?,
                 pre_norm: None,
                 blocks,
-                norm: LayerNorm::new(get("norm.weight")?, get("norm.bias")?, self.eps, device)?,
+                norm: LayerNorm::new(get("norm.weight")?, get("norm.bias")?, self.eps, at)?,
                 proj: None,
                 act: Activation::Gelu,
             },
-            device,
+            at,
         )
     }
 }
@@ -191,12 +192,12 @@ impl Family for VitConfig {
         id: &str,
         tensors: &BTreeMap<String, Tensor>,
         preprocess: Option<&Preprocess>,
-        device: &Device,
+        at: &Placement,
     ) -> crate::Result<Box<dyn Encoder>> {
         let model = self
-            .build(tensors, device)
+            .build(tensors, at)
             .map_err(|e| model_error(id, "building ViT", e))?;
-        network(id, preprocess, self.dim, device, move |x| model.forward(x))
+        network(id, preprocess, self.dim, at, move |x| model.forward(x))
     }
 }
 
@@ -302,10 +303,10 @@ pub(crate) struct Linear {
 }
 
 impl Linear {
-    pub fn new(weight: Tensor, bias: Option<Tensor>, device: &Device) -> candle_core::Result<Self> {
+    pub fn new(weight: Tensor, bias: Option<Tensor>, at: &Placement) -> candle_core::Result<Self> {
         Ok(Linear {
-            weight_t: weight.t()?.contiguous()?.to_device(device)?,
-            bias: bias.map(|b| b.to_device(device)).transpose()?,
+            weight_t: weight.t()?.contiguous()?.place(at)?,
+            bias: bias.map(|b| b.place(at)).transpose()?,
         })
     }
 
@@ -338,11 +339,11 @@ impl LayerNorm {
         weight: Tensor,
         bias: Tensor,
         eps: f64,
-        device: &Device,
+        at: &Placement,
     ) -> candle_core::Result<Self> {
         Ok(LayerNorm {
-            weight: weight.to_device(device)?,
-            bias: bias.to_device(device)?,
+            weight: weight.place(at)?,
+            bias: bias.place(at)?,
             eps: eps as f32,
         })
     }
@@ -464,17 +465,17 @@ impl VisionTransformer {
         })
     }
 
-    pub(crate) fn new(p: Parts, device: &Device) -> candle_core::Result<Self> {
+    pub(crate) fn new(p: Parts, at: &Placement) -> candle_core::Result<Self> {
         let dim = p.patch_weight.dim(0)?;
         // The patch convolution is a matmul over flattened (c, y, x) patches.
         let patch_embed = Linear::new(
             p.patch_weight.reshape((dim, 3 * p.patch * p.patch))?,
             p.patch_bias,
-            device,
+            at,
         )?;
-        let pos = p.pos.to_device(device)?;
+        let pos = p.pos.place(at)?;
         // The class token's position embedding is a constant: add it once.
-        let cls_pos = (p.cls.to_device(device)? + pos.i(0)?)?.reshape((1, 1, dim))?;
+        let cls_pos = (p.cls.place(at)? + pos.i(0)?)?.reshape((1, 1, dim))?;
         let patch_pos = pos
             .narrow(0, 1, pos.dim(0)? - 1)?
             .unsqueeze(0)?
@@ -490,11 +491,11 @@ impl VisionTransformer {
             pre_norm: p.pre_norm,
             blocks: p.blocks,
             norm: p.norm,
-            proj: p.proj.map(|t| t.to_device(device)).transpose()?,
+            proj: p.proj.map(|t| t.place(at)).transpose()?,
             act: p.act,
             fast: None,
         };
-        if device.is_cpu() {
+        if at.fast_cpu() {
             vit.fast = Some(vit.fast_copy()?);
         }
         Ok(vit)

@@ -7,7 +7,8 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{Device, IndexOp, Tensor};
+use super::placement::{Place, Placement};
+use candle_core::{IndexOp, Tensor};
 use serde::Serialize;
 
 use super::preprocess::Preprocess;
@@ -53,13 +54,11 @@ impl VivitConfig {
     pub fn build(
         &self,
         w: &BTreeMap<String, Tensor>,
-        device: &Device,
+        at: &Placement,
     ) -> candle_core::Result<Vivit> {
         let e = |n: &str| get(w, &format!("embeddings.{n}"));
         let (d, l) = (self.dim, self.tokens());
-        let pos = e("position_embeddings")?
-            .reshape((l + 1, d))?
-            .to_device(device)?;
+        let pos = e("position_embeddings")?.reshape((l + 1, d))?.place(at)?;
         Ok(Vivit {
             config: self.clone(),
             embed: Tubelets::new(
@@ -67,17 +66,17 @@ impl VivitConfig {
                 e("patch_embeddings.projection.bias")?,
                 self.tubelet,
                 self.patch,
-                device,
+                at,
             )?,
-            cls_pos: (e("cls_token")?.reshape(d)?.to_device(device)? + pos.i(0)?)?,
+            cls_pos: (e("cls_token")?.reshape(d)?.place(at)? + pos.i(0)?)?,
             pos: pos.narrow(0, 1, l)?.contiguous()?,
             layers: video::Layers::new(
-                video::encoder_blocks(w, self.depth, QkvNames::Separate, self.eps, device)?,
+                video::encoder_blocks(w, self.depth, QkvNames::Separate, self.eps, at)?,
                 self.heads,
                 Activation::GeluTanh,
-                device,
+                at,
             )?,
-            norm: video::layer_norm(w, "layernorm", self.eps, device)?,
+            norm: video::layer_norm(w, "layernorm", self.eps, at)?,
         })
     }
 }
@@ -127,15 +126,15 @@ impl Family for VivitConfig {
         id: &str,
         tensors: &BTreeMap<String, Tensor>,
         preprocess: Option<&Preprocess>,
-        device: &Device,
+        at: &Placement,
     ) -> crate::Result<Box<dyn Encoder>> {
         video::encoder(
             id,
             self,
-            self.build(tensors, device),
+            self.build(tensors, at),
             Vivit::forward,
             preprocess,
-            device,
+            at,
         )
     }
 }

@@ -16,6 +16,7 @@ use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use crate::cache::WriterLock;
+use crate::device::DeviceRequest;
 pub mod episodes;
 
 use self::episodes::{EpisodeRow, RunSpec, Summary};
@@ -43,6 +44,8 @@ pub struct EvaluateRequest {
     pub tables: bool,
     /// How transformer policies execute their action chunks (the MLP has none).
     pub chunk_execution: ChunkExecution,
+    /// Where the rollout workers run the PVR encoders (the policies act on the CPU).
+    pub device: DeviceRequest,
     /// `Some(runs root)`: each run's rows go to its own log
     /// (`episodes::run_log`), as a study's evaluations do; `None`: all to
     /// `episodes.jsonl`. The tables read both.
@@ -62,6 +65,7 @@ impl EvaluateRequest {
             out,
             tables: true,
             chunk_execution: ChunkExecution::default(),
+            device: DeviceRequest::Cpu,
             per_run_logs: None,
         }
     }
@@ -72,6 +76,8 @@ pub struct Plan {
     pub request: EvaluateRequest,
     pub specs: Vec<RunSpec>,
     pub seeds: Vec<u64>,
+    /// The device the request resolved to here (`cpu` or `cuda`), which the workers use.
+    pub device: DeviceRequest,
     _lock: WriterLock,
 }
 
@@ -93,12 +99,19 @@ pub fn plan(request: EvaluateRequest) -> Result<Plan> {
         ));
     }
     let seeds = seeds(&request)?;
+    // Before any rollout: a GPU asked for and missing is said once, here.
+    let device = if request.device.is_gpu()? {
+        DeviceRequest::Cuda
+    } else {
+        DeviceRequest::Cpu
+    };
     let specs = prepare(&request, true)?;
     let lock = lock_logs(&request.out, &specs)?;
     Ok(Plan {
         request,
         specs,
         seeds,
+        device,
         _lock: lock,
     })
 }
@@ -128,7 +141,7 @@ fn seeds(request: &EvaluateRequest) -> Result<Vec<u64>> {
 }
 
 /// Every run of the request, ready to roll out; with `check_encoders`, each
-/// PVR's encoder (once per cache key) is loaded and checked against the key.
+/// PVR's weights (once per cache key) are found, hashed and checked against the key.
 fn prepare(request: &EvaluateRequest, check_encoders: bool) -> Result<Vec<RunSpec>> {
     let mut specs = Vec::new();
     let mut checked_encoders = HashSet::new();
@@ -146,8 +159,11 @@ fn prepare(request: &EvaluateRequest, check_encoders: bool) -> Result<Vec<RunSpe
             && checked_encoders.insert((info.pvr.clone(), info.cache.key_hash.clone()))
         {
             let file = request.weights.get(&info.pvr).map(PathBuf::as_path);
-            let encoder = crate::encoders::load(&info.pvr, file, &candle_core::Device::Cpu)?;
-            crate::policy::act::check_encoder(dir, &info.cache.key, &encoder)?;
+            // The weights' hash and the key, at the cache's precision: what the
+            // workers' encoders will be (built there, on their device).
+            let precision = crate::encoders::Precision::of_key(&info.cache.key.preprocessing);
+            let identity = crate::encoders::identify(&info.pvr, file, precision)?;
+            crate::policy::act::check_encoder(dir, &info.cache.key, &info.pvr, &identity)?;
         }
         specs.extend(run_specs);
     }
@@ -163,7 +179,11 @@ pub fn execute(plan: &Plan) -> Result<Outcome> {
     crate::atomic::create_dir_all(out)?;
     let spec_file =
         tempfile::NamedTempFile::new().map_err(|e| Error::io(std::env::temp_dir(), e))?;
-    let spec = serde_json::json!({ "runs": plan.specs, "episode_seeds": plan.seeds });
+    let spec = serde_json::json!({
+        "runs": plan.specs,
+        "episode_seeds": plan.seeds,
+        "device": plan.device,
+    });
     crate::atomic::write_json(spec_file.path(), &spec)?;
     let mut collect_args = vec![
         "evaluate".to_string(),

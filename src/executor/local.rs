@@ -91,6 +91,7 @@ mod tests {
 
     fn metrics_item(id: &str, cache: &Path, out: PathBuf) -> WorkItem {
         WorkItem {
+            gpus: 0.0,
             id: id.into(),
             stage: crate::study::Stage::Metrics,
             group: id.into(),

@@ -161,7 +161,8 @@ struct PlannedItem<'a> {
     /// The items left that it needs (those done already are not waited for).
     needs: Vec<&'a str>,
     num_cpus: u32,
-    num_gpus: u32,
+    /// The share of a GPU (`[device]`): Ray runs the task only on a node with that much free.
+    num_gpus: f64,
     argv: Vec<String>,
     cwd: String,
     /// Extra environment of the subprocess: its thread pools sized to its CPUs.
@@ -298,8 +299,11 @@ impl Ray {
                     stage,
                     needs,
                     num_cpus: cpus,
-                    // Studies run their PVRs on the CPU.
-                    num_gpus: 0,
+                    num_gpus: task
+                        .members
+                        .iter()
+                        .map(|item| item.gpus)
+                        .fold(0.0, f64::max),
                     argv,
                     cwd: self.cwd.display().to_string(),
                     env: [("RAYON_NUM_THREADS", threads.as_str())]
@@ -447,6 +451,7 @@ mod tests {
 
     fn item(id: &str, stage: Stage, needs: &[&str], work: Work) -> WorkItem {
         WorkItem {
+            gpus: 0.0,
             id: id.into(),
             stage,
             group: "g".into(),
@@ -522,5 +527,14 @@ mod tests {
             (0..10).map(|i| format!("e{i:02}")).collect::<Vec<_>>()
         );
         assert!(Path::new(argv[0]).is_absolute());
+        assert_eq!(task["num_gpus"], 0.0, "CPU items ask for no GPU");
+
+        // A GPU item asks Ray for its share of a GPU, folded or not.
+        let mut on_gpu = evaluate("g0", 50, &[]);
+        on_gpu.gpus = 0.25;
+        let left = vec![&on_gpu];
+        let gpu_tasks = super::tasks(&left);
+        let plan = serde_json::to_value(ray.plan(&gpu_tasks).unwrap()).unwrap();
+        assert_eq!(plan["items"][0]["num_gpus"], 0.25);
     }
 }

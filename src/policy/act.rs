@@ -5,28 +5,34 @@
 
 use std::path::Path;
 
-use candle_core::Device;
-
 use super::train::{FeaturePolicy, Run};
 use crate::cache::{CacheKey, ACTION_DIM, PROPRIO_DIM};
-use crate::encoders::{self, LoadedPvr};
+use crate::device::DeviceRequest;
+use crate::encoders::{self, LoadedPvr, Placement, Precision, PvrIdentity};
 use crate::image::RgbImage;
 use crate::{Error, Result};
 
 /// Refuses an encoder other than the one whose features the run in
-/// `run_dir` was trained on (same weights hash and preprocessing).
-pub fn check_encoder(run_dir: &Path, key: &CacheKey, pvr: &LoadedPvr) -> Result<()> {
-    if pvr.weights_sha256 != key.weights_sha256 || pvr.preprocessing != key.preprocessing {
+/// `run_dir` was trained on (same weights hash and preprocessing): PVR `id`
+/// as `identity` says.
+pub fn check_encoder(
+    run_dir: &Path,
+    key: &CacheKey,
+    id: &str,
+    identity: &PvrIdentity,
+) -> Result<()> {
+    if identity.weights_sha256 != key.weights_sha256 || identity.preprocessing != key.preprocessing
+    {
         return Err(Error::RunCacheMismatch {
             run: run_dir.to_path_buf(),
-            cache: pvr
+            cache: identity
                 .weights_path
                 .clone()
-                .unwrap_or_else(|| std::path::PathBuf::from(&pvr.id)),
+                .unwrap_or_else(|| std::path::PathBuf::from(id)),
             run_key: format!("{} weights {:?}", key.pvr, key.weights_sha256),
             cache_key: format!(
-                "{} weights {:?} (the encoder loaded now)",
-                pvr.id, pvr.weights_sha256
+                "{id} weights {:?} (the encoder loaded now)",
+                identity.weights_sha256
             ),
         });
     }
@@ -41,14 +47,17 @@ pub struct ImagePolicy {
 }
 
 impl ImagePolicy {
-    /// Loads the run in `run_dir` and its PVR. `weights`: the PVR's weights
-    /// file for PVRs that have one [default: as `pvrkit encode` finds it].
-    /// The encoder must be the one whose features the run was trained on
-    /// (same weights hash and preprocessing), or it is refused.
-    pub fn load(run_dir: &Path, weights: Option<&Path>) -> Result<Self> {
+    /// Loads the run in `run_dir` and its PVR, the encoder on `device` at the
+    /// precision of the run's cache. `weights`: the PVR's weights file for
+    /// PVRs that have one [default: as `pvrkit encode` finds it]. The encoder
+    /// must be the one whose features the run was trained on (same weights
+    /// hash and preprocessing), or it is refused.
+    pub fn load(run_dir: &Path, weights: Option<&Path>, device: DeviceRequest) -> Result<Self> {
         let run = Run::load(run_dir)?;
-        let pvr = encoders::load(&run.info.pvr, weights, &Device::Cpu)?;
-        check_encoder(run_dir, &run.info.cache.key, &pvr)?;
+        let key = &run.info.cache.key;
+        let placement = Placement::new(device.candle()?, Precision::of_key(&key.preprocessing))?;
+        let pvr = encoders::load(&run.info.pvr, weights, &placement)?;
+        check_encoder(run_dir, &run.info.cache.key, &pvr.id, &pvr.identity())?;
         Ok(ImagePolicy {
             pvr,
             policy: FeaturePolicy::new(run),

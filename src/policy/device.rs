@@ -1,6 +1,7 @@
 //! What trains a policy: the fused CPU path or candle on a device.
 
-use crate::{Error, Result};
+pub use crate::device::DeviceRequest;
+use crate::Result;
 
 /// Which implementation trains a policy. Recorded in `run.json` when it is not
 /// the fused CPU path (older files, and every CPU run, have no such field).
@@ -17,23 +18,12 @@ pub enum Engine {
     CandleCuda,
 }
 
-/// What `pvrkit train --device` asks for.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum DeviceRequest {
-    /// A CUDA GPU when pvrkit is built with `--features cuda` and one answers, else the CPU.
-    Auto,
-    /// The CPU, with the fused fast path.
-    Cpu,
-    /// CUDA GPU 0, with candle (needs a build with `--features cuda`).
-    Cuda,
-}
-
-impl std::fmt::Display for DeviceRequest {
+impl std::fmt::Display for Engine {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
-            DeviceRequest::Auto => "auto",
-            DeviceRequest::Cpu => "cpu",
-            DeviceRequest::Cuda => "cuda",
+            Engine::FusedCpu => "the fused CPU path",
+            Engine::CandleCpu => "candle on the CPU",
+            Engine::CandleCuda => "candle on CUDA",
         })
     }
 }
@@ -45,15 +35,12 @@ impl Engine {
 
     /// The engine for a device request: the fused path on the CPU, candle on a GPU.
     pub fn for_device(request: DeviceRequest) -> Result<Engine> {
-        match request {
-            DeviceRequest::Cpu => Ok(Engine::FusedCpu),
-            DeviceRequest::Auto if cuda_answers() => Ok(Engine::CandleCuda),
-            DeviceRequest::Auto => Ok(Engine::FusedCpu),
-            DeviceRequest::Cuda => {
-                Engine::CandleCuda.candle_device()?;
-                Ok(Engine::CandleCuda)
-            }
-        }
+        // `cuda` without a GPU is an error (from `is_gpu`), `auto` falls back to the CPU.
+        Ok(if request.is_gpu()? {
+            Engine::CandleCuda
+        } else {
+            Engine::FusedCpu
+        })
     }
 
     /// The candle device of a candle engine (`None` for the fused path).
@@ -61,31 +48,9 @@ impl Engine {
         match self {
             Engine::FusedCpu => Ok(None),
             Engine::CandleCpu => Ok(Some(candle_core::Device::Cpu)),
-            Engine::CandleCuda => cuda_device().map(Some),
+            Engine::CandleCuda => DeviceRequest::Cuda.candle().map(Some),
         }
     }
-}
-
-#[cfg(feature = "cuda")]
-fn cuda_device() -> Result<candle_core::Device> {
-    candle_core::Device::new_cuda(0).map_err(|source| Error::DeviceUnavailable {
-        device: "cuda".into(),
-        reason: format!("no CUDA GPU 0 to train on ({source})"),
-    })
-}
-
-#[cfg(not(feature = "cuda"))]
-fn cuda_device() -> Result<candle_core::Device> {
-    Err(Error::DeviceUnavailable {
-        device: "cuda".into(),
-        reason: "this pvrkit was built without CUDA; rebuild it with \
-                 `cargo build --release --features cuda` (needs the CUDA toolkit)"
-            .into(),
-    })
-}
-
-fn cuda_answers() -> bool {
-    cfg!(feature = "cuda") && cuda_device().is_ok()
 }
 
 #[cfg(test)]

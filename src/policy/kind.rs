@@ -77,6 +77,11 @@ pub trait PolicyType: Sync {
     fn acts_in_chunks(&self) -> bool {
         false
     }
+    /// Whether it trains on a GPU (`Engine::CandleCuda`); a study refuses
+    /// `[device] train = "cuda"` for a type that does not.
+    fn trains_on_gpu(&self) -> bool {
+        true
+    }
     /// Trains one policy per config (typically one per seed) on `engine`,
     /// handing each to `finish` (with its config's index) as soon as it is trained.
     #[allow(clippy::too_many_arguments)]

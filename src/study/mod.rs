@@ -24,6 +24,8 @@ pub use work::{folded_work, DiskState, Progress, Stage, StageStatus, Work, WorkI
 pub use self::policies::PolicyEntry;
 use crate::augment::Augmentation;
 use crate::defaults;
+use crate::device::DeviceRequest;
+use crate::encoders::Precision;
 use crate::policy::train::{task_set_name, BcRequest, TaskConditioning};
 use crate::policy::{ChunkExecution, PolicyKind};
 use crate::suite::Suite;
@@ -61,6 +63,79 @@ pub struct Study {
     pub probe: ProbeSettings,
     pub evaluate: EvaluateSettings,
     pub inspect: InspectSettings,
+    /// `[device]` (over `[study] device`): where encode, train and evaluate run.
+    pub device: DeviceSettings,
+}
+
+/// Where the stages that can use a GPU run, and the encoders' precision:
+/// `[study] device` for all of them, `[device]` per stage over it.
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DeviceSettings {
+    pub encode: DeviceRequest,
+    pub train: DeviceRequest,
+    pub evaluate: DeviceRequest,
+    /// The encoders' precision (`f32`, `bf16`, `f16`); in the cache keys.
+    #[serde(rename = "dtype")]
+    pub precision: Precision,
+    /// The share of one GPU a GPU item asks an executor for (Ray's
+    /// `num_gpus`): 0.25 lets four items share a GPU.
+    pub gpus_per_item: f64,
+}
+
+impl Default for DeviceSettings {
+    fn default() -> Self {
+        DeviceSettings {
+            encode: DeviceRequest::Cpu,
+            train: DeviceRequest::Cpu,
+            evaluate: DeviceRequest::Cpu,
+            precision: Precision::F32,
+            gpus_per_item: 1.0,
+        }
+    }
+}
+
+/// `[device]` as written: each field over `[study] device`.
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct DeviceTable {
+    encode: Option<DeviceRequest>,
+    train: Option<DeviceRequest>,
+    evaluate: Option<DeviceRequest>,
+    dtype: Option<Precision>,
+    gpus_per_item: Option<f64>,
+}
+
+impl DeviceSettings {
+    /// `[device]` over `[study] device` (`all`); a problem says which key.
+    fn of(all: Option<DeviceRequest>, table: DeviceTable) -> std::result::Result<Self, String> {
+        let all = all.unwrap_or(DeviceRequest::Cpu);
+        let settings = DeviceSettings {
+            encode: table.encode.unwrap_or(all),
+            train: table.train.unwrap_or(all),
+            evaluate: table.evaluate.unwrap_or(all),
+            precision: table.dtype.unwrap_or_default(),
+            gpus_per_item: table.gpus_per_item.unwrap_or(1.0),
+        };
+        let stages = [
+            ("encode", settings.encode),
+            ("train", settings.train),
+            ("evaluate", settings.evaluate),
+        ];
+        if let Some((stage, _)) = stages.iter().find(|(_, d)| *d == DeviceRequest::Auto) {
+            return Err(format!(
+                "[device] {stage} = \"auto\": a study places each item on a CPU or a GPU \
+                 before it runs; say \"cpu\" or \"cuda\""
+            ));
+        }
+        if !(settings.gpus_per_item > 0.0 && settings.gpus_per_item <= 1.0) {
+            return Err(format!(
+                "[device] gpus_per_item = {}: expected a share of one GPU, in (0, 1]",
+                settings.gpus_per_item
+            ));
+        }
+        Ok(settings)
+    }
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]
@@ -274,6 +349,7 @@ struct StudyFile {
     probe: Option<ProbeSettings>,
     evaluate: Option<EvaluateSettings>,
     inspect: Option<InspectSettings>,
+    device: Option<DeviceTable>,
 }
 
 #[derive(Deserialize)]
@@ -282,6 +358,8 @@ struct Header {
     name: String,
     out: Option<PathBuf>,
     workers: Option<u32>,
+    /// Where every stage that can use a GPU runs (`[device]` per stage over it).
+    device: Option<DeviceRequest>,
 }
 
 /// The most episodes of a split: train seeds count up from 0 and test seeds
@@ -439,6 +517,17 @@ impl Study {
         if let Some((what, count, most)) = counts.iter().find(|(_, count, most)| count > most) {
             return Err(bad(format!("{what} = {count}: at most {most}")));
         }
+        let device = DeviceSettings::of(parsed.study.device, parsed.device.unwrap_or_default())
+            .map_err(bad)?;
+        if device.train == DeviceRequest::Cuda {
+            if let Some(entry) = policies.iter().find(|entry| !entry.kind.trains_on_gpu()) {
+                return Err(bad(format!(
+                    "[device] train = \"cuda\": {} policies train on the CPU only; \
+                     set `train = \"cpu\"` under [device]",
+                    entry.kind.name()
+                )));
+            }
+        }
         Ok(Study {
             file: file.to_path_buf(),
             name,
@@ -455,6 +544,7 @@ impl Study {
             probe,
             evaluate,
             inspect: parsed.inspect.unwrap_or(InspectSettings { episodes: None }),
+            device,
         })
     }
 
@@ -506,7 +596,11 @@ impl Study {
         let mut caches = BTreeMap::new();
         let mut without_weights = BTreeMap::new();
         for pvr in &self.pvrs {
-            let dir = match crate::encoders::identify(&pvr.id, pvr.weights.as_deref()) {
+            let dir = match crate::encoders::identify(
+                &pvr.id,
+                pvr.weights.as_deref(),
+                self.device.precision,
+            ) {
                 Ok(identity) => crate::cache::store_dir(
                     &self.cache_root(),
                     &self.cache_key_of(pvr, identity),
@@ -541,8 +635,9 @@ impl Study {
     /// camera, size and render).
     pub fn cache_key(&self, pvr: &PvrSettings) -> Result<crate::cache::CacheKey> {
         // The weights named (or found) for the entry: an error names the study too.
-        let identity = crate::encoders::identify(&pvr.id, pvr.weights.as_deref())
-            .map_err(|error| self.pvr_error(pvr, error))?;
+        let identity =
+            crate::encoders::identify(&pvr.id, pvr.weights.as_deref(), self.device.precision)
+                .map_err(|error| self.pvr_error(pvr, error))?;
         Ok(self.cache_key_of(pvr, identity))
     }
 
@@ -659,7 +754,17 @@ impl Study {
 
     /// What `pvrkit train` is asked for to make the cell's run.
     pub fn train_request(&self, cell: &TrainCell) -> BcRequest {
-        self.policies[cell.entry].request(&cell.task, cell.augmentation, cell.seed, self.runs_dir())
+        let mut request = self.policies[cell.entry].request(
+            &cell.task,
+            cell.augmentation,
+            cell.seed,
+            self.runs_dir(),
+        );
+        if self.device.train == DeviceRequest::Cuda {
+            // Checked when the item runs, on the node it runs on.
+            request.engine = crate::policy::Engine::CandleCuda;
+        }
+        request
     }
 
     /// How the runs that act in chunks execute them when evaluated (the

@@ -15,12 +15,14 @@ use serde::Serialize;
 
 use super::{up_to_date, Located, Study};
 use crate::augment::Augmentation;
+use crate::device::DeviceRequest;
 use crate::encode::EncodeRequest;
 use crate::evaluate::episodes;
 use crate::evaluate::EvaluateRequest;
 use crate::inspect::InspectRequest;
 use crate::metrics::{Measured, MetricsRequest};
 use crate::policy::train::{read_run, BcRequest};
+use crate::policy::Engine;
 use crate::probe::ProbeRequest;
 use crate::record::RecordRequest;
 use crate::report::ReportRequest;
@@ -124,6 +126,21 @@ impl Work {
     }
 }
 
+impl Work {
+    /// Where the work runs: the GPU for the encodes, trainings and rollouts
+    /// asked to run there, else the CPU.
+    pub fn device(&self) -> DeviceRequest {
+        match self {
+            Work::Encode { request, .. } => request.device,
+            Work::Train { request, .. } if request.engine == Engine::CandleCuda => {
+                DeviceRequest::Cuda
+            }
+            Work::Evaluate(request) => request.device,
+            _ => DeviceRequest::Cpu,
+        }
+    }
+}
+
 /// The work of `items` as one call (see [`Work::absorb`]), or `None` when
 /// they cannot be done together.
 pub fn folded_work(items: &[&WorkItem]) -> Option<Work> {
@@ -149,6 +166,8 @@ pub struct WorkItem {
     pub inputs: Vec<PathBuf>,
     pub outputs: Vec<PathBuf>,
     pub work: Work,
+    /// The share of a GPU it runs on (`[device]`); 0 for CPU work.
+    pub gpus: f64,
 }
 
 /// How far an item has come, read from disk.
@@ -392,6 +411,7 @@ impl Study {
             let id = format!("record/{task}");
             recorded.push(id.clone());
             items.push(WorkItem {
+                gpus: 0.0,
                 id,
                 stage: Stage::Record,
                 group: "archive".into(),
@@ -421,6 +441,7 @@ impl Study {
 
         for pvr in &self.pvrs {
             items.push(WorkItem {
+                gpus: 0.0,
                 id: format!("encode/{}", pvr.id),
                 stage: Stage::Encode,
                 group: pvr.id.clone(),
@@ -433,6 +454,8 @@ impl Study {
                         camera: Some(settings.camera.clone()),
                         tasks: settings.tasks.clone(),
                         wait_for_lock: true,
+                        device: self.device.encode,
+                        precision: self.device.precision,
                         ..EncodeRequest::new(archive.clone(), &pvr.id, cache_dir(&pvr.id))
                     },
                     expected,
@@ -485,6 +508,7 @@ impl Study {
             request.config.steps = self.probe.steps;
             request.tasks = settings.tasks.clone();
             items.push(WorkItem {
+                gpus: 0.0,
                 id: format!("probe/{}", pvr.id),
                 stage: Stage::Probe,
                 group: pvr.id.clone(),
@@ -499,6 +523,7 @@ impl Study {
         for cell in &cells {
             let request = self.train_request(cell);
             items.push(WorkItem {
+                gpus: 0.0,
                 id: self.train_id(cell),
                 stage: Stage::Train,
                 group: cell.pvr.clone(),
@@ -524,6 +549,7 @@ impl Study {
             weights: weights.clone(),
             tables,
             chunk_execution: self.chunk_execution(),
+            device: self.device.evaluate,
             per_run_logs: Some(self.runs_dir()),
             ..EvaluateRequest::new(runs, self.eval_dir())
         };
@@ -533,6 +559,7 @@ impl Study {
             let id = format!("evaluate/{}", train_id.trim_start_matches("train/"));
             evaluated.push(id.clone());
             items.push(WorkItem {
+                gpus: 0.0,
                 id,
                 stage: Stage::Evaluate,
                 group: cell.pvr.clone(),
@@ -547,6 +574,7 @@ impl Study {
         }
         let all_runs: Vec<PathBuf> = cells.iter().map(|cell| self.run_dir(cell)).collect();
         items.push(WorkItem {
+            gpus: 0.0,
             id: "evaluate/tables".into(),
             stage: Stage::Evaluate,
             group: "tables".into(),
@@ -568,6 +596,7 @@ impl Study {
         before_report.push("evaluate/tables".into());
         let report_dir = self.report_dir();
         items.push(WorkItem {
+            gpus: 0.0,
             id: "report".into(),
             stage: Stage::Report,
             group: crate::report::MARKDOWN_FILE.into(),
@@ -596,6 +625,7 @@ impl Study {
             .collect();
         for (episode, file) in self.inspect_files() {
             items.push(WorkItem {
+                gpus: 0.0,
                 id: format!("inspect/{episode}"),
                 stage: Stage::Inspect,
                 group: "rerun".into(),
@@ -609,6 +639,11 @@ impl Study {
                     out: file,
                 }),
             });
+        }
+        for item in &mut items {
+            if item.work.device() == DeviceRequest::Cuda {
+                item.gpus = self.device.gpus_per_item;
+            }
         }
         items
     }
@@ -624,6 +659,7 @@ impl Study {
         let name = super::metrics_name(pvr, measured);
         let out = self.layout().metrics_file(&name);
         WorkItem {
+            gpus: 0.0,
             id: format!("metrics/{name}"),
             stage: Stage::Metrics,
             group: if measured.only_augmentation {
@@ -721,6 +757,71 @@ mod tests {
                 .map(|p| (p.id.clone(), study.cache_root().join(&p.id)))
                 .collect(),
             ..Located::default()
+        }
+    }
+
+    #[test]
+    fn device_settings_reach_the_requests_and_gpu_items_ask_for_their_share() {
+        let text = super::super::tests::SMALL.replace(
+            "name = \"small\"",
+            "name = \"small\"\ndevice = \"cuda\"\n[device]\nevaluate = \"cpu\"\n\
+             dtype = \"bf16\"\ngpus_per_item = 0.5",
+        );
+        let study = Study::parse(&text, Path::new("studies/small.toml")).unwrap();
+        let items = study.work_items(&located(&study), None);
+        let gpus = |stage: Stage| -> Vec<f64> {
+            let mut shares: Vec<f64> = items
+                .iter()
+                .filter(|i| i.stage == stage)
+                .map(|i| i.gpus)
+                .collect();
+            shares.dedup();
+            shares
+        };
+        assert_eq!(gpus(Stage::Encode), [0.5]);
+        assert_eq!(gpus(Stage::Train), [0.5]);
+        assert_eq!(
+            gpus(Stage::Evaluate),
+            [0.0],
+            "evaluate = \"cpu\" over the study's cuda"
+        );
+        assert_eq!(gpus(Stage::Metrics), [0.0]);
+        for item in &items {
+            match &item.work {
+                Work::Encode { request, .. } => {
+                    assert_eq!(request.device, DeviceRequest::Cuda);
+                    assert_eq!(request.precision, crate::encoders::Precision::Bf16);
+                }
+                Work::Train { request, .. } => assert_eq!(request.engine, Engine::CandleCuda),
+                Work::Evaluate(request) => assert_eq!(request.device, DeviceRequest::Cpu),
+                _ => {}
+            }
+        }
+        // The precision is in the caches' keys; f32 keys stay as they were.
+        let key = study.cache_key(&study.pvrs[0]).unwrap();
+        assert_eq!(key.preprocessing["precision"], "bf16");
+        assert!(small()
+            .cache_key(&small().pvrs[0])
+            .unwrap()
+            .preprocessing
+            .get("precision")
+            .is_none());
+
+        // A study plans placements: `auto` and shares outside (0, 1] are refused.
+        for (table, said) in [
+            ("[device]\ntrain = \"auto\"", "[device] train = \"auto\""),
+            ("[device]\ngpus_per_item = 0.0", "gpus_per_item = 0"),
+            ("[device]\ngpu = \"cuda\"", "unknown field `gpu`"),
+            (
+                "[device]\ntrain = \"cuda\"\n[[policy]]\nkind = \"mlp-chunk\"",
+                "mlp-chunk policies train on the CPU only",
+            ),
+        ] {
+            let text = format!("{}\n{table}\n", super::super::tests::SMALL);
+            let error = Study::parse(&text, Path::new("s.toml"))
+                .unwrap_err()
+                .to_string();
+            assert!(error.contains(said), "{error}");
         }
     }
 

@@ -53,11 +53,14 @@ def spec_file(tmp_path, **run):
     return path
 
 
-def test_a_spec_without_a_suite_is_metaworlds(tmp_path):
-    (run,), seeds = load_spec(spec_file(tmp_path))
-    assert run.suite == "metaworld" and seeds == [1000000]
-    (run,), _ = load_spec(spec_file(tmp_path, suite="fetch", task="push", camera="overview"))
+def test_a_spec_without_a_suite_is_metaworlds_and_one_without_a_device_runs_on_the_cpu(tmp_path):
+    (run,), seeds, device = load_spec(spec_file(tmp_path))
+    assert run.suite == "metaworld" and seeds == [1000000] and device == "cpu"
+    (run,), _, _ = load_spec(spec_file(tmp_path, suite="fetch", task="push", camera="overview"))
     assert run.suite == "fetch"
+    path = spec_file(tmp_path)
+    path.write_text(json.dumps({**json.loads(path.read_text()), "device": "cuda"}))
+    assert load_spec(path)[2] == "cuda"
 
 
 def test_a_spec_whose_task_is_not_its_suites_is_refused(tmp_path):

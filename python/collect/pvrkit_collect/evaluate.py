@@ -125,16 +125,19 @@ def read_log(path: Path) -> set[tuple]:
     return done
 
 
-def load_spec(path: Path) -> tuple[list[RunSpec], list[int]]:
+def load_spec(path: Path) -> tuple[list[RunSpec], list[int], str]:
+    """The runs, the episode seeds and the device the PVR encoders run on
+    (`cpu` in specs written before devices)."""
     spec = read_spec(path, "evaluation")
     try:
         runs = [RunSpec(**run) for run in spec["runs"]]
         seeds = [int(seed) for seed in spec["episode_seeds"]]
+        device = str(spec.get("device", "cpu"))
     except (ValueError, KeyError, TypeError) as error:
         raise UsageError(f"{path}: not an evaluation spec ({error})") from None
     for run_spec in runs:  # before any worker starts: a bad suite or task is a usage error
         get_suite(run_spec.suite).validate_tasks([run_spec.task])
-    return runs, seeds
+    return runs, seeds, device
 
 
 def run(args) -> int:
@@ -145,7 +148,7 @@ def run(args) -> int:
             "the pvrkit Python module is not built in this environment; run scripts/setup.sh "
             "(it builds it with maturin)"
         ) from None
-    runs, seeds = load_spec(args.spec)
+    runs, seeds, device = load_spec(args.spec)
     if args.record is not None and args.descriptor_set is None:
         raise UsageError("--record needs --descriptor-set")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -174,7 +177,7 @@ def run(args) -> int:
         with contextlib.ExitStack() as open_logs, WorkerPool(
             processes,
             setup=worker_setup,
-            setup_args=(str(args.descriptor_set) if args.descriptor_set else None,),
+            setup_args=(str(args.descriptor_set) if args.descriptor_set else None, device),
             handler=worker_evaluate,
             teardown=worker_teardown,
             environment=evaluation_environment(processes),
@@ -236,12 +239,14 @@ class WorkerState:
     policies: dict
     viewers: ViewerCache
     schemas: Schemas | None
+    #: Where the policies' PVR encoders run (`cpu` or `cuda`).
+    device: str = "cpu"
 
 
-def worker_setup(descriptor_set: str | None) -> WorkerState:
+def worker_setup(descriptor_set: str | None, device: str = "cpu") -> WorkerState:
     use_headless_gl()
     quiet_library_warnings()
-    return WorkerState({}, ViewerCache(), Schemas.load(descriptor_set) if descriptor_set else None)
+    return WorkerState({}, ViewerCache(), Schemas.load(descriptor_set) if descriptor_set else None, device)
 
 
 def worker_teardown(state: WorkerState) -> None:
@@ -256,7 +261,7 @@ def policy_for(state: WorkerState, spec: RunSpec):
     if policy is None:
         if len(state.policies) >= POLICIES_KEPT:
             state.policies.pop(next(iter(state.policies)))
-        policy = pvrkit.Policy.load(spec.run, spec.weights, spec.chunk_execution)
+        policy = pvrkit.Policy.load(spec.run, spec.weights, spec.chunk_execution, state.device)
         state.policies[key] = policy
     return policy
 

@@ -65,10 +65,14 @@ def item_log(logs: str, item_id: str) -> Path:
 
 def _run_item(argv: list[str], cwd: str, env: dict[str, str], log_path: str) -> dict:
     """The body of every item's Ray task (runs on a worker, on any node)."""
+    import ray
+
     node = socket.gethostname()
     path = Path(log_path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    environment = {**os.environ, **env, "PVRKIT_DIE_WITH_PARENT": str(os.getpid())}
+    # The Ray node it runs on: hostnames repeat where one machine runs several nodes.
+    node_id = ray.get_runtime_context().get_node_id()
+    environment = {**os.environ, **env, "PVRKIT_DIE_WITH_PARENT": str(os.getpid()), "PVRKIT_RAY_NODE_ID": node_id}
     with path.open("ab") as log:
         stamp = datetime.datetime.now().isoformat(timespec="seconds")
         log.write(f"{TASK_HEADER}{stamp} on {node} (worker pid {os.getpid()}): {' '.join(argv)}\n".encode())

@@ -241,6 +241,10 @@ impl PolicyType for MlpChunkType {
         true
     }
 
+    fn trains_on_gpu(&self) -> bool {
+        false
+    }
+
     fn train_each(
         &self,
         data: &Dataset,
@@ -253,7 +257,7 @@ impl PolicyType for MlpChunkType {
     ) -> Result<()> {
         if engine != Engine::FusedCpu {
             return Err(Error::InvalidArgument(format!(
-                "the chunked MLP trains on the fused CPU path only (--device cpu), not {engine:?}"
+                "the chunked MLP trains on the fused CPU path only (--device cpu), not {engine}"
             )));
         }
         let own: Settings = settings.read(NAME)?;
