@@ -21,11 +21,18 @@ import time
 from pathlib import Path
 
 #: Largest relative error (max |a - b| over the reference's largest |value|) a precision may show.
-BOUNDS = {"f32": 5e-3, "bf16": 6e-2}
+BOUNDS = {"f32": 5e-3, "bf16": 6e-2, "f16": 2e-2}
+
+
+def precisions(device: str) -> list[str]:
+    """f32 and the GPU's bf16; on the CPU (a dry run) f16, since bf16 is refused there."""
+    return ["f32", "bf16"] if device == "cuda" else ["f32", "f16"]
 #: The PVRs timed against PyTorch, and the features per pass.
 TIMED = {"vc1-vitb16": 64, "mocov2-resnet50": 64, "timesformer-k400": 8}
 #: The two lengths of training whose difference gives steps/s without start-up time.
 SHORT, LONG = 200, 1200
+#: What `--quick` (a dry run of the script on a CPU) times instead: small batches, short runs.
+QUICK_TIMED, QUICK_SHORT, QUICK_LONG = {"random-resnet18": 2}, 20, 60
 
 
 def sh(*argv, check=True) -> subprocess.CompletedProcess:
@@ -59,7 +66,7 @@ class Check:
         started = time.perf_counter()
         encoded = sh(
             self.pvrkit, "encode", "--archive", self.pack / "archive", "--pvr", pvr, *self.weights_of(pvr),
-            "--device", self.args.device, "--dtype", dtype, "--cache", cache, check=False,
+            "--splits", "test", "--device", self.args.device, "--dtype", dtype, "--cache", cache, check=False,
         )  # fmt: skip
         row = {"check": "parity", "what": pvr, "dtype": dtype, "seconds": time.perf_counter() - started}
         if encoded.returncode != 0:
@@ -76,16 +83,21 @@ class Check:
             *extra, "--seeds", "0", "--steps", steps, "--log-every", "50", "--device", self.args.device,
             "--overwrite", "--out", out,
         )  # fmt: skip
-        return json.loads(next(out.rglob("run.json")).read_text())
+        run_json = next(out.rglob("run.json"))
+        run = json.loads(run_json.read_text())
+        # The wall time is beside run.json (which the same inputs make byte for byte).
+        run["wall_seconds"] = json.loads((run_json.parent / "timing.json").read_text())["wall_seconds"]
+        return run
 
     def training(self, policy: str) -> None:
         reference = json.loads(next((self.pack / "runs" / policy).rglob("run.json")).read_text())
         ours = self.train(policy, 300, self.work / "runs" / policy / "300")
         cpu = {p["step"]: p["loss"] for p in reference["loss_curve"]}
         gaps = [abs(p["loss"] - cpu[p["step"]]) / max(abs(cpu[p["step"]]), 1e-12) for p in ours["loss_curve"] if p["step"] in cpu]
-        short = self.train(policy, SHORT, self.work / "runs" / policy / "short")
-        long = self.train(policy, LONG, self.work / "runs" / policy / "long")
-        steps_per_s = (LONG - SHORT) / max(long["wall_seconds"] - short["wall_seconds"], 1e-9)
+        short_steps, long_steps = self.lengths()
+        short = self.train(policy, short_steps, self.work / "runs" / policy / "short")
+        long = self.train(policy, long_steps, self.work / "runs" / policy / "long")
+        steps_per_s = (long_steps - short_steps) / max(long["wall_seconds"] - short["wall_seconds"], 1e-9)
         self.rows.append({
             "check": "training", "what": policy, "dtype": "f32", "engine": ours.get("engine", "fused-cpu"),
             "loss_points": len(gaps), "max_relative_loss_gap": max(gaps, default=math.nan),
@@ -94,10 +106,13 @@ class Check:
             "torch_steps_per_s": self.torch_training(policy, long),
         })  # fmt: skip
 
+    def lengths(self) -> tuple[int, int]:
+        return (QUICK_SHORT, QUICK_LONG) if self.args.quick else (SHORT, LONG)
+
     def speed(self, pvr: str, batch: int, dtype: str) -> None:
         bench = sh(
             self.pvrkit, "pvr", "bench", "--pvr", pvr, *self.weights_of(pvr), "--device", self.args.device,
-            "--dtype", dtype, "--batch", batch, "--iterations", 10, "--json",
+            "--dtype", dtype, "--batch", batch, "--iterations", 2 if self.args.quick else 10, "--json",
         )  # fmt: skip
         ours = json.loads(bench.stdout)
         theirs = self.torch_encode(pvr, batch, dtype, ours["window"])
@@ -139,7 +154,7 @@ class Check:
         except ImportError as missing:
             print(f"PyTorch side of {pvr} skipped: {missing}", file=sys.stderr)
             return None
-        precision = {"f32": torch.float32, "bf16": torch.bfloat16}[dtype]
+        precision = {"f32": torch.float32, "bf16": torch.bfloat16, "f16": torch.float16}[dtype]
         model = model.eval().to(device=device, dtype=precision)
         frames = torch.randint(0, 255, (batch * window, 224, 224, 3), dtype=torch.uint8)
         mean = torch.tensor([0.485, 0.456, 0.406], device=device).view(1, 3, 1, 1)
@@ -219,12 +234,13 @@ class Check:
             step()
         if device.type == "cuda":
             torch.cuda.synchronize()
+        short_steps, long_steps = self.lengths()
         started = time.perf_counter()
-        for _ in range(LONG - SHORT):
+        for _ in range(long_steps - short_steps):
             step()
         if device.type == "cuda":
             torch.cuda.synchronize()
-        return (LONG - SHORT) / (time.perf_counter() - started)
+        return (long_steps - short_steps) / (time.perf_counter() - started)
 
 
 def table(rows: list[dict]) -> str:
@@ -254,18 +270,19 @@ def main() -> int:
     parser.add_argument("--work", required=True)
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--out", required=True)
+    parser.add_argument("--quick", action="store_true", help="small batches and short runs: a dry run on a CPU")
     parser.add_argument("pvrs", nargs="+")
     args = parser.parse_args()
     check = Check(args)
     started = time.perf_counter()
     for pvr in args.pvrs:
-        for dtype in BOUNDS:
+        for dtype in precisions(args.device):
             check.parity(pvr, dtype)
             print(table(check.rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
     for policy in ("mlp", "ct"):
         check.training(policy)
-    for pvr, batch in TIMED.items():
-        for dtype in BOUNDS:
+    for pvr, batch in (QUICK_TIMED if args.quick else TIMED).items():
+        for dtype in precisions(args.device):
             check.speed(pvr, batch, dtype)
     torch, _ = check.torch_device()
     environment = {

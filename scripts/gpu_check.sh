@@ -19,12 +19,13 @@
 # (or gpu-check/out/gpu_check.json without $OUT).
 #
 # GPU_CHECK_DEVICE=cpu runs `run` on the CPU (a dry run of the script on a
-# machine without a GPU, with the CPU binary).
+# machine without a GPU, with the CPU binary); GPU_CHECK_PVRS="pixels random-resnet18"
+# limits either half to those PVRs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 pack_dir=gpu-check
 # One PVR per encoder family; those with weights get closed-form ones.
-pvrs=(pixels random-resnet18 mocov2-resnet50 vc1-vitb16 clip-vitb16 timesformer-k400 videomae-k400 vivit-k400)
+read -r -a pvrs <<< "${GPU_CHECK_PVRS:-pixels random-resnet18 mocov2-resnet50 vc1-vitb16 clip-vitb16 timesformer-k400 videomae-k400 vivit-k400}"
 log() { printf '\033[1m[gpu-check]\033[0m %s\n' "$*" >&2; }
 
 needs_weights() { [ "$1" != pixels ] && [ "$1" != random-resnet18 ]; }
@@ -36,26 +37,34 @@ pack() {
   [ -x "$cuda_bin" ] || { echo "error: no CUDA build at $cuda_bin (README, \"On a GPU\")" >&2; exit 1; }
   export MUJOCO_GL=${MUJOCO_GL:-egl}
   rm -rf "$pack_dir" && mkdir -p "$pack_dir/cpu" "$pack_dir/runs"
-  local scratch
-  scratch=$(mktemp -d) && trap 'rm -rf "$scratch"' EXIT
+  scratch=$(mktemp -d)
+  trap 'rm -rf "$scratch"' EXIT
 
   log "the CUDA binary, stripped and compressed"
   strip -o "$scratch/pvrkit" "$cuda_bin"
   xz -T0 -9 -c "$scratch/pvrkit" > "$pack_dir/pvrkit.xz"
 
-  log "a tiny archive (drawer-open, 224 px, 2 train + 1 test episodes of at most 16 steps)"
+  # 16 steps are too few for the expert to succeed: the recorder keeps the failed seeds it
+  # tried (18 train episodes) and one test episode, 304 frames in all.
+  log "a tiny archive (drawer-open, 224 px, episodes of 16 steps)"
   "$cpu_bin" record --tasks drawer-open --train-episodes 2 --test-episodes 1 --image-size 224 \
     --max-steps 16 --keep-failed --render fast --workers 2 --out "$pack_dir/archive"
 
-  for pvr in "${pvrs[@]}"; do
+  # The training checks learn from mocov2-resnet50's 2048-d features (the paper's size).
+  local encoded=("${pvrs[@]}")
+  case " ${pvrs[*]} " in *" mocov2-resnet50 "*) ;; *) encoded+=(mocov2-resnet50) ;; esac
+  for pvr in "${encoded[@]}"; do
     log "CPU features of $pvr (f32)"
     local weights=()
     if needs_weights "$pvr"; then
       "$cpu_bin" pvr synth-weights --pvr "$pvr" --out "$scratch/$pvr.safetensors" >/dev/null
       weights=(--weights "$scratch/$pvr.safetensors")
     fi
-    "$cpu_bin" encode --archive "$pack_dir/archive" --pvr "$pvr" "${weights[@]}" --device cpu \
-      --cache "$pack_dir/cpu/$pvr" >/dev/null
+    # The video PVRs (slow on a CPU) on the test episode only, which is what `run` compares.
+    local splits=()
+    case "$pvr" in *-k400) splits=(--splits test) ;; esac
+    "$cpu_bin" encode --archive "$pack_dir/archive" --pvr "$pvr" "${weights[@]}" "${splits[@]}" \
+      --device cpu --cache "$pack_dir/cpu/$pvr" >/dev/null
   done
 
   log "CPU training runs to compare loss curves with: the MLP and the CT, 300 steps"
@@ -63,7 +72,6 @@ pack() {
     --steps 300 --log-every 50 --device cpu --out "$pack_dir/runs/mlp" >/dev/null
   "$cpu_bin" train --cache "$pack_dir/cpu/mocov2-resnet50" --policy ct --task drawer-open --augment none \
     --seeds 0 --steps 300 --log-every 50 --device cpu --out "$pack_dir/runs/ct" >/dev/null
-  cp scripts/gpu_check.py "$pack_dir/"
   log "packed: $(du -sh "$pack_dir" | cut -f1) in $pack_dir/ (the device takes 64 MiB with the working tree)"
 }
 
@@ -85,8 +93,10 @@ run() {
     cp "${PVRKIT_BIN:-target/release/pvrkit}" "$work/pvrkit"
   fi
   log "binary: $("$work/pvrkit" --version) on $(uname -srm), glibc $(ldd --version | head -1 | awk '{print $NF}')"
+  local quick=()
+  [ "$device" = cuda ] || quick=(--quick)
   python3 scripts/gpu_check.py --pvrkit "$work/pvrkit" --pack "$pack_dir" --work "$work" --device "$device" \
-    --out "$out/gpu_check.json" "${pvrs[@]}"
+    "${quick[@]}" --out "$out/gpu_check.json" "${pvrs[@]}"
 }
 
 case "${1:-}" in

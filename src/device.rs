@@ -81,17 +81,21 @@ fn cuda_device() -> Result<candle_core::Device> {
 }
 
 /// Why `--device cuda` fails in a build without the feature.
-pub const NOT_BUILT: &str = "this pvrkit was built without CUDA; rebuild it with \
-     `bash scripts/setup-cuda.sh && . .cuda/env.sh && cargo build --release --features cuda` \
-     (README, \"On a GPU\")";
+pub const NOT_BUILT: &str = "this pvrkit was built without CUDA; build the one with CUDA \
+     (`--features cuda`) by `bash scripts/build-cuda.sh` (README, \"On a GPU\")";
 
-/// The driver's error in words a user can act on (the driver's own text follows).
+/// The driver's error in words a user can act on (the driver's own text
+/// follows: its first line, without the backtrace candle appends under
+/// RUST_BACKTRACE).
 #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
 fn explain_cuda_error(driver: &str) -> String {
+    let driver = driver.lines().next().unwrap_or_default().trim_end();
     let what = if driver.contains("NO_DEVICE") {
         "the CUDA driver answers but sees no GPU (check CUDA_VISIBLE_DEVICES and nvidia-smi)"
     } else if driver.contains("INSUFFICIENT_DRIVER") || driver.contains("UNSUPPORTED_PTX") {
         "the NVIDIA driver is older than the CUDA 13.0 this pvrkit was built for"
+    } else if driver.contains("STUB_LIBRARY") {
+        "the libcuda.so.1 loaded is a link stub, not the NVIDIA driver's (check LD_LIBRARY_PATH)"
     } else if driver.contains("libcuda") || driver.contains("NOT_INITIALIZED") {
         "no NVIDIA driver (libcuda.so.1) could be loaded"
     } else {
@@ -126,6 +130,9 @@ mod tests {
         assert!(no_gpu.contains("CUDA_ERROR_NO_DEVICE"), "{no_gpu}");
         let old = explain_cuda_error("CUDA_ERROR_UNSUPPORTED_PTX_VERSION");
         assert!(old.contains("older than the CUDA 13.0"), "{old}");
+        let stub = explain_cuda_error("DriverError(CUDA_ERROR_STUB_LIBRARY, \"\")\n   0: bt\n");
+        assert!(stub.contains("link stub"), "{stub}");
+        assert!(!stub.contains("bt"), "no backtrace: {stub}");
     }
 
     #[test]

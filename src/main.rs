@@ -64,6 +64,7 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     pvrkit::parent::follow();
+    quiet_on_closed_pipes();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Record(args) => commands::record::run(args),
@@ -87,6 +88,19 @@ fn main() -> std::process::ExitCode {
             eprintln!("error: {}", message(&error));
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// A closed stdout or stderr (`pvrkit … | head`) ends the process quietly, as
+/// it ends `cat` or `grep` (killed by SIGPIPE: exit status 141 in a shell),
+/// instead of the panic of Rust's `println!` on EPIPE. Rust ignores SIGPIPE
+/// before `main`; this restores the default. Children are unaffected: Rust
+/// resets it for the processes it spawns, and Python ignores it itself.
+fn quiet_on_closed_pipes() {
+    #[cfg(unix)]
+    // SAFETY: setting a signal's disposition to its default touches no memory.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }
 

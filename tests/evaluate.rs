@@ -157,27 +157,27 @@ fn runs_whose_cache_changed_or_that_do_not_exist_or_a_missing_gpu_are_refused() 
     let dir = scratch("evaluate-refused");
     let run = trained_run(&dir.join("runs"));
 
-    // A GPU asked for in a build without CUDA: said before any rollout.
-    if !cfg!(feature = "cuda") {
+    // `pvrkit evaluate --runs RUNS ARGS --out DIR/eval`, refused before any rollout: its stderr.
+    let refused = |runs: &Path, args: &[&str]| -> String {
         let output = pvrkit()
-            .args([
-                "evaluate",
-                "--runs",
-                &run.display().to_string(),
-                "--device",
-                "cuda",
-            ])
+            .args(["evaluate", "--runs", &runs.display().to_string()])
+            .args(args)
             .arg("--out")
             .arg(dir.join("eval"))
             .output()
             .unwrap();
-        assert!(!output.status.success());
-        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{args:?} was not refused");
+        assert!(!dir.join("eval").join("episodes.jsonl").exists());
+        String::from_utf8_lossy(&output.stderr).into_owned()
+    };
+
+    // A GPU asked for in a build without CUDA.
+    if !cfg!(feature = "cuda") {
+        let stderr = refused(&run, &["--device", "cuda"]);
         assert!(
             stderr.contains("--device cuda: this pvrkit was built without CUDA"),
             "{stderr}"
         );
-        assert!(!dir.join("eval").join("episodes.jsonl").exists());
     }
 
     // run.json names a cache key the cache no longer holds.
@@ -186,29 +186,11 @@ fn runs_whose_cache_changed_or_that_do_not_exist_or_a_missing_gpu_are_refused() 
         serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     info["cache"]["key_hash"] = "0000000000000000".into();
     std::fs::write(&path, info.to_string()).unwrap();
-    let output = pvrkit()
-        .args(["evaluate", "--runs", &run.display().to_string(), "--out"])
-        .arg(dir.join("eval"))
-        .output()
-        .unwrap();
-    assert!(!output.status.success());
-    let stderr = String::from_utf8_lossy(&output.stderr);
+    let stderr = refused(&run, &[]);
     assert!(
         stderr.contains(&run.display().to_string()) && stderr.contains("0000000000000000"),
         "{stderr}"
     );
-    assert!(
-        !dir.join("eval").join("episodes.jsonl").exists(),
-        "refused before any rollout"
-    );
 
-    let output = pvrkit()
-        .args(["evaluate", "--runs"])
-        .arg(dir.join("nowhere"))
-        .arg("--out")
-        .arg(dir.join("eval"))
-        .output()
-        .unwrap();
-    assert!(!output.status.success());
-    assert!(String::from_utf8_lossy(&output.stderr).contains("nowhere"));
+    assert!(refused(&dir.join("nowhere"), &[]).contains("nowhere"));
 }

@@ -340,3 +340,37 @@ fn help_documents_both_layouts() {
         ))
         .stdout(predicate::str::contains("wide  one row per pair"));
 }
+
+/// Output into a reader that stops reading (`pvrkit … | head -1`): the process
+/// ends quietly (SIGPIPE, 141 in a shell), never with a panic on EPIPE.
+#[test]
+fn output_into_a_closed_pipe_ends_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    let bin = assert_cmd::cargo::cargo_bin("pvrkit");
+    let csv = fixture("results_long.csv").display().to_string();
+    let mut stats_args = vec!["stats", "--input", csv.as_str()];
+    stats_args.extend(LONG);
+    for args in [
+        vec!["pvr", "list"],
+        vec!["--help"],
+        vec!["train", "--help"],
+        stats_args,
+    ] {
+        let mut child = std::process::Command::new(&bin)
+            .args(&args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Closed before the first byte is read: the first write hits EPIPE.
+        drop(child.stdout.take());
+        let output = child.wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!stderr.contains("panicked"), "pvrkit {args:?}: {stderr}");
+        assert!(
+            output.status.success() || output.status.signal() == Some(libc::SIGPIPE),
+            "pvrkit {args:?}: {:?}, {stderr}",
+            output.status
+        );
+    }
+}

@@ -81,7 +81,8 @@ impl ExecutorKind {
 pub struct ExecutorOptions {
     /// What runs the study's work items: `local`, one after the other in
     /// this process; `ray`, each item a Ray task (items whose inputs are
-    /// ready run at once, as many as the cluster's CPUs allow; a failed item
+    /// ready run at once, as many as the cluster's CPUs allow, and GPU items
+    /// — a study's `[device]` — only where a GPU share is free; a failed item
     /// is reported and the others go on). With `ray`, `--workers` is per
     /// record or evaluate item [default 1].
     #[arg(long, value_enum, default_value_t)]

@@ -75,3 +75,13 @@ def test_acting_from_frames_matches_the_cache(trained, small_archive):
         policy.act(np.zeros((32, 32, 3), dtype=np.uint8), [0.0] * 4, 0)
     with pytest.raises(ValueError):
         policy.act(np.zeros((64, 64, 4), dtype=np.uint8), [0.0] * 4, 0)
+
+
+def test_a_policy_loads_its_encoder_on_the_device_asked_for_or_says_why_not(trained):
+    _, run_dir = trained
+    assert pvrkit.Policy.load(str(run_dir), device="cpu").chunk_execution() is None
+    with pytest.raises(ValueError, match='device "gpu": expected cpu, cuda or auto'):
+        pvrkit.Policy.load(str(run_dir), device="gpu")
+    # scripts/setup.sh builds the module without CUDA.
+    with pytest.raises(ValueError, match="--device cuda: this pvrkit was built without CUDA"):
+        pvrkit.Policy.load(str(run_dir), device="cuda")
