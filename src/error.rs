@@ -145,7 +145,7 @@ pub enum Error {
     #[error("unknown PVR id {id:?}; valid ids: {valid}")]
     UnknownPvr { id: String, valid: String },
 
-    #[error("no weights for PVR {id}: looked in {looked}; {hint}")]
+    #[error("no weights for PVR {id}: {looked}; {hint}")]
     WeightsNotFound {
         id: String,
         looked: String,

@@ -11,7 +11,8 @@ fn metrics(extra: &[&str]) -> (String, serde_json::Value) {
         .name()
         .unwrap_or("metrics")
         .replace("::", "-");
-    let json = scratch(&format!("metrics-{test}-{}", extra.join("-"))).join("m.json");
+    // In directories that do not exist yet: `--json` makes them, as every output does.
+    let json = scratch(&format!("metrics-{test}-{}", extra.join("-"))).join("new/dir/m.json");
     let cache = pixels_cache().display().to_string();
     let json_arg = json.display().to_string();
     let mut args = vec!["metrics", "--cache", &cache, "--json", &json_arg];

@@ -21,6 +21,10 @@ pub mod train;
 
 /// Writes `value` as pretty JSON to `path` (atomically).
 pub fn write_json(path: &std::path::Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
+    // Into directories made if missing, as every other output (`--out`) is.
+    if let Some(dir) = path.parent().filter(|dir| !dir.as_os_str().is_empty()) {
+        pvrkit::atomic::create_dir_all(dir)?;
+    }
     Ok(pvrkit::atomic::write_json(path, value)?)
 }
 

@@ -123,7 +123,8 @@ impl Runner for InProcess {
         };
         match result {
             Ok(code) if code == ExitCode::SUCCESS => Ok(()),
-            Ok(code) => Err(failed(format!("did not finish ({code:?})"))),
+            // Its own messages (above) say why; an ExitCode shows no number.
+            Ok(_) => Err(failed("failed; its messages are above".into())),
             Err(error) => Err(failed(format!("{error:#}"))),
         }
     }

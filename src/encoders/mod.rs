@@ -239,19 +239,28 @@ fn weights_file(entry: &Entry, weights: Option<&Path>) -> Result<Option<PathBuf>
         },
         Weights::File { published } => match weights {
             Some(p) => Ok(Some(p.to_path_buf())),
-            None => find_weights(id, None).map(Some).ok_or_else(|| {
-                let looked = weight_candidates(id, None);
-                Error::WeightsNotFound {
-                    id: id.to_string(),
-                    looked: if looked.is_empty() {
-                        format!("no --weights FILE given and ${WEIGHTS_ENV} is not set")
-                    } else {
-                        looked.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
-                    },
-                    hint: format!("the authors publish the weights at {published}; pass --weights FILE or put the file at ${WEIGHTS_ENV}/{id}.pth"),
-                }
-            }),
+            None => find_weights(id, None)
+                .map(Some)
+                .ok_or_else(|| weights_not_found(id, &weight_candidates(id, None), published)),
         },
+    }
+}
+
+/// That no weights file for `id` was found among `looked` (empty: no
+/// directory to look in), and where `published` has them.
+fn weights_not_found(id: &str, looked: &[PathBuf], published: &str) -> Error {
+    let names: Vec<String> = looked.iter().map(|p| p.display().to_string()).collect();
+    Error::WeightsNotFound {
+        id: id.to_string(),
+        looked: if names.is_empty() {
+            format!("no --weights FILE was given and ${WEIGHTS_ENV} is not set")
+        } else {
+            format!("none of {} exists", names.join(", "))
+        },
+        hint: format!(
+            "the authors publish the weights at {published}; pass --weights FILE or put \
+             the file at ${WEIGHTS_ENV}/{id}.pth"
+        ),
     }
 }
 
@@ -499,6 +508,27 @@ mod tests {
             .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
         assert!(error > 0.0, "the same features: f16 did not run");
         assert!(error < 1e-2 * scale, "f16 error {error} of scale {scale}");
+    }
+
+    #[test]
+    fn missing_weights_read_as_a_sentence_either_way() {
+        let nowhere = weights_not_found("r3m-resnet50", &[], "https://example.org").to_string();
+        assert!(
+            nowhere.starts_with(
+                "no weights for PVR r3m-resnet50: no --weights FILE was given and \
+                 $PVRKIT_WEIGHTS is not set; the authors publish"
+            ),
+            "{nowhere}"
+        );
+        let looked = [
+            PathBuf::from("w/r3m-resnet50.pth"),
+            PathBuf::from("w/r3m-resnet50.pt"),
+        ];
+        let absent = weights_not_found("r3m-resnet50", &looked, "x").to_string();
+        assert!(
+            absent.contains(": none of w/r3m-resnet50.pth, w/r3m-resnet50.pt exists; "),
+            "{absent}"
+        );
     }
 
     /// An encoder of 2-frame windows that returns one value too few.
