@@ -197,6 +197,23 @@ pub fn coverage(request: &EncodeRequest) -> (usize, usize) {
     (selected, covered)
 }
 
+/// A cached episode found to hold its source's features, but older than the
+/// source file (a copy that did not keep modification times, a touched
+/// archive): dated now, so that [`coverage`] — the done-check, which compares
+/// times rather than hashing every episode — counts it again. Best effort: a
+/// read-only cache stays as it is, and is only re-checked next time.
+fn mark_checked(cached: &std::path::Path, source: &std::path::Path) {
+    let modified = |path: &std::path::Path| std::fs::metadata(path).and_then(|m| m.modified()).ok();
+    if let (Some(cached_at), Some(source_at)) = (modified(cached), modified(source)) {
+        if cached_at < source_at {
+            let _ = std::fs::File::options()
+                .write(true)
+                .open(cached)
+                .and_then(|file| file.set_modified(std::time::SystemTime::now()));
+        }
+    }
+}
+
 /// The shard (1-based) an episode belongs to among `shards`.
 pub fn shard_of(episode_id: &str, shards: u64) -> u64 {
     let digest = Sha256::digest(episode_id.as_bytes());
@@ -350,10 +367,11 @@ pub fn execute(plan: Plan, observer: &mut dyn Observer) -> Result<Outcome> {
         let path = &episode.file.path;
         // Planned from the archive's listing: a file gone since is named as such.
         let sha256 = cache::file_sha256(path).map_err(|e| e.vanished(path, "encode"))?;
-        if stored
+        if let Some(cached) = stored
             .get(&id)
-            .is_some_and(|s| s.source_sha256.as_deref() == Some(sha256.as_str()))
+            .filter(|s| s.source_sha256.as_deref() == Some(sha256.as_str()))
         {
+            mark_checked(&cached.path, path);
             outcome.unchanged += 1;
             observer.steps_done(episode.steps());
             continue;

@@ -162,7 +162,7 @@ pub enum Error {
         report: String,
     },
 
-    #[error("encoder {id}: {context}: {source}")]
+    #[error("encoder {id}: {context}: {}", candle_message(source))]
     Model {
         id: String,
         context: String,
@@ -170,7 +170,7 @@ pub enum Error {
         source: candle_core::Error,
     },
 
-    #[error("policy {policy}: {context}: {source}")]
+    #[error("policy {policy}: {context}: {}", candle_message(source))]
     PolicyModel {
         policy: String,
         context: String,
@@ -220,6 +220,20 @@ pub enum Error {
     InputVanished { path: PathBuf, stage: &'static str },
 }
 
+/// A candle error as one line for a person: without the backtrace candle
+/// attaches when `RUST_BACKTRACE` is set, its contexts joined.
+pub fn candle_message(error: &candle_core::Error) -> String {
+    use candle_core::Error as Candle;
+    match error {
+        Candle::WithBacktrace { inner, .. } => candle_message(inner),
+        Candle::Context { inner, context } => format!("{context}: {}", candle_message(inner)),
+        Candle::WithPath { inner, path } => {
+            format!("{}: {}", path.display(), candle_message(inner))
+        }
+        other => other.to_string().lines().collect::<Vec<_>>().join("; "),
+    }
+}
+
 impl Error {
     /// Wraps an I/O error with the path it concerns.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
@@ -243,5 +257,27 @@ impl Error {
             }
             _ => self,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_model_error_reads_as_one_line_without_candles_backtrace() {
+        let candle = candle_core::Error::WithBacktrace {
+            inner: Box::new(candle_core::Error::Msg("shape mismatch".into())),
+            backtrace: Box::new(std::backtrace::Backtrace::force_capture()),
+        };
+        let error = Error::Model {
+            id: "vc1-vitb16".into(),
+            context: "forward".into(),
+            source: candle,
+        };
+        assert_eq!(
+            error.to_string(),
+            "encoder vc1-vitb16: forward: shape mismatch"
+        );
     }
 }

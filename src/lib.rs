@@ -34,6 +34,7 @@ pub mod python;
 pub mod record;
 pub mod report;
 pub mod stats;
+pub mod stored_path;
 pub mod study;
 pub mod suite;
 

@@ -45,7 +45,7 @@ enum Command {
     /// success per episode as Parquet, IQM over seeds per condition.
     Evaluate(commands::evaluate::EvaluateArgs),
     /// Run a whole study from a TOML file (record, encode, metrics, probe,
-    /// train, evaluate), resuming where it stopped; or show its status.
+    /// train, evaluate), resuming where it stopped; show its status, or check it before it runs.
     #[command(subcommand)]
     Study(commands::study::StudyCommand),
     /// The paper's tables and figures from a study's results, as Markdown and
@@ -111,7 +111,10 @@ fn message(error: &anyhow::Error) -> String {
     let mut text = String::new();
     for cause in error.chain() {
         let cause = cause.to_string();
-        if !text.contains(&cause) {
+        // A cause the message already says (by its first line: a library
+        // error's source may add a backtrace under it) is not said again.
+        let said = cause.lines().next().unwrap_or_default();
+        if !text.contains(said) {
             if !text.is_empty() {
                 text.push_str(": ");
             }

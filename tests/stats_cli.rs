@@ -1,6 +1,8 @@
 //! `pvrkit stats` end to end: the real binary on the results fixtures of
 //! `scripts/fixtures/make_stats_fixtures.py`, its numbers against SciPy's.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -341,36 +343,87 @@ fn help_documents_both_layouts() {
         .stdout(predicate::str::contains("wide  one row per pair"));
 }
 
-/// Output into a reader that stops reading (`pvrkit … | head -1`): the process
-/// ends quietly (SIGPIPE, 141 in a shell), never with a panic on EPIPE.
+/// The subcommand paths of `pvrkit` (`archive info`, …), read from its help.
+fn subcommands(bin: &Path, parent: &[String]) -> Vec<Vec<String>> {
+    let help = std::process::Command::new(bin)
+        .args(parent)
+        .arg("--help")
+        .output()
+        .unwrap();
+    let help = String::from_utf8_lossy(&help.stdout).into_owned();
+    let Some(listed) = help.split("Commands:\n").nth(1) else {
+        return Vec::new();
+    };
+    let mut found = Vec::new();
+    for line in listed.lines().take_while(|line| !line.is_empty()) {
+        // "  name   what it does"; continuation lines are indented further.
+        let Some(name) = line.strip_prefix("  ").filter(|l| !l.starts_with(' ')) else {
+            continue;
+        };
+        let name = name
+            .split_whitespace()
+            .next()
+            .unwrap_or_default()
+            .to_string();
+        if name == "help" {
+            continue;
+        }
+        let path: Vec<String> = parent.iter().cloned().chain([name]).collect();
+        found.extend(subcommands(bin, &path));
+        found.push(path);
+    }
+    found
+}
+
+/// Output into a reader that stops reading (`pvrkit … | head -1`): every
+/// subcommand's help and the commands that print tables end quietly (SIGPIPE,
+/// 141 in a shell, or success), never with a panic on EPIPE — with stdout
+/// closed, and with stderr closed too.
 #[test]
-fn output_into_a_closed_pipe_ends_quietly() {
+fn every_subcommand_into_a_closed_pipe_ends_quietly() {
     use std::os::unix::process::ExitStatusExt;
     let bin = assert_cmd::cargo::cargo_bin("pvrkit");
+    let commands = subcommands(&bin, &[]);
+    assert!(commands.len() >= 25, "{commands:?}");
+    let mut runs: Vec<Vec<String>> = commands
+        .iter()
+        .map(|path| path.iter().cloned().chain(["--help".to_string()]).collect())
+        .collect();
+    let owned = |args: &[&str]| args.iter().map(|a| a.to_string()).collect::<Vec<_>>();
     let csv = fixture("results_long.csv").display().to_string();
-    let mut stats_args = vec!["stats", "--input", csv.as_str()];
-    stats_args.extend(LONG);
-    for args in [
-        vec!["pvr", "list"],
-        vec!["--help"],
-        vec!["train", "--help"],
-        stats_args,
-    ] {
-        let mut child = std::process::Command::new(&bin)
-            .args(&args)
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
-        // Closed before the first byte is read: the first write hits EPIPE.
-        drop(child.stdout.take());
-        let output = child.wait_with_output().unwrap();
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(!stderr.contains("panicked"), "pvrkit {args:?}: {stderr}");
-        assert!(
-            output.status.success() || output.status.signal() == Some(libc::SIGPIPE),
-            "pvrkit {args:?}: {:?}, {stderr}",
-            output.status
-        );
+    let mut stats = owned(&["stats", "--input", &csv]);
+    stats.extend(owned(&LONG));
+    let archive = common::tiny_archive().display().to_string();
+    let cache = common::pixels_cache().display().to_string();
+    runs.extend([
+        owned(&["--help"]),
+        owned(&["pvr", "list"]),
+        owned(&["archive", "info", &archive]),
+        owned(&["archive", "validate", &archive]),
+        owned(&["cache", "info", &cache]),
+        stats,
+    ]);
+    for args in &runs {
+        for close_stderr in [false, true] {
+            let mut child = std::process::Command::new(&bin)
+                .args(args)
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap();
+            // Closed before the first byte is read: the first write hits EPIPE.
+            drop(child.stdout.take());
+            if close_stderr {
+                drop(child.stderr.take());
+            }
+            let output = child.wait_with_output().unwrap();
+            let stderr = String::from_utf8_lossy(&output.stderr);
+            assert!(!stderr.contains("panicked"), "pvrkit {args:?}: {stderr}");
+            assert!(
+                output.status.success() || output.status.signal() == Some(libc::SIGPIPE),
+                "pvrkit {args:?}: {:?}, {stderr}",
+                output.status
+            );
+        }
     }
 }

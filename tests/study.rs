@@ -19,8 +19,12 @@ fn smallest_demo(out: &Path) -> PathBuf {
             .expect("studies/demo.toml");
     for (from, to) in [
         (
+            // Beside the file, by a relative path: the directory moves as one.
             "out = \"../out/demo\"",
-            format!("out = {:?}", out.display().to_string()),
+            format!(
+                "out = {:?}",
+                out.file_name().unwrap().to_string_lossy().into_owned()
+            ),
         ),
         ("train_episodes = 3", "train_episodes = 2".into()),
         ("test_episodes = 2", "test_episodes = 1".into()),
@@ -239,6 +243,176 @@ fn an_interrupted_study_resumes_and_finishes_without_redoing_finished_cells() {
         "{report}"
     );
     assert_eq!(finished_runs(&out.join("runs")), after);
+
+    relocated_study_works_at_its_new_path(&dir, &study);
+}
+
+/// `cp -a` (or `rsync -a`): the files and their modification times, which the
+/// done-checks compare.
+fn copy_keeping_times(from: &Path, to: &Path) {
+    common::copy_dir(from, to);
+    for file in common::files(from) {
+        let modified = std::fs::metadata(from.join(&file))
+            .unwrap()
+            .modified()
+            .unwrap();
+        std::fs::File::options()
+            .write(true)
+            .open(to.join(&file))
+            .unwrap()
+            .set_modified(modified)
+            .unwrap();
+    }
+}
+
+/// The finished study's directory (file, archive, caches, runs, evaluations)
+/// copied to another path, the original gone: status, a run with nothing to
+/// do, one more evaluation and the report work there; then its caches are
+/// mounted at another root through `[cache] root`, and an evaluation log lost
+/// is made again from there.
+fn relocated_study_works_at_its_new_path(dir: &Path, study: &Path) {
+    let text =
+        std::fs::read_to_string(dir.join("demo/runs/pixels/drawer-open/none/seed0/run.json"))
+            .unwrap();
+    assert!(
+        text.contains("\"dir\": \"../../../../../cache/pixels-"),
+        "run.json names its cache relative to itself:\n{text}"
+    );
+    let moved = scratch("study-demo-smallest-moved").join("elsewhere");
+    copy_keeping_times(dir, &moved);
+    std::fs::remove_dir_all(dir).unwrap();
+    let study = moved.join(study.file_name().unwrap());
+    let out = moved.join("demo");
+
+    assert!(status(&study).trim_end().ends_with("finished"));
+    let output = run_ok(pvrkit().args(["study", "run"]).arg(&study));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("0 item(s) ran"), "nothing to do:\n{stderr}");
+    let run = out.join("runs/pixels/drawer-open/none/seed0");
+    let more = out.join("eval-more");
+    run_ok(
+        pvrkit()
+            .args(["evaluate", "--episodes", "2", "--workers", "1", "--runs"])
+            .arg(&run)
+            .arg("--out")
+            .arg(&more),
+    );
+    let rows = pvrkit::evaluate::episodes::read_logs(&more).unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[0].run, "../runs/pixels/drawer-open/none/seed0");
+    run_ok(
+        pvrkit()
+            .arg("report")
+            .arg(&out)
+            .arg("--out")
+            .arg(out.join("report-moved")),
+    );
+    let report = std::fs::read_to_string(out.join("report-moved/report.md")).unwrap();
+    assert!(report.contains("| PVR+FLARE | pixels"), "{report}");
+
+    // The caches mounted elsewhere: run.json's relative path and its hint
+    // both miss them; the study's [cache] root finds them.
+    let store = moved.join("store");
+    std::fs::rename(out.join("cache"), &store).unwrap();
+    let text = std::fs::read_to_string(&study).unwrap().replacen(
+        "[[pvr]]",
+        "[cache]\nroot = \"store\"\n\n[[pvr]]",
+        1,
+    );
+    std::fs::write(&study, text).unwrap();
+    let log = out.join("eval/logs/pixels/drawer-open/none/seed0.jsonl");
+    std::fs::remove_file(&log).unwrap();
+    let output = run_ok(
+        pvrkit()
+            .args(["study", "run", "--until", "evaluate"])
+            .arg(&study),
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("encode pixels: up to date, skipped")
+            && stderr.contains("train pixels: 12 items up to date, skipped"),
+        "the caches found at their new root:\n{stderr}"
+    );
+    let rows = pvrkit::evaluate::episodes::read_log(&log).unwrap();
+    assert_eq!(
+        rows.len(),
+        1,
+        "the lost log made again from the mounted cache"
+    );
+}
+
+#[test]
+fn a_study_with_five_mistakes_lists_all_five_and_records_nothing() {
+    let dir = scratch("study-five-mistakes");
+    std::fs::write(dir.join("a-file"), "").unwrap();
+    let file = dir.join("five.toml");
+    std::fs::write(
+        &file,
+        r#"
+[study]
+name = "five"
+out = "a-file/out"
+[archive]
+tasks = ["drawer-open", "drawer-opn"]
+[[pvr]]
+id = "pixels"
+[[pvr]]
+id = "r3m-resnet5"
+[[pvr]]
+id = "r3m-resnet50"
+weights = "weights/missing.pth"
+[train]
+augmentations = ["none"]
+[evaluate]
+episodes = 2000000
+"#,
+    )
+    .unwrap();
+    let mistakes = [
+        "[archive] tasks: unknown task drawer-opn in suite metaworld; valid tasks: assembly,",
+        "[[pvr]] r3m-resnet5: unknown PVR id \"r3m-resnet5\"",
+        "[[pvr]] r3m-resnet50: ",
+        "[evaluate] episodes = 2000000: at most 1000000",
+        "[study] out ",
+    ];
+    let check = pvrkit()
+        .args(["study", "check"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&check.stdout);
+    assert_eq!(check.status.code(), Some(3), "{stdout}");
+    assert!(stdout.contains("5 problem(s)"), "{stdout}");
+    for mistake in mistakes {
+        assert!(
+            stdout
+                .lines()
+                .any(|line| line.starts_with(&format!("  - {mistake}"))),
+            "{mistake:?} missing from\n{stdout}"
+        );
+    }
+    assert!(stdout.contains("weights/missing.pth"), "{stdout}");
+    assert!(stdout.contains("a-file is not a directory"), "{stdout}");
+
+    let run = pvrkit().args(["study", "run"]).arg(&file).output().unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("five.toml: 5 problems:") && stderr.contains("nothing was run"),
+        "{stderr}"
+    );
+    for mistake in mistakes {
+        assert!(
+            stderr.contains(mistake),
+            "{mistake:?} missing from\n{stderr}"
+        );
+    }
+    let mut left: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|entry| entry.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    left.sort();
+    assert_eq!(left, ["a-file", "five.toml"], "nothing recorded or made");
 }
 
 #[test]

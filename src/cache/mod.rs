@@ -82,7 +82,12 @@ pub struct Manifest {
     pub key: CacheKey,
     pub key_hash: String,
     pub feature_dim: usize,
+    /// The archive: relative to the cache directory in the file
+    /// (`stored_path`), resolved when read.
     pub source_archive: PathBuf,
+    /// Where it was when the cache was made (a hint, `stored_path::resolve`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source_archive_hint: Option<PathBuf>,
     /// The source archive's identity (`archive::identity`); absent for
     /// caches of archives without one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -246,8 +251,13 @@ impl Cache {
                 Error::io(&path, source)
             }
         })?;
-        let manifest: Manifest = serde_json::from_str(&text)
+        let mut manifest: Manifest = serde_json::from_str(&text)
             .map_err(|error| bad_cache(&path, format!("does not parse: {error}")))?;
+        manifest.source_archive = crate::stored_path::resolve(
+            &manifest.source_archive,
+            dir,
+            manifest.source_archive_hint.as_deref(),
+        );
         Ok(Cache {
             dir: dir.to_path_buf(),
             manifest,
@@ -290,16 +300,22 @@ impl Cache {
             }
             return Ok(cache);
         }
+        let (stored, hint) = crate::stored_path::store(source_archive, dir);
         let manifest = Manifest {
             key: key.clone(),
             key_hash: key.hash(),
             feature_dim,
-            source_archive: source_archive.to_path_buf(),
+            source_archive: stored,
+            source_archive_hint: Some(hint),
             source_archive_id: source_archive_id.map(str::to_string),
             pvrkit_version: crate::VERSION.to_string(),
         };
         let text = serde_json::to_string_pretty(&manifest)
             .map_err(|error| bad_cache(dir, error.to_string()))?;
+        let manifest = Manifest {
+            source_archive: source_archive.to_path_buf(),
+            ..manifest
+        };
         write_atomically(&dir.join(MANIFEST_FILE), (text + "\n").as_bytes())?;
         Ok(Cache {
             dir: dir.to_path_buf(),

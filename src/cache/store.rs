@@ -20,8 +20,12 @@ pub const USES_DIR: &str = "_uses";
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Use {
     pub study: String,
-    /// The study file (absolute).
+    /// The study file: relative to the `_uses/` directory in the file
+    /// (`stored_path`), resolved when read.
     pub file: PathBuf,
+    /// Where it was when the study ran (a hint).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub file_hint: Option<PathBuf>,
     /// Seconds since the Unix epoch of the study's latest run.
     pub last_run: u64,
 }
@@ -32,9 +36,11 @@ pub fn record_use(dir: &Path, name: &str, file: &Path) -> Result<()> {
     let uses = dir.join(USES_DIR);
     crate::atomic::create_dir_all(&uses)?;
     let digest = Sha256::digest(file.display().to_string().as_bytes());
+    let (stored, hint) = crate::stored_path::store(&file, &uses);
     let record = Use {
         study: name.to_string(),
-        file,
+        file: stored,
+        file_hint: Some(hint),
         last_run: SystemTime::now()
             .duration_since(UNIX_EPOCH)
             .map_or(0, |d| d.as_secs()),
@@ -86,7 +92,12 @@ pub fn list(root: &Path) -> Result<(Vec<StoredCache>, Vec<String>)> {
         if let Ok(entries) = std::fs::read_dir(dir.join(USES_DIR)) {
             for entry in entries.flatten() {
                 let text = std::fs::read_to_string(entry.path()).unwrap_or_default();
-                if let Ok(record) = serde_json::from_str::<Use>(&text) {
+                if let Ok(mut record) = serde_json::from_str::<Use>(&text) {
+                    record.file = crate::stored_path::resolve(
+                        &record.file,
+                        &dir.join(USES_DIR),
+                        record.file_hint.as_deref(),
+                    );
                     uses.push(record);
                 }
             }

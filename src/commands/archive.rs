@@ -32,9 +32,7 @@ pub enum ArchiveCommand {
     },
 }
 
-/// `archive validate`'s exit status when it found problems in the data (1 is an
-/// error of its own, 2 a usage error).
-const PROBLEMS_FOUND: u8 = 3;
+use super::PROBLEMS_FOUND;
 
 pub fn run(command: ArchiveCommand) -> anyhow::Result<ExitCode> {
     match command {

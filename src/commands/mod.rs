@@ -15,9 +15,14 @@ pub mod report;
 pub mod schema;
 pub mod stats;
 pub mod study;
+pub mod study_check;
 pub mod study_run;
 pub mod study_status;
 pub mod train;
+
+/// The exit status of a check that found problems in the data (`archive
+/// validate`, `study check`); 1 is an error of its own, 2 a usage error.
+pub const PROBLEMS_FOUND: u8 = 3;
 
 /// Writes `value` as pretty JSON to `path` (atomically).
 pub fn write_json(path: &std::path::Path, value: &impl serde::Serialize) -> anyhow::Result<()> {

@@ -55,7 +55,13 @@ pub struct StudyRunArgs {
 }
 
 pub fn run(args: StudyRunArgs) -> anyhow::Result<ExitCode> {
-    let study = Study::load(&args.study)?;
+    // The whole study is checked before a first item runs (a Ray task's
+    // single item was, by the run that planned it).
+    let study = if args.items.is_empty() {
+        pvrkit::study::check::checked(&args.study)?
+    } else {
+        Study::load(&args.study)?
+    };
     if args.items.is_empty() {
         for note in &study.notes {
             eprintln!("note: {note}");

@@ -45,7 +45,11 @@ pub const SUMMARY_MARKDOWN_FILE: &str = "summary.md";
 /// A run ready to roll out: what the Python side needs to know about it.
 #[derive(Clone, Debug, Serialize)]
 pub struct RunSpec {
+    /// The run directory, as this process reaches it (the workers load it).
     pub run: String,
+    /// The run as the evaluation's rows name it ([`run_id`]): relative to the
+    /// evaluation directory, so logs still match their runs once moved.
+    pub run_id: String,
     /// SHA-256 of the policy weights: a retrained run is evaluated afresh.
     pub policy_sha256: String,
     /// The PVR's weights file (None: the PVR has none, or as `encode` finds it).
@@ -86,6 +90,27 @@ pub fn run_log(runs_root: &Path, run: &Path) -> Result<String> {
     Ok(log.to_string_lossy().into_owned())
 }
 
+/// How the rows of the evaluation directory `out` name the run `run`: its
+/// path relative to `out` (`stored_path`), e.g. `../runs/pixels/drawer-open/none/seed0`.
+pub fn run_id(run: &Path, out: &Path) -> String {
+    crate::stored_path::store(run, out)
+        .0
+        .to_string_lossy()
+        .into_owned()
+}
+
+/// The rows of the log `path` of the evaluation directory `out`, each naming
+/// its run by [`run_id`] (logs written before name runs by absolute paths).
+pub fn read_log_of(path: &Path, out: &Path) -> Result<Vec<EpisodeRow>> {
+    let mut rows = read_log(path)?;
+    for row in &mut rows {
+        if Path::new(&row.run).is_absolute() {
+            row.run = run_id(Path::new(&row.run), out);
+        }
+    }
+    Ok(rows)
+}
+
 /// Every log of the evaluation directory `out`: `episodes.jsonl` and the
 /// per-run logs, sorted.
 pub fn log_files(out: &Path) -> Vec<PathBuf> {
@@ -115,7 +140,7 @@ pub fn log_files(out: &Path) -> Vec<PathBuf> {
 pub fn read_logs(out: &Path) -> Result<Vec<EpisodeRow>> {
     let mut rows = Vec::new();
     for log in log_files(out) {
-        rows.extend(read_log(&log)?);
+        rows.extend(read_log_of(&log, out)?);
     }
     Ok(rows)
 }
@@ -182,25 +207,47 @@ struct Rendering {
 #[derive(Default)]
 pub struct RunPreparer {
     renderings: HashMap<(PathBuf, String), Rendering>,
+    places: KnownPlaces,
+}
+
+/// Where a study keeps its runs' caches (by PVR) and their archive: looked
+/// in before what `run.json` and the caches' manifests say, so a study whose
+/// `[cache] root` mounts its caches elsewhere evaluates from there.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct KnownPlaces {
+    pub caches: BTreeMap<String, PathBuf>,
+    pub archive: Option<PathBuf>,
 }
 
 impl RunPreparer {
+    pub fn new(places: KnownPlaces) -> Self {
+        RunPreparer {
+            renderings: HashMap::new(),
+            places,
+        }
+    }
+
     /// `weights` maps PVR ids to their weights files, for PVRs that have one;
     /// a transformer executes its chunks as `chunk_execution` says. One spec
     /// per task of the run (a multi-task policy is rolled out on each).
     pub fn prepare(
         &mut self,
         run_dir: &Path,
+        out: &Path,
         weights: &BTreeMap<String, PathBuf>,
         chunk_execution: ChunkExecution,
     ) -> Result<(RunInfo, Vec<RunSpec>)> {
-        let info = read_run(run_dir)?;
+        let mut info = read_run(run_dir)?;
+        if let Some(dir) = self.places.caches.get(&info.pvr) {
+            info.cache.dir.clone_from(dir);
+        }
         let policy_sha256 = crate::digest::file_sha256(&run_dir.join(&info.weights))?;
         let mut specs = Vec::new();
         for task in info.task_list() {
             let rendering = self.rendering(run_dir, &info, &task)?;
             specs.push(RunSpec {
                 run: run_dir.display().to_string(),
+                run_id: run_id(run_dir, out),
                 policy_sha256: policy_sha256.clone(),
                 weights: weights.get(&info.pvr).map(|w| w.display().to_string()),
                 pvr: info.pvr.clone(),
@@ -231,7 +278,7 @@ impl RunPreparer {
         let rendering = match self.renderings.get(&slot) {
             Some(rendering) => rendering.clone(),
             None => {
-                let rendering = rendering_of(run_dir, info, task)?;
+                let rendering = rendering_of(run_dir, info, task, self.places.archive.as_deref())?;
                 self.renderings.insert(slot, rendering.clone());
                 rendering
             }
@@ -256,7 +303,12 @@ impl RunPreparer {
 /// The cache key records camera, size and render quality too; any
 /// disagreement between the two is refused (the archive was re-recorded
 /// under the cache's feet).
-fn rendering_of(run_dir: &Path, info: &RunInfo, task: &str) -> Result<Rendering> {
+fn rendering_of(
+    run_dir: &Path,
+    info: &RunInfo,
+    task: &str,
+    known_archive: Option<&Path>,
+) -> Result<Rendering> {
     let bad = |reason: String| Error::BadEvaluation {
         path: run_dir.to_path_buf(),
         reason,
@@ -267,7 +319,7 @@ fn rendering_of(run_dir: &Path, info: &RunInfo, task: &str) -> Result<Rendering>
             info.cache.dir.display()
         ))
     })?;
-    let archive_dir = &cache.manifest.source_archive;
+    let archive_dir = known_archive.unwrap_or(&cache.manifest.source_archive);
     let archive = Archive::open(archive_dir).map_err(|error| {
         bad(format!(
             "the archive its cache was encoded from cannot be opened (needed for the camera, \

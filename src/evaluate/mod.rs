@@ -50,6 +50,8 @@ pub struct EvaluateRequest {
     /// (`episodes::run_log`), as a study's evaluations do; `None`: all to
     /// `episodes.jsonl`. The tables read both.
     pub per_run_logs: Option<PathBuf>,
+    /// Where a study keeps the runs' caches and archive (looked in first).
+    pub places: episodes::KnownPlaces,
 }
 
 impl EvaluateRequest {
@@ -67,6 +69,7 @@ impl EvaluateRequest {
             chunk_execution: ChunkExecution::default(),
             device: DeviceRequest::Cpu,
             per_run_logs: None,
+            places: episodes::KnownPlaces::default(),
         }
     }
 }
@@ -105,6 +108,8 @@ pub fn plan(request: EvaluateRequest) -> Result<Plan> {
     } else {
         DeviceRequest::Cpu
     };
+    // Made first: the rows name runs relative to it, through its real path.
+    crate::atomic::create_dir_all(&request.out)?;
     let specs = prepare(&request, true)?;
     let lock = lock_logs(&request.out, &specs)?;
     Ok(Plan {
@@ -145,10 +150,10 @@ fn seeds(request: &EvaluateRequest) -> Result<Vec<u64>> {
 fn prepare(request: &EvaluateRequest, check_encoders: bool) -> Result<Vec<RunSpec>> {
     let mut specs = Vec::new();
     let mut checked_encoders = HashSet::new();
-    let mut preparer = episodes::RunPreparer::default();
+    let mut preparer = episodes::RunPreparer::new(request.places.clone());
     for dir in &episodes::find_runs(&request.runs)? {
         let (info, mut run_specs) =
-            preparer.prepare(dir, &request.weights, request.chunk_execution)?;
+            preparer.prepare(dir, &request.out, &request.weights, request.chunk_execution)?;
         if let Some(root) = &request.per_run_logs {
             let log = episodes::run_log(root, dir)?;
             for spec in &mut run_specs {
@@ -246,7 +251,7 @@ pub fn rows_asked_for(out: &Path, specs: &[RunSpec], seeds: &[u64]) -> Result<Ve
         .iter()
         .map(|s| {
             (
-                s.run.as_str(),
+                s.run_id.as_str(),
                 s.policy_sha256.as_str(),
                 s.task.as_str(),
                 s.chunk_execution.as_deref(),

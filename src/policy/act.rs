@@ -29,14 +29,19 @@ pub fn check_encoder(
                 .weights_path
                 .clone()
                 .unwrap_or_else(|| std::path::PathBuf::from(id)),
-            run_key: format!("{} weights {:?}", key.pvr, key.weights_sha256),
+            run_key: format!("{} weights {}", key.pvr, sha_or_none(&key.weights_sha256)),
             cache_key: format!(
-                "{id} weights {:?} (the encoder loaded now)",
-                identity.weights_sha256
+                "{id} weights {} (the encoder loaded now)",
+                sha_or_none(&identity.weights_sha256)
             ),
         });
     }
     Ok(())
+}
+
+/// A weights hash as a person reads it: the hash, or "none" for a built-in PVR.
+fn sha_or_none(sha256: &Option<String>) -> &str {
+    sha256.as_deref().unwrap_or("none")
 }
 
 pub struct ImagePolicy {

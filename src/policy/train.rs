@@ -82,7 +82,12 @@ pub fn task_set_name(tasks: &[String]) -> String {
 /// The cache a run was trained on.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct CacheRef {
+    /// The cache directory: relative to the run directory in the file
+    /// (`stored_path`), resolved when read.
     pub dir: PathBuf,
+    /// Where it was when the run was trained (a hint, `stored_path::resolve`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dir_hint: Option<PathBuf>,
     pub key: CacheKey,
     pub key_hash: String,
     /// The identity of the archive the features come from.
@@ -352,10 +357,13 @@ pub fn check_cache(run: &RunInfo, run_dir: &Path, cache: &Cache) -> Result<()> {
 pub fn read_run(dir: &Path) -> Result<RunInfo> {
     let path = dir.join(RUN_FILE);
     let text = std::fs::read_to_string(&path).map_err(|source| Error::io(&path, source))?;
-    serde_json::from_str(&text).map_err(|error| Error::BadRun {
+    let mut info: RunInfo = serde_json::from_str(&text).map_err(|error| Error::BadRun {
         path,
         reason: format!("does not parse: {error}"),
-    })
+    })?;
+    info.cache.dir =
+        crate::stored_path::resolve(&info.cache.dir, dir, info.cache.dir_hint.as_deref());
+    Ok(info)
 }
 
 /// A finished run: its description and policy.
@@ -620,6 +628,7 @@ pub fn plan(cache: &Cache, request: &BcRequest) -> Result<Plan> {
                     .canonicalize()
                     .unwrap_or_else(|_| cache.dir.clone()),
                 key: cache.manifest.key.clone(),
+                dir_hint: None,
                 key_hash: cache.manifest.key_hash.clone(),
                 archive_id: cache.manifest.source_archive_id.clone(),
             },
@@ -767,7 +776,12 @@ fn write_run(dir: &Path, info: &RunInfo, policy: &dyn Policy) -> Result<()> {
         &dir.join(TIMING_FILE),
         &serde_json::json!({ "wall_seconds": info.wall_seconds }),
     )?;
-    let text = serde_json::to_string_pretty(info).map_err(|error| Error::BadRun {
+    // The cache as the file holds it: relative to the run directory.
+    let mut stored = info.clone();
+    let (cache_dir, hint) = crate::stored_path::store(&info.cache.dir, dir);
+    stored.cache.dir = cache_dir;
+    stored.cache.dir_hint = Some(hint);
+    let text = serde_json::to_string_pretty(&stored).map_err(|error| Error::BadRun {
         path: dir.join(RUN_FILE),
         reason: error.to_string(),
     })?;

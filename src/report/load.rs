@@ -156,10 +156,13 @@ pub fn load(dir: &Path) -> Result<Results> {
     // A study's archive may lie outside its directory (a shared one).
     let layout = Layout::new(dir);
     let inside = layout.archive_dir();
+    let absolute = |path: &Path| {
+        std::path::absolute(path)
+            .ok()
+            .map(|p| crate::stored_path::normalize(&p))
+    };
     let archive = match crate::study::StudyRecord::read(dir)? {
-        Some(record) if std::path::absolute(&inside).ok() != Some(record.archive.clone()) => {
-            record.archive
-        }
+        Some(record) if absolute(&inside) != absolute(&record.archive) => record.archive,
         _ => inside,
     };
     results.archive = Some(archive).filter(|a| a.is_dir());

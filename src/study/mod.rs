@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+pub mod check;
 pub mod layout;
 pub mod policies;
 mod run;
@@ -28,6 +29,7 @@ use crate::device::DeviceRequest;
 use crate::encoders::Precision;
 use crate::policy::train::{task_set_name, BcRequest, TaskConditioning};
 use crate::policy::{ChunkExecution, PolicyKind};
+use crate::stored_path::normalize;
 use crate::suite::Suite;
 use crate::{Error, Result};
 
@@ -374,12 +376,29 @@ impl Study {
         Study::parse(&text, file)
     }
 
-    /// Parses `text` as the study file `file` (used to resolve relative paths).
+    /// Parses `text` as the study file `file` (used to resolve relative
+    /// paths); a file with mistakes is refused with every one of them.
     pub fn parse(text: &str, file: &Path) -> Result<Study> {
+        let (study, problems) = Study::parse_listing_problems(text, file)?;
+        if problems.is_empty() {
+            Ok(study)
+        } else {
+            Err(Error::BadStudy {
+                path: file.to_path_buf(),
+                reason: check::list(&problems),
+            })
+        }
+    }
+
+    /// The study of `text` and the mistakes found in its settings (each
+    /// naming its table or entry); an error where the file cannot be read as
+    /// a study at all (TOML syntax, an unknown key, a missing table).
+    pub fn parse_listing_problems(text: &str, file: &Path) -> Result<(Study, Vec<String>)> {
         let bad = |reason: String| Error::BadStudy {
             path: file.to_path_buf(),
             reason,
         };
+        let mut problems = Vec::new();
         let mut value: toml::Table = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
         fill_suite_defaults(&mut value);
         let parsed: StudyFile = value
@@ -395,9 +414,9 @@ impl Study {
         };
         let name = parsed.study.name;
         if name.is_empty() || name.contains(['/', '\\']) {
-            return Err(bad(format!(
+            problems.push(format!(
                 "[study] name {name:?} must be a non-empty name without slashes"
-            )));
+            ));
         }
         let out = match &parsed.study.out {
             Some(out) => resolve(out),
@@ -408,29 +427,29 @@ impl Study {
         let mut cache = parsed.cache.unwrap_or_default();
         cache.root = cache.root.as_deref().map(resolve);
         if archive.tasks.is_empty() {
-            return Err(bad("[archive] tasks is empty".into()));
+            problems.push("[archive] tasks is empty".into());
         }
         if !["default", "fast"].contains(&archive.render.as_str()) {
-            return Err(bad(format!(
+            problems.push(format!(
                 "[archive] render {:?}: expected \"default\" or \"fast\"",
                 archive.render
-            )));
+            ));
         }
         if archive.test_episodes == 0 || archive.train_episodes == 0 {
-            return Err(bad(
+            problems.push(
                 "[archive] train_episodes and test_episodes must be at least 1 (training \
                  needs train episodes, the probe and evaluation test seeds)"
                     .into(),
-            ));
+            );
         }
         let mut pvrs = parsed.pvr;
         if pvrs.is_empty() {
-            return Err(bad("no [[pvr]] entries".into()));
+            problems.push("no [[pvr]] entries".into());
         }
         let mut seen = std::collections::HashSet::new();
         for pvr in pvrs.iter_mut() {
             if !seen.insert(pvr.id.clone()) {
-                return Err(bad(format!("PVR {:?} is listed twice", pvr.id)));
+                problems.push(format!("PVR {:?} is listed twice", pvr.id));
             }
             pvr.weights = pvr.weights.as_deref().map(resolve);
         }
@@ -439,16 +458,15 @@ impl Study {
             .train
             .unwrap_or_else(|| toml::from_str("").expect("every [train] field has a default"));
         if train.seeds == 0 {
-            return Err(bad("[train] needs at least one seed".into()));
+            problems.push("[train] needs at least one seed".into());
         }
-        let listed = parsed
-            .policy
-            .unwrap_or_default()
-            .into_iter()
-            .enumerate()
-            .map(|(index, table)| PolicyEntry::parse(table, index + 1, &archive))
-            .collect::<std::result::Result<Vec<_>, String>>()
-            .map_err(bad)?;
+        let mut listed = Vec::new();
+        for (index, table) in parsed.policy.unwrap_or_default().into_iter().enumerate() {
+            match PolicyEntry::parse(table, index + 1, &archive) {
+                Ok(entry) => listed.push(entry),
+                Err(problem) => problems.push(problem),
+            }
+        }
         let mut policies = Vec::new();
         let train = (train_written || listed.is_empty()).then_some(train);
         if let Some(train) = &train {
@@ -456,7 +474,10 @@ impl Study {
         }
         let mut notes = Vec::new();
         if let Some(ct) = &parsed.ct {
-            policies.push(PolicyEntry::of_ct(ct, &archive).map_err(bad)?);
+            match PolicyEntry::of_ct(ct, &archive) {
+                Ok(entry) => policies.push(entry),
+                Err(problem) => problems.push(problem),
+            }
             notes.push(format!(
                 "{}: [ct] is read as [[policy]] kind = \"ct\", multi_task = true (its keys as they are)",
                 file.display()
@@ -464,23 +485,20 @@ impl Study {
         }
         policies.extend(listed.iter().cloned());
         let ids: Vec<String> = pvrs.iter().map(|pvr| pvr.id.clone()).collect();
-        let problems: Vec<String> = policies
-            .iter()
-            .flat_map(|entry| entry.problems(&archive, &ids))
-            .collect();
-        if !problems.is_empty() {
-            return Err(bad(problems.join("; ")));
-        }
+        problems.extend(
+            policies
+                .iter()
+                .flat_map(|entry| entry.problems(&archive, &ids)),
+        );
         let trains_something = policies.iter().any(|entry| {
             pvrs.iter()
                 .filter(|pvr| entry.covers(&pvr.id))
                 .any(|pvr| !augmentations_for(entry, pvr).is_empty())
         });
-        if !trains_something {
-            return Err(bad(
+        if !trains_something && !policies.is_empty() {
+            problems.push(String::from(
                 "[train] augmentations is empty (and so is every [[pvr]] augmentations) and \
-                 there is no [ct] or [[policy]]: nothing to train"
-                    .into(),
+                 there is no [ct] or [[policy]]: nothing to train",
             ));
         }
         let probe: ProbeSettings = parsed
@@ -514,21 +532,24 @@ impl Study {
             ),
             ("[probe] seeds", probe.seeds, MAX_SEEDS),
         ];
-        if let Some((what, count, most)) = counts.iter().find(|(_, count, most)| count > most) {
-            return Err(bad(format!("{what} = {count}: at most {most}")));
+        for (what, count, most) in counts.iter().filter(|(_, count, most)| count > most) {
+            problems.push(format!("{what} = {count}: at most {most}"));
         }
         let device = DeviceSettings::of(parsed.study.device, parsed.device.unwrap_or_default())
-            .map_err(bad)?;
+            .unwrap_or_else(|problem| {
+                problems.push(problem);
+                DeviceSettings::default()
+            });
         if device.train == DeviceRequest::Cuda {
             if let Some(entry) = policies.iter().find(|entry| !entry.kind.trains_on_gpu()) {
-                return Err(bad(format!(
+                problems.push(format!(
                     "[device] train = \"cuda\": {} policies train on the CPU only; \
                      set `train = \"cpu\"` under [device]",
                     entry.kind.name()
-                )));
+                ));
             }
         }
-        Ok(Study {
+        let study = Study {
             file: file.to_path_buf(),
             name,
             out,
@@ -545,7 +566,11 @@ impl Study {
             evaluate,
             inspect: parsed.inspect.unwrap_or(InspectSettings { episodes: None }),
             device,
-        })
+        };
+        // One mistake can be found by two checks (a count and its entry's).
+        let mut seen = std::collections::HashSet::new();
+        problems.retain(|problem| seen.insert(problem.clone()));
+        Ok((study, problems))
     }
 
     /// `[archive] path`, else `OUT/archive`.
@@ -812,6 +837,8 @@ impl Located {
     }
 }
 
+/// `study.json`: what a study run found where. Its paths are relative to
+/// the output directory holding it (`stored_path`), resolved when read.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct StudyRecord {
     pub name: String,
@@ -819,64 +846,58 @@ pub struct StudyRecord {
     pub archive: PathBuf,
     pub archive_id: Option<String>,
     pub caches: BTreeMap<String, PathBuf>,
+    /// The output directory when written (absolute): the paths' hint.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub out_hint: Option<PathBuf>,
     /// The study file's settings, every default filled in.
     pub settings: serde_json::Value,
 }
 
 impl StudyRecord {
+    /// The record of `study` as its output directory holds it.
     pub fn new(study: &Study, located: &Located) -> Self {
-        // Absolute, so that a reader in another directory finds them.
-        let absolute =
-            |path: &Path| std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+        let out = &study.out;
+        let stored = |path: &Path| crate::stored_path::store(path, out).0;
         StudyRecord {
             name: study.name.clone(),
-            file: absolute(&study.file),
-            archive: absolute(&study.archive_dir()),
+            file: stored(&study.file),
+            archive: stored(&study.archive_dir()),
             archive_id: located.archive_id.clone(),
             caches: located
                 .caches
                 .iter()
-                .map(|(pvr, dir)| (pvr.clone(), absolute(dir)))
+                .map(|(pvr, dir)| (pvr.clone(), stored(dir)))
                 .collect(),
+            out_hint: Some(crate::stored_path::store(out, out).1),
             settings: serde_json::to_value(study).unwrap_or_default(),
         }
     }
 
-    /// `dir/study.json`, if there is one.
+    /// `dir/study.json`, if there is one, its paths resolved.
     pub fn read(dir: &Path) -> Result<Option<StudyRecord>> {
         let path = Layout::new(dir).study_file();
         let Some(text) = crate::atomic::read_if_exists(&path)? else {
             return Ok(None);
         };
-        serde_json::from_str(&text)
-            .map(Some)
-            .map_err(|error| Error::BadStudy {
+        let mut record: StudyRecord =
+            serde_json::from_str(&text).map_err(|error| Error::BadStudy {
                 path,
                 reason: format!("not a pvrkit study record: {error}"),
-            })
-    }
-}
-
-/// `a/b/../c` as `a/c`, without touching the file system (the paths a study
-/// prints stay readable; symbolic links are not a concern for its layout).
-fn normalize(path: &Path) -> PathBuf {
-    use std::path::Component;
-    let mut out = PathBuf::new();
-    for component in path.components() {
-        match component {
-            Component::CurDir => {}
-            Component::ParentDir
-                if matches!(out.components().next_back(), Some(Component::Normal(_))) =>
-            {
-                out.pop();
-            }
-            other => out.push(other),
+            })?;
+        let hint = record.out_hint.clone();
+        let resolve = |stored: &Path| {
+            let hint = hint
+                .as_ref()
+                .map(|out| crate::stored_path::normalize(&out.join(stored)));
+            crate::stored_path::resolve(stored, dir, hint.as_deref())
+        };
+        record.file = resolve(&record.file);
+        record.archive = resolve(&record.archive);
+        for cache in record.caches.values_mut() {
+            *cache = resolve(cache);
         }
+        Ok(Some(record))
     }
-    if out.as_os_str().is_empty() {
-        out.push(".");
-    }
-    out
 }
 
 /// The newest modification time of the files under `dir` (None: no files),

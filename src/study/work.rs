@@ -213,7 +213,7 @@ type LogIndex = (
 type Logged = (String, Option<String>, u64);
 
 impl DiskState {
-    fn logged(&self, log: &Path, run: &str, sha256: &str) -> HashSet<Logged> {
+    fn logged(&self, log: &Path, out: &Path, run: &str, sha256: &str) -> HashSet<Logged> {
         let stamp = std::fs::metadata(log)
             .map(|m| (m.len(), m.modified().ok()))
             .unwrap_or((0, None));
@@ -221,7 +221,7 @@ impl DiskState {
         let stale = logs.get(log).is_none_or(|(seen, _)| *seen != stamp);
         if stale {
             let mut index: HashMap<(String, String), HashSet<Logged>> = HashMap::new();
-            for row in episodes::read_log(log).unwrap_or_default() {
+            for row in episodes::read_log_of(log, out).unwrap_or_default() {
                 index
                     .entry((row.run, row.policy_sha256))
                     .or_default()
@@ -323,7 +323,10 @@ impl WorkItem {
                     };
                     let logged: HashSet<Logged> = logs(run)
                         .iter()
-                        .flat_map(|log| disk.logged(log, &run.display().to_string(), &sha256))
+                        .flat_map(|log| {
+                            let id = episodes::run_id(run, &request.out);
+                            disk.logged(log, &request.out, &id, &sha256)
+                        })
                         .collect();
                     let chunk = info
                         .policy
@@ -399,6 +402,23 @@ impl Study {
     /// Every item of the study, in dependency order, with its archive and
     /// caches where `located` found them. `workers`: processes for recording
     /// and evaluation (`None`: the study file's, else one per core).
+    /// What `pvrkit record` is asked for to record `task`'s episodes into the study's archive.
+    pub fn record_request(&self, task: &str, workers: Option<u32>) -> RecordRequest {
+        let settings = &self.archive;
+        RecordRequest {
+            suite: settings.suite,
+            tasks: vec![task.to_string()],
+            train_episodes: settings.train_episodes,
+            test_episodes: settings.test_episodes,
+            cameras: vec![settings.camera.clone()],
+            image_size: settings.image_size,
+            max_steps: settings.max_steps,
+            render: settings.render.clone(),
+            workers,
+            ..RecordRequest::new(self.archive_dir())
+        }
+    }
+
     pub fn work_items(&self, located: &Located, workers: Option<u32>) -> Vec<WorkItem> {
         let workers = workers.or(self.workers);
         let cache_dir = |pvr: &str| located.cache_dir(pvr);
@@ -422,18 +442,7 @@ impl Study {
                     Work::Record
                 } else {
                     Work::RequireEpisodes
-                })(RecordRequest {
-                    suite: settings.suite,
-                    tasks: vec![task.clone()],
-                    train_episodes: settings.train_episodes,
-                    test_episodes: settings.test_episodes,
-                    cameras: vec![settings.camera.clone()],
-                    image_size: settings.image_size,
-                    max_steps: settings.max_steps,
-                    render: settings.render.clone(),
-                    workers,
-                    ..RecordRequest::new(archive.clone())
-                }),
+                })(self.record_request(task, workers)),
             });
         }
         let expected =
@@ -551,6 +560,10 @@ impl Study {
             chunk_execution: self.chunk_execution(),
             device: self.device.evaluate,
             per_run_logs: Some(self.runs_dir()),
+            places: episodes::KnownPlaces {
+                caches: located.caches.clone(),
+                archive: Some(archive.clone()),
+            },
             ..EvaluateRequest::new(runs, self.eval_dir())
         };
         let mut evaluated = Vec::new();

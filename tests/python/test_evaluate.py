@@ -18,16 +18,25 @@ def row(seed: int, **extra) -> dict:
 def test_a_cut_off_last_line_is_dropped_from_the_file(tmp_path):
     log = tmp_path / "episodes.jsonl"
     log.write_text(json.dumps(row(1)) + "\n" + json.dumps(row(2)) + "\n" + '{"run": "runs/a", "pol')
-    assert read_log(log) == {("runs/a", "ab", "drawer-open", None, 1), ("runs/a", "ab", "drawer-open", None, 2)}
+    assert read_log(log, tmp_path) == {("runs/a", "ab", "drawer-open", None, 1), ("runs/a", "ab", "drawer-open", None, 2)}
     assert log.read_text().endswith("}\n"), "appends continue on a fresh line"
-    assert read_log(tmp_path / "missing.jsonl") == set()
+    assert read_log(tmp_path / "missing.jsonl", tmp_path) == set()
+
+
+def test_rows_of_older_logs_name_runs_by_absolute_paths_and_read_as_relative_ones(tmp_path):
+    out = tmp_path / "eval"
+    out.mkdir()
+    (tmp_path / "runs/a").mkdir(parents=True)
+    log = out / "episodes.jsonl"
+    log.write_text(json.dumps({**row(1), "run": str(tmp_path / "runs/a")}) + "\n" + json.dumps({**row(2), "run": "../runs/a"}) + "\n")
+    assert read_log(log, out) == {("../runs/a", "ab", "drawer-open", None, 1), ("../runs/a", "ab", "drawer-open", None, 2)}
 
 
 def test_a_line_that_is_not_a_row_is_refused_with_its_number(tmp_path):
     log = tmp_path / "episodes.jsonl"
     log.write_text(json.dumps(row(1)) + "\n" + '{"something": "else"}\n')
     with pytest.raises(UsageError, match="line 2"):
-        read_log(log)
+        read_log(log, tmp_path)
 
 
 def test_tasks_and_chunk_executions_of_one_run_are_episodes_of_their_own(tmp_path):
@@ -39,7 +48,7 @@ def test_tasks_and_chunk_executions_of_one_run_are_episodes_of_their_own(tmp_pat
         row(1, chunk_execution="open-loop"),
     ]
     log.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    assert len(read_log(log)) == 3
+    assert len(read_log(log, tmp_path)) == 3
 
 
 def spec_file(tmp_path, **run):

@@ -113,10 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _front_ends():
     """The subcommands beyond recording: closed-loop evaluation, report figures, rerun inspection,
-    and the Ray driver of `pvrkit study run --executor ray`."""
-    from . import evaluate, figures, inspect_rrd, ray_run
+    the Ray driver of `pvrkit study run --executor ray`, and the task check of `pvrkit study check`."""
+    from . import check_tasks, evaluate, figures, inspect_rrd, ray_run
 
-    return (evaluate, figures, inspect_rrd, ray_run)
+    return (evaluate, figures, inspect_rrd, ray_run, check_tasks)
 
 
 def follow_parent() -> None:

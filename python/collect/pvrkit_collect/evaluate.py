@@ -86,6 +86,13 @@ class RunSpec:
     log: str = LOG_NAME
     #: The simulator suite of the archive (absent from specs before suites existed).
     suite: str = DEFAULT_SUITE
+    #: The run as the rows name it: relative to --out, so a moved evaluation
+    #: still matches its runs (absent from older specs: the run's path).
+    run_id: str | None = None
+
+    @property
+    def row_run(self) -> str:
+        return self.run_id if self.run_id is not None else self.run
 
 
 @dataclass(frozen=True)
@@ -105,9 +112,18 @@ def done_key(run: str, policy_sha256: str, task: str, chunk_execution: str | Non
     return (run, policy_sha256, task, chunk_execution, int(episode_seed))
 
 
-def read_log(path: Path) -> set[tuple]:
-    """The episodes already evaluated (`done_key`). A last line cut off by a
-    crash is dropped from the file, so appends continue cleanly."""
+def row_run(run: str, out: Path) -> str:
+    """How rows name a run: relative to the evaluation directory `out` (older
+    logs hold absolute paths, read as the same run)."""
+    if os.path.isabs(run):
+        return os.path.relpath(os.path.realpath(run), os.path.realpath(out))
+    return run
+
+
+def read_log(path: Path, out: Path) -> set[tuple]:
+    """The episodes already evaluated (`done_key`) in the log `path` of the
+    evaluation directory `out`. A last line cut off by a crash is dropped from
+    the file, so appends continue cleanly."""
     if not path.exists():
         return set()
     text = path.read_bytes()
@@ -119,7 +135,7 @@ def read_log(path: Path) -> set[tuple]:
     for number, line in enumerate(complete.decode().splitlines(), start=1):
         try:
             row = json.loads(line)
-            done.add(done_key(row["run"], row["policy_sha256"], row["task"], row.get("chunk_execution"), row["episode_seed"]))
+            done.add(done_key(row_run(row["run"], out), row["policy_sha256"], row["task"], row.get("chunk_execution"), row["episode_seed"]))
         except (ValueError, KeyError) as error:
             raise UsageError(f"{path}: line {number} is not an evaluation row ({error}); move the file away to start over") from None
     return done
@@ -154,13 +170,13 @@ def run(args) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     # The shared log, and each run's own where the spec names one.
     log_paths = sorted({args.out / LOG_NAME} | {args.out / run.log for run in runs})
-    done = set().union(*(read_log(path) for path in log_paths))
+    done = set().union(*(read_log(path, args.out) for path in log_paths))
     logs_named = ", ".join(str(path) for path in log_paths if path.exists()) or str(args.out / LOG_NAME)
     jobs = [
         EpisodeJob(run, seed, rollout_path(args.record, run, seed) if args.record else None)
         for run in runs
         for seed in seeds
-        if done_key(run.run, run.policy_sha256, run.task, run.chunk_execution, seed) not in done
+        if done_key(run.row_run, run.policy_sha256, run.task, run.chunk_execution, seed) not in done
     ]
     skipped = len(runs) * len(seeds) - len(jobs)
     if skipped:
@@ -322,13 +338,13 @@ def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
         if job.record_path is not None:
             settings = RecordSettings((spec.camera,), spec.image_size, spec.max_steps, 0, spec.render, suite.name)
             metadata = episode_metadata(suite, spec.task, job.episode_seed, settings, rig, "pvrkit.Policy", render_settings, env)
-            metadata.update(split="test", policy_run=spec.run, policy_sha256=spec.policy_sha256)
+            metadata.update(split="test", policy_run=spec.row_run, policy_sha256=spec.policy_sha256)
     finally:
         close_env(env)
     if job.record_path is not None:
         write_episode(job.record_path, state.schemas, (spec.camera,), metadata, recorded, first_success)
     return {
-        "run": spec.run,
+        "run": spec.row_run,
         "policy_sha256": spec.policy_sha256,
         "pvr": spec.pvr,
         "task": spec.task,
