@@ -167,7 +167,7 @@ fn place(path: &Path, bytes: &[u8], placing: Placing) -> Result<bool> {
         _ => Path::new("."),
     };
     let mut temp = tempfile::Builder::new()
-        .prefix(TEMP_PREFIX)
+        .prefix(temp_prefix())
         .tempfile_in(dir)
         .map_err(|source| Error::io(dir, without_temp_path(source)))?;
     // On failure the temp file is removed when `temp` drops: nothing partial stays.
@@ -221,6 +221,64 @@ pub fn is_temp_name(name: &std::ffi::OsStr) -> bool {
         .is_some_and(|name| name.starts_with(TEMP_PREFIX))
 }
 
+/// This process's temp file names begin `.tmp-<pid>-<start>-<host>-` (a
+/// random part follows): its pid, its start ([`process::start_ticks`], 0
+/// where unknown) and its host (8 hex digits of the host name's SHA-256, so
+/// that any host name fits a file name), which is what
+/// [`temp_writer_is_gone`] asks whether it still runs.
+///
+/// [`process::start_ticks`]: crate::process::start_ticks
+pub fn temp_prefix() -> &'static str {
+    static PREFIX: OnceLock<String> = OnceLock::new();
+    PREFIX.get_or_init(|| {
+        let pid = std::process::id();
+        let started = crate::process::start_ticks(pid).unwrap_or(0);
+        let host = host_tag(&crate::process::hostname());
+        format!("{TEMP_PREFIX}{pid}-{started}-{host}-")
+    })
+}
+
+fn host_tag(host: &str) -> String {
+    use sha2::Digest;
+    hex::encode(&sha2::Sha256::digest(host.as_bytes())[..4])
+}
+
+/// How long a temp file whose writer cannot be asked whether it runs (one of
+/// another host, over shared storage, or one a pvrkit named before the writer
+/// was in the name) must have been left untouched to count as a dead
+/// writer's. A writer writes its temp file from start to end in one go (a
+/// few seconds, minutes for the largest), so a day is generous, also for the
+/// clocks of two hosts that differ.
+pub const UNASKABLE_TEMP_AGE: std::time::Duration = std::time::Duration::from_secs(24 * 3600);
+
+/// Whether the writer of the temp file `name` (modified last at `modified`)
+/// is gone: a process of this host that no longer runs (or a later one has
+/// its pid), or, when it cannot be asked, untouched for [`UNASKABLE_TEMP_AGE`].
+pub fn temp_writer_is_gone(
+    name: &std::ffi::OsStr,
+    modified: Option<std::time::SystemTime>,
+) -> bool {
+    let writer = name
+        .to_str()
+        .and_then(|name| name.strip_prefix(TEMP_PREFIX))
+        .and_then(|rest| {
+            let mut parts = rest.splitn(4, '-');
+            let pid: u32 = parts.next()?.parse().ok()?;
+            let started: u64 = parts.next()?.parse().ok()?;
+            let host = parts.next()?;
+            parts.next()?;
+            Some((pid, started, host))
+        });
+    match writer {
+        Some((pid, started, host)) if host == host_tag(&crate::process::hostname()) => {
+            !crate::process::runs(pid, (started != 0).then_some(started))
+        }
+        _ => modified
+            .and_then(|at| std::time::SystemTime::now().duration_since(at).ok())
+            .is_some_and(|age| age > UNASKABLE_TEMP_AGE),
+    }
+}
+
 /// Creates the directory `dir` and its parents, as output directories are
 /// made: where a file is in the way, the error names it as such (the bare
 /// OS error would be "File exists" or "Not a directory").
@@ -267,6 +325,38 @@ mod tests {
         for bad in ["0", "x", "2:later", "-1:before-rename", ""] {
             let error = parse_kill_at_write(bad).unwrap_err();
             assert!(error.contains(KILL_AT_WRITE_ENV), "{error}");
+        }
+    }
+
+    #[test]
+    fn a_temp_file_is_a_dead_writers_only_when_its_writer_is_gone() {
+        use std::ffi::OsStr;
+        use std::time::{Duration, SystemTime};
+        let now = Some(SystemTime::now());
+        let old = Some(SystemTime::now() - UNASKABLE_TEMP_AGE - Duration::from_secs(60));
+        let mine = format!("{}AbC123", temp_prefix());
+        assert!(
+            !temp_writer_is_gone(OsStr::new(&mine), old),
+            "this process runs"
+        );
+        let here = host_tag(&crate::process::hostname());
+        let dead = format!("{TEMP_PREFIX}4000000000-5-{here}-AbC123");
+        assert!(temp_writer_is_gone(OsStr::new(&dead), now));
+        // This process's pid with another start: a later process than the writer.
+        let started = crate::process::start_ticks(std::process::id()).unwrap();
+        let reused = format!(
+            "{TEMP_PREFIX}{}-{}-{here}-AbC123",
+            std::process::id(),
+            started + 1
+        );
+        assert!(temp_writer_is_gone(OsStr::new(&reused), now));
+        // Another host's, or a name without its writer: by age only.
+        for name in [
+            format!("{TEMP_PREFIX}4000000000-5-0badc0de-AbC123"),
+            format!("{TEMP_PREFIX}AbC123"),
+        ] {
+            assert!(!temp_writer_is_gone(OsStr::new(&name), now), "{name}");
+            assert!(temp_writer_is_gone(OsStr::new(&name), old), "{name}");
         }
     }
 

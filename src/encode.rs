@@ -157,7 +157,7 @@ impl EncodeTiming {
             } else {
                 String::new()
             },
-            host: crate::cache::hostname(),
+            host: crate::process::hostname(),
         })
     }
 }

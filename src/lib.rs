@@ -12,6 +12,7 @@ pub mod augment;
 #[cfg(feature = "python")]
 mod bindings;
 pub mod cache;
+pub mod cleanup;
 pub mod defaults;
 pub mod device;
 pub mod digest;
@@ -29,6 +30,7 @@ pub mod parquet_read;
 pub mod pca;
 pub mod policy;
 pub mod probe;
+pub mod process;
 pub mod proto;
 pub mod python;
 pub mod record;

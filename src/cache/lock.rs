@@ -4,12 +4,14 @@
 //! longer runs on this host is taken over with a warning. A holder on another
 //! host (a Ray node, over shared storage) cannot be asked whether it runs: it
 //! touches its lock every [`HEARTBEAT`], and a lock of another host untouched
-//! for [`STALE_AFTER`] is taken over.
+//! for [`STALE_AFTER`] is taken over. Of any number of processes that find
+//! one stale lock at once, exactly one takes it over ([`remove_if_stale`]).
 
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::time::{Duration, SystemTime};
 
+use crate::process::hostname;
 use crate::{Error, Result};
 
 pub const LOCK_FILE: &str = "_cache.lock";
@@ -51,13 +53,6 @@ fn heartbeat(
     (stop, thread)
 }
 
-/// This machine's name (for lock holders and timing records).
-pub(crate) fn hostname() -> String {
-    std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .map(|name| name.trim().to_string())
-        .unwrap_or_else(|_| "unknown-host".into())
-}
-
 fn holder_text() -> String {
     format!(
         "pid={} host={} started={}\n",
@@ -83,7 +78,9 @@ fn is_stale(holder: &str, modified: Option<SystemTime>) -> bool {
             .map(String::from)
     };
     match (field("pid"), field("host")) {
-        (Some(pid), Some(host)) if host == hostname() => !runs(&pid),
+        (Some(pid), Some(host)) if host == hostname() => {
+            !pid.parse().is_ok_and(|pid| crate::process::runs(pid, None))
+        }
         (Some(_), Some(_)) => modified
             .and_then(|m| SystemTime::now().duration_since(m).ok())
             .is_some_and(|age| age > STALE_AFTER),
@@ -91,35 +88,88 @@ fn is_stale(holder: &str, modified: Option<SystemTime>) -> bool {
     }
 }
 
-/// Whether process `pid` of this host runs. A zombie does not: it is dead,
-/// holds no file, and waits only for its parent (or, orphaned, for an init
-/// that may never reap it) to read its exit status.
-fn runs(pid: &str) -> bool {
-    let Ok(pid) = pid.parse::<u32>() else {
-        return false;
-    };
-    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
-        return false;
-    };
-    // The state follows the command name, which is in parentheses.
-    let state = stat
-        .rsplit_once(')')
-        .and_then(|(_, rest)| rest.split_whitespace().next());
-    !matches!(state, Some("Z" | "X"))
-}
-
-/// The lock file's text and modification time; `None` if there is no lock
-/// file (its holder has just finished).
-fn read_holder(path: &Path) -> Option<(String, Option<SystemTime>)> {
-    let text = match std::fs::read(path) {
-        Ok(bytes) => String::from_utf8_lossy(&bytes).into_owned(),
-        Err(error) if error.kind() == std::io::ErrorKind::NotFound => return None,
+/// The lock file's text and modification time, read through `file`.
+fn holder_of(file: &std::fs::File) -> (String, Option<SystemTime>) {
+    let mut bytes = Vec::new();
+    let text = match std::io::Read::read_to_end(&mut &*file, &mut bytes) {
+        Ok(_) => String::from_utf8_lossy(&bytes).into_owned(),
         Err(_) => String::new(),
     };
-    Some((
-        text,
-        std::fs::metadata(path).and_then(|m| m.modified()).ok(),
-    ))
+    (text, file.metadata().and_then(|m| m.modified()).ok())
+}
+
+/// The lock file at `path`, open; `None` if there is none (its holder has
+/// just finished). Open for writing where it can be: an exclusive `flock` on
+/// NFS needs it.
+fn open_lock(path: &Path) -> Result<Option<std::fs::File>> {
+    let open = |write| {
+        std::fs::OpenOptions::new()
+            .read(true)
+            .write(write)
+            .open(path)
+    };
+    match open(true).or_else(|error| match error.kind() {
+        std::io::ErrorKind::PermissionDenied => open(false),
+        _ => Err(error),
+    }) {
+        Ok(file) => Ok(Some(file)),
+        Err(error) if error.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(source) => Err(Error::io(path, source)),
+    }
+}
+
+/// What [`remove_if_stale`] found at a lock's path.
+enum Found {
+    /// No lock, or not the one judged any more: look again.
+    Gone,
+    /// A live holder's lock (its text).
+    Live(String),
+    /// A stale lock, removed by this call (its holder's text).
+    Removed(String),
+}
+
+/// Removes the lock file at `path` if its holder is gone, so that of any
+/// number of processes doing so at once exactly one removes it.
+///
+/// Reading the holder and then removing by name let two takers both remove:
+/// the later one removed the lock the earlier one had just created. Each
+/// taker now locks the stale file itself (`flock`, held by one open file at
+/// a time, released when its process dies) and removes it only if it is still
+/// the file at `path`: the file judged is the file removed, and a taker that
+/// waited finds another file (or none) there and looks again, seeing the
+/// winner's live lock. Renaming the stale file away picks one winner as well,
+/// but the others' renames (judged on the same old file) then move the
+/// winner's new lock aside, and while it is away a third process can create
+/// its own. On a filesystem without `flock` the lock call fails and the
+/// check of the file's identity alone remains.
+fn remove_if_stale(path: &Path) -> Result<Found> {
+    let Some(file) = open_lock(path)? else {
+        return Ok(Found::Gone);
+    };
+    let (holder, modified) = holder_of(&file);
+    let holder = holder.trim().to_string();
+    if !is_stale(&holder, modified) {
+        return Ok(Found::Live(holder));
+    }
+    // Held for the few system calls below by whichever taker locks first.
+    let _ = file.lock();
+    if !is_the_file_at(&file, path) {
+        return Ok(Found::Gone);
+    }
+    match std::fs::remove_file(path) {
+        Ok(()) => Ok(Found::Removed(holder)),
+        Err(error) if error.kind() == std::io::ErrorKind::NotFound => Ok(Found::Gone),
+        Err(source) => Err(Error::io(path, source)),
+    }
+}
+
+/// Whether `file` is (still) the file that `path` names.
+fn is_the_file_at(file: &std::fs::File, path: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match (file.metadata(), std::fs::metadata(path)) {
+        (Ok(open), Ok(named)) => open.dev() == named.dev() && open.ino() == named.ino(),
+        _ => false,
+    }
 }
 
 impl WriterLock {
@@ -158,7 +208,10 @@ impl WriterLock {
 /// Creates the lock file at `path` (taking over a stale one); returns it open
 /// for the heartbeat.
 fn take(path: &Path) -> Result<std::fs::File> {
-    for _ in 0..2 {
+    // A round ends with the lock taken, a live holder's refusal, or a look
+    // again after a change another process made (its lock gone, or a stale
+    // one taken over by it or by this one).
+    for _ in 0..3 {
         // Linked into place with its holder's text: a lock file is never
         // empty, so a crash while taking it cannot leave one that no
         // holder can be read from (and that would never count as stale).
@@ -168,27 +221,19 @@ fn take(path: &Path) -> Result<std::fs::File> {
                 .open(path)
                 .map_err(|source| Error::io(path, source));
         }
-        let Some((holder, modified)) = read_holder(path) else {
-            continue;
-        };
-        if is_stale(&holder, modified) {
-            eprintln!(
-                "warning: {} was left by a process that no longer runs ({}); taking it over",
-                path.display(),
-                holder.trim()
-            );
-            match std::fs::remove_file(path) {
-                Ok(()) => {}
-                // Another process took it over first; try again.
-                Err(error) if error.kind() == std::io::ErrorKind::NotFound => {}
-                Err(source) => return Err(Error::io(path, source)),
+        match remove_if_stale(path)? {
+            Found::Gone => {}
+            Found::Removed(holder) => eprintln!(
+                "warning: {} was left by a process that no longer runs ({holder}); taking it over",
+                path.display()
+            ),
+            Found::Live(holder) => {
+                return Err(Error::CacheLocked {
+                    path: path.to_path_buf(),
+                    holder,
+                })
             }
-            continue;
         }
-        return Err(Error::CacheLocked {
-            path: path.to_path_buf(),
-            holder: holder.trim().to_string(),
-        });
     }
     Err(Error::CacheLocked {
         path: path.to_path_buf(),
@@ -225,36 +270,18 @@ impl WriterLock {
 /// was complete leaves its lock behind, and nothing takes it over: a resumed
 /// study skips the finished item. Unreadable directories are passed over.
 pub fn remove_stale_under(root: &Path) -> Vec<(PathBuf, String)> {
-    let mut removed = Vec::new();
-    let mut pending = vec![root.to_path_buf()];
-    while let Some(dir) = pending.pop() {
-        let Ok(entries) = std::fs::read_dir(&dir) else {
-            continue;
-        };
-        for entry in entries.flatten() {
-            let Ok(kind) = entry.file_type() else {
-                continue;
-            };
-            let path = entry.path();
-            if kind.is_dir() {
-                pending.push(path);
-            } else if kind.is_file() && is_lock_name(&entry.file_name()) {
-                let Some((holder, modified)) = read_holder(&path) else {
-                    continue;
-                };
-                if is_stale(&holder, modified) && std::fs::remove_file(&path).is_ok() {
-                    removed.push((path, holder.trim().to_string()));
-                }
-            }
-        }
-    }
-    removed.sort();
-    removed
+    crate::cleanup::files_under(root, is_lock_name)
+        .into_iter()
+        .filter_map(|path| match remove_if_stale(&path) {
+            Ok(Found::Removed(holder)) => Some((path, holder)),
+            _ => None,
+        })
+        .collect()
 }
 
 /// The holder of the lock file at `path`, if a running process holds it.
 pub fn live_holder(path: &Path) -> Option<String> {
-    let (holder, modified) = read_holder(path)?;
+    let (holder, modified) = holder_of(&open_lock(path).ok()??);
     (!is_stale(&holder, modified)).then(|| holder.trim().to_string())
 }
 
@@ -394,6 +421,45 @@ mod tests {
         std::fs::write(dir.path().join(LOCK_FILE), "").unwrap();
         assert!(live_holder(&dir.path().join(LOCK_FILE)).is_none());
         WriterLock::acquire(dir.path()).expect("an empty lock is taken over");
+    }
+
+    /// Resumers that find one dead holder's lock at the same instant: exactly
+    /// one takes it over, every other is refused for the winner's lock.
+    #[test]
+    fn many_takers_of_one_dead_holders_lock_leave_exactly_one_holder() {
+        const TAKERS: usize = 8;
+        for round in 0..200 {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join(LOCK_FILE);
+            let dead = format!("pid=4000000000 host={} started=0\n", hostname());
+            std::fs::write(&path, &dead).unwrap();
+            let barrier = std::sync::Barrier::new(TAKERS);
+            // Each result is kept (a lock held) until all are in.
+            let results: Vec<Result<WriterLock>> = std::thread::scope(|scope| {
+                let takers: Vec<_> = (0..TAKERS)
+                    .map(|_| {
+                        scope.spawn(|| {
+                            barrier.wait();
+                            WriterLock::acquire_file(path.clone())
+                        })
+                    })
+                    .collect();
+                takers.into_iter().map(|t| t.join().unwrap()).collect()
+            });
+            let holders = results.iter().filter(|r| r.is_ok()).count();
+            assert_eq!(holders, 1, "round {round}: {results:?}");
+            for refused in results.iter().filter_map(|r| r.as_ref().err()) {
+                assert!(
+                    matches!(refused, Error::CacheLocked { .. }),
+                    "round {round}: {refused}"
+                );
+            }
+            let text = std::fs::read_to_string(&path).unwrap();
+            assert!(
+                text.starts_with(&format!("pid={} ", std::process::id())),
+                "{text}"
+            );
+        }
     }
 
     #[test]

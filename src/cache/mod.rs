@@ -9,10 +9,9 @@
 //! harmless. pandas, polars, pyarrow and DuckDB read the directory as one
 //! dataset (they skip names starting with `_` and `.`).
 
+pub mod compare;
 mod key;
 mod lock;
-pub(crate) use lock::hostname;
-pub mod compare;
 pub mod store;
 mod table;
 

@@ -26,8 +26,9 @@ pub enum CacheCommand {
         /// The cache store directory.
         root: PathBuf,
     },
-    /// Remove the caches of a store that none of the named studies uses.
-    /// A dry run unless --delete: it lists what would go.
+    /// Remove the caches of a store that none of the named studies uses, and
+    /// the temp files (`.tmp-*`) that killed writers left in it (never a
+    /// running writer's). A dry run unless --delete: it lists what would go.
     Gc {
         /// The cache store directory.
         root: PathBuf,
@@ -176,8 +177,24 @@ fn gc(root: &Path, studies: &[PathBuf], delete: bool) -> anyhow::Result<ExitCode
             megabytes(stored.bytes)
         );
     }
+    // What killed writers left in the caches that stay: never a live writer's.
+    let temp_files = if delete {
+        pvrkit::cleanup::remove_temp_files_of_dead_writers(root)
+    } else {
+        pvrkit::cleanup::temp_files_of_dead_writers(root)
+    };
+    for path in &temp_files {
+        println!(
+            "{} {}  (a temp file of a writer that no longer runs)",
+            if delete { "removed" } else { "would remove" },
+            path.display()
+        );
+    }
     match (unused.is_empty(), delete) {
-        (true, _) => println!("nothing to remove: every cache in {} is used", root.display()),
+        (true, _) if temp_files.is_empty() => {
+            println!("nothing to remove: every cache in {} is used", root.display())
+        }
+        (true, _) => println!("every cache in {} is used", root.display()),
         (false, true) => println!("removed {} cache(s), {} MB", unused.len(), megabytes(bytes)),
         (false, false) => println!(
             "{} cache(s), {} MB, unused by the {} study file(s); run again with --delete to remove them",

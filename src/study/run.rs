@@ -48,6 +48,10 @@ pub fn run(
             ));
         }
     }
+    crate::cleanup::clear_temp_files_of_dead_writers(
+        std::iter::once(out).chain(located.caches.values()),
+        observer,
+    );
     crate::atomic::write_json(
         &study.layout().study_file(),
         &StudyRecord::new(study, &located),
