@@ -458,6 +458,11 @@ fn point(
         return Err(format!("{} left after the resume", lock.display()));
     }
     tally.temp_files_left += after.iter().filter(|p| is_temp(p)).count();
+    // A study run clears the temp files of the writers it finds dead.
+    let rust_temp = |p: &&PathBuf| pvrkit::atomic::is_temp_name(p.file_name().unwrap_or_default());
+    if let (Some(temp), "study") = (after.iter().find(rust_temp), scenario.name) {
+        return Err(format!("{} left after the resume", temp.display()));
+    }
 
     let content = compared(&root, &output);
     if content != reference.content {

@@ -11,7 +11,7 @@ mod common;
 use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 
-use common::{pixels_cache, pvrkit, scratch, tiny_archive};
+use common::{pixels_cache, pvrkit, run_ok, scratch, tiny_archive};
 use pvrkit::atomic::DISK_FULL_AFTER_ENV;
 use pvrkit::cache::{read_episode_file, Cache, LOCK_FILE};
 
@@ -552,4 +552,156 @@ fn an_episode_deleted_mid_encode_is_an_error_naming_it_and_the_rest_is_kept() {
         read_episode_file(&episode.path).expect("a complete file");
     }
     assert!(!cache.join(LOCK_FILE).exists());
+}
+
+/// The holder text of a lock whose holder is gone: a pid no process of this
+/// host has.
+fn dead_holder_text() -> String {
+    live_holder_text().replacen(
+        &format!("pid={} ", std::process::id()),
+        "pid=4000000000 ",
+        1,
+    )
+}
+
+#[test]
+fn many_trains_resuming_one_dead_holders_run_at_once_train_it_once() {
+    const RESUMERS: usize = 8;
+    for round in 0..3 {
+        let dir = scratch(&format!("writers-resumers-{round}"));
+        let runs = dir.join("runs");
+        let lock = run_dir(&runs, 0).join(pvrkit::policy::train::RUN_LOCK_FILE);
+        std::fs::create_dir_all(run_dir(&runs, 0)).unwrap();
+        std::fs::write(&lock, dead_holder_text()).unwrap();
+        // A gate: each resumer waits for its line on the fifo, written for all
+        // at once (held open read-write here, so a late reader still finds it).
+        let gate = dir.join("gate");
+        run_ok(Command::new("mkfifo").arg(&gate));
+        let mut lines = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(&gate)
+            .unwrap();
+        let resumers: Vec<Child> = (0..RESUMERS)
+            .map(|_| {
+                let train = train_seeds_command(&runs, "0", "100");
+                let mut gated = Command::new("sh");
+                gated
+                    .arg("-c")
+                    .arg("read _ < \"$0\" && exec \"$@\"")
+                    .arg(&gate)
+                    .arg(train.get_program())
+                    .args(train.get_args())
+                    .envs(train.get_envs().filter_map(|(k, v)| Some((k, v?))))
+                    .stdout(Stdio::piped())
+                    .stderr(Stdio::piped());
+                gated.spawn().unwrap()
+            })
+            .collect();
+        std::io::Write::write_all(&mut lines, "go\n".repeat(RESUMERS).as_bytes()).unwrap();
+        let outputs: Vec<Output> = resumers.into_iter().map(finish).collect();
+        drop(lines);
+        let stdout = |o: &Output| String::from_utf8_lossy(&o.stdout).into_owned();
+        let trained = outputs
+            .iter()
+            .filter(|o| stdout(o).contains("seed 0: trained"))
+            .count();
+        let took_over = outputs
+            .iter()
+            .filter(|o| stderr(o).contains("taking it over"))
+            .count();
+        let all: Vec<String> = outputs.iter().map(stderr).collect();
+        assert_eq!(trained, 1, "round {round}: exactly one trains: {all:#?}");
+        assert_eq!(
+            took_over, 1,
+            "round {round}: exactly one takes over: {all:#?}"
+        );
+        for output in &outputs {
+            // The others: refused for the winner's lock, or after it, found the run done.
+            assert!(
+                stdout(output).contains("seed 0: trained")
+                    || (!output.status.success()
+                        && stderr(output).contains("locked by another writer"))
+                    || stdout(output).contains("already trained"),
+                "round {round}: {}{}",
+                stdout(output),
+                stderr(output)
+            );
+        }
+        assert!(run_dir(&runs, 0).join("run.json").is_file());
+        assert!(!lock.exists(), "round {round}: the lock is left");
+    }
+}
+
+#[test]
+fn cache_gc_removes_a_killed_writers_temp_files_and_keeps_a_live_ones() {
+    let dir = scratch("writers-gc-temp-files");
+    let study = dir.join("gc.toml");
+    std::fs::write(
+        &study,
+        "[study]\nname = \"gc\"\n[archive]\ntasks = [\"drawer-open\"]\ntrain_episodes = 2\n\
+         test_episodes = 1\nimage_size = 64\nrender = \"fast\"\n\
+         [cache]\nroot = \"caches\"\n[[pvr]]\nid = \"pixels\"\n",
+    )
+    .unwrap();
+    let located = pvrkit::study::Study::load(&study)
+        .unwrap()
+        .locate(false)
+        .unwrap();
+    let cache = located.caches["pixels"].clone();
+    // An encode into the study's cache, killed halfway through its second write
+    // (the manifest; its first is the lock).
+    let killed = encode_command(&cache, "pixels")
+        .env(pvrkit::atomic::KILL_AT_WRITE_ENV, "2:during-write")
+        .spawn()
+        .unwrap();
+    let pid = killed.id();
+    let output = finish(killed);
+    assert_eq!(
+        std::os::unix::process::ExitStatusExt::signal(&output.status),
+        Some(libc::SIGKILL),
+        "{}",
+        stderr(&output)
+    );
+    let is_temp = |path: &std::path::PathBuf| {
+        pvrkit::atomic::is_temp_name(path.file_name().unwrap_or_default())
+    };
+    let dead: Vec<_> = walk(&cache).into_iter().filter(is_temp).collect();
+    assert_eq!(dead.len(), 1, "the killed write's temp file: {dead:?}");
+    let name = dead[0].file_name().unwrap().to_string_lossy().into_owned();
+    assert!(
+        name.starts_with(&format!(".tmp-{pid}-")),
+        "named for its writer: {name}"
+    );
+    // A temp file of a writer that runs: this test process.
+    let live = cache.join(format!("{}live", pvrkit::atomic::temp_prefix()));
+    std::fs::write(&live, "being written").unwrap();
+
+    let gc = |extra: &[&str]| {
+        let output = run_ok(
+            pvrkit()
+                .args(["cache", "gc"])
+                .arg(cache.parent().unwrap())
+                .arg("--keep-used-by")
+                .arg(&study)
+                .args(extra),
+        );
+        String::from_utf8_lossy(&output.stdout).into_owned()
+    };
+    let listed = gc(&[]);
+    assert!(
+        listed.contains(&format!("would remove {}", dead[0].display())) && !listed.contains("live"),
+        "{listed}"
+    );
+    assert!(dead[0].exists(), "a dry run removes nothing");
+    let removed = gc(&["--delete"]);
+    assert!(
+        removed.contains(&format!("removed {}", dead[0].display())) && !removed.contains("live"),
+        "{removed}"
+    );
+    assert!(!dead[0].exists());
+    assert!(live.exists(), "a running writer's temp file is kept");
+    assert!(cache.is_dir(), "the used cache stays");
+    let left: Vec<_> = walk(&cache).into_iter().filter(is_temp).collect();
+    assert_eq!(left, [live]);
 }
