@@ -218,6 +218,14 @@ pub enum Error {
     /// An input found when the run was planned that is gone when its turn comes.
     #[error("{path}: the file is gone; it was there when this {stage} began (deleted or moved while it ran?). What was finished before it is kept; run the {stage} again to go on without it")]
     InputVanished { path: PathBuf, stage: &'static str },
+
+    /// `pvrkit record` into an archive made with other software versions.
+    #[error("{archive}: its episode {episode} was recorded with other versions than this recording would have: {differences}. Record into another archive, or pass --allow-mixed-versions to mix them (`pvrkit archive validate` will report the mix)")]
+    MixedVersions {
+        archive: PathBuf,
+        episode: PathBuf,
+        differences: String,
+    },
 }
 
 impl Error {

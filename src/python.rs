@@ -62,20 +62,63 @@ pub fn exit_code(status: ExitStatus, what: &str) -> Result<u8> {
     }
 }
 
+/// Set for every Python pvrkit runs: this binary's version, which the
+/// recorder writes into each episode (`pvrkit_version`).
+pub const VERSION_ENV: &str = "PVRKIT_VERSION";
+
+/// `python -m pvrkit_collect <args>`, with the environment every run gets.
+fn collect_command(python: &Path, args: &[String]) -> Command {
+    let mut command = Command::new(python);
+    command
+        .arg("-m")
+        .arg("pvrkit_collect")
+        .args(args)
+        .env(VERSION_ENV, env!("CARGO_PKG_VERSION"));
+    if let Some((key, value)) = crate::parent::child_env() {
+        command.env(key, value);
+    }
+    command
+}
+
 /// Runs `python -m pvrkit_collect <args>` with the inherited terminal and
 /// returns its exit status.
 pub fn run_collect(args: &[String], envs: &[(&str, &Path)]) -> Result<ExitStatus> {
     let python = interpreter()?;
-    let mut command = Command::new(&python);
-    command.arg("-m").arg("pvrkit_collect").args(args);
+    let mut command = collect_command(&python, args);
     for (key, value) in envs {
-        command.env(key, value);
-    }
-    if let Some((key, value)) = crate::parent::child_env() {
         command.env(key, value);
     }
     command.status().map_err(|source| Error::External {
         program: python.display().to_string(),
         reason: format!("could not start the Python recorder: {source}"),
+    })
+}
+
+/// Runs `python -m pvrkit_collect <args>` for its JSON answer on stdout
+/// (stderr inherited); `what` names the question in errors.
+pub fn ask_collect(args: &[String], what: &str) -> Result<serde_json::Value> {
+    let python = interpreter()?;
+    let output = collect_command(&python, args)
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .map_err(|source| Error::External {
+            program: python.display().to_string(),
+            reason: format!("could not start Python to ask for {what}: {source}"),
+        })?;
+    let failed = |reason: String| Error::External {
+        program: format!("python -m pvrkit_collect {}", args.join(" ")),
+        reason,
+    };
+    if !output.status.success() {
+        return Err(failed(format!(
+            "asked for {what}, it exited with {} (its errors are above)",
+            output.status
+        )));
+    }
+    serde_json::from_slice(&output.stdout).map_err(|error| {
+        failed(format!(
+            "asked for {what}, it printed no JSON ({error}): {}",
+            String::from_utf8_lossy(&output.stdout).trim()
+        ))
     })
 }

@@ -4,8 +4,10 @@
 //! recorder checks tasks and cameras against MetaWorld and records only the
 //! episodes still missing.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
+use crate::archive::provenance::{self, Versions};
 use crate::suite::Suite;
 use crate::{defaults, Error, Result};
 
@@ -29,6 +31,9 @@ pub struct RecordRequest {
     pub render: String,
     /// Worker processes; `None`: one per core.
     pub workers: Option<u32>,
+    /// Record even into an archive whose episodes were made with other
+    /// software versions or another renderer (`archive::provenance`).
+    pub allow_mixed_versions: bool,
 }
 
 impl RecordRequest {
@@ -47,6 +52,7 @@ impl RecordRequest {
             keep_failed: false,
             render: defaults::RENDER.to_string(),
             workers: None,
+            allow_mixed_versions: false,
         }
     }
 
@@ -191,8 +197,51 @@ impl RecordRequest {
     }
 }
 
+/// The versions and renderer a recording of `suite` would write into its
+/// episodes, as the recorder reports them (`python -m pvrkit_collect versions`).
+pub fn recorder_versions(suite: Suite) -> Result<Versions> {
+    let answer = crate::python::ask_collect(
+        &["versions".into(), "--suite".into(), suite.to_string()],
+        "the versions a recording would have",
+    )?;
+    let metadata: BTreeMap<String, String> =
+        serde_json::from_value(answer).map_err(|error| Error::External {
+            program: "python -m pvrkit_collect versions".into(),
+            reason: format!("its answer is not a map of names to strings: {error}"),
+        })?;
+    Ok(Versions::from_metadata(&metadata))
+}
+
+/// Refuses to record into an archive one of whose episodes was made with
+/// other versions than the recorder's (the first such episode is named),
+/// unless the request allows mixing. An archive with nothing left to record
+/// for the request is not checked: nothing new would join it.
+pub fn check_versions(request: &RecordRequest) -> Result<()> {
+    if request.allow_mixed_versions {
+        return Ok(());
+    }
+    let Ok(archive) = crate::archive::Archive::open(&request.out) else {
+        return Ok(()); // a new archive
+    };
+    // A settings difference is left to the recorder, which names every file.
+    if matches!(coverage(request), Ok((done, total)) if done >= total) {
+        return Ok(());
+    }
+    let existing = provenance::read_all(&archive)?;
+    let new = recorder_versions(request.suite)?;
+    match provenance::first_other(&existing, &new) {
+        None => Ok(()),
+        Some((episode, differences)) => Err(Error::MixedVersions {
+            archive: request.out.clone(),
+            episode,
+            differences: differences.join(", "),
+        }),
+    }
+}
+
 /// Runs the recorder (its progress on the inherited terminal); returns its exit code.
 pub fn run(request: &RecordRequest) -> Result<u8> {
+    check_versions(request)?;
     // Every archive pvrkit records into has an identity, which its caches name.
     crate::archive::identity::ensure(&request.out)?;
     let descriptor_file = crate::proto::descriptor_set_file()?;

@@ -285,3 +285,214 @@ fn archive_commands_name_a_missing_directory() {
         .unwrap();
     assert_eq!(usage.status.code(), Some(2));
 }
+
+/// Rewrites one episode file with its `pvrkit.episode` metadata changed by
+/// `edit` (the messages and the outcome as they were): an episode as another
+/// recorder, or an older pvrkit, would have written it.
+fn rewrite_episode_metadata(
+    path: &std::path::Path,
+    edit: impl Fn(&mut std::collections::BTreeMap<String, String>),
+) {
+    use mcap::records::Record;
+    let bytes = std::fs::read(path).unwrap();
+    let mut metadata: Vec<mcap::records::Metadata> = mcap::read::LinearReader::new(&bytes)
+        .unwrap()
+        .filter_map(|record| match record.unwrap() {
+            Record::Metadata(metadata) => Some(metadata),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        metadata.iter().map(|m| m.name.as_str()).collect::<Vec<_>>(),
+        ["pvrkit.episode", "pvrkit.outcome"]
+    );
+    edit(&mut metadata[0].metadata);
+    let mut out = std::io::Cursor::new(Vec::new());
+    let mut writer = mcap::Writer::new(&mut out).unwrap();
+    writer.write_metadata(&metadata[0]).unwrap();
+    for message in mcap::MessageStream::new(&bytes).unwrap() {
+        writer.write(&message.unwrap()).unwrap();
+    }
+    writer.write_metadata(&metadata[1]).unwrap();
+    writer.finish().unwrap();
+    drop(writer);
+    std::fs::write(path, out.into_inner()).unwrap();
+}
+
+/// A copy of the tiny archive in which `drawer-open/train/0` says it was
+/// recorded with MuJoCo 2.0.0 (the others with the recorder's own).
+fn mixed_archive(name: &str) -> std::path::PathBuf {
+    let archive = scratch(name).join("archive");
+    common::copy_dir(tiny_archive(), &archive);
+    rewrite_episode_metadata(&archive.join("drawer-open/train/0.mcap"), |meta| {
+        meta.insert("mujoco_version".into(), "2.0.0".into());
+    });
+    archive
+}
+
+#[test]
+fn archive_info_shows_each_combination_of_versions_with_its_episodes() {
+    let output = run_ok(pvrkit().args(["archive", "info", &tiny_archive().display().to_string()]));
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(stdout.contains("versions: 1 combination(s)"), "{stdout}");
+    let summary =
+        EpisodeSummary::read(&Archive::open(tiny_archive()).unwrap().episodes[0].path).unwrap();
+    let recorded = &summary.meta.all;
+    // What the recorder wrote: every version, the renderer read from its GL context, pvrkit's.
+    for key in ["mujoco_version", "gl_renderer", "gl_version", "egl_vendor"] {
+        let value = &recorded[key];
+        assert!(!value.starts_with("unknown"), "{key} = {value}");
+        assert!(
+            stdout.contains(value.as_str()),
+            "{key} {value} not in\n{stdout}"
+        );
+    }
+    assert_eq!(recorded["pvrkit_version"], env!("CARGO_PKG_VERSION"));
+    assert_eq!(recorded["gl_backend"], "egl");
+
+    let mixed = mixed_archive("archive-info-mixed");
+    let json = scratch("archive-info-mixed-json").join("info.json");
+    let output = run_ok(
+        pvrkit()
+            .args(["archive", "info"])
+            .arg(&mixed)
+            .arg("--json")
+            .arg(&json),
+    );
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(stdout.contains("versions: 2 combination(s)"), "{stdout}");
+    let row = |version: &str| {
+        stdout
+            .lines()
+            .find(|line| line.contains(&format!("| {version} ")))
+            .unwrap_or_else(|| panic!("no row of MuJoCo {version} in\n{stdout}"))
+            .to_string()
+    };
+    assert!(row("2.0.0").starts_with("| 1 "), "{}", row("2.0.0"));
+    assert!(row("2.0.0").contains("drawer-open/train/0"));
+    let current = &recorded["mujoco_version"];
+    assert!(row(current).starts_with("| 5 "), "{}", row(current));
+    assert!(
+        stdout.contains("mixed versions (MuJoCo: 2.0.0 (1 episode"),
+        "{stdout}"
+    );
+    let written: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let counts: Vec<u64> = written["versions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["episodes"].as_u64().unwrap())
+        .collect();
+    assert_eq!(counts, [5, 1]);
+    assert_eq!(written["splits"].as_array().unwrap().len(), 4);
+}
+
+#[test]
+fn archive_validate_reports_mixed_versions_with_exit_status_3() {
+    let mixed = mixed_archive("archive-validate-mixed");
+    let output = pvrkit()
+        .args(["archive", "validate"])
+        .arg(&mixed)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert_eq!(output.status.code(), Some(3), "{stdout}");
+    let current = EpisodeSummary::read(&mixed.join("drawer-open/train/1.mcap"))
+        .unwrap()
+        .meta
+        .all["mujoco_version"]
+        .clone();
+    let line = stdout
+        .lines()
+        .find(|line| line.contains("mixed versions"))
+        .unwrap_or_else(|| panic!("no mixed versions problem in\n{stdout}"));
+    assert!(line.starts_with(&mixed.display().to_string()), "{line}");
+    assert!(
+        line.contains("MuJoCo: 2.0.0 (1 episode, e.g. drawer-open/train/0)")
+            && line.contains(&format!("{current} (5 episodes, e.g. ")),
+        "{line}"
+    );
+    // The rewritten episode is sound in every other respect: the mix is the one problem.
+    assert!(stdout.contains("1 problem(s)"), "{stdout}");
+}
+
+/// `pvrkit record` of one more drawer-open train episode into `archive`.
+fn record_one_more(archive: &std::path::Path, extra: &[&str]) -> std::process::Output {
+    pvrkit()
+        .arg("record")
+        .arg("--out")
+        .arg(archive)
+        .args([
+            "--tasks",
+            "drawer-open",
+            "--train-episodes",
+            "3",
+            "--test-episodes",
+            "1",
+            "--image-size",
+            &TINY_SIZE.to_string(),
+            "--workers",
+            "1",
+            "--render",
+            "fast",
+        ])
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn record_into_an_archive_of_other_versions_is_refused_unless_mixing_is_allowed() {
+    let mixed = mixed_archive("record-mixed");
+    let before = common::files(&mixed);
+    let refused = record_one_more(&mixed, &[]);
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(1), "{stderr}");
+    let episode = mixed.join("drawer-open/train/0.mcap");
+    assert!(
+        stderr.contains(&format!(
+            "{}: its episode {}",
+            mixed.display(),
+            episode.display()
+        )) && stderr.contains("MuJoCo 2.0.0 (this recording: ")
+            && stderr.contains("--allow-mixed-versions"),
+        "{stderr}"
+    );
+    assert_eq!(common::files(&mixed), before, "nothing recorded");
+
+    let allowed = record_one_more(&mixed, &["--allow-mixed-versions"]);
+    assert!(
+        allowed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&allowed.stderr)
+    );
+    let archive = Archive::open(&mixed).unwrap();
+    assert_eq!(archive.select("drawer-open", "train").count(), 3);
+
+    // Episodes of a pvrkit before this lack the renderer's keys and pvrkit's
+    // version: "not recorded" mixes with nothing, so recording beside them
+    // needs no flag.
+    let old = scratch("record-beside-old").join("archive");
+    common::copy_dir(tiny_archive(), &old);
+    for file in Archive::open(&old).unwrap().episodes {
+        rewrite_episode_metadata(&file.path, |meta| {
+            meta.retain(|key, _| {
+                !key.starts_with("gl_") && key != "egl_vendor" && key != "pvrkit_version"
+            });
+        });
+    }
+    let beside_old = record_one_more(&old, &[]);
+    assert!(
+        beside_old.status.success(),
+        "{}",
+        String::from_utf8_lossy(&beside_old.stderr)
+    );
+    let validated = pvrkit()
+        .args(["archive", "validate"])
+        .arg(&old)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&validated.stdout);
+    assert!(!stdout.contains("mixed versions"), "{stdout}");
+}

@@ -8,6 +8,7 @@
 mod episode;
 pub mod identity;
 mod meta;
+pub mod provenance;
 mod scan;
 pub mod validate;
 

@@ -3,7 +3,8 @@
 
 use std::path::PathBuf;
 
-use super::{Archive, Episode, EpisodeFile, EPISODE_RECORD, REQUIRED_EPISODE_KEYS};
+use super::provenance::{self, Versions};
+use super::{Archive, Episode, EpisodeFile, EpisodeSummary, EPISODE_RECORD, REQUIRED_EPISODE_KEYS};
 
 /// Length of the MetaWorld observation vector.
 pub const OBSERVATION_DIM: usize = 39;
@@ -140,12 +141,30 @@ pub fn check_episode(file: &EpisodeFile, episode: &Episode) -> Vec<Problem> {
         .collect()
 }
 
-/// Every problem of every episode of the archive, plus leftover partial files.
+/// Every problem of every episode of the archive, plus leftover partial
+/// files and a mix of software versions among the episodes (one problem,
+/// naming the archive: `provenance::mixed`).
 pub fn check_archive(archive: &Archive, on_file: &mut dyn FnMut(&EpisodeFile)) -> Vec<Problem> {
     let mut problems = Vec::new();
+    let mut versions = Vec::new();
     for file in &archive.episodes {
         problems.extend(check_file(file));
+        // An unreadable file is a problem of its own above.
+        if let Ok(summary) = EpisodeSummary::read(&file.path) {
+            versions.push((file, Versions::from_metadata(&summary.meta.all)));
+        }
         on_file(file);
+    }
+    let mixed = provenance::mixed(&versions);
+    if !mixed.is_empty() {
+        problems.push(Problem {
+            path: archive.root.clone(),
+            message: format!(
+                "mixed versions: its episodes were recorded with different software or \
+                 renderers ({}); `pvrkit archive info` lists each combination",
+                mixed.join("; ")
+            ),
+        });
     }
     for path in &archive.ignored {
         problems.push(Problem {

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Subcommand;
+use pvrkit::archive::provenance::{self, Combination, Versions, NOT_RECORDED, PVRKIT_VERSION_KEY};
 use pvrkit::archive::{validate, Archive, Episode, EpisodeSummary};
 
 use super::{markdown_table, progress, write_json};
@@ -12,11 +13,14 @@ use super::{markdown_table, progress, write_json};
 #[derive(Subcommand)]
 pub enum ArchiveCommand {
     /// A table per task and split: episodes, successes, frames, image size,
-    /// cameras, bytes on disk. Reads metadata only, so it is quick.
+    /// cameras, bytes on disk; then each distinct combination of software
+    /// versions and renderer the episodes were recorded with. Reads metadata
+    /// only, so it is quick.
     Info {
         /// The archive directory (as written by `pvrkit record --out`).
         archive: PathBuf,
-        /// Also write the table as JSON to this file.
+        /// Also write the tables as JSON to this file: `{"splits": [...],
+        /// "versions": [{"versions", "episodes", "example"}]}`.
         #[arg(long)]
         json: Option<PathBuf>,
     },
@@ -71,8 +75,10 @@ fn merge(field: &mut String, value: &str) {
 fn info(root: &std::path::Path, json: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     let archive = Archive::open(root)?;
     let mut rows: BTreeMap<(String, String), SplitRow> = BTreeMap::new();
+    let mut versions = Vec::new();
     for file in &archive.episodes {
         let summary = EpisodeSummary::read(&file.path)?;
+        versions.push((file, Versions::from_metadata(&summary.meta.all)));
         let row = rows
             .entry((file.task.clone(), file.split.clone()))
             .or_insert_with(|| SplitRow {
@@ -104,11 +110,82 @@ fn info(root: &std::path::Path, json: Option<PathBuf>) -> anyhow::Result<ExitCod
         }
     }
     let rows: Vec<SplitRow> = rows.into_values().collect();
+    let combinations = provenance::combinations(&versions);
     print!("{}", render_info(&archive, &rows));
+    print!(
+        "{}",
+        render_versions(&combinations, &provenance::mixed(&versions))
+    );
     if let Some(path) = json {
-        write_json(&path, &rows)?;
+        write_json(
+            &path,
+            &serde_json::json!({"splits": rows, "versions": combinations}),
+        )?;
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The renderer fields of `archive info`'s versions table, in one cell.
+const RENDERER_KEYS: &[&str] = &[
+    "gl_backend",
+    "egl_vendor",
+    "gl_vendor",
+    "gl_renderer",
+    "gl_version",
+];
+
+fn render_versions(combinations: &[Combination], mixed: &[String]) -> String {
+    let header = [
+        "episodes",
+        "MuJoCo",
+        "MetaWorld",
+        "gymnasium",
+        "gymnasium-robotics",
+        "Python",
+        "renderer",
+        "pvrkit",
+        "e.g.",
+    ];
+    let table: Vec<Vec<String>> = combinations
+        .iter()
+        .map(|combination| {
+            let versions = &combination.versions;
+            let renderer: Vec<&str> = RENDERER_KEYS
+                .iter()
+                .filter(|key| versions.0.contains_key(**key))
+                .map(|key| versions.get(key))
+                .collect();
+            let mut row = vec![combination.episodes.to_string()];
+            row.extend(
+                [
+                    "mujoco_version",
+                    "metaworld_version",
+                    "gymnasium_version",
+                    "gymnasium_robotics_version",
+                    "python_version",
+                ]
+                .iter()
+                .map(|key| versions.get(key).to_string()),
+            );
+            row.push(if renderer.is_empty() {
+                NOT_RECORDED.to_string()
+            } else {
+                renderer.join(" / ")
+            });
+            row.push(versions.get(PVRKIT_VERSION_KEY).to_string());
+            row.push(combination.example.clone());
+            row
+        })
+        .collect();
+    let mut out = format!("\nversions: {} combination(s)\n\n", combinations.len());
+    out.push_str(&markdown_table(&header, &table));
+    if !mixed.is_empty() {
+        out.push_str(&format!(
+            "\nmixed versions ({}); `pvrkit archive validate` reports them\n",
+            mixed.join("; ")
+        ));
+    }
+    out
 }
 
 fn render_info(archive: &Archive, rows: &[SplitRow]) -> String {

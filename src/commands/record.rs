@@ -63,6 +63,12 @@ pub struct RecordArgs {
     /// Worker processes [default: one per core].
     #[arg(long)]
     pub workers: Option<u32>,
+    /// Record into the archive even if its episodes were made with other
+    /// versions of MuJoCo, MetaWorld, gymnasium(-robotics), Python or another
+    /// renderer (without it, such an archive is refused before anything is
+    /// recorded; `pvrkit archive validate` reports a mixed archive).
+    #[arg(long)]
+    pub allow_mixed_versions: bool,
 }
 
 impl From<RecordArgs> for RecordRequest {
@@ -92,6 +98,7 @@ impl From<RecordArgs> for RecordRequest {
                 RenderQuality::Fast => "fast".into(),
             },
             workers: args.workers,
+            allow_mixed_versions: args.allow_mixed_versions,
         }
     }
 }

@@ -36,6 +36,12 @@ EPISODE_KEYS = {
     "mujoco_version",
     "gymnasium_version",
     "python_version",
+    "pvrkit_version",
+    "gl_backend",
+    "egl_vendor",
+    "gl_vendor",
+    "gl_renderer",
+    "gl_version",
     "recorder",
     "schema_version",
 }
@@ -87,6 +93,10 @@ def test_every_message_decodes(small_archive):
 
         episode, outcome = metadata["pvrkit.episode"], metadata["pvrkit.outcome"]
         assert set(episode) == EPISODE_KEYS and set(outcome) == OUTCOME_KEYS
+        # The renderer read from the GL context the frames came from; no pvrkit started this recorder.
+        assert episode["gl_backend"] == "egl" and episode["egl_vendor"] and episode["gl_renderer"]
+        assert not any(episode[key].startswith("unknown") for key in ("egl_vendor", "gl_vendor", "gl_renderer", "gl_version"))
+        assert episode["pvrkit_version"] == "unknown (not started by pvrkit)"
         split, seed = path.parent.name, int(path.stem)
         assert episode["split"] == split and episode["seed"] == str(seed) and episode["task"] == TASK
         assert episode["env_name"] == f"{TASK}-v3" and episode["cameras"] == ",".join(CAMERAS)

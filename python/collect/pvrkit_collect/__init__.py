@@ -12,3 +12,6 @@ RECORDER = f"pvrkit-collect {__version__}"
 
 #: Version of the archive format in data/README.md (`schema_version` metadata).
 SCHEMA_VERSION = "1"
+
+#: Set by `pvrkit` (src/python.rs) for every Python it runs: its own version.
+PVRKIT_VERSION_ENV = "PVRKIT_VERSION"

@@ -1,4 +1,4 @@
-"""Command line: `python -m pvrkit_collect record|upright-reference|evaluate|figures|inspect|ray-run ...`.
+"""Command line: `python -m pvrkit_collect record|versions|upright-reference|evaluate|figures|inspect|ray-run ...`.
 
 `pvrkit record` (src/commands/record.rs) runs the first with every option
 spelled out. All input is checked before any work starts; a bad value gets one
@@ -93,6 +93,12 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--keep-failed", action="store_true", help="put failed train episodes in train/, not failed/")
     record.add_argument("--workers", type=_positive, default=os.cpu_count() or 1, help="worker processes (default: one per core)")
 
+    versions = commands.add_parser(
+        "versions",
+        help="print, as JSON, the software versions and renderer a recording would write into its episodes",
+    )
+    versions.add_argument("--suite", choices=SUITE_NAMES, default=DEFAULT_SUITE, help=suite_help)
+
     reference = commands.add_parser(
         "upright-reference",
         help="render step 0 upright from a free camera placed like --camera (raw rgb8 bytes)",
@@ -139,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         if args.command == "record":
             return record(args)
+        if args.command == "versions":
+            return versions(args)
         if args.command == "upright-reference":
             return upright_reference(args)
         return args.run(args)
@@ -203,6 +211,19 @@ def record(args: argparse.Namespace) -> int:
     # SIGTERM stops the run like Ctrl-C does.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     return run_recording(planner, archive, tasks, str(args.descriptor_set.resolve()), args.workers)
+
+
+def versions(args: argparse.Namespace) -> int:
+    """What `pvrkit record` compares with an archive's episodes before it records
+    into it: the keys `episode_metadata` takes from `provenance` and the renderer."""
+    import json
+
+    from .recording import provenance
+    from .rendering import probe_renderer
+    from .suites import get_suite
+
+    print(json.dumps({**provenance(get_suite(args.suite)), **probe_renderer()}, sort_keys=True))
+    return 0
 
 
 def upright_reference(args: argparse.Namespace) -> int:

@@ -321,7 +321,9 @@ def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
             obs = next_obs
         if job.record_path is not None:
             settings = RecordSettings((spec.camera,), spec.image_size, spec.max_steps, 0, spec.render, suite.name)
-            metadata = episode_metadata(suite, spec.task, job.episode_seed, settings, rig, "pvrkit.Policy", render_settings, env)
+            metadata = episode_metadata(
+                suite, spec.task, job.episode_seed, settings, rig, "pvrkit.Policy", render_settings, env, state.viewers.renderer
+            )
             metadata.update(split="test", policy_run=spec.run, policy_sha256=spec.policy_sha256)
     finally:
         close_env(env)

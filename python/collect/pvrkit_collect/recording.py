@@ -17,11 +17,12 @@ gives the same actions, states and frames in any process, in any order.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import RECORDER, SCHEMA_VERSION
+from . import PVRKIT_VERSION_ENV, RECORDER, SCHEMA_VERSION
 from .archive import episode_path
 from .episode_file import EpisodeWriter, StepEncoder, time_ns
 from .rendering import CameraRig, ViewerCache, apply_quality, close_env, render_settings_json, use_headless_gl
@@ -152,7 +153,9 @@ def record_episode(job: EpisodeJob, schemas: Schemas, viewers: ViewerCache) -> E
             if terminated or truncated:
                 break
             obs = next_obs
-        metadata_base = episode_metadata(suite, job.task, job.seed, settings, rig, type(expert).__name__, render_settings, env)
+        metadata_base = episode_metadata(
+            suite, job.task, job.seed, settings, rig, type(expert).__name__, render_settings, env, viewers.renderer
+        )
     finally:
         close_env(env)
 
@@ -175,9 +178,18 @@ def record_episode(job: EpisodeJob, schemas: Schemas, viewers: ViewerCache) -> E
 
 
 def episode_metadata(
-    suite: Suite, task: str, seed: int, settings: RecordSettings, rig: CameraRig, actor: str, render_settings: dict, env
+    suite: Suite,
+    task: str,
+    seed: int,
+    settings: RecordSettings,
+    rig: CameraRig,
+    actor: str,
+    render_settings: dict,
+    env,
+    renderer: dict[str, str],
 ) -> dict[str, str]:
-    """The `pvrkit.episode` metadata of an episode, all but its split (data/README.md)."""
+    """The `pvrkit.episode` metadata of an episode, all but its split (data/README.md).
+    `renderer` is `rendering.renderer_info()` of the context its frames came from."""
     return {
         "task": task,
         "env_name": suite.env_name(task),
@@ -187,10 +199,23 @@ def episode_metadata(
         "expert_policy": actor,
         "render_settings": render_settings_json(render_settings),
         "env_dt": repr(float(env.unwrapped.dt)),
-        **suite.software_versions(),
+        **provenance(suite),
+        **renderer,
         "recorder": RECORDER,
         "schema_version": SCHEMA_VERSION,
     }
+
+
+def provenance(suite: Suite) -> dict[str, str]:
+    """The software versions an episode records, the renderer's aside: the
+    suite's libraries and Python, and the pvrkit that started this recorder."""
+    return {**suite.software_versions(), "pvrkit_version": launcher_version()}
+
+
+def launcher_version() -> str:
+    """The version of the `pvrkit` binary that started this process (src/python.rs
+    sets PVRKIT_VERSION for every Python it runs)."""
+    return os.environ.get(PVRKIT_VERSION_ENV) or "unknown (not started by pvrkit)"
 
 
 def write_episode(

@@ -49,6 +49,61 @@ def use_headless_gl() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+#: What a renderer field that could not be read holds (with the reason after it).
+UNKNOWN = "unknown"
+#: The renderer metadata read from the GL context (beside `gl_backend`).
+RENDERER_FIELDS = ("egl_vendor", "gl_vendor", "gl_renderer", "gl_version")
+
+
+def renderer_info() -> dict[str, str]:
+    """The renderer metadata of the GL context current now (data/README.md):
+    MuJoCo's GL backend, the EGL display's vendor and the context's GL_VENDOR,
+    GL_RENDERER and GL_VERSION (llvmpipe's names its LLVM and Mesa versions,
+    which decide the pixels as much as MuJoCo's does).
+
+    Read through PyOpenGL, which MuJoCo's own EGL and OSMesa backends use; a
+    field that cannot be read is `unknown (<why>)`.
+    """
+    backend = os.environ.get("MUJOCO_GL", "")
+    info = {"gl_backend": backend or UNKNOWN}
+    try:
+        from OpenGL import GL
+
+        for key, name in (("gl_vendor", GL.GL_VENDOR), ("gl_renderer", GL.GL_RENDERER), ("gl_version", GL.GL_VERSION)):
+            value = GL.glGetString(name)
+            info[key] = value.decode() if value else f"{UNKNOWN} (no GL context is current)"
+    except Exception as error:  # PyOpenGL missing or no context: say so, the frames still are what they are
+        info.update(dict.fromkeys(RENDERER_FIELDS[1:], f"{UNKNOWN} ({type(error).__name__}: {error})"))
+    if backend != "egl":
+        info["egl_vendor"] = f"none (MUJOCO_GL={backend or 'unset'})"
+        return info
+    try:
+        from OpenGL import EGL
+
+        vendor = EGL.eglQueryString(EGL.eglGetCurrentDisplay(), EGL.EGL_VENDOR)
+        info["egl_vendor"] = vendor.decode() if vendor else f"{UNKNOWN} (no EGL display is current)"
+    except Exception as error:
+        info["egl_vendor"] = f"{UNKNOWN} ({type(error).__name__}: {error})"
+    return info
+
+
+def probe_renderer() -> dict[str, str]:
+    """`renderer_info` of a fresh 1x1 MuJoCo GL context: what the recorder's
+    viewers will render with (same backend, same display), before any is made."""
+    import mujoco
+
+    try:
+        context = mujoco.GLContext(1, 1)
+    except Exception as error:
+        reason = f"{UNKNOWN} (no GL context: {type(error).__name__}: {error})"
+        return {"gl_backend": os.environ.get("MUJOCO_GL", UNKNOWN), **dict.fromkeys(RENDERER_FIELDS, reason)}
+    try:
+        context.make_current()
+        return renderer_info()
+    finally:
+        context.free()
+
+
 def apply_quality(model, quality: str) -> dict[str, int]:
     """Sets the render quality on `model` and returns the settings in force.
 
@@ -132,6 +187,8 @@ class ViewerCache:
     def __init__(self):
         self._key = None
         self._viewer = None
+        #: `renderer_info` of the viewer's context, read when it is made.
+        self.renderer: dict[str, str] = {}
 
     def viewer(self, env, env_name: str, size: int, quality: str):
         """A viewer bound to `env`'s model and data. Call after apply_quality().
@@ -147,6 +204,8 @@ class ViewerCache:
             self.close()
             renderer = env.unwrapped.mujoco_renderer
             self._viewer = OffScreenViewer(model, data, size, size, max_geom=renderer.max_geom)
+            self._viewer.make_context_current()
+            self.renderer = renderer_info()
             self._key = key
         self._viewer.model, self._viewer.data = model, data
         return self._viewer
