@@ -20,15 +20,16 @@ import json, pathlib, sys
 rows = [json.loads(p.read_text()) for p in sorted(pathlib.Path(sys.argv[1]).glob("*.json"))]
 order = ["record", "encode", "train", "evaluate", "study"]
 rows.sort(key=lambda r: order.index(r["command"]) if r["command"] in order else len(order))
-head = ["command", "points", "at a random time", "at a random write", "killed before the end",
-        "resumed equal", "stale locks taken over", "temp files left", "failures",
-        "uninterrupted run (s)", "its atomic writes", "points' time (s)"]
-keys = ["command", "points", "by_time", "by_write", "killed", "resumed_equal", "locks_taken_over",
-        "temp_files_left", "failures", "reference_seconds", "writes", "seconds"]
+head = ["command", "points", "at a random time", "at a random Rust write", "at a random Python write",
+        "killed before the end", "resumed equal", "stale locks taken over", "temp files left", "failures",
+        "uninterrupted run (s)", "its atomic writes (Rust)", "its Python writes", "points' time (s)"]
+keys = ["command", "points", "by_time", "by_write", "by_python_write", "killed", "resumed_equal",
+        "locks_taken_over", "temp_files_left", "failures", "reference_seconds", "writes", "python_writes",
+        "seconds"]
 print("| " + " | ".join(head) + " |")
 print("|" + "---|" * len(head))
 for row in rows:
-    print("| " + " | ".join(str(row[k]) for k in keys) + " |")
+    print("| " + " | ".join(str(row.get(k, "")) for k in keys) + " |")
 if rows:
     print(f"\nseed {rows[0]['seed']}; every point's failure, if any, is in the test's output above")
 PY

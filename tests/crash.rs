@@ -3,13 +3,15 @@
 //! at seeded points and then run again to completion. For each command:
 //!
 //! 1. one uninterrupted run, timed, with every atomic write of its Rust side
-//!    counted (`PVRKIT_FAULT_KILL_AT_WRITE` set beyond the last one traces them);
-//! 2. per kill point, a fresh output directory, the command killed there:
-//!    even points at a random moment in [0, the uninterrupted wall time] (the
-//!    whole process group, so the Python children die too, as in a crash of
-//!    the machine), odd points at a random one of those writes, during the
-//!    write, before or after its rename (the process kills itself: random
-//!    moments rarely fall into those windows);
+//!    and every write of its Python writers counted (`PVRKIT_FAULT_KILL_AT_WRITE`
+//!    and `PVRKIT_FAULT_PY_KILL_AT_WRITE` set beyond the last one trace them);
+//! 2. per kill point, a fresh output directory, the command killed there, by
+//!    the command's cycle of kinds ([`Scenario::kills`]): at a random moment in
+//!    [0, the uninterrupted wall time] (the whole process group, so the Python
+//!    children die too, as in a crash of the machine), at a random one of the
+//!    Rust writes (the process kills itself), or at a random Python write (the
+//!    writer kills the whole group), each during the write, before or after its
+//!    rename (random moments rarely fall into those windows);
 //! 3. before the resume: every file under a final name is complete for its
 //!    format's reader (temp and partial files are never under one);
 //! 4. the same command again: it must finish, without being refused or held
@@ -59,10 +61,27 @@ struct Scenario {
     command: fn(&Path) -> Command,
     /// Where under `root` its output lies: what is checked and compared.
     output: &'static str,
-    /// Whether odd points kill at a Rust write (not for `record`, whose
-    /// files the Python recorder writes: its only Rust write is the
-    /// archive's identity).
-    write_kills: bool,
+    /// The kinds of kill point, in turn: point i is of kind `kills[i % len]`.
+    kills: &'static [KillKind],
+}
+
+/// Set (with `K:PHASE`) in a Python writer's environment: it kills the
+/// command at its K-th write (python/collect/pvrkit_collect/writing.py).
+const PY_KILL_AT_WRITE_ENV: &str = "PVRKIT_FAULT_PY_KILL_AT_WRITE";
+
+/// The trace lines of the two write layers.
+const RUST_WRITE_TRACE: &str = "fault injection: write ";
+const PY_WRITE_TRACE: &str = "fault injection: python write ";
+
+/// What a kill point of a command aims at.
+#[derive(Clone, Copy, Debug)]
+enum KillKind {
+    /// A random moment.
+    Moment,
+    /// A random atomic write of the Rust side.
+    RustWrite,
+    /// A random write of the Python writers (recorder, evaluation log, figures).
+    PythonWrite,
 }
 
 /// Where a point kills the command.
@@ -72,6 +91,8 @@ enum Kill {
     At(f64),
     /// At its atomic write number k, in a phase.
     Write(u64, KillPhase),
+    /// At the k-th write of a Python process, in a phase.
+    PythonWrite(u64, KillPhase),
 }
 
 impl Kill {
@@ -79,7 +100,14 @@ impl Kill {
         match self {
             Kill::At(seconds) => format!("at {seconds:.2} s"),
             Kill::Write(k, phase) => format!("at write {k} {}", phase.name()),
+            Kill::PythonWrite(k, phase) => {
+                format!("at a Python process's write {k} {}", phase.name())
+            }
         }
+    }
+
+    fn at_a_write(self) -> bool {
+        !matches!(self, Kill::At(_))
     }
 }
 
@@ -89,6 +117,7 @@ struct Tally {
     points: usize,
     by_time: usize,
     by_write: usize,
+    by_python_write: usize,
     /// Points whose command was dead (killed) before the resume; the rest
     /// had finished already.
     killed: usize,
@@ -330,11 +359,23 @@ fn wait_at_most(child: &mut Child, limit: Duration) -> Option<ExitStatus> {
     }
 }
 
-/// The uninterrupted run: its wall time, its atomic writes (traced), its content.
+/// The uninterrupted run: its wall time, its atomic writes (traced), its
+/// Python writes and how many processes made them, its content.
 struct Reference {
     seconds: f64,
     writes: u64,
+    python_writes: u64,
+    python_writers: u64,
     content: BTreeMap<String, Vec<u8>>,
+}
+
+impl Reference {
+    /// The highest Python write number a run is sure to reach: writes are
+    /// counted per process, and of N processes writing T files some process
+    /// writes ceil(T / N) however the jobs fall.
+    fn python_write_reached(&self) -> u64 {
+        self.python_writes.div_ceil(self.python_writers.max(1))
+    }
 }
 
 fn reference(scenario: &Scenario) -> Reference {
@@ -343,18 +384,33 @@ fn reference(scenario: &Scenario) -> Reference {
     let mut command = (scenario.command)(&root);
     // Counting starts with the variable set; a kill point past every write traces them all.
     command.env(KILL_AT_WRITE_ENV, u64::MAX.to_string());
+    command.env(PY_KILL_AT_WRITE_ENV, u64::MAX.to_string());
     let started = Instant::now();
     let output = run_ok(&mut command);
     let seconds = started.elapsed().as_secs_f64();
-    let writes = String::from_utf8_lossy(&output.stderr)
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    let writes = stderr
         .lines()
-        .filter(|line| line.starts_with("fault injection: write "))
+        .filter(|line| line.starts_with(RUST_WRITE_TRACE))
         .count() as u64;
+    // `fault injection: python write K (pid P): PATH`
+    let python_traces: Vec<&str> = stderr
+        .lines()
+        .filter(|line| line.starts_with(PY_WRITE_TRACE))
+        .collect();
+    let python_writers = python_traces
+        .iter()
+        .filter_map(|line| line.split_once("(pid ")?.1.split_once(')'))
+        .map(|(pid, _)| pid)
+        .collect::<std::collections::BTreeSet<_>>()
+        .len() as u64;
     let content = compared(&root, &root.join(scenario.output));
     assert!(!content.is_empty(), "{}: no output", scenario.name);
     Reference {
         seconds,
         writes,
+        python_writes: python_traces.len() as u64,
+        python_writers,
         content,
     }
 }
@@ -363,7 +419,7 @@ fn reference(scenario: &Scenario) -> Reference {
 fn last_write(log: &str) -> String {
     log.lines()
         .rev()
-        .find(|line| line.starts_with("fault injection: write "))
+        .find(|line| line.starts_with(RUST_WRITE_TRACE) || line.starts_with(PY_WRITE_TRACE))
         .unwrap_or("no write traced")
         .to_string()
 }
@@ -380,8 +436,14 @@ fn point(
     (scenario.prepare)(&root);
     let output = root.join(scenario.output);
     let mut command = (scenario.command)(&root);
-    if let Kill::Write(k, phase) = kill {
-        command.env(KILL_AT_WRITE_ENV, format!("{k}:{}", phase.name()));
+    match kill {
+        Kill::Write(k, phase) => {
+            command.env(KILL_AT_WRITE_ENV, format!("{k}:{}", phase.name()));
+        }
+        Kill::PythonWrite(k, phase) => {
+            command.env(PY_KILL_AT_WRITE_ENV, format!("{k}:{}", phase.name()));
+        }
+        Kill::At(_) => {}
     }
     let log = root.join("killed.log");
     let mut child = spawn(command, &log);
@@ -391,7 +453,9 @@ fn point(
             let at = Duration::from_secs_f64(seconds);
             wait_at_most(&mut child, at)
         }
-        Kill::Write(..) => wait_at_most(&mut child, Duration::from_secs(600)),
+        Kill::Write(..) | Kill::PythonWrite(..) => {
+            wait_at_most(&mut child, Duration::from_secs(600))
+        }
     };
     // The process is dead (killed or finished); so must be every child it left.
     kill_group(group);
@@ -399,10 +463,10 @@ fn point(
     let killed = match (kill, status) {
         (Kill::At(_), None) => true,
         (_, Some(status)) => status.signal() == Some(libc::SIGKILL),
-        (Kill::Write(..), None) => return Err("ran for 10 minutes".into()),
+        (_, None) => return Err("ran for 10 minutes".into()),
     };
     let killed_log = std::fs::read_to_string(&log).unwrap_or_default();
-    if matches!(kill, Kill::Write(..)) && !killed {
+    if kill.at_a_write() && !killed {
         return Err(format!(
             "not killed at its write ({status:?}); its last: {}",
             last_write(&killed_log)
@@ -493,15 +557,25 @@ fn crash_points(scenario: Scenario) {
     );
     let mut tally = Tally::default();
     for index in 0..points() {
-        let kill = if index % 2 == 1 && scenario.write_kills && reference.writes > 0 {
-            let phase = KillPhase::ALL[rng.random_range(0..KillPhase::ALL.len())];
-            Kill::Write(rng.random_range(1..=reference.writes), phase)
-        } else {
-            Kill::At(rng.random_range(0.0..reference.seconds))
+        let mut phase = || KillPhase::ALL[rng.random_range(0..KillPhase::ALL.len())];
+        let kill = match scenario.kills[index % scenario.kills.len()] {
+            KillKind::RustWrite if reference.writes > 0 => {
+                let phase = phase();
+                Kill::Write(rng.random_range(1..=reference.writes), phase)
+            }
+            KillKind::PythonWrite if reference.python_writes > 0 => {
+                let phase = phase();
+                Kill::PythonWrite(
+                    rng.random_range(1..=reference.python_write_reached()),
+                    phase,
+                )
+            }
+            _ => Kill::At(rng.random_range(0.0..reference.seconds)),
         };
         match kill {
             Kill::At(_) => tally.by_time += 1,
             Kill::Write(..) => tally.by_write += 1,
+            Kill::PythonWrite(..) => tally.by_python_write += 1,
         }
         tally.points += 1;
         if let Err(failure) = point(&scenario, &reference, index, kill, &mut tally) {
@@ -535,6 +609,7 @@ fn report(scenario: &Scenario, reference: &Reference, tally: &Tally, seconds: f6
         "points": tally.points,
         "by_time": tally.by_time,
         "by_write": tally.by_write,
+        "by_python_write": tally.by_python_write,
         "killed": tally.killed,
         "resumed_equal": tally.resumed_equal,
         "locks_taken_over": tally.locks_taken_over,
@@ -542,6 +617,7 @@ fn report(scenario: &Scenario, reference: &Reference, tally: &Tally, seconds: f6
         "failures": tally.failures.len(),
         "reference_seconds": (reference.seconds * 10.0).round() / 10.0,
         "writes": reference.writes,
+        "python_writes": reference.python_writes,
         "seconds": seconds.round(),
     });
     eprintln!("crash {line}");
@@ -583,7 +659,7 @@ fn a_killed_record_resumes_to_the_same_archive() {
         prepare: |_| {},
         command: record_command,
         output: "archive",
-        write_kills: false,
+        kills: &[KillKind::Moment, KillKind::PythonWrite],
     });
 }
 
@@ -606,7 +682,7 @@ fn a_killed_encode_resumes_to_the_same_cache() {
         prepare: |_| {},
         command: encode_command,
         output: "cache",
-        write_kills: true,
+        kills: &[KillKind::Moment, KillKind::RustWrite],
     });
 }
 
@@ -641,7 +717,7 @@ fn a_killed_train_resumes_to_the_same_runs() {
         prepare: |_| {},
         command: train_command,
         output: "runs",
-        write_kills: true,
+        kills: &[KillKind::Moment, KillKind::RustWrite],
     });
 }
 
@@ -689,7 +765,7 @@ fn a_killed_evaluate_resumes_to_the_same_rows_and_tables() {
         prepare: |_| {},
         command: evaluate_command,
         output: "eval",
-        write_kills: true,
+        kills: &[KillKind::PythonWrite, KillKind::RustWrite, KillKind::Moment],
     });
 }
 
@@ -722,6 +798,6 @@ fn a_killed_study_run_resumes_to_the_same_outputs() {
         prepare: prepare_study,
         command: study_command,
         output: "out",
-        write_kills: true,
+        kills: &[KillKind::Moment, KillKind::RustWrite, KillKind::PythonWrite],
     });
 }

@@ -23,6 +23,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from . import RECORDER
 from .schemas import RAW_IMAGE, STEP, Schemas
 from .suites import PROPRIO_DIM
+from .writing import Write, fsync_directory
 
 EPISODE_METADATA = "pvrkit.episode"
 OUTCOME_METADATA = "pvrkit.outcome"
@@ -108,6 +109,7 @@ class EpisodeWriter:
         self.path = Path(path)
         self.partial = partial_path(self.path)
         self._committed = False
+        self._write = Write(self.path)
         self._file = open(self.partial, "wb")
         try:
             self._mcap = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
@@ -147,14 +149,18 @@ class EpisodeWriter:
         # Metadata records bypass the chunk being built, so close that chunk
         # first: the outcome must follow every message in the file.
         self._mcap.flush()
+        self._file.flush()
+        self._write.reached("during-write")
         self._mcap.add_metadata(OUTCOME_METADATA, outcome)
         self._mcap.finish()
         self._file.flush()
         os.fsync(self._file.fileno())
         size = self._file.tell()
         self._file.close()
+        self._write.reached("before-rename")
         os.replace(self.partial, self.path)
-        _fsync_directory(self.path.parent)
+        fsync_directory(self.path.parent)
+        self._write.reached("after-rename")
         self._committed = True
         return size
 
@@ -162,14 +168,3 @@ class EpisodeWriter:
         self._file.close()
         self.partial.unlink(missing_ok=True)
 
-
-def _fsync_directory(directory: Path) -> None:
-    """Makes a rename in `directory` durable (a no-op where directories cannot be opened)."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)

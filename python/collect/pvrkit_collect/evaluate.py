@@ -45,6 +45,7 @@ from .recording import RecordSettings, episode_metadata, write_episode
 from .rendering import CameraRig, ViewerCache, apply_quality, close_env, use_headless_gl
 from .schemas import Schemas
 from .spec import read_spec
+from .writing import append_synced
 from .suites import DEFAULT_SUITE, get_suite, quiet_library_warnings
 
 LOG_NAME = "episodes.jsonl"
@@ -187,14 +188,12 @@ def run(args) -> int:
             logs: dict[str, object] = {}
 
             def on_result(job: EpisodeJob, row: dict) -> None:
+                path = args.out / job.run.log
                 log = logs.get(job.run.log)
                 if log is None:
-                    path = args.out / job.run.log
                     path.parent.mkdir(parents=True, exist_ok=True)
-                    log = logs[job.run.log] = open_logs.enter_context(path.open("a"))
-                log.write(json.dumps(row) + "\n")
-                log.flush()
-                os.fsync(log.fileno())
+                    log = logs[job.run.log] = open_logs.enter_context(path.open("ab"))
+                append_synced(log, path, (json.dumps(row) + "\n").encode())
                 totals.add(row["success"], row["steps"], 0)
                 outcome = "success at step {}".format(row["first_success_step"]) if row["success"] else "failed"
                 bar.update(f"{job.run.run} seed {job.episode_seed}: {outcome}")

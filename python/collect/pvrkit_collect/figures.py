@@ -24,12 +24,14 @@ Spec: `{"figures": [figure, ...]}`, each figure
 
 from __future__ import annotations
 
+import io
 import math
 import os
 from pathlib import Path
 
 from .errors import UsageError
 from .spec import read_spec
+from .writing import write_then_rename
 
 KINDS = ("bars", "scatter", "trajectories")
 
@@ -116,9 +118,10 @@ def partial_path(path: Path) -> Path:
 
 def _save(fig, path: Path, dpi: int) -> None:
     partial = partial_path(path)
+    png = io.BytesIO()
+    fig.savefig(png, dpi=dpi, format="png", metadata={"Software": None})
     try:
-        fig.savefig(partial, dpi=dpi, format="png", metadata={"Software": None})
-        os.replace(partial, path)
+        write_then_rename(path, partial, png.getvalue())
     except OSError as error:
         raise UsageError(f"cannot write {path}: {error.strerror or error}") from None
     finally:

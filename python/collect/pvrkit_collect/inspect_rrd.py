@@ -33,6 +33,7 @@ import numpy as np
 
 from .errors import UsageError
 from .spec import read_spec
+from .writing import Write, fsync_directory, fsync_file
 
 #: The four components of actions and proprio (data/README.md, `pvrkit.Step`).
 AXES = ("x", "y", "z", "gripper")
@@ -95,12 +96,18 @@ def run(args: argparse.Namespace) -> int:
         # `step` is the only timeline: log wall-clock time and log ticks say nothing here.
         rec.set_log_time_enabled(False)
         rec.set_log_tick_enabled(False)
+        write = Write(out)
         with rec:
             rec.save(partial, default_blueprint=blueprint(rr, episodes))
             rec.send_recording_name(", ".join(episode["id"] for episode in episodes))
             for episode in episodes:
                 log_episode(rr, rec, episode)
+            write.reached("during-write")
+        fsync_file(partial)
+        write.reached("before-rename")
         os.replace(partial, out)
+        fsync_directory(out.parent)
+        write.reached("after-rename")
     except OSError as error:
         raise UsageError(f"cannot write {out}: {error.strerror or error}") from None
     finally:
