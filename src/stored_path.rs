@@ -5,8 +5,9 @@
 //! machine, mounted at another path or handed to a colleague still reads.
 //! The absolute path at writing time is kept beside it, as a hint only: a
 //! reader tries the relative path first, then the hint (a shared store left
-//! where it was while the study moved). Files written before this hold
-//! absolute paths, which read as they are.
+//! where it was while the study moved). Files written before this have no
+//! hints and hold paths as they were given (absolute, or relative to where
+//! the command ran), which read as they are.
 
 use std::path::{Component, Path, PathBuf};
 
@@ -22,8 +23,13 @@ pub fn store(path: &Path, holder_dir: &Path) -> (PathBuf, PathBuf) {
 /// absolute path at writing time): relative paths resolve against the
 /// holder's directory first; where nothing is there, the hint where it
 /// exists. What does not exist anywhere comes back as the relative reading,
-/// for the error to name.
+/// for the error to name. A path without a hint was written before paths
+/// were stored relative (absolute, or as given on the command line) and is
+/// read as it is.
 pub fn resolve(stored: &Path, holder_dir: &Path, hint: Option<&Path>) -> PathBuf {
+    let Some(hint) = hint else {
+        return stored.to_path_buf();
+    };
     if stored.is_absolute() {
         return stored.to_path_buf();
     }
@@ -31,9 +37,10 @@ pub fn resolve(stored: &Path, holder_dir: &Path, hint: Option<&Path>) -> PathBuf
     if here.exists() {
         return here;
     }
-    match hint {
-        Some(hint) if hint.exists() => hint.to_path_buf(),
-        _ => here,
+    if hint.exists() {
+        hint.to_path_buf()
+    } else {
+        here
     }
 }
 
@@ -128,8 +135,12 @@ mod tests {
         let lone = root.join("lone/a/b/c/d");
         std::fs::create_dir_all(&lone).unwrap();
         assert_eq!(resolve(&stored, &lone, Some(&hint)), hint);
-        // Older files: absolute paths as they are.
+        // Older files, without hints: paths as they are.
         assert_eq!(resolve(&cache, &lone, None), cache);
+        assert_eq!(
+            resolve(Path::new("archive"), &lone, None),
+            Path::new("archive")
+        );
         std::fs::remove_dir_all(&root).unwrap();
     }
 

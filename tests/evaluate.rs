@@ -76,7 +76,10 @@ fn a_closed_loop_evaluation_writes_its_rows_and_resumes() {
             .unwrap_or_else(|| panic!("column {name}"))
     };
     let runs = column("run").as_string::<i32>();
-    assert!((0..2).all(|i| runs.value(i) == run.display().to_string()));
+    // Named relative to the evaluation directory, so the log moves with it.
+    let run_id = pvrkit::evaluate::episodes::run_id(&run, &out);
+    assert!(run_id.starts_with("../runs/pixels/"), "{run_id}");
+    assert!((0..2).all(|i| runs.value(i) == run_id));
     assert_eq!(column("pvr").as_string::<i32>().value(0), "pixels");
     assert_eq!(column("task").as_string::<i32>().value(0), TASK);
     assert_eq!(column("augmentation").as_string::<i32>().value(0), "flare");
@@ -138,7 +141,7 @@ fn a_closed_loop_evaluation_writes_its_rows_and_resumes() {
             file.path.display()
         );
         assert_eq!(episode.meta.all["expert_policy"], "pvrkit.Policy");
-        assert_eq!(episode.meta.all["policy_run"], run.display().to_string());
+        assert_eq!(episode.meta.all["policy_run"], run_id);
     }
 
     // A second run finds every episode done and rolls nothing out again.

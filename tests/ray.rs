@@ -94,12 +94,24 @@ fn the_ray_executor_writes_what_the_local_one_writes() {
         "the same files"
     );
     assert!(compared.len() > 20, "{compared:?}");
+    // A text file names its own directory only in the hints beside its
+    // relative paths (`stored_path`): those are compared as `<dir>`.
+    let read = |dir: &Path, file: &Path| {
+        let bytes = std::fs::read(dir.join("out").join(file)).unwrap();
+        match String::from_utf8(bytes) {
+            Ok(text) => {
+                let own = dir.canonicalize().unwrap().display().to_string();
+                text.replace(&own, "<dir>").into_bytes()
+            }
+            Err(binary) => binary.into_bytes(),
+        }
+    };
     for file in compared {
-        let (a, b) = (
-            std::fs::read(local.join("out").join(file)).unwrap(),
-            std::fs::read(ray.join("out").join(file)).unwrap(),
+        assert!(
+            read(&local, file) == read(&ray, file),
+            "{} differs",
+            file.display()
         );
-        assert!(a == b, "{} differs", file.display());
     }
     // Each item's output is kept, and the driver's status says every item is done.
     assert!(ray

@@ -204,7 +204,10 @@ fn a_multi_task_run_is_evaluated_on_each_task_with_its_chunk_execution() {
     for row in 0..2 {
         assert_eq!(text("policy", row), "ct");
         assert_eq!(text("chunk_execution", row), "temporal-ensemble");
-        assert_eq!(text("run", row), run_dir(&runs).display().to_string());
+        assert_eq!(
+            text("run", row),
+            pvrkit::evaluate::episodes::run_id(&run_dir(&runs), &out)
+        );
     }
     let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(
