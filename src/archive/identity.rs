@@ -69,7 +69,7 @@ fn fresh_id(root: &Path) -> String {
     let now = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos());
-    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+    let host = crate::process::hostname();
     let seed = format!(
         "{}|{host}|{}|{now}|{}",
         std::path::absolute(root)

@@ -299,22 +299,24 @@ impl Cache {
             }
             return Ok(cache);
         }
-        let (stored, hint) = crate::stored_path::store(source_archive, dir);
         let manifest = Manifest {
             key: key.clone(),
             key_hash: key.hash(),
             feature_dim,
-            source_archive: stored,
-            source_archive_hint: Some(hint),
+            source_archive: source_archive.to_path_buf(),
+            source_archive_hint: None,
             source_archive_id: source_archive_id.map(str::to_string),
             pvrkit_version: crate::VERSION.to_string(),
         };
-        let text = serde_json::to_string_pretty(&manifest)
-            .map_err(|error| bad_cache(dir, error.to_string()))?;
-        let manifest = Manifest {
-            source_archive: source_archive.to_path_buf(),
-            ..manifest
+        // The archive as the file holds it: relative to the cache directory.
+        let (stored, hint) = crate::stored_path::store(source_archive, dir);
+        let on_disk = Manifest {
+            source_archive: stored,
+            source_archive_hint: Some(hint),
+            ..manifest.clone()
         };
+        let text = serde_json::to_string_pretty(&on_disk)
+            .map_err(|error| bad_cache(dir, error.to_string()))?;
         write_atomically(&dir.join(MANIFEST_FILE), (text + "\n").as_bytes())?;
         Ok(Cache {
             dir: dir.to_path_buf(),
