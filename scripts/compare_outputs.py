@@ -25,7 +25,7 @@ import sys
 
 SKIP = re.compile(
     r"(/timing\.json|\.rrd|/episodes\.jsonl|/\.study-stage|/\.study\.lock|\.lock)$"
-    r"|/timing/encode/|/_uses/"
+    r"|/timing/(encode|items)/|/_uses/"
 )
 BINARY = (".parquet", ".safetensors", ".mcap", ".png")
 

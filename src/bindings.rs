@@ -123,6 +123,13 @@ impl Policy {
         ))
     }
 
+    /// Seconds `act` has spent in the PVR encoder since loading (its
+    /// preprocessing included; the rest of `act` is the policy's).
+    #[getter]
+    fn encode_seconds(&self) -> f64 {
+        self.inner.encode_seconds
+    }
+
     /// `run.json` as a dict.
     fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         let text = serde_json::to_string(&self.inner.policy.run.info)

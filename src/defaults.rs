@@ -48,6 +48,12 @@ pub const ENCODE_BATCH: usize = 32;
 pub const ENCODE_SPLITS: &[&str] = &["train", "test"];
 /// `--splits` of `pvrkit encode` spelled as it parses (the same as `ENCODE_SPLITS`).
 pub const ENCODE_SPLITS_ARG: &str = "train,test";
+/// A study's encode items: one shard per this many of the archive's episodes
+/// (`[encode] shards` sets the count). The paper's 500-episode archive makes
+/// 20 shards per PVR, so the slowest video PVR's encode is no longer one
+/// ~140 CPU-hour item that bounds a cluster's wall time (docs/BENCHMARKS.md,
+/// "The grid's projection").
+pub const ENCODE_SHARD_EPISODES: u64 = 25;
 
 /// BC training: Adam steps per seed.
 pub const TRAIN_STEPS: usize = 80_000;

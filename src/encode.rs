@@ -13,8 +13,6 @@ use std::collections::{HashMap, HashSet};
 use std::path::PathBuf;
 use std::time::Instant;
 
-use sha2::{Digest, Sha256};
-
 use crate::archive::{Archive, Episode, EpisodeFile, EpisodeSummary};
 use crate::cache::{self, Cache, CacheKey, EpisodeRows, Rendering, Source, WriterLock};
 use crate::device::DeviceRequest;
@@ -68,6 +66,8 @@ impl Planned {
 pub struct Plan {
     request: EncodeRequest,
     episodes: Vec<Planned>,
+    /// The ids of every episode of the archive (of any shard).
+    in_archive: HashSet<String>,
     camera: String,
     pub pvr: LoadedPvr,
     /// The device and precision the encoder runs at.
@@ -134,6 +134,13 @@ pub struct EncodeTiming {
 }
 
 impl EncodeTiming {
+    /// Adds another shard's steps and inference time (the shards of one
+    /// encode run alike: the rest is this one's).
+    pub fn add_shard(&mut self, other: &EncodeTiming) {
+        self.steps += other.steps;
+        self.encoder_seconds += other.encoder_seconds;
+    }
+
     /// T_p: seconds of inference per step.
     pub fn seconds_per_step(&self) -> f64 {
         self.encoder_seconds / self.steps.max(1) as f64
@@ -183,11 +190,8 @@ pub fn coverage(request: &EncodeRequest) -> (usize, usize) {
     let modified = |path: &std::path::Path| std::fs::metadata(path).and_then(|m| m.modified()).ok();
     let mut selected = 0;
     let mut covered = 0;
-    for file in &archive.episodes {
+    for file in request.selected(&archive.episodes) {
         let id = file.id();
-        if !request.selects(&id, &file.task, &file.split) {
-            continue;
-        }
         selected += 1;
         let fresh = stored.get(&id).is_some_and(|episode| {
             matches!((modified(&episode.path), modified(&file.path)), (Some(a), Some(b)) if a >= b)
@@ -214,12 +218,9 @@ fn mark_checked(cached: &std::path::Path, source: &std::path::Path) {
     }
 }
 
-/// The shard (1-based) an episode belongs to among `shards`.
-pub fn shard_of(episode_id: &str, shards: u64) -> u64 {
-    let digest = Sha256::digest(episode_id.as_bytes());
-    let mut first = [0u8; 8];
-    first.copy_from_slice(&digest[..8]);
-    u64::from_le_bytes(first) % shards + 1
+/// The lock a run of shard `k` of `n` holds while it writes its episodes.
+fn shard_lock_name(k: u64, n: u64) -> String {
+    format!("_cache.shard-{k}-of-{n}.lock")
 }
 
 impl EncodeRequest {
@@ -246,11 +247,25 @@ impl EncodeRequest {
         }
     }
 
-    /// Whether an episode id belongs to the tasks, splits and shard asked for.
-    fn selects(&self, id: &str, task: &str, split: &str) -> bool {
+    /// Whether an episode of `task` and `split` belongs to the tasks and splits asked for.
+    fn selects(&self, task: &str, split: &str) -> bool {
         self.splits.iter().any(|s| s == split)
             && (self.tasks.is_empty() || self.tasks.iter().any(|t| t == task))
-            && self.shard.is_none_or(|(k, n)| shard_of(id, n) == k)
+    }
+
+    /// The archive's episodes of the tasks, splits and shard asked for, in
+    /// archive order. Shard K of N holds every N-th of the episodes the tasks
+    /// and splits select, from the K-th on: shards differ in size by one
+    /// episode at most, and together hold each episode once.
+    pub fn selected<'a>(&self, episodes: &'a [EpisodeFile]) -> Vec<&'a EpisodeFile> {
+        let chosen = episodes.iter().filter(|f| self.selects(&f.task, &f.split));
+        match self.shard {
+            None => chosen.collect(),
+            Some((k, n)) => chosen
+                .skip(k.saturating_sub(1) as usize)
+                .step_by(n.max(1) as usize)
+                .collect(),
+        }
     }
 }
 
@@ -267,15 +282,20 @@ pub fn plan(request: EncodeRequest) -> Result<Plan> {
             archive.tasks().join(", ")
         )));
     }
-    let mut episodes = Vec::new();
-    for file in &archive.episodes {
-        if request.selects(&file.id(), &file.task, &file.split) {
-            let summary = EpisodeSummary::read(&file.path)?;
-            episodes.push(Planned {
-                file: file.clone(),
-                summary,
-            });
+    if let Some((k, n)) = request.shard {
+        if k == 0 || k > n {
+            return Err(Error::InvalidArgument(format!(
+                "--shard {k}/{n}: K must be 1 to N"
+            )));
         }
+    }
+    let mut episodes = Vec::new();
+    for file in request.selected(&archive.episodes) {
+        let summary = EpisodeSummary::read(&file.path)?;
+        episodes.push(Planned {
+            file: file.clone(),
+            summary,
+        });
     }
     let Some(first) = episodes.first() else {
         return Err(Error::InvalidArgument(format!(
@@ -320,10 +340,19 @@ pub fn plan(request: EncodeRequest) -> Result<Plan> {
     // The lock comes first: a second writer must not write the manifest of
     // its key into a cache another one is filling with features of its own.
     crate::atomic::create_dir_all(&request.cache)?;
-    let lock = if request.wait_for_lock {
-        WriterLock::acquire_waiting(&request.cache)?
-    } else {
-        WriterLock::acquire(&request.cache)?
+    let take = |path: PathBuf| {
+        if request.wait_for_lock {
+            WriterLock::acquire_file_waiting(path)
+        } else {
+            WriterLock::acquire_file(path)
+        }
+    };
+    // A shard holds the cache's own lock only while the manifest is made, so
+    // shards started together take turns for it (and one started while a
+    // whole encode runs waits for that to end, then finds its work done).
+    let whole_cache = match request.shard {
+        Some(_) => WriterLock::acquire_file_waiting(request.cache.join(cache::LOCK_FILE))?,
+        None => take(request.cache.join(cache::LOCK_FILE))?,
     };
     let cache = Cache::open_or_create(
         &request.cache,
@@ -332,9 +361,21 @@ pub fn plan(request: EncodeRequest) -> Result<Plan> {
         &archive.root,
         archive_id.as_deref(),
     )?;
+    // Shards write disjoint episode files of a cache whose key is now fixed:
+    // each holds a lock of its own, so that the shards of one encode run side
+    // by side (a study's shard items), and two runs of one shard take turns.
+    let lock = match request.shard {
+        Some((k, n)) => {
+            let shard_lock = take(request.cache.join(shard_lock_name(k, n)))?;
+            drop(whole_cache);
+            shard_lock
+        }
+        None => whole_cache,
+    };
     let total_steps = episodes.iter().map(Planned::steps).sum();
     Ok(Plan {
         camera: key.camera,
+        in_archive: archive.episodes.iter().map(EpisodeFile::id).collect(),
         request,
         episodes,
         pvr,
@@ -424,14 +465,15 @@ pub fn execute(plan: Plan, observer: &mut dyn Observer) -> Result<Outcome> {
         outcome.encoded += 1;
     }
     outcome.seconds = started.elapsed().as_secs_f64();
-    let planned: HashSet<String> = plan.episodes.iter().map(|p| p.file.id()).collect();
+    // Cached episodes the archive lacks belong to no shard: the first says them.
+    let reports_leftovers = plan.request.shard.is_none_or(|(k, _)| k == 1);
     outcome.leftover = stored
         .keys()
-        .filter(|id| !planned.contains(*id))
+        .filter(|id| reports_leftovers && !plan.in_archive.contains(*id))
         .filter(|id| {
             let mut parts = id.split('/');
             let (task, split) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
-            plan.request.selects(id, task, split)
+            plan.request.selects(task, split)
         })
         .cloned()
         .collect();
@@ -517,20 +559,41 @@ mod tests {
     use super::*;
 
     #[test]
-    fn shards_split_the_episodes_and_together_cover_them() {
-        let ids: Vec<String> = (0..200)
-            .map(|seed| format!("drawer-open/train/{seed}"))
+    fn shards_split_the_episodes_evenly_and_together_cover_them_once() {
+        let episodes: Vec<EpisodeFile> = (0..11)
+            .map(|seed| EpisodeFile {
+                task: if seed % 2 == 0 { "a" } else { "b" }.into(),
+                split: "train".into(),
+                seed,
+                path: PathBuf::from(format!("{seed}.mcap")),
+            })
             .collect();
-        let mut counts = [0usize; 3];
-        for id in &ids {
-            let shard = shard_of(id, 3);
-            assert!((1..=3).contains(&shard));
-            counts[shard as usize - 1] += 1;
+        let request = |shard| EncodeRequest {
+            shard,
+            tasks: vec!["a".into(), "b".into()],
+            ..EncodeRequest::new("archive".into(), "pixels", "cache".into())
+        };
+        let whole: Vec<String> = request(None)
+            .selected(&episodes)
+            .iter()
+            .map(|f| f.id())
+            .collect();
+        let mut joined = Vec::new();
+        for k in 1..=3 {
+            let shard = request(Some((k, 3))).selected(&episodes);
+            assert!((3..=4).contains(&shard.len()), "shard {k}: {}", shard.len());
+            joined.extend(shard.iter().map(|f| f.id()));
         }
-        assert!(counts.iter().all(|&n| n > 40), "{counts:?}");
-        assert_eq!(
-            shard_of("drawer-open/train/7", 3),
-            shard_of("drawer-open/train/7", 3)
-        );
+        joined.sort();
+        let mut expected = whole.clone();
+        expected.sort();
+        assert_eq!(joined, expected, "each episode in exactly one shard");
+        // The tasks filter comes first: shards split what is selected.
+        let only_a = EncodeRequest {
+            tasks: vec!["a".into()],
+            ..request(Some((2, 2)))
+        };
+        let ids: Vec<u64> = only_a.selected(&episodes).iter().map(|f| f.seed).collect();
+        assert_eq!(ids, [2, 6, 10]);
     }
 }

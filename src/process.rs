@@ -10,6 +10,43 @@ pub fn hostname() -> String {
         .unwrap_or_else(|_| "unknown-host".into())
 }
 
+/// This machine's CPU, as timing records name it: `/proc/cpuinfo`'s model
+/// name with its family and model numbers (which tell AMD's Zen generations
+/// apart where the name is only "AMD EPYC"), and its AVX-512 support.
+pub fn cpu_model() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |name: &str| {
+        info.lines()
+            .find(|line| line.split(':').next().is_some_and(|key| key.trim() == name))
+            .and_then(|line| line.split_once(':'))
+            .map(|(_, value)| value.trim().to_string())
+            .unwrap_or_default()
+    };
+    let avx512 = field("flags").split_whitespace().any(|f| f == "avx512f");
+    format!(
+        "{} (family {}, model {}, {})",
+        field("model name"),
+        field("cpu family"),
+        field("model"),
+        if avx512 { "AVX-512" } else { "no AVX-512" }
+    )
+}
+
+/// The CPU time (user + system, seconds) of this process so far, and of its
+/// children that have ended and been waited for.
+pub fn cpu_seconds() -> (f64, f64) {
+    let of = |who| {
+        // SAFETY: getrusage only writes the struct it is given.
+        let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+        if unsafe { libc::getrusage(who, &mut usage) } != 0 {
+            return 0.0;
+        }
+        let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+        seconds(usage.ru_utime) + seconds(usage.ru_stime)
+    };
+    (of(libc::RUSAGE_SELF), of(libc::RUSAGE_CHILDREN))
+}
+
 /// The fields of `/proc/<pid>/stat` after the command name (which is in
 /// parentheses and may hold spaces): the state first, the start time 20th.
 fn stat_fields(pid: u32) -> Option<Vec<String>> {

@@ -103,10 +103,14 @@ fn two_shards_make_the_same_dataset_as_one_run() {
     let whole = scratch("encode-shards-whole").join("cache");
     encode(&whole, "pixels", &[]);
     let sharded = scratch("encode-shards-split").join("cache");
-    let one = encode(&sharded, "pixels", &["--shard", "1/2"]);
-    let two = encode(&sharded, "pixels", &["--shard", "2/2"]);
+    // Side by side, as a study's shard items run under Ray: each its half.
+    let (one, two) = std::thread::scope(|scope| {
+        let one = scope.spawn(|| encode(&sharded, "pixels", &["--shard", "1/2"]));
+        let two = scope.spawn(|| encode(&sharded, "pixels", &["--shard", "2/2"]));
+        (one.join().unwrap(), two.join().unwrap())
+    });
     assert!(
-        !one.contains("encoded 6") && !two.contains("encoded 6"),
+        one.contains("encoded 3 episode(s)") && two.contains("encoded 3 episode(s)"),
         "{one}{two}"
     );
     assert_eq!(contents(&whole), contents(&sharded));

@@ -12,8 +12,15 @@ use std::time::{Duration, Instant};
 use common::{files, pvrkit, scratch, tiny_archive};
 
 /// A small study over the tiny archive's drawer-open episodes, in `dir`
-/// (its outputs in `dir/out`); `pvrs` are `[[pvr]]` tables.
-fn small_study(dir: &Path, pvrs: &str, augmentations: &str, seeds: u32, steps: u32) -> PathBuf {
+/// (its outputs in `dir/out`); `pvrs` are `[[pvr]]` tables, `split` the
+/// `[encode]` and `[evaluate]` tables.
+fn small_study(
+    dir: &Path,
+    pvrs: &str,
+    augmentations: &str,
+    (seeds, steps): (u32, u32),
+    split: &str,
+) -> PathBuf {
     std::fs::create_dir_all(dir).unwrap();
     common::copy_dir(tiny_archive(), &dir.join("out/archive"));
     let text = format!(
@@ -22,7 +29,7 @@ fn small_study(dir: &Path, pvrs: &str, augmentations: &str, seeds: u32, steps: u
          camera = \"corner\"\nimage_size = 64\nmax_steps = 175\nrender = \"fast\"\n\n\
          {pvrs}\n\
          [train]\naugmentations = [{augmentations}]\nseeds = {seeds}\nsteps = {steps}\nbatch = 32\nlr = 1e-4\n\n\
-         [probe]\nseeds = 1\nsteps = 100\n\n[evaluate]\nepisodes = 1\n\n[inspect]\nepisodes = []\n"
+         [probe]\nseeds = 1\nsteps = 100\n\n{split}\n[inspect]\nepisodes = []\n"
     );
     let file = dir.join("study.toml");
     std::fs::write(&file, text).unwrap();
@@ -30,6 +37,8 @@ fn small_study(dir: &Path, pvrs: &str, augmentations: &str, seeds: u32, steps: u
 }
 
 const PIXELS: &str = "[[pvr]]\nid = \"pixels\"\n\n";
+/// One item per encode and per run's evaluation.
+const WHOLE: &str = "[evaluate]\nepisodes = 1\n";
 
 /// `pvrkit study run study.toml ARGS` in `dir` (the study file named
 /// relatively, as a user would).
@@ -70,24 +79,34 @@ fn deterministic(file: &Path) -> bool {
         || name.ends_with("study.json"))
 }
 
-#[test]
-fn the_ray_executor_writes_what_the_local_one_writes() {
-    let root = scratch("ray-same-outputs");
-    let pvrs = format!("{PIXELS}[[pvr]]\nid = \"pixels16\"\n");
-    let local = root.join("local");
-    let ray = root.join("ray");
-    small_study(&local, &pvrs, "\"none\", \"te\"", 2, 100);
-    small_study(&ray, &pvrs, "\"none\", \"te\"", 2, 100);
-    ok(study_run(&local, &[]));
-    let output = ok(study_run(&ray, &RAY));
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("ray: 1 node(s), 2 CPUs"), "{stderr}");
+/// The evaluated episodes of a study's logs, without their wall times, sorted.
+fn evaluated_rows(dir: &Path) -> Vec<String> {
+    let logs = dir.join("out/eval");
+    let mut rows: Vec<String> = files(&logs)
+        .into_iter()
+        .filter(|file| file.extension().is_some_and(|e| e == "jsonl"))
+        .flat_map(|file| {
+            let text = std::fs::read_to_string(logs.join(file)).unwrap();
+            text.lines()
+                .map(|line| {
+                    let mut row: serde_json::Value = serde_json::from_str(line).unwrap();
+                    row.as_object_mut().unwrap().remove("seconds");
+                    row.to_string()
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    rows.sort();
+    rows
+}
 
-    let (local_files, ray_files) = (files(&local.join("out")), files(&ray.join("out")));
-    let compared: Vec<&PathBuf> = local_files.iter().filter(|f| deterministic(f)).collect();
+/// Every output of `b`'s study that holds no wall time is `a`'s, byte for byte.
+fn same_outputs(a: &Path, b: &Path) {
+    let (a_files, b_files) = (files(&a.join("out")), files(&b.join("out")));
+    let compared: Vec<&PathBuf> = a_files.iter().filter(|f| deterministic(f)).collect();
     assert_eq!(
         compared,
-        ray_files
+        b_files
             .iter()
             .filter(|f| deterministic(f))
             .collect::<Vec<_>>(),
@@ -107,12 +126,55 @@ fn the_ray_executor_writes_what_the_local_one_writes() {
         }
     };
     for file in compared {
-        assert!(
-            read(&local, file) == read(&ray, file),
-            "{} differs",
-            file.display()
-        );
+        assert!(read(a, file) == read(b, file), "{} differs", file.display());
     }
+    let rows = evaluated_rows(a);
+    assert_eq!(rows.len(), 16, "8 runs x 2 episodes");
+    assert_eq!(
+        rows,
+        evaluated_rows(b),
+        "the same episodes (seeds, success, steps)"
+    );
+}
+
+/// Each PVR's encode in two shard items, each run's evaluation in two
+/// one-episode items.
+const SPLIT: &str = "[encode]\nshards = 2\n[evaluate]\nepisodes = 2\nepisodes_per_item = 1\n";
+
+#[test]
+fn the_ray_executor_writes_what_the_local_one_writes_and_split_items_what_whole_ones_do() {
+    let root = scratch("ray-same-outputs");
+    let pvrs = format!("{PIXELS}[[pvr]]\nid = \"pixels16\"\n");
+    let (local, split, ray) = (root.join("local"), root.join("split"), root.join("ray"));
+    let augmentations = "\"none\", \"te\"";
+    small_study(
+        &local,
+        &pvrs,
+        augmentations,
+        (2, 100),
+        "[evaluate]\nepisodes = 2\n",
+    );
+    small_study(&split, &pvrs, augmentations, (2, 100), SPLIT);
+    small_study(&ray, &pvrs, augmentations, (2, 100), SPLIT);
+    ok(study_run(&local, &[]));
+    ok(study_run(&split, &[]));
+    let output = ok(study_run(&ray, &RAY));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("ray: 1 node(s), 2 CPUs"), "{stderr}");
+    same_outputs(&local, &split);
+    same_outputs(&local, &ray);
+
+    // Under Ray the items ran as they were split: a task per shard and per
+    // range, each range's rows in a log of its own.
+    for shard in ["shard-1-of-2", "shard-2-of-2"] {
+        assert!(ray
+            .join(format!("out/logs/ray/encode/pixels/{shard}.log"))
+            .is_file());
+    }
+    let range_log = "out/eval/logs/pixels/drawer-open/te/seed1.from-1.jsonl";
+    assert!(ray.join(range_log).is_file(), "{range_log}");
+    // The local executor joins a run's ranges into one call, as one item would.
+    assert!(!split.join(range_log).exists());
     // Each item's output is kept, and the driver's status says every item is done.
     assert!(ray
         .join("out/logs/ray/train/pixels/drawer-open/te/seed1.log")
@@ -167,7 +229,7 @@ fn wait_for(what: &str, mut done: impl FnMut() -> bool) {
 #[test]
 fn items_whose_worker_or_pvrkit_is_killed_are_retried_and_finish() {
     let dir = scratch("ray-killed");
-    small_study(&dir, PIXELS, "\"none\"", 2, 1500);
+    small_study(&dir, PIXELS, "\"none\"", (2, 1500), WHOLE);
     let study = pvrkit()
         .current_dir(&dir)
         .args(["study", "run", "study.toml"])
@@ -266,7 +328,7 @@ fn a_failing_item_is_reported_and_the_others_finish() {
     std::fs::write(dir.join("not-a-checkpoint.pth"), b"these are not weights").unwrap();
     let pvrs =
         format!("{PIXELS}[[pvr]]\nid = \"mae-vitb16\"\nweights = \"not-a-checkpoint.pth\"\n");
-    small_study(&dir, &pvrs, "\"none\"", 1, 100);
+    small_study(&dir, &pvrs, "\"none\"", (1, 100), WHOLE);
     let output = study_run(&dir, &RAY);
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(!output.status.success(), "{stderr}");
@@ -298,7 +360,7 @@ fn a_failing_item_is_reported_and_the_others_finish() {
 #[test]
 fn an_unreachable_cluster_is_a_clear_error_within_seconds() {
     let dir = scratch("ray-unreachable");
-    small_study(&dir, PIXELS, "\"none\"", 1, 100);
+    small_study(&dir, PIXELS, "\"none\"", (1, 100), WHOLE);
     let started = Instant::now();
     let output = study_run(&dir, &["--executor", "ray", "--address", "127.0.0.1:9"]);
     let stderr = String::from_utf8_lossy(&output.stderr);

@@ -246,9 +246,14 @@ impl WriterLock {
     /// holds it (saying so once on stderr): how two studies sharing a cache
     /// store take turns, the second finding the first one's work done.
     pub fn acquire_waiting(dir: &Path) -> Result<Self> {
+        WriterLock::acquire_file_waiting(dir.join(LOCK_FILE))
+    }
+
+    /// The lock file at `path`, waiting as [`WriterLock::acquire_waiting`] does.
+    pub fn acquire_file_waiting(path: PathBuf) -> Result<Self> {
         let mut said = false;
         loop {
-            match WriterLock::acquire(dir) {
+            match WriterLock::acquire_file(path.clone()) {
                 Err(Error::CacheLocked { path, holder }) => {
                     if !said {
                         eprintln!(

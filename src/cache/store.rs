@@ -125,14 +125,24 @@ pub fn unused(root: &Path, keep: &[PathBuf]) -> Result<Vec<StoredCache>> {
         .collect())
 }
 
-/// Deletes a cache directory, unless a live process holds its lock.
+/// Deletes a cache directory, unless a live process holds its lock (or the
+/// lock of one of its shards' writers).
 pub fn remove(stored: &StoredCache) -> Result<()> {
     let dir = &stored.cache.dir;
-    if let Some(holder) = super::live_holder(&dir.join(LOCK_FILE)) {
-        return Err(Error::CacheLocked {
-            path: dir.join(LOCK_FILE),
-            holder,
+    let locks = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|entry| entry.path())
+        .filter(|path| {
+            path.file_name().is_some_and(|name| {
+                super::is_lock_name(name) && name.to_string_lossy().starts_with("_cache")
+            })
         });
+    for lock in std::iter::once(dir.join(LOCK_FILE)).chain(locks) {
+        if let Some(holder) = super::live_holder(&lock) {
+            return Err(Error::CacheLocked { path: lock, holder });
+        }
     }
     std::fs::remove_dir_all(dir).map_err(|source| Error::io(dir, source))
 }

@@ -30,9 +30,10 @@ pub struct EncodeArgs {
     /// max(1, BATCH / N_f) buffers per pass.
     #[arg(long, default_value_t = defaults::ENCODE_BATCH)]
     pub batch: usize,
-    /// Encode only shard K of N (1-based, e.g. 2/4): episodes are split by a
-    /// hash of their id, so N machines can share the work and the shards
-    /// together make the same dataset as one run.
+    /// Encode only shard K of N (1-based, e.g. 2/4): every N-th of the
+    /// selected episodes in archive order, from the K-th on, so N processes
+    /// (or machines) share the work side by side and the shards together
+    /// make the same cache, byte for byte, as one run.
     #[arg(long, value_parser = parse_shard)]
     pub shard: Option<(u64, u64)>,
     /// Comma-separated splits to encode.

@@ -31,9 +31,11 @@ pub struct EvaluateArgs {
     /// holding them (searched recursively).
     #[arg(long, num_args = 1.., required = true)]
     pub runs: Vec<PathBuf>,
-    /// Episodes per run, on the first seeds of --split.
-    #[arg(long, default_value_t = defaults::EVAL_EPISODES)]
-    pub episodes: u32,
+    /// Episodes per run: N, on the first N seeds of --split, or A..B, on its
+    /// seeds A to B-1 (0-based; e.g. 25..50 for the second half of 50), so
+    /// that parts of one evaluation run as separate processes.
+    #[arg(long, value_parser = parse_episodes, default_value_t = EpisodeRange(0, defaults::EVAL_EPISODES))]
+    pub episodes: EpisodeRange,
     /// Seed range to evaluate on: `test` (the archive's test seeds, never
     /// trained on) or `train`.
     #[arg(long, default_value = "test")]
@@ -66,6 +68,37 @@ pub struct EvaluateArgs {
     pub out: PathBuf,
 }
 
+/// `--episodes`: the first seed's index and the count.
+#[derive(Clone, Copy, Debug)]
+pub struct EpisodeRange(u32, u32);
+
+impl std::fmt::Display for EpisodeRange {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.0 {
+            0 => write!(f, "{}", self.1),
+            first => write!(f, "{first}..{}", first + self.1),
+        }
+    }
+}
+
+fn parse_episodes(text: &str) -> Result<EpisodeRange, String> {
+    let number = |part: &str| {
+        part.trim()
+            .parse::<u32>()
+            .map_err(|_| format!("'{text}' is not N or A..B (episode counts)"))
+    };
+    match text.split_once("..") {
+        None => Ok(EpisodeRange(0, number(text)?)),
+        Some((first, end)) => {
+            let (first, end) = (number(first)?, number(end)?);
+            if end <= first {
+                return Err(format!("'{text}': the range A..B needs A < B"));
+            }
+            Ok(EpisodeRange(first, end - first))
+        }
+    }
+}
+
 fn parse_weights(text: &str) -> Result<(String, PathBuf), String> {
     match text.split_once('=') {
         Some((pvr, file)) if !pvr.is_empty() && !file.is_empty() => {
@@ -77,7 +110,8 @@ fn parse_weights(text: &str) -> Result<(String, PathBuf), String> {
 
 pub fn run(args: EvaluateArgs) -> anyhow::Result<ExitCode> {
     run_request(EvaluateRequest {
-        episodes: args.episodes,
+        first_episode: args.episodes.0,
+        episodes: args.episodes.1,
         split: args.split,
         workers: args.workers,
         weights: args.weights.into_iter().collect(),
@@ -110,4 +144,20 @@ pub fn run_request(request: EvaluateRequest) -> anyhow::Result<ExitCode> {
         );
     }
     Ok(ExitCode::from(outcome.exit_code))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn episodes_are_a_count_or_a_range_of_seeds() {
+        let parsed = |text: &str| parse_episodes(text).map(|r| (r.0, r.1));
+        assert_eq!(parsed("50"), Ok((0, 50)));
+        assert_eq!(parsed("25..50"), Ok((25, 25)));
+        assert_eq!(EpisodeRange(25, 25).to_string(), "25..50");
+        assert_eq!(EpisodeRange(0, 50).to_string(), "50");
+        assert!(parsed("50..25").unwrap_err().contains("A < B"));
+        assert!(parsed("a..b").unwrap_err().contains("not N or A..B"));
+    }
 }

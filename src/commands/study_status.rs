@@ -17,6 +17,10 @@ pub struct StudyStatusArgs {
     /// Also list every work item with its id and progress.
     #[arg(long)]
     pub items: bool,
+    /// Print the stages and every item (id, stage, needs, progress; a
+    /// training's policy, steps and tasks) as one JSON object instead.
+    #[arg(long)]
+    pub json: bool,
 }
 
 pub fn run(args: StudyStatusArgs) -> anyhow::Result<ExitCode> {
@@ -25,6 +29,24 @@ pub fn run(args: StudyStatusArgs) -> anyhow::Result<ExitCode> {
         eprintln!("note: {note}");
     }
     let stages = study.status()?;
+    if args.json {
+        let located = study.locate(false)?;
+        let disk = pvrkit::study::DiskState::default();
+        let items = study
+            .work_items(&located, None)
+            .iter()
+            .map(|item| item.listing(&disk))
+            .collect::<pvrkit::Result<Vec<_>>>()?;
+        let listing = serde_json::json!({
+            "study": study.name,
+            "file": study.file,
+            "out": study.out,
+            "stages": stages,
+            "items": items,
+        });
+        println!("{}", serde_json::to_string_pretty(&listing)?);
+        return Ok(ExitCode::SUCCESS);
+    }
     println!(
         "study {} ({}) -> {}\n",
         study.name,

@@ -90,6 +90,54 @@ pub fn run_log(runs_root: &Path, run: &Path) -> Result<String> {
     Ok(log.to_string_lossy().into_owned())
 }
 
+/// The log a request of episodes from the `first` on (a study's episode-range
+/// item) appends `run_log`'s rows to: the run's log itself for the first
+/// episodes, else `<run log>.from-<first>.jsonl` beside it, so that items of
+/// one run's ranges write side by side, each to a log of its own.
+pub fn part_log(run_log: &str, first: u32) -> String {
+    match first {
+        0 => run_log.to_string(),
+        _ => format!(
+            "{}.from-{first}.jsonl",
+            run_log.strip_suffix(".jsonl").unwrap_or(run_log)
+        ),
+    }
+}
+
+/// The logs of `out` that may hold rows of the run whose log (or one of whose
+/// range's logs, [`part_log`]) is `log`: the shared `episodes.jsonl`, the
+/// run's own and every range's, those that exist, relative to `out`.
+pub fn logs_of_run(out: &Path, log: &str) -> Vec<String> {
+    let stem = log.strip_suffix(".jsonl").unwrap_or(log);
+    let stem = match stem.rsplit_once(".from-") {
+        Some((run, first)) if first.bytes().all(|b| b.is_ascii_digit()) => run,
+        _ => stem,
+    };
+    let mut logs = vec![LOG_FILE.to_string(), format!("{stem}.jsonl")];
+    let own = Path::new(stem);
+    let prefix = format!(
+        "{}.from-",
+        own.file_name()
+            .map(|n| n.to_string_lossy())
+            .unwrap_or_default()
+    );
+    let dir = own.parent().unwrap_or(Path::new(""));
+    for entry in std::fs::read_dir(out.join(dir))
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with(&prefix) && name.ends_with(".jsonl") {
+            logs.push(dir.join(name).to_string_lossy().into_owned());
+        }
+    }
+    logs.sort();
+    logs.dedup();
+    logs.retain(|log| out.join(log).is_file());
+    logs
+}
+
 /// How the rows of the evaluation directory `out` name the run `run`: its
 /// path relative to `out` (`stored_path`), e.g. `../runs/pixels/drawer-open/none/seed0`.
 pub fn run_id(run: &Path, out: &Path) -> String {
@@ -822,6 +870,41 @@ mod tests {
             (4, 0.5, 0.5)
         );
         assert_eq!((condition.min_success, condition.max_success), (0.0, 1.0));
+    }
+
+    #[test]
+    fn a_runs_ranges_write_logs_beside_its_own_and_all_are_read() {
+        let run_log = "logs/pixels/drawer-open/none/seed0.jsonl";
+        assert_eq!(part_log(run_log, 0), run_log);
+        assert_eq!(
+            part_log(run_log, 25),
+            "logs/pixels/drawer-open/none/seed0.from-25.jsonl"
+        );
+        let out = tempfile::tempdir().unwrap();
+        let dir = out.path().join("logs/pixels/drawer-open/none");
+        std::fs::create_dir_all(&dir).unwrap();
+        for name in [
+            "seed0.from-25.jsonl",
+            "seed0.from-10.jsonl",
+            "seed01.jsonl",
+            "seed1.jsonl",
+        ] {
+            std::fs::write(dir.join(name), "").unwrap();
+        }
+        // From any of the run's logs: its ranges', not another seed's (seed01, seed1).
+        let expected = [
+            "logs/pixels/drawer-open/none/seed0.from-10.jsonl",
+            "logs/pixels/drawer-open/none/seed0.from-25.jsonl",
+        ];
+        assert_eq!(logs_of_run(out.path(), run_log), expected);
+        assert_eq!(logs_of_run(out.path(), &part_log(run_log, 25)), expected);
+        std::fs::write(dir.join("seed0.jsonl"), "").unwrap();
+        std::fs::write(out.path().join(LOG_FILE), "").unwrap();
+        assert_eq!(
+            logs_of_run(out.path(), run_log).len(),
+            4,
+            "and the run's own and the shared one"
+        );
     }
 
     #[test]

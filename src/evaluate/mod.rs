@@ -28,8 +28,11 @@ use crate::{defaults, Error, Result};
 pub struct EvaluateRequest {
     /// Run directories, or directories holding them (searched recursively).
     pub runs: Vec<PathBuf>,
-    /// Episodes per run, on the first seeds of `split`.
+    /// Episodes per run, on the seeds of `split` from `first_episode` on.
     pub episodes: u32,
+    /// The index of the first seed (0: the split's first): a study's
+    /// episode-range items evaluate a run's seeds in parts.
+    pub first_episode: u32,
     /// `test` (the archive's test seeds, never trained on) or `train`.
     pub split: String,
     /// Worker processes; `None`: one per core.
@@ -60,6 +63,7 @@ impl EvaluateRequest {
         EvaluateRequest {
             runs,
             episodes: defaults::EVAL_EPISODES,
+            first_episode: 0,
             split: "test".into(),
             workers: None,
             weights: BTreeMap::new(),
@@ -101,7 +105,7 @@ pub fn plan(request: EvaluateRequest) -> Result<Plan> {
             "--episodes must be at least 1".into(),
         ));
     }
-    let seeds = seeds(&request)?;
+    let seeds = request.seeds()?;
     // Before any rollout: a GPU asked for and missing is said once, here.
     let device = if request.device.is_gpu()? {
         DeviceRequest::Cuda
@@ -138,11 +142,23 @@ fn lock_logs(out: &Path, specs: &[RunSpec]) -> Result<WriterLock> {
     WriterLock::acquire_files(lock_files)
 }
 
-/// The episode seeds the request asks for.
-fn seeds(request: &EvaluateRequest) -> Result<Vec<u64>> {
-    crate::archive::split_seeds(&request.split, request.episodes).ok_or_else(|| {
-        Error::InvalidArgument(format!("--split {}: expected test or train", request.split))
-    })
+impl EvaluateRequest {
+    /// The episode seeds the request asks for.
+    pub fn seeds(&self) -> Result<Vec<u64>> {
+        let upto = self
+            .first_episode
+            .checked_add(self.episodes)
+            .ok_or_else(|| {
+                Error::InvalidArgument(format!(
+                    "--episodes {}..: {} more episodes run past the last seed",
+                    self.first_episode, self.episodes
+                ))
+            })?;
+        let seeds = crate::archive::split_seeds(&self.split, upto).ok_or_else(|| {
+            Error::InvalidArgument(format!("--split {}: expected test or train", self.split))
+        })?;
+        Ok(seeds[self.first_episode as usize..].to_vec())
+    }
 }
 
 /// Every run of the request, ready to roll out; with `check_encoders`, each
@@ -155,7 +171,7 @@ fn prepare(request: &EvaluateRequest, check_encoders: bool) -> Result<Vec<RunSpe
         let (info, mut run_specs) =
             preparer.prepare(dir, &request.out, &request.weights, request.chunk_execution)?;
         if let Some(root) = &request.per_run_logs {
-            let log = episodes::run_log(root, dir)?;
+            let log = episodes::part_log(&episodes::run_log(root, dir)?, request.first_episode);
             for spec in &mut run_specs {
                 spec.log.clone_from(&log);
             }
@@ -184,10 +200,20 @@ pub fn execute(plan: &Plan) -> Result<Outcome> {
     crate::atomic::create_dir_all(out)?;
     let spec_file =
         tempfile::NamedTempFile::new().map_err(|e| Error::io(std::env::temp_dir(), e))?;
+    // Rows of these runs may be in their other ranges' logs too (a study's
+    // split evaluation joined again): the workers skip what those hold.
+    let mut read_logs: Vec<String> = plan
+        .specs
+        .iter()
+        .flat_map(|spec| episodes::logs_of_run(out, &spec.log))
+        .collect();
+    read_logs.sort();
+    read_logs.dedup();
     let spec = serde_json::json!({
         "runs": plan.specs,
         "episode_seeds": plan.seeds,
         "device": plan.device,
+        "read_logs": read_logs,
     });
     crate::atomic::write_json(spec_file.path(), &spec)?;
     let mut collect_args = vec![
@@ -237,7 +263,7 @@ pub fn execute(plan: &Plan) -> Result<Outcome> {
 /// writes them once at the end. Returns the rows' count and the summary, or
 /// `None` when the log holds none of them.
 pub fn tables(request: &EvaluateRequest) -> Result<Option<(usize, Summary)>> {
-    let rows = rows_asked_for(&request.out, &prepare(request, false)?, &seeds(request)?)?;
+    let rows = rows_asked_for(&request.out, &prepare(request, false)?, &request.seeds()?)?;
     if rows.is_empty() {
         return Ok(None);
     }

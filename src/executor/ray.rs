@@ -213,6 +213,11 @@ fn fold_limit(work: &Work) -> usize {
     }
 }
 
+/// Whether `a` and `b` evaluate the same runs (other episode ranges of them).
+fn ranges_of_one_run(a: &Work, b: &Work) -> bool {
+    matches!((a, b), (Work::Evaluate(a), Work::Evaluate(b)) if a.runs == b.runs)
+}
+
 /// One Ray task: consecutive items of one PVR (in the study's dependency
 /// order) that one call does. It starts once every item's inputs are done.
 struct Task<'a> {
@@ -226,8 +231,10 @@ fn tasks<'a>(left: &[&'a WorkItem]) -> Vec<Task<'a>> {
     for &item in left {
         if let Some((members, work)) = groups.last_mut() {
             // Only items of one PVR (`group`): a PVR whose inputs fail blocks its own tasks only.
+            // Never a run's episode ranges: they were split to run side by side.
             if members.len() < fold_limit(work)
                 && members[0].group == item.group
+                && !ranges_of_one_run(work, &item.work)
                 && work.absorb(&item.work)
             {
                 members.push(item);
@@ -249,12 +256,13 @@ fn tasks<'a>(left: &[&'a WorkItem]) -> Vec<Task<'a>> {
 }
 
 impl Ray {
-    /// The CPUs an item asks Ray for: the workers of its rollouts, else one
-    /// (its thread pool is sized to match).
-    fn cpus(&self, stage: Stage) -> u32 {
-        match stage {
+    /// The CPUs an item asks Ray for: the workers of its recording or
+    /// rollouts, the cores its training keeps busy, else one (its thread pool
+    /// is sized to match).
+    fn cpus(&self, item: &WorkItem) -> u32 {
+        match item.stage {
             Stage::Record | Stage::Evaluate => self.item_workers,
-            _ => 1,
+            _ => item.work.training_cores(),
         }
     }
 
@@ -272,7 +280,12 @@ impl Ray {
             .iter()
             .map(|task| {
                 let stage = task.members[0].stage;
-                let cpus = self.cpus(stage);
+                let cpus = task
+                    .members
+                    .iter()
+                    .map(|item| self.cpus(item))
+                    .max()
+                    .unwrap_or(1);
                 let threads = cpus.to_string();
                 // The tasks left holding what its items need (those done are not waited for).
                 let needs: HashSet<&str> = task
@@ -466,6 +479,25 @@ mod tests {
         let mut request = EvaluateRequest::new(vec![PathBuf::from(id)], "eval".into());
         request.episodes = episodes;
         item(id, Stage::Evaluate, needs, Work::Evaluate(request))
+    }
+
+    #[test]
+    fn a_runs_episode_ranges_stay_tasks_of_their_own() {
+        let range = |id: &str, run: &str, first: u32| {
+            let mut request = EvaluateRequest::new(vec![PathBuf::from(run)], "eval".into());
+            (request.first_episode, request.episodes) = (first, 2);
+            item(id, Stage::Evaluate, &[], Work::Evaluate(request))
+        };
+        let items = [
+            range("a0", "a", 0),
+            range("a2", "a", 2),
+            range("b2", "b", 2),
+            range("c2", "c", 2),
+        ];
+        let left: Vec<&WorkItem> = items.iter().collect();
+        let ids: Vec<String> = tasks(&left).into_iter().map(|t| t.id).collect();
+        // The same range of other runs still folds, as the local executor's does.
+        assert_eq!(ids, ["a0", "a2+2"]);
     }
 
     #[test]

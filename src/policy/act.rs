@@ -49,6 +49,10 @@ pub struct ImagePolicy {
     pub policy: FeaturePolicy,
     /// The episode's frame buffer, oldest first (one frame for image PVRs).
     frames: Vec<RgbImage>,
+    /// Seconds `act` spent in the encoder since loading (preprocessing
+    /// included): the rollouts' "encode" time, the rest of a step's act time
+    /// being the policy's.
+    pub encode_seconds: f64,
 }
 
 impl ImagePolicy {
@@ -67,6 +71,7 @@ impl ImagePolicy {
             pvr,
             policy: FeaturePolicy::new(run),
             frames: Vec::new(),
+            encode_seconds: 0.0,
         })
     }
 
@@ -118,8 +123,10 @@ impl ImagePolicy {
                 image.height
             )));
         }
+        let clock = std::time::Instant::now();
         let buffer = self.buffer_with(image);
         let features = self.encode_buffer(&buffer)?;
+        self.encode_seconds += clock.elapsed().as_secs_f64();
         self.frames = buffer;
         self.policy.act(step, &features, proprio)
     }

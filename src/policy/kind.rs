@@ -77,6 +77,11 @@ pub trait PolicyType: Sync {
     fn acts_in_chunks(&self) -> bool {
         false
     }
+    /// The CPU cores one run's training keeps busy on the CPU (a Ray task
+    /// of it asks for that many): one, unless the type splits a step's work.
+    fn training_cores(&self, _hyperparameters: &Hyperparameters) -> u32 {
+        1
+    }
     /// Whether it trains on a GPU (`Engine::CandleCuda`); a study refuses
     /// `[device] train = "cuda"` for a type that does not.
     fn trains_on_gpu(&self) -> bool {

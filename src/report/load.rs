@@ -190,8 +190,26 @@ pub fn load(dir: &Path) -> Result<Results> {
     read_runs(&mut results)?;
     let timing = layout.encode_timing_dir();
     if timing.is_dir() {
-        let files = read_json_dir(&timing, "encode", &mut results.notes)?;
-        results.encode_timing = by_pvr(files, ENCODE_TIMING_DIR, &mut results.notes);
+        let files: Vec<(PathBuf, crate::encode::EncodeTiming)> =
+            read_json_dir(&timing, "encode", &mut results.notes)?;
+        // A sharded encode leaves a file per shard (`<pvr>.shard-K-of-N.json`):
+        // one T_p over all of them, filed under the first.
+        let mut joined: Vec<(PathBuf, crate::encode::EncodeTiming)> = Vec::new();
+        for (path, timing) in files {
+            let shard_of_pvr = path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|name| name.starts_with(&format!("{}.shard-", timing.pvr)));
+            match joined.iter_mut().find(|(_, t)| t.pvr == timing.pvr) {
+                Some((_, seen)) if shard_of_pvr => seen.add_shard(&timing),
+                _ if shard_of_pvr => {
+                    let whole = path.with_file_name(format!("{}.json", timing.pvr));
+                    joined.push((whole, timing));
+                }
+                _ => joined.push((path, timing)),
+            }
+        }
+        results.encode_timing = by_pvr(joined, ENCODE_TIMING_DIR, &mut results.notes);
     }
     Ok(results)
 }

@@ -6,6 +6,7 @@
 //! OUT/cache/<pvr>-<id>/ (or [cache] root)       pvrkit encode
 //! OUT/metrics/<pvr>.json, OUT/probe/<pvr>.json  pvrkit metrics, pvrkit probe
 //! OUT/timing/encode/<pvr>.json                  the encode run's inference time
+//! OUT/timing/items/<item id>.json               each work item's wall and CPU time
 //! OUT/runs/<pvr>/<task>/<augmentation>/seed<k>/ pvrkit train (the MLP)
 //! OUT/runs/<pvr>/<t1+t2…>/ct-<augmentation>/seed<k>/  pvrkit train --policy ct ([ct])
 //! OUT/eval/                                     pvrkit evaluate
@@ -21,6 +22,8 @@ pub const METRICS_DIR: &str = "metrics";
 pub const PROBE_DIR: &str = "probe";
 /// Where a study keeps its encode runs' inference times.
 pub const ENCODE_TIMING_DIR: &str = "timing/encode";
+/// Where `study run` records what each piece of work cost (`study::timing`).
+pub const ITEM_TIMING_DIR: &str = "timing/items";
 pub const RUNS_DIR: &str = "runs";
 pub const EVAL_DIR: &str = "eval";
 /// The evaluation's episodes (`evaluate::episodes::EPISODES_FILE` in [`EVAL_DIR`]).
@@ -74,8 +77,19 @@ impl<'a> Layout<'a> {
         self.out.join(ENCODE_TIMING_DIR)
     }
 
-    pub fn encode_timing_file(&self, pvr: &str) -> PathBuf {
-        self.encode_timing_dir().join(format!("{pvr}.json"))
+    /// The cost record of a call that ran the item `id` (first of those it ran).
+    pub fn item_timing_file(&self, id: &str) -> PathBuf {
+        self.out.join(ITEM_TIMING_DIR).join(format!("{id}.json"))
+    }
+
+    /// The inference time of shard `k` of `n` of `pvr`'s encode (`<pvr>.json`
+    /// when there is one shard, else `<pvr>.shard-<k>-of-<n>.json`).
+    pub fn encode_timing_file(&self, pvr: &str, (k, n): (u64, u64)) -> PathBuf {
+        let name = match n {
+            1 => format!("{pvr}.json"),
+            _ => format!("{pvr}.shard-{k}-of-{n}.json"),
+        };
+        self.encode_timing_dir().join(name)
     }
 
     pub fn runs_dir(&self) -> PathBuf {

@@ -15,12 +15,13 @@ pub mod check;
 pub mod layout;
 pub mod policies;
 mod run;
+pub mod timing;
 mod work;
 
 pub use layout::{Layout, ENCODE_TIMING_DIR, LOCK_FILE, STAGE_FILE, STUDY_FILE};
 
 pub use run::{run, run_items, RunOutcome, RunRequest};
-pub use work::{folded_work, DiskState, Progress, Stage, StageStatus, Work, WorkItem};
+pub use work::{folded_work, DiskState, ItemListing, Progress, Stage, StageStatus, Work, WorkItem};
 
 pub use self::policies::PolicyEntry;
 use crate::augment::Augmentation;
@@ -63,6 +64,9 @@ pub struct Study {
     #[serde(skip)]
     pub notes: Vec<String>,
     pub probe: ProbeSettings,
+    /// `[encode]`: how each PVR's encode is split into work items.
+    #[serde(skip_serializing_if = "EncodeSettings::is_default")]
+    pub encode: EncodeSettings,
     pub evaluate: EvaluateSettings,
     pub inspect: InspectSettings,
     /// `[device]` (over `[study] device`): where encode, train and evaluate run.
@@ -247,12 +251,33 @@ pub struct ProbeSettings {
     pub steps: usize,
 }
 
+#[derive(Clone, Debug, Default, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct EncodeSettings {
+    /// Work items each PVR's encode is split into (`encode --shard K/N`),
+    /// which run side by side under the Ray executor; absent: one per
+    /// `defaults::ENCODE_SHARD_EPISODES` episodes of the archive.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shards: Option<u64>,
+}
+
+impl EncodeSettings {
+    fn is_default(&self) -> bool {
+        *self == EncodeSettings::default()
+    }
+}
+
 #[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct EvaluateSettings {
     /// Closed-loop episodes per run, on the test seeds.
     #[serde(default = "default_eval_episodes")]
     pub episodes: u32,
+    /// Episodes per work item: a run's evaluation split into items of
+    /// consecutive seeds (the Ray executor runs them side by side; the local
+    /// executor joins them again); absent: one item per run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episodes_per_item: Option<u32>,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]
@@ -349,6 +374,7 @@ struct StudyFile {
     ct: Option<TransformerSettings>,
     policy: Option<Vec<toml::Table>>,
     probe: Option<ProbeSettings>,
+    encode: Option<EncodeSettings>,
     evaluate: Option<EvaluateSettings>,
     inspect: Option<InspectSettings>,
     device: Option<DeviceTable>,
@@ -535,6 +561,20 @@ impl Study {
         for (what, count, most) in counts.iter().filter(|(_, count, most)| count > most) {
             problems.push(format!("{what} = {count}: at most {most}"));
         }
+        let encode = parsed.encode.unwrap_or_default();
+        let archive_episodes =
+            archive.tasks.len() as u64 * u64::from(archive.train_episodes + archive.test_episodes);
+        if let Some(shards) = encode.shards {
+            if shards == 0 || shards > archive_episodes.max(1) {
+                problems.push(format!(
+                    "[encode] shards = {shards}: from 1 to the archive's {archive_episodes} \
+                     episodes (each shard encodes some)"
+                ));
+            }
+        }
+        if evaluate.episodes_per_item == Some(0) {
+            problems.push("[evaluate] episodes_per_item = 0: at least 1".into());
+        }
         let device = DeviceSettings::of(parsed.study.device, parsed.device.unwrap_or_default())
             .unwrap_or_else(|problem| {
                 problems.push(problem);
@@ -563,6 +603,7 @@ impl Study {
             policies,
             notes,
             probe,
+            encode,
             evaluate,
             inspect: parsed.inspect.unwrap_or(InspectSettings { episodes: None }),
             device,
@@ -689,11 +730,6 @@ impl Study {
     /// The metrics of the PVR's own features.
     pub fn metrics_file(&self, pvr: &str) -> PathBuf {
         self.layout().metrics_file(pvr)
-    }
-
-    /// The inference time of the run that encoded `pvr`'s cache for this study.
-    pub fn encode_timing_file(&self, pvr: &str) -> PathBuf {
-        self.layout().encode_timing_file(pvr)
     }
 
     pub fn probe_file(&self, pvr: &str) -> PathBuf {

@@ -7,6 +7,7 @@ use crate::cache::{remove_stale_under, WriterLock};
 use crate::executor::{self, ExecutorOptions, Observer, Runner, Summary};
 use crate::{Error, Result};
 
+use super::timing::Timed;
 use super::{folded_work, DiskState, Located, Stage, Study, StudyRecord, WorkItem};
 
 /// What `study run` is asked for.
@@ -68,10 +69,14 @@ pub fn run(
         workers: request.workers,
     };
     observer.planned(&items, request.executor.executor.name());
+    let timed = Timed {
+        inner: runner,
+        layout: study.layout(),
+    };
     let outcome = request
         .executor
         .executor(&context)?
-        .execute(&items, runner, observer);
+        .execute(&items, &timed, observer);
     note_uses(study, &located, observer);
     let _ = std::fs::remove_file(study.layout().stage_file());
     Ok(RunOutcome {
@@ -127,7 +132,11 @@ pub fn run_items(
         });
     };
     observer.started(&pending);
-    runner.run(&pending, &work)?;
+    let timed = Timed {
+        inner: runner,
+        layout: study.layout(),
+    };
+    timed.run(&pending, &work)?;
     observer.finished(&pending);
     Ok(())
 }

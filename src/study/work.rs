@@ -29,7 +29,19 @@ use crate::report::ReportRequest;
 use crate::Result;
 
 /// The stages of a study, in data-flow order.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, clap::ValueEnum)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    Hash,
+    Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Stage {
     Record,
@@ -121,12 +133,34 @@ impl Work {
                 request.runs.extend(other.runs.iter().cloned());
                 true
             }
+            // The next episode range of the same runs: one call does both.
+            (Work::Evaluate(request), Work::Evaluate(other))
+                if EvaluateRequest {
+                    first_episode: other.first_episode,
+                    episodes: other.episodes,
+                    ..request.clone()
+                } == *other
+                    && request.first_episode + request.episodes == other.first_episode =>
+            {
+                request.episodes += other.episodes;
+                true
+            }
             _ => false,
         }
     }
 }
 
 impl Work {
+    /// The CPU cores a training keeps busy (its policy type's), else one.
+    pub fn training_cores(&self) -> u32 {
+        match self {
+            Work::Train { request, .. } if request.engine != Engine::CandleCuda => {
+                request.policy.training_cores(&request.hyperparameters)
+            }
+            _ => 1,
+        }
+    }
+
     /// Where the work runs: the GPU for the encodes, trainings and rollouts
     /// asked to run there, else the CPU.
     pub fn device(&self) -> DeviceRequest {
@@ -247,7 +281,52 @@ impl DiskState {
     }
 }
 
+/// An item as `study status --json` lists it: what a scheduler or a cost
+/// projection (bench/ray_projection.py) needs of it.
+#[derive(Clone, Debug, Serialize)]
+pub struct ItemListing {
+    pub id: String,
+    pub stage: Stage,
+    pub group: String,
+    pub needs: Vec<String>,
+    pub outputs: Vec<PathBuf>,
+    pub gpus: f64,
+    pub progress: Progress,
+    /// A training's policy type and Adam steps per run (its runs are `progress.total`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub policy: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub steps: Option<usize>,
+    /// The tasks a training's policy learns (several for a multi-task policy).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tasks: Option<usize>,
+    /// The CPU cores a training keeps busy (what a Ray task of it asks for).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cores: Option<u32>,
+}
+
 impl WorkItem {
+    /// The item with its progress on disk, as `study status --json` lists it.
+    pub fn listing(&self, disk: &DiskState) -> Result<ItemListing> {
+        let train = match &self.work {
+            Work::Train { request, .. } => Some(request),
+            _ => None,
+        };
+        Ok(ItemListing {
+            id: self.id.clone(),
+            stage: self.stage,
+            group: self.group.clone(),
+            needs: self.needs.clone(),
+            outputs: self.outputs.clone(),
+            gpus: self.gpus,
+            progress: self.progress(disk)?,
+            policy: train.map(|r| r.policy.to_string()),
+            steps: train.map(|r| r.hyperparameters.steps),
+            tasks: train.map(|r| r.task_set().len()),
+            cores: train.map(|_| self.work.training_cores()),
+        })
+    }
+
     /// "train pixels drawer-open te seed0": the id as a line of progress.
     pub fn label(&self) -> String {
         self.id.replace('/', " ")
@@ -297,17 +376,21 @@ impl WorkItem {
                 }
             }
             Work::Evaluate(request) => {
-                let seeds = crate::archive::split_seeds(&request.split, request.episodes)
-                    .unwrap_or_default();
-                // Rows of a run are in its own log, or in the shared one of older studies.
+                let seeds = request.seeds().unwrap_or_default();
+                // Rows of a run are in its own log and its ranges', or in
+                // the shared one of older studies.
                 let logs = |run: &Path| {
                     let own = request
                         .per_run_logs
                         .as_ref()
                         .and_then(|root| episodes::run_log(root, run).ok());
-                    std::iter::once(request.out.join(episodes::LOG_FILE))
-                        .chain(own.map(|log| request.out.join(log)))
-                        .collect::<Vec<PathBuf>>()
+                    match own {
+                        Some(log) => episodes::logs_of_run(&request.out, &log),
+                        None => vec![episodes::LOG_FILE.to_string()],
+                    }
+                    .into_iter()
+                    .map(|log| request.out.join(log))
+                    .collect::<Vec<PathBuf>>()
                 };
                 let (mut done, mut total) = (0, 0);
                 for run in &request.runs {
@@ -448,31 +531,38 @@ impl Study {
         let expected =
             settings.tasks.len() * (settings.train_episodes + settings.test_episodes) as usize;
 
+        let shards = self.encode_shards();
         for pvr in &self.pvrs {
-            items.push(WorkItem {
-                gpus: 0.0,
-                id: format!("encode/{}", pvr.id),
-                stage: Stage::Encode,
-                group: pvr.id.clone(),
-                needs: recorded.clone(),
-                inputs: vec![archive.clone()],
-                outputs: vec![cache_dir(&pvr.id)],
-                work: Work::Encode {
-                    request: EncodeRequest {
-                        weights: pvr.weights.clone(),
-                        camera: Some(settings.camera.clone()),
-                        tasks: settings.tasks.clone(),
-                        wait_for_lock: true,
-                        device: self.device.encode,
-                        precision: self.device.precision,
-                        ..EncodeRequest::new(archive.clone(), &pvr.id, cache_dir(&pvr.id))
+            for (shard, id) in self.encode_ids(&pvr.id).into_iter().enumerate() {
+                let k = shard as u64 + 1;
+                // The episodes each shard holds, before there is an archive to count.
+                let share = |k: u64| (expected as u64 * k / shards) as usize;
+                items.push(WorkItem {
+                    gpus: 0.0,
+                    id,
+                    stage: Stage::Encode,
+                    group: pvr.id.clone(),
+                    needs: recorded.clone(),
+                    inputs: vec![archive.clone()],
+                    outputs: vec![cache_dir(&pvr.id)],
+                    work: Work::Encode {
+                        request: EncodeRequest {
+                            weights: pvr.weights.clone(),
+                            camera: Some(settings.camera.clone()),
+                            tasks: settings.tasks.clone(),
+                            wait_for_lock: true,
+                            device: self.device.encode,
+                            precision: self.device.precision,
+                            shard: (shards > 1).then_some((k, shards)),
+                            ..EncodeRequest::new(archive.clone(), &pvr.id, cache_dir(&pvr.id))
+                        },
+                        expected: share(k) - share(k - 1),
+                        timing: self.layout().encode_timing_file(&pvr.id, (k, shards)),
                     },
-                    expected,
-                    timing: self.encode_timing_file(&pvr.id),
-                },
-            });
+                });
+            }
         }
-        let encoded = |pvr: &str| vec![format!("encode/{pvr}")];
+        let encoded = |pvr: &str| self.encode_ids(pvr);
 
         // Each PVR's features, and (§V-B) the policy's inputs with each
         // augmentation; a timestep encoding alone (it depends on the episode lengths
@@ -569,21 +659,30 @@ impl Study {
         let mut evaluated = Vec::new();
         for cell in &cells {
             let train_id = self.train_id(cell);
-            let id = format!("evaluate/{}", train_id.trim_start_matches("train/"));
-            evaluated.push(id.clone());
-            items.push(WorkItem {
-                gpus: 0.0,
-                id,
-                stage: Stage::Evaluate,
-                group: cell.pvr.clone(),
-                needs: vec![train_id],
-                inputs: vec![self.run_dir(cell)],
-                outputs: vec![self.eval_dir().join(
-                    episodes::run_log(&self.runs_dir(), &self.run_dir(cell))
-                        .unwrap_or_else(|_| episodes::LOG_FILE.into()),
-                )],
-                work: Work::Evaluate(evaluation(vec![self.run_dir(cell)], false)),
-            });
+            let run_log = episodes::run_log(&self.runs_dir(), &self.run_dir(cell))
+                .unwrap_or_else(|_| episodes::LOG_FILE.into());
+            let ranges = self.evaluation_ranges();
+            for &(first, upto) in &ranges {
+                let mut id = format!("evaluate/{}", train_id.trim_start_matches("train/"));
+                if ranges.len() > 1 {
+                    id.push_str(&format!("/episodes-{first}-{upto}"));
+                }
+                evaluated.push(id.clone());
+                items.push(WorkItem {
+                    gpus: 0.0,
+                    id,
+                    stage: Stage::Evaluate,
+                    group: cell.pvr.clone(),
+                    needs: vec![train_id.clone()],
+                    inputs: vec![self.run_dir(cell)],
+                    outputs: vec![self.eval_dir().join(episodes::part_log(&run_log, first))],
+                    work: Work::Evaluate(EvaluateRequest {
+                        first_episode: first,
+                        episodes: upto - first,
+                        ..evaluation(vec![self.run_dir(cell)], false)
+                    }),
+                });
+            }
         }
         let all_runs: Vec<PathBuf> = cells.iter().map(|cell| self.run_dir(cell)).collect();
         items.push(WorkItem {
@@ -631,11 +730,7 @@ impl Study {
         });
 
         let caches: Vec<PathBuf> = self.pvrs.iter().map(|p| cache_dir(&p.id)).collect();
-        let all_encoded: Vec<String> = self
-            .pvrs
-            .iter()
-            .map(|p| format!("encode/{}", p.id))
-            .collect();
+        let all_encoded: Vec<String> = self.pvrs.iter().flat_map(|p| encoded(&p.id)).collect();
         for (episode, file) in self.inspect_files() {
             items.push(WorkItem {
                 gpus: 0.0,
@@ -661,6 +756,44 @@ impl Study {
         items
     }
 
+    /// Work items per PVR's encode: `[encode] shards`, else one per
+    /// `ENCODE_SHARD_EPISODES` of the archive's episodes.
+    pub fn encode_shards(&self) -> u64 {
+        let settings = &self.archive;
+        let episodes = settings.tasks.len() as u64
+            * u64::from(settings.train_episodes + settings.test_episodes);
+        self.encode
+            .shards
+            .unwrap_or_else(|| episodes.div_ceil(crate::defaults::ENCODE_SHARD_EPISODES))
+            .max(1)
+    }
+
+    /// The ids of `pvr`'s encode items: `encode/<pvr>`, or with shards
+    /// `encode/<pvr>/shard-<k>-of-<n>`.
+    fn encode_ids(&self, pvr: &str) -> Vec<String> {
+        match self.encode_shards() {
+            1 => vec![format!("encode/{pvr}")],
+            n => (1..=n)
+                .map(|k| format!("encode/{pvr}/shard-{k}-of-{n}"))
+                .collect(),
+        }
+    }
+
+    /// The episode ranges (first, end) of each run's evaluation items:
+    /// `[evaluate] episodes_per_item` at a time, else one range.
+    fn evaluation_ranges(&self) -> Vec<(u32, u32)> {
+        let total = self.evaluate.episodes;
+        let step = self
+            .evaluate
+            .episodes_per_item
+            .unwrap_or(total)
+            .clamp(1, total.max(1));
+        (0..total)
+            .step_by(step as usize)
+            .map(|first| (first, (first + step).min(total)))
+            .collect()
+    }
+
     /// The metrics of `pvr`'s cache with an augmentation (or of it alone).
     fn metrics_item(
         &self,
@@ -680,7 +813,7 @@ impl Study {
             } else {
                 pvr.to_string()
             },
-            needs: vec![format!("encode/{pvr}")],
+            needs: self.encode_ids(pvr),
             inputs: vec![cache.to_path_buf()],
             outputs: vec![out.clone()],
             work: Work::Metrics {
@@ -773,6 +906,15 @@ mod tests {
         }
     }
 
+    /// The small study with `table` added is refused, saying `said`.
+    fn assert_refused(table: &str, said: &str) {
+        let text = format!("{}\n{table}\n", super::super::tests::SMALL);
+        let error = Study::parse(&text, Path::new("s.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains(said), "{error}");
+    }
+
     #[test]
     fn device_settings_reach_the_requests_and_gpu_items_ask_for_their_share() {
         let text = super::super::tests::SMALL.replace(
@@ -830,11 +972,7 @@ mod tests {
                 "mlp-chunk policies train on the CPU only",
             ),
         ] {
-            let text = format!("{}\n{table}\n", super::super::tests::SMALL);
-            let error = Study::parse(&text, Path::new("s.toml"))
-                .unwrap_err()
-                .to_string();
-            assert!(error.contains(said), "{error}");
+            assert_refused(table, said);
         }
     }
 
@@ -893,6 +1031,114 @@ mod tests {
             evaluate.weights.get("r3m").map(PathBuf::as_path),
             Some(Path::new("studies/weights/r3m.pt"))
         );
+    }
+
+    #[test]
+    fn encodes_split_into_shard_items_and_evaluations_into_episode_ranges() {
+        let text = super::super::tests::SMALL.replace(
+            "[train]",
+            "[encode]\nshards = 4\n[evaluate]\nepisodes = 5\nepisodes_per_item = 2\n[train]",
+        );
+        let study = Study::parse(&text, Path::new("studies/small.toml")).unwrap();
+        let items = study.work_items(&located(&study), None);
+        let encodes: Vec<&WorkItem> = items
+            .iter()
+            .filter(|i| i.stage == Stage::Encode && i.group == "pixels")
+            .collect();
+        let ids: Vec<&str> = encodes.iter().map(|i| i.id.as_str()).collect();
+        assert_eq!(
+            ids,
+            (1..=4)
+                .map(|k| format!("encode/pixels/shard-{k}-of-4"))
+                .collect::<Vec<_>>()
+        );
+        // 6 episodes before there is an archive: the shards' shares add up.
+        let shares: Vec<usize> = encodes
+            .iter()
+            .map(|i| match &i.work {
+                Work::Encode {
+                    request, expected, ..
+                } => {
+                    assert_eq!(request.shard.map(|(_, n)| n), Some(4));
+                    *expected
+                }
+                _ => unreachable!(),
+            })
+            .collect();
+        assert_eq!(shares.iter().sum::<usize>(), 6, "{shares:?}");
+        let train = items
+            .iter()
+            .find(|i| i.id == "train/pixels/drawer-open/none/seed0")
+            .unwrap();
+        assert_eq!(train.needs, ids, "training waits for every shard");
+        let mut seen = HashSet::new();
+        for item in &items {
+            for need in &item.needs {
+                assert!(
+                    seen.contains(need),
+                    "{} needs {need}, not listed before",
+                    item.id
+                );
+            }
+            seen.insert(item.id.clone());
+        }
+
+        let run = "evaluate/pixels/drawer-open/none/seed0";
+        let ranges: Vec<(&str, u32, u32)> = items
+            .iter()
+            .filter(|i| i.id.starts_with(run))
+            .map(|i| match &i.work {
+                Work::Evaluate(r) => (i.id.as_str(), r.first_episode, r.episodes),
+                _ => unreachable!(),
+            })
+            .collect();
+        assert_eq!(
+            ranges,
+            [
+                (&*format!("{run}/episodes-0-2"), 0, 2),
+                (&*format!("{run}/episodes-2-4"), 2, 2),
+                (&*format!("{run}/episodes-4-5"), 4, 1),
+            ]
+        );
+        let tables = items.iter().find(|i| i.id == "evaluate/tables").unwrap();
+        assert!(tables.needs.iter().any(|n| n == &ranges[2].0));
+        // Each range writes a log of its own; the tables read them all.
+        let outputs: Vec<String> = items
+            .iter()
+            .filter(|i| i.id.starts_with(run))
+            .map(|i| i.outputs[0].file_name().unwrap().to_string_lossy().into())
+            .collect();
+        assert_eq!(
+            outputs,
+            ["seed0.jsonl", "seed0.from-2.jsonl", "seed0.from-4.jsonl"]
+        );
+
+        // Consecutive ranges of a run join into one call (the local executor's
+        // folding); a gap or another run's range does not.
+        let work = |id: &str| items.iter().find(|i| i.id == id).unwrap().work.clone();
+        let mut joined = work(&format!("{run}/episodes-0-2"));
+        assert!(!joined.absorb(&work(&format!("{run}/episodes-4-5"))));
+        assert!(joined.absorb(&work(&format!("{run}/episodes-2-4"))));
+        assert!(joined.absorb(&work(&format!("{run}/episodes-4-5"))));
+        let Work::Evaluate(request) = &joined else {
+            panic!()
+        };
+        assert_eq!((request.first_episode, request.episodes), (0, 5));
+        assert_eq!(request.seeds().unwrap().len(), 5);
+        assert!(!joined.absorb(&work("evaluate/r3m/drawer-open/none/seed0/episodes-2-4")));
+
+        // Without [encode] the shards follow the archive's size: 6 episodes, one item.
+        assert_eq!(small().encode_shards(), 1);
+        for (table, said) in [
+            ("[encode]\nshards = 0", "[encode] shards = 0"),
+            ("[encode]\nshards = 7", "from 1 to the archive's 6 episodes"),
+            (
+                "[evaluate]\nepisodes_per_item = 0",
+                "[evaluate] episodes_per_item = 0",
+            ),
+        ] {
+            assert_refused(table, said);
+        }
     }
 
     #[test]

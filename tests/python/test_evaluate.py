@@ -63,9 +63,9 @@ def spec_file(tmp_path, **run):
 
 
 def test_a_spec_without_a_suite_is_metaworlds_and_one_without_a_device_runs_on_the_cpu(tmp_path):
-    (run,), seeds, device = load_spec(spec_file(tmp_path))
+    (run,), seeds, device, _ = load_spec(spec_file(tmp_path))
     assert run.suite == "metaworld" and seeds == [1000000] and device == "cpu"
-    (run,), _, _ = load_spec(spec_file(tmp_path, suite="fetch", task="push", camera="overview"))
+    (run,), _, _, _ = load_spec(spec_file(tmp_path, suite="fetch", task="push", camera="overview"))
     assert run.suite == "fetch"
     path = spec_file(tmp_path)
     path.write_text(json.dumps({**json.loads(path.read_text()), "device": "cuda"}))

@@ -142,19 +142,21 @@ def read_log(path: Path, out: Path) -> set[tuple]:
     return done
 
 
-def load_spec(path: Path) -> tuple[list[RunSpec], list[int], str]:
-    """The runs, the episode seeds and the device the PVR encoders run on
-    (`cpu` in specs written before devices)."""
+def load_spec(path: Path) -> tuple[list[RunSpec], list[int], str, list[str]]:
+    """The runs, the episode seeds, the device the PVR encoders run on
+    (`cpu` in specs written before devices), and the other logs (relative to
+    --out) whose rows count as done: those of the runs' other episode ranges."""
     spec = read_spec(path, "evaluation")
     try:
         runs = [RunSpec(**run) for run in spec["runs"]]
         seeds = [int(seed) for seed in spec["episode_seeds"]]
         device = str(spec.get("device", "cpu"))
+        read_logs = [str(log) for log in spec.get("read_logs", [])]
     except (ValueError, KeyError, TypeError) as error:
         raise UsageError(f"{path}: not an evaluation spec ({error})") from None
     for run_spec in runs:  # before any worker starts: a bad suite or task is a usage error
         get_suite(run_spec.suite).validate_tasks([run_spec.task])
-    return runs, seeds, device
+    return runs, seeds, device, read_logs
 
 
 def run(args) -> int:
@@ -165,12 +167,14 @@ def run(args) -> int:
             "the pvrkit Python module is not built in this environment; run scripts/setup.sh "
             "(it builds it with maturin)"
         ) from None
-    runs, seeds, device = load_spec(args.spec)
+    runs, seeds, device, read_logs = load_spec(args.spec)
     if args.record is not None and args.descriptor_set is None:
         raise UsageError("--record needs --descriptor-set")
     args.out.mkdir(parents=True, exist_ok=True)
-    # The shared log, and each run's own where the spec names one.
-    log_paths = sorted({args.out / LOG_NAME} | {args.out / run.log for run in runs})
+    # The shared log, each run's own where the spec names one, and its other ranges'.
+    log_paths = sorted(
+        {args.out / LOG_NAME} | {args.out / run.log for run in runs} | {args.out / log for log in read_logs}
+    )
     done = set().union(*(read_log(path, args.out) for path in log_paths))
     logs_named = ", ".join(str(path) for path in log_paths if path.exists()) or str(args.out / LOG_NAME)
     jobs = [
@@ -285,7 +289,9 @@ def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
     spec = job.run
     suite = get_suite(spec.suite)
     policy = policy_for(state, spec)
-    timings = dict.fromkeys(("setup", "render", "act", "physics"), 0.0)
+    # "act" is the whole policy call; "encode" the PVR encoder's part of it.
+    timings = dict.fromkeys(("setup", "render", "act", "encode", "physics"), 0.0)
+    encoded_before = policy.encode_seconds
     clock = time.perf_counter()
     env = suite.make_env(spec.task, job.episode_seed, spec.camera, spec.image_size, spec.max_steps)
     try:
@@ -342,6 +348,7 @@ def worker_evaluate(state: WorkerState, job: EpisodeJob) -> dict:
             metadata.update(split="test", policy_run=spec.row_run, policy_sha256=spec.policy_sha256)
     finally:
         close_env(env)
+    timings["encode"] = policy.encode_seconds - encoded_before
     if job.record_path is not None:
         write_episode(job.record_path, state.schemas, (spec.camera,), metadata, recorded, first_success)
     return {

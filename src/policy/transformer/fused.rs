@@ -754,7 +754,7 @@ fn linear_input_gradient(
 /// gradients are summed in shard order: every core works through the whole
 /// pass, not only through the matmuls, and the bits depend on the batch size
 /// alone, never on the thread count.
-const SHARD_WINDOWS: usize = 64;
+pub(crate) const SHARD_WINDOWS: usize = 64;
 
 /// One shard's buffers, kept between steps.
 #[derive(Debug, Default)]

@@ -167,6 +167,14 @@ impl PolicyType for CtType {
         true
     }
 
+    /// A step's batch is cut into shards of 64 windows, one core each.
+    fn training_cores(&self, hyperparameters: &Hyperparameters) -> u32 {
+        hyperparameters
+            .batch
+            .div_ceil(crate::policy::transformer::fused::SHARD_WINDOWS)
+            .max(1) as u32
+    }
+
     fn train_each(
         &self,
         data: &Dataset,
