@@ -2,12 +2,14 @@
 //! transformer policy at the paper's sizes (context 12, chunk 12, width 256,
 //! 4 heads, batch 128 windows) through pvrkit's own training loop (the CPU
 //! fast path, `transformer_fused`), and the
-//! latency of one `act` (a full window, no encoder).
+//! latency of `act` (a full window rolling on by one step, no encoder) and of
+//! `act_batch` on B episodes' windows at once.
 //!
-//! ct_bench --inputs INPUTS.f32 --actions ACTIONS.f32 --episode-length N --steps S --threads T
+//! ct_bench --inputs INPUTS.f32 --actions ACTIONS.f32 --episode-length N --steps S --threads T [--batches 8,50]
 //!
 //! INPUTS/ACTIONS: raw little-endian f32, row-major (`rows × 2116`, `rows × 4`),
-//! episodes of N consecutive rows. Prints one JSON line.
+//! episodes of N consecutive rows. `--steps 0`: no training, acting only (on
+//! the initial weights). Prints one JSON line.
 
 use std::sync::Mutex;
 use std::time::Instant;
@@ -24,6 +26,7 @@ use rand_chacha::ChaCha8Rng;
 const WARMUP: usize = 10;
 const BATCH: usize = 128;
 const ACT_CALLS: usize = 200;
+const ACT_BATCH_CALLS: usize = 50;
 
 fn read_f32(path: &str) -> anyhow::Result<Vec<f32>> {
     let bytes = std::fs::read(path).with_context(|| path.to_string())?;
@@ -31,6 +34,11 @@ fn read_f32(path: &str) -> anyhow::Result<Vec<f32>> {
         .chunks_exact(4)
         .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
         .collect())
+}
+
+fn median_ms(mut times: Vec<f64>) -> f64 {
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2] * 1e3
 }
 
 fn option(args: &[String], name: &str) -> anyhow::Result<String> {
@@ -50,6 +58,12 @@ fn main() -> anyhow::Result<()> {
     let actions = read_f32(&option(&args, "--actions")?)?;
     let episode_length: usize = option(&args, "--episode-length")?.parse()?;
     let steps: usize = option(&args, "--steps")?.parse()?;
+    let batches: Vec<usize> = option(&args, "--batches")
+        .unwrap_or_else(|_| "8,50".into())
+        .split(',')
+        .map(str::parse)
+        .collect::<Result<_, _>>()
+        .context("--batches: sizes separated by commas")?;
 
     let rows = actions.len() / 4;
     let input_dim = inputs.len() / rows;
@@ -87,15 +101,19 @@ fn main() -> anyhow::Result<()> {
     };
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     rng.set_stream(1);
-    let (mut network, _) = run_steps(learner, &data, &train, &mut rng, 0, &observer)?;
-    let elapsed = started
-        .lock()
-        .ok()
-        .and_then(|s| *s)
-        .context("the warm-up never ended")?
-        .elapsed()
-        .as_secs_f64();
-    let steps_per_s = steps as f64 / elapsed;
+    let (mut network, steps_per_s) = if steps == 0 {
+        (initial, 0.0)
+    } else {
+        let (network, _) = run_steps(learner, &data, &train, &mut rng, 0, &observer)?;
+        let elapsed = started
+            .lock()
+            .ok()
+            .and_then(|s| *s)
+            .context("the warm-up never ended")?
+            .elapsed()
+            .as_secs_f64();
+        (network, steps as f64 / elapsed)
+    };
 
     // act: a full window (the first 12 steps of episode 0 fill it), then timed calls.
     Policy::reset(&mut network);
@@ -109,13 +127,42 @@ fn main() -> anyhow::Result<()> {
         network.act(row)?;
         times.push(start.elapsed().as_secs_f64());
     }
-    times.sort_by(f64::total_cmp);
+    let act_ms = median_ms(times);
+
+    // act_batch: B episodes (episode b's rows, the data's episodes taken in
+    // turn), their windows filled, then every call one more step of each.
+    let mut act_batch_ms = serde_json::Map::new();
+    for &b in &batches {
+        let first_rows: Vec<&[f32]> = (0..b)
+            .map(|i| &episodes[i % episodes.len()])
+            .map(|rows| &inputs[rows.start * input_dim..rows.end * input_dim])
+            .collect();
+        let step = |t: usize| -> Vec<&[f32]> {
+            first_rows
+                .iter()
+                .map(|rows| &rows[t * input_dim..(t + 1) * input_dim])
+                .collect()
+        };
+        Policy::reset(&mut network);
+        for t in 0..shape.context + 20 {
+            network.act_batch(&step(t))?;
+        }
+        let rows = step(0);
+        let mut times = Vec::with_capacity(ACT_BATCH_CALLS);
+        for _ in 0..ACT_BATCH_CALLS {
+            let start = Instant::now();
+            network.act_batch(&rows)?;
+            times.push(start.elapsed().as_secs_f64());
+        }
+        act_batch_ms.insert(b.to_string(), median_ms(times).into());
+    }
     println!(
         "{}",
         serde_json::json!({
             "steps_per_s": steps_per_s,
             "windows_per_s": steps_per_s * BATCH as f64,
-            "act_ms": times[ACT_CALLS / 2] * 1e3,
+            "act_ms": act_ms,
+            "act_batch_ms": act_batch_ms,
             "threads": threads,
         })
     );

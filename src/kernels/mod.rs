@@ -1,10 +1,12 @@
 //! The numeric kernels the encoders and the policies' learners share: element-wise
 //! code compiled for AVX-512 where the CPU has it ([`simd`]), vectorised exp, erf,
-//! GELU, softmax and LayerNorm rows ([`vecmath`]), the f32 matmuls ([`gemm`]) and
-//! Adam ([`adam`]). Nothing here imports its users.
+//! GELU, softmax and LayerNorm rows ([`vecmath`]), the f32 matmuls ([`gemm`];
+//! [`rowwise`] for acting's few rows) and Adam ([`adam`]). Nothing here imports
+//! its users.
 
 pub mod adam;
 pub mod gemm;
+pub mod rowwise;
 mod simd;
 pub mod vecmath;
 

@@ -102,12 +102,22 @@ pub struct ChunkActor {
 }
 
 impl ChunkActor {
+    pub fn new(execution: ChunkExecution) -> Self {
+        ChunkActor {
+            execution,
+            ..ChunkActor::default()
+        }
+    }
+
+    /// Whether the next [`ChunkActor::act`] calls its `plan` (a batch of
+    /// episodes plans those that need it, together, beforehand).
+    pub fn plans_next(&self) -> bool {
+        self.execution != ChunkExecution::OpenLoop || self.queued.is_empty()
+    }
+
     /// Forgets the episode (keeps the execution).
     pub fn reset(&mut self) {
-        *self = ChunkActor {
-            execution: self.execution,
-            ..ChunkActor::default()
-        };
+        *self = ChunkActor::new(self.execution);
     }
 
     /// The action of the episode's next step; `plan` predicts a chunk of

@@ -24,6 +24,16 @@ pub trait Policy: Send + Sync + std::fmt::Debug {
     fn reset(&mut self);
     /// The action at the next step of the episode, given that step's input row.
     fn act(&mut self, input: &[f32]) -> Result<[f32; ACTION_DIM]>;
+    /// Batched rollouts: the actions at the next step of several episodes
+    /// side by side, `inputs[i]` being episode `i`'s input row. Episode `i`
+    /// has a history of its own, apart from `act`'s and the other episodes'
+    /// (all forgotten by [`Policy::reset`]; a call with fewer rows leaves the
+    /// later episodes as they are), and gets the very actions `act` would
+    /// give it acting alone. The default asks `act` row by row, which is that
+    /// only for a policy without history: one that remembers steps overrides it.
+    fn act_batch(&mut self, inputs: &[&[f32]]) -> Result<Vec<[f32; ACTION_DIM]>> {
+        inputs.iter().map(|input| self.act(input)).collect()
+    }
     /// How the policy executes its action chunks (`None`: it predicts one action per step).
     fn chunk_execution(&self) -> Option<ChunkExecution> {
         None

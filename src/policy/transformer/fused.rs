@@ -129,16 +129,16 @@ impl Offsets {
 
 /// One LayerNorm's normalised rows and reciprocal standard deviations.
 #[derive(Clone, Debug, Default)]
-struct Norm {
-    xhat: Vec<f32>,
-    rstd: Vec<f32>,
+pub(super) struct Norm {
+    pub xhat: Vec<f32>,
+    pub rstd: Vec<f32>,
 }
 
 /// The embedding with the input LayerNorm's γ, β folded in: `W ⊙ γ` and `W β + b`.
 #[derive(Clone, Debug, Default)]
 pub struct Folded {
-    weight: Vec<f32>,
-    bias: Vec<f32>,
+    pub(super) weight: Vec<f32>,
+    pub(super) bias: Vec<f32>,
 }
 
 impl Folded {
@@ -290,7 +290,7 @@ fn linear(
 
 /// Row-wise (x − mean) / √(var + ε), biased variance, in `norm`; with
 /// `affine`, `y = γ ⊙ x̂ + β` too.
-fn layer_norm(
+pub(super) fn layer_norm(
     x: &[f32],
     width: usize,
     norm: &mut Norm,
@@ -398,7 +398,7 @@ fn layer_norm_backward(
 /// The standard normal CDF Φ(x) (GELU is x Φ(x), with the exact erf). The
 /// encoders' branch-free erf and exp, so that the loops calling these vectorise.
 #[inline(always)]
-fn normal_cdf(x: f32) -> f32 {
+pub(super) fn normal_cdf(x: f32) -> f32 {
     0.5 * (1.0 + vecmath::erf(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 

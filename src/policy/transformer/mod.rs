@@ -31,14 +31,18 @@
 //! mean squared error over every real position and every chunk element inside
 //! the episode.
 //!
-//! Acting keeps a rolling window of the last `context` input rows and executes
-//! the chunks as [`ChunkExecution`] says.
+//! Acting keeps a rolling window of the last `context` steps (their
+//! embeddings, which do not depend on the slot), computes the newest
+//! position alone ([`acting`]), and executes the chunks as
+//! [`ChunkExecution`] says; a batch of episodes acts in one pass.
 //!
 //! The files: [`config`] (shape and sizes, window checks, dropout draws),
-//! [`network`] (the trained policy: weights file, acting), [`fused`] (the
+//! [`network`] (the trained policy: weights file, acting), [`acting`] (the
+//! pass of a step), [`fused`] (the
 //! hand-written passes, the CPU fast path), [`candle`] (the same network on
 //! candle's autograd, the GPU path), [`learn`] (training either way).
 
+mod acting;
 pub mod candle;
 pub mod config;
 pub mod fused;

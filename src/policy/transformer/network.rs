@@ -1,15 +1,17 @@
 //! A trained causal transformer: its weights file and acting step by step.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::HashMap;
 use std::path::Path;
+use std::sync::OnceLock;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use super::acting::{self, Episode, Scratch, Weights};
 use super::config::{window_count, TransformerConfig};
 use super::fused::{self, Activations, Folded, Inputs, Offsets};
 use crate::cache::ACTION_DIM;
-use crate::policy::chunks::{ChunkActor, ChunkExecution};
+use crate::policy::chunks::ChunkExecution;
 use crate::policy::seam::Policy;
 use crate::policy::weights_file::{self, bad_weights, WeightsFile};
 use crate::{Error, Result};
@@ -26,18 +28,20 @@ pub struct CausalTransformer {
     pub(super) params: Vec<f32>,
     /// The embedding as the forward pass uses it (computed once: acting does not change it).
     folded: Folded,
+    /// The weights as acting reads them, made at the first step.
+    acting_weights: OnceLock<Weights>,
     acting: ActingState,
 }
 
-/// What an acting transformer remembers of its episode.
+/// What an acting transformer remembers of its episodes.
 #[derive(Clone, Debug, Default)]
 struct ActingState {
-    /// The last `context` input rows, oldest first.
-    window: VecDeque<Vec<f32>>,
-    /// The chunks predicted so far, executed as its `execution` says.
-    chunks: ChunkActor,
-    /// The forward pass's buffers, kept from step to step.
-    scratch: Activations,
+    /// `act`'s episode.
+    episode: Episode,
+    /// `act_batch`'s, one per index.
+    batch: Vec<Episode>,
+    /// The step's buffers, kept from step to step.
+    scratch: Scratch,
 }
 
 impl CausalTransformer {
@@ -110,6 +114,7 @@ impl CausalTransformer {
             config,
             offsets,
             params,
+            acting_weights: OnceLock::new(),
             acting: ActingState::default(),
         }
     }
@@ -201,22 +206,18 @@ impl CausalTransformer {
         Ok((network, file.metadata))
     }
 
-    /// The chunk (`chunk × action_dim`) predicted at the newest step of the window.
-    fn plan_chunk(&mut self) -> Result<Vec<f32>> {
-        let (w, d) = (self.config.shape.context, self.config.input_dim);
-        let pad = w - self.acting.window.len();
-        let mut inputs = vec![0.0f32; w * d];
-        let mut mask = vec![0.0f32; w];
-        for (slot, row) in self.acting.window.iter().enumerate() {
-            inputs[(pad + slot) * d..(pad + slot + 1) * d].copy_from_slice(row);
-            mask[pad + slot] = 1.0;
+    /// Refuses a row of the wrong width (or a network whose actions are not
+    /// [`ACTION_DIM`]-d) before any episode's state moves on.
+    fn check_row(&self, input: &[f32]) -> Result<()> {
+        if input.len() != self.config.input_dim || self.config.action_dim != ACTION_DIM {
+            return Err(Error::InvalidArgument(format!(
+                "the transformer takes {}-d input rows and gives {}-d actions; got a row of {}",
+                self.config.input_dim,
+                self.config.action_dim,
+                input.len()
+            )));
         }
-        let mut scratch = std::mem::take(&mut self.acting.scratch);
-        let outcome = self.predict_into(&inputs, &mask, &mut scratch);
-        let per_position = self.config.head_outputs();
-        let chunk = scratch.output[(w - 1) * per_position..].to_vec();
-        self.acting.scratch = scratch;
-        outcome.map(|()| chunk)
+        Ok(())
     }
 }
 
@@ -234,36 +235,92 @@ impl Policy for CausalTransformer {
     }
 
     fn reset(&mut self) {
-        self.acting.window.clear();
-        self.acting.chunks.reset();
+        self.acting.episode.reset();
+        self.acting.batch.clear();
     }
 
     fn chunk_execution(&self) -> Option<ChunkExecution> {
-        Some(self.acting.chunks.execution)
+        Some(self.acting.episode.chunks.execution)
     }
 
     fn set_chunk_execution(&mut self, execution: ChunkExecution) {
-        self.acting.chunks.execution = execution;
+        self.acting.episode.chunks.execution = execution;
+        for episode in &mut self.acting.batch {
+            episode.chunks.execution = execution;
+        }
     }
 
     fn act(&mut self, input: &[f32]) -> Result<[f32; ACTION_DIM]> {
-        if input.len() != self.config.input_dim || self.config.action_dim != ACTION_DIM {
-            return Err(Error::InvalidArgument(format!(
-                "the transformer takes {}-d input rows and gives {}-d actions; got a row of {}",
-                self.config.input_dim,
-                self.config.action_dim,
-                input.len()
-            )));
-        }
-        if self.acting.window.len() == self.config.shape.context {
-            self.acting.window.pop_front();
-        }
-        self.acting.window.push_back(input.to_vec());
-        let chunk = self.config.shape.chunk;
-        let mut chunks = std::mem::take(&mut self.acting.chunks);
-        let action = chunks.act(chunk, || self.plan_chunk());
-        self.acting.chunks = chunks;
+        self.check_row(input)?;
+        let (context, chunk) = (self.config.shape.context, self.config.shape.chunk);
+        let (config, acting) = (&self.config, &mut self.acting);
+        let weights = self
+            .acting_weights
+            .get_or_init(|| Weights::new(config, &self.offsets, &self.params, &self.folded));
+        acting.episode.push(input, context);
+        let mut chunks = std::mem::take(&mut acting.episode.chunks);
+        let action = chunks.act(chunk, || {
+            let planned = acting::plan(
+                config,
+                weights,
+                &mut [&mut acting.episode],
+                &mut acting.scratch,
+                false,
+            );
+            Ok(planned.to_vec())
+        });
+        acting.episode.chunks = chunks;
         action
+    }
+
+    /// One pass for every episode that plans at this step (all of them but
+    /// open-loop chunks being executed), each episode's matmul rows side by
+    /// side: the same bits as `act` one episode at a time.
+    fn act_batch(&mut self, inputs: &[&[f32]]) -> Result<Vec<[f32; ACTION_DIM]>> {
+        for input in inputs {
+            self.check_row(input)?;
+        }
+        let (context, chunk) = (self.config.shape.context, self.config.shape.chunk);
+        let outputs = self.config.head_outputs();
+        let execution = self.acting.episode.chunks.execution;
+        let (config, acting) = (&self.config, &mut self.acting);
+        let weights = self
+            .acting_weights
+            .get_or_init(|| Weights::new(config, &self.offsets, &self.params, &self.folded));
+        if acting.batch.len() < inputs.len() {
+            acting
+                .batch
+                .resize_with(inputs.len(), || Episode::new(execution));
+        }
+        let episodes = &mut acting.batch[..inputs.len()];
+        for (episode, input) in episodes.iter_mut().zip(inputs) {
+            episode.push(input, context);
+        }
+        let planning: Vec<bool> = episodes.iter().map(|e| e.chunks.plans_next()).collect();
+        let mut planners: Vec<&mut Episode> = episodes
+            .iter_mut()
+            .zip(&planning)
+            .filter_map(|(episode, plans)| plans.then_some(episode))
+            .collect();
+        let planned = match planners.is_empty() {
+            true => Vec::new(),
+            false => {
+                acting::plan(config, weights, &mut planners, &mut acting.scratch, true).to_vec()
+            }
+        };
+        let mut plans = planned.chunks_exact(outputs);
+        episodes
+            .iter_mut()
+            .zip(planning)
+            .map(|(episode, plans_now)| {
+                let plan = if plans_now { plans.next() } else { None };
+                episode.chunks.act(chunk, || {
+                    plan.map(<[f32]>::to_vec).ok_or_else(|| {
+                        Error::InvalidArgument("a chunk was needed but not planned".into())
+                    })
+                })
+            })
+            .collect()
     }
 
     fn clone_box(&self) -> Box<dyn Policy> {

@@ -499,3 +499,60 @@ fn bad_shapes_are_refused_with_the_option_named() {
     shape.chunk = 0;
     assert!(shape.check().unwrap_err().to_string().contains("--chunk"));
 }
+
+#[test]
+fn a_batch_of_episodes_acts_as_each_would_alone() {
+    // Sizes off the matmul tiles (width 24, 12 outputs, 37 inputs); episodes
+    // of different rows, one of them left out of the later calls.
+    let config = TransformerConfig {
+        input_dim: 37,
+        action_dim: ACTION_DIM,
+        shape: TransformerShape {
+            width: 24,
+            heads: 3,
+            mlp_ratio: 2,
+            dropout: 0.0,
+            context: 5,
+            chunk: 3,
+        },
+    };
+    let network = CausalTransformer::seeded(config, 4).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let steps = 13;
+    let rows: Vec<Vec<Vec<f32>>> = (0..6)
+        .map(|_| {
+            (0..steps)
+                .map(|_| (0..37).map(|_| rng.random_range(-2.0..2.0)).collect())
+                .collect()
+        })
+        .collect();
+    let acting = |t: usize| if t < 7 { rows.len() } else { rows.len() - 1 };
+    for mode in [
+        ChunkExecution::Receding,
+        ChunkExecution::OpenLoop,
+        ChunkExecution::TemporalEnsemble,
+    ] {
+        let mut batched = network.clone();
+        batched.set_chunk_execution(mode);
+        let mut alone: Vec<CausalTransformer> = rows.iter().map(|_| batched.clone()).collect();
+        for _episode in 0..2 {
+            Policy::reset(&mut batched);
+            alone.iter_mut().for_each(|n| Policy::reset(n));
+            for t in 0..steps {
+                let inputs: Vec<&[f32]> = rows[..acting(t)].iter().map(|r| &r[t][..]).collect();
+                let got = batched.act_batch(&inputs).unwrap();
+                for (e, input) in inputs.iter().enumerate() {
+                    let want = alone[e].act(input).unwrap();
+                    assert_eq!(got[e], want, "{mode}, step {t}, episode {e}");
+                }
+            }
+        }
+        // `act`'s own episode is apart from the batch's.
+        let mut fresh = batched.clone();
+        Policy::reset(&mut fresh);
+        assert_eq!(
+            batched.act(&rows[0][0]).unwrap(),
+            fresh.act(&rows[0][0]).unwrap()
+        );
+    }
+}

@@ -87,6 +87,8 @@ pub struct ChunkedMlp {
     mlp: Mlp,
     chunk: usize,
     actor: ChunkActor,
+    /// `act_batch`'s episodes, one per index.
+    batch: Vec<ChunkActor>,
 }
 
 impl Policy for ChunkedMlp {
@@ -108,11 +110,26 @@ impl Policy for ChunkedMlp {
 
     fn reset(&mut self) {
         self.actor.reset();
+        self.batch.clear();
     }
 
     fn act(&mut self, input: &[f32]) -> Result<[f32; ACTION_DIM]> {
         let mlp = &self.mlp;
         self.actor.act(self.chunk, || mlp.predict(input))
+    }
+
+    fn act_batch(&mut self, inputs: &[&[f32]]) -> Result<Vec<[f32; ACTION_DIM]>> {
+        let execution = self.actor.execution;
+        if self.batch.len() < inputs.len() {
+            self.batch
+                .resize_with(inputs.len(), || ChunkActor::new(execution));
+        }
+        let mlp = &self.mlp;
+        self.batch
+            .iter_mut()
+            .zip(inputs)
+            .map(|(actor, input)| actor.act(self.chunk, || mlp.predict(input)))
+            .collect()
     }
 
     fn chunk_execution(&self) -> Option<ChunkExecution> {
@@ -121,6 +138,9 @@ impl Policy for ChunkedMlp {
 
     fn set_chunk_execution(&mut self, execution: ChunkExecution) {
         self.actor.execution = execution;
+        for actor in &mut self.batch {
+            actor.execution = execution;
+        }
     }
 
     fn clone_box(&self) -> Box<dyn Policy> {
@@ -296,6 +316,7 @@ impl PolicyType for MlpChunkType {
                 mlp,
                 chunk,
                 actor: ChunkActor::default(),
+                batch: Vec::new(),
             });
             finish(
                 index,
@@ -326,6 +347,7 @@ impl PolicyType for MlpChunkType {
             mlp: Mlp::from_file(&file, header.mlp)?,
             chunk: header.chunk,
             actor: ChunkActor::default(),
+            batch: Vec::new(),
         }))
     }
 }
@@ -457,6 +479,23 @@ mod tests {
         let ensemble = run(&mut policy, ChunkExecution::TemporalEnsemble);
         assert_eq!(ensemble[0], receding[0]);
         assert_ne!(ensemble[2], receding[2]);
+        // A batch of two episodes (the rows, and the rows backwards): each as alone.
+        let backwards: Vec<&[f32]> = rows.iter().rev().copied().collect();
+        for (execution, forwards) in [
+            (ChunkExecution::Receding, &receding),
+            (ChunkExecution::OpenLoop, &open),
+            (ChunkExecution::TemporalEnsemble, &ensemble),
+        ] {
+            let mut alone = policy.clone();
+            alone.set_chunk_execution(execution);
+            alone.reset();
+            policy.set_chunk_execution(execution);
+            policy.reset();
+            for t in 0..5 {
+                let both = policy.act_batch(&[rows[t], backwards[t]]).unwrap();
+                assert_eq!(both, [forwards[t], alone.act(backwards[t]).unwrap()]);
+            }
+        }
 
         let dir = std::env::temp_dir().join(format!("pvrkit-mlp-chunk-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
