@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
-"""Training windows/s of the causal transformer policy (CT), PyTorch vs pvrkit, on the CPU.
+"""Training windows/s and acting latency of the causal transformer policy (CT), PyTorch vs pvrkit, on the CPU.
 
     cargo build --release --example ct_bench
-    /work/torch-venv/bin/python bench/ct_bench.py [--steps 100] [--rounds 2] [--threads N]
+    /work/torch-venv/bin/python bench/ct_bench.py [--steps 100] [--rounds 2] [--threads N] [--batches 8,50]
+    /work/torch-venv/bin/python bench/ct_bench.py --act-only --rounds 5   # acting alone, no training
     /work/torch-venv/bin/python bench/ct_bench.py --torch-only --steps 20 --rounds 1
 
 The CT (the definition in scripts/fixtures/make_transformer_fixture.py, at full
@@ -15,20 +16,30 @@ targets are the 12 actions from its own step on, valid while inside the episode;
 masked MSE, Adam (lr 1e-4, betas 0.9/0.999, eps 1e-8). Data: 25 episodes x 175
 steps = 4375 rows of 2048 + 4 + 64 = 2116 standard-normal inputs and 4 uniform
 actions in -1..1, written here as raw little-endian f32 (inputs.f32, actions.f32)
-for both sides. Steps/s after 10 warm-up steps; windows/s = steps/s x 128. `act`:
-one forward of one window [1, 12, 2116], the median of 200 calls.
+for both sides. Steps/s after 10 warm-up steps; windows/s = steps/s x 128.
+
+Acting, one step of an episode whose window is full (the chunk at its newest
+step): `act`, one episode, the median of 200 calls; batched, B episodes at once
+(`--batches`), the median of 50 calls. PyTorch's side is the module's forward
+on the window(s) [B, 12, 2116] under no_grad, as a PyTorch policy acts;
+pvrkit's is `Policy::act` and `Policy::act_batch`, which keep each step's
+embedding while it stays in the window and compute the newest position alone
+(docs/BENCHMARKS.md). `--act-only` skips training (both sides act on their
+initial weights: the time does not depend on them).
 
 The two sides use the same thread count (torch intra-op threads; pvrkit's
 --threads) and run alternately, `--rounds` times, so load on the machine hits
 both alike; medians are reported. pvrkit's side is
 
     target/release/examples/ct_bench --inputs DIR/inputs.f32 --actions DIR/actions.f32 \\
-        --episode-length 175 --steps N --threads T
+        --episode-length 175 --steps N --threads T --batches 8,50
 
-which prints one JSON line: {"steps_per_s": ..., "windows_per_s": ..., "act_ms": ...}.
+which prints one JSON line: {"steps_per_s": ..., "windows_per_s": ..., "act_ms": ...,
+"act_batch_ms": {"8": ..., "50": ...}} (--steps 0: acting only).
 """
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -44,7 +55,7 @@ EPISODES, EPISODE_LENGTH = 25, 175
 ROWS = EPISODES * EPISODE_LENGTH
 INPUT_DIM, ACTION_DIM = 2048 + 4 + 64, 4
 WIDTH, HEADS, MLP, CONTEXT, CHUNK, BATCH, LR = 256, 4, 1024, 12, 12, 128, 1e-4
-WARMUP, ACT_CALLS = 10, 200
+WARMUP, ACT_CALLS, ACT_BATCH_CALLS = 10, 200, 50
 
 
 def make_data(directory):
@@ -57,8 +68,8 @@ def make_data(directory):
     return paths
 
 
-def torch_run(inputs_path, actions_path, steps, threads, seed=0):
-    """One PyTorch training run; returns (steps/s, act ms)."""
+def torch_run(inputs_path, actions_path, steps, threads, batches, seed=0):
+    """One PyTorch training run (none if `steps` is 0); returns (steps/s, act ms, {B: act ms})."""
     import torch
     from torch import nn
 
@@ -114,32 +125,40 @@ def torch_run(inputs_path, actions_path, steps, threads, seed=0):
         loss.backward()
         opt.step()
 
-    for _ in range(WARMUP):
-        step()
-    start = time.perf_counter()
-    for _ in range(steps):
-        step()
-    steps_per_s = steps / (time.perf_counter() - start)
+    steps_per_s = 0.0
+    if steps:
+        for _ in range(WARMUP):
+            step()
+        start = time.perf_counter()
+        for _ in range(steps):
+            step()
+        steps_per_s = steps / (time.perf_counter() - start)
 
     model.eval()
-    one = x_all[:CONTEXT][None]  # the first full window of episode 0
-    ones = torch.ones(1, CONTEXT)
-    times = []
-    with torch.no_grad():
-        for _ in range(20):
-            model(one, ones)
-        for _ in range(ACT_CALLS):
-            t0 = time.perf_counter()
-            model(one, ones)
-            times.append(time.perf_counter() - t0)
-    return steps_per_s, statistics.median(times) * 1e3
+
+    def act_ms(b, calls):
+        # The first full window of b episodes (the data's episodes taken in turn).
+        starts = [(i % EPISODES) * EPISODE_LENGTH for i in range(b)]
+        x = torch.stack([x_all[s : s + CONTEXT] for s in starts])
+        m = torch.ones(b, CONTEXT)
+        times = []
+        with torch.no_grad():
+            for _ in range(20):
+                model(x, m)
+            for _ in range(calls):
+                t0 = time.perf_counter()
+                model(x, m)
+                times.append(time.perf_counter() - t0)
+        return statistics.median(times) * 1e3
+
+    return steps_per_s, act_ms(1, ACT_CALLS), {b: act_ms(b, ACT_BATCH_CALLS) for b in batches}
 
 
-def rust_run(binary, inputs_path, actions_path, steps, threads):
+def rust_run(binary, inputs_path, actions_path, steps, threads, batches):
     cmd = [binary, "--inputs", inputs_path, "--actions", actions_path, "--episode-length", str(EPISODE_LENGTH)]
-    cmd += ["--steps", str(steps), "--threads", str(threads)]
+    cmd += ["--steps", str(steps), "--threads", str(threads), "--batches", ",".join(map(str, batches))]
     out = json.loads(subprocess.check_output(cmd).decode().strip().splitlines()[-1])
-    return out["windows_per_s"] / BATCH, out["act_ms"]
+    return out["windows_per_s"] / BATCH, out["act_ms"], {b: out["act_batch_ms"][str(b)] for b in batches}
 
 
 def main():
@@ -147,6 +166,8 @@ def main():
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="both sides (default: all cores)")
+    parser.add_argument("--batches", default="8,50", help="episodes per batched act, separated by commas")
+    parser.add_argument("--act-only", action="store_true", help="time acting alone (no training)")
     parser.add_argument("--torch-only", action="store_true", help="run the PyTorch side alone")
     parser.add_argument("--binary", default=os.path.join("target", "release", "examples", "ct_bench"))
     args = parser.parse_args()
@@ -155,35 +176,50 @@ def main():
             f"{args.binary} is missing: build it with `cargo build --release --example ct_bench`, "
             "or pass --torch-only to run the PyTorch side alone"
         )
+    steps = 0 if args.act_only else args.steps
+    batches = [int(b) for b in args.batches.split(",") if b]
 
     import torch
 
     sides = ["PyTorch"] + ([] if args.torch_only else ["pvrkit"])
-    rates, acts = {s: [] for s in sides}, {s: [] for s in sides}
+    runs = {s: [] for s in sides}  # (windows/s, act ms, {B: act ms}) per round
     with tempfile.TemporaryDirectory() as directory:
         inputs_path, actions_path = make_data(directory)
         for round in range(args.rounds):
             for side in sides:
-                if side == "PyTorch":
-                    rate, act = torch_run(inputs_path, actions_path, args.steps, args.threads)
-                else:
-                    rate, act = rust_run(args.binary, inputs_path, actions_path, args.steps, args.threads)
-                rates[side].append(rate * BATCH)
-                acts[side].append(act)
-                print(f"round {round + 1}: {side} {rate * BATCH:.1f} windows/s, act {act:.3f} ms", flush=True)
+                run = torch_run if side == "PyTorch" else functools.partial(rust_run, args.binary)
+                rate, act, batched = run(inputs_path, actions_path, steps, args.threads, batches)
+                runs[side].append((rate * BATCH, act, batched))
+                acts = ", ".join(f"B={b} {batched[b]:.3f} ms" for b in batches)
+                print(f"round {round + 1}: {side} {rate * BATCH:.1f} windows/s, act {act:.3f} ms, {acts}", flush=True)
 
-    med = {s: (statistics.median(rates[s]), statistics.median(acts[s])) for s in sides}
+    def median(side, pick):
+        return statistics.median(pick(r) for r in runs[side])
+
     names = {"PyTorch": f"PyTorch {torch.__version__}", "pvrkit": "pvrkit"}
+    if steps:
+        print()
+        print(f"CT training, batch {BATCH} windows of {CONTEXT}, chunk {CHUNK}, {steps} steps, {args.rounds} round(s)")
+        print()
+        print("| side | threads | windows/s (median) |")
+        print("|---|---|---|")
+        for s in sides:
+            print(f"| {names[s]} | {args.threads} | {median(s, lambda r: r[0]):.1f} |")
+        if "pvrkit" in runs:
+            ratio = median("pvrkit", lambda r: r[0]) / median("PyTorch", lambda r: r[0])
+            print(f"| ratio pvrkit/PyTorch (higher: pvrkit faster) | | {ratio:.2f}x |")
     print()
-    print(f"CT training, batch {BATCH} windows of {CONTEXT}, chunk {CHUNK}, {args.steps} steps, {args.rounds} round(s)")
+    print(f"CT acting, one step of full windows of {CONTEXT}, {args.rounds} round(s): ms per call (median)")
     print()
-    print("| side | threads | windows/s (median) | act ms (median) |")
-    print("|---|---|---|---|")
+    columns = ["act (1 episode)"] + [f"act_batch B={b}" for b in batches]
+    print("| side | threads | " + " | ".join(columns) + " |")
+    print("|---|---|" + "---|" * len(columns))
+    cells = {s: [median(s, lambda r: r[1])] + [median(s, lambda r, b=b: r[2][b]) for b in batches] for s in sides}
     for s in sides:
-        print(f"| {names[s]} | {args.threads} | {med[s][0]:.1f} | {med[s][1]:.3f} |")
-    if "pvrkit" in med:
-        t, p = med["PyTorch"], med["pvrkit"]
-        print(f"| ratio pvrkit/PyTorch (windows/s: higher is faster; act: lower is faster) | | {p[0] / t[0]:.2f}x | {p[1] / t[1]:.2f}x |")
+        print(f"| {names[s]} | {args.threads} | " + " | ".join(f"{v:.3f}" for v in cells[s]) + " |")
+    if "pvrkit" in cells:
+        ratios = [t / p for t, p in zip(cells["PyTorch"], cells["pvrkit"])]
+        print("| speed-up PyTorch ms / pvrkit ms (≥ 1: pvrkit as fast or faster) | | " + " | ".join(f"{r:.2f}x" for r in ratios) + " |")
 
 
 if __name__ == "__main__":
