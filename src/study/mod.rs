@@ -1082,6 +1082,15 @@ mod tests {
         assert_eq!(video.cache_root(), paper.cache_root());
         // Fetch: Table I's PVRs (the paper names none).
         assert_eq!(roles(&load("fetch.toml")), [Role::TableI; 14]);
+        // Split for a cluster: 20 encode shards of the 500 episodes; the video
+        // PVRs' slow rollouts in items of 10 episodes.
+        assert_eq!((paper.encode_shards(), video.encode_shards()), (20, 20));
+        assert_eq!(paper.evaluate.episodes_per_item, None);
+        assert_eq!(video.evaluate.episodes_per_item, Some(10));
+        // The full-size cell: the paper's sizes for one task.
+        let cell = load("cell.toml");
+        assert_eq!(mlp_cells(&cell).len(), 2 * 2, "2 PVRs x none, TE x 1 seed");
+        assert_eq!((cell.archive.image_size, cell.evaluate.episodes), (224, 50));
     }
 
     #[test]
