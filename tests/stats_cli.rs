@@ -332,6 +332,177 @@ fn bad_input_names_file_row_and_column() {
 }
 
 #[test]
+fn wilson_and_stratified_summaries_match_scipy() {
+    let input = fixture("results_long.csv");
+    let expected: Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture("results_long_expected.json")).expect("expected"),
+    )
+    .expect("valid JSON");
+    let summary = [
+        "--condition",
+        "augment",
+        "--value",
+        "success",
+        "--wilson",
+        "--episodes",
+        "20",
+        "--by",
+        "task",
+        "--stratify-by",
+        "task",
+        "--bootstrap",
+        "2000",
+    ];
+    let (stdout, report) = run_stats(&input, &summary);
+    assert!(
+        stdout.contains("| augment / task | runs | successes / episodes"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("episodes for ±5 points"), "{stdout}");
+    assert!(stdout.contains("stratified by task"), "{stdout}");
+    let wilson = report["summaries"]["wilson"]["groups"]
+        .as_array()
+        .expect("Wilson groups");
+    let by_task = expected["wilson_by_augment_task"]
+        .as_object()
+        .expect("by task");
+    assert_eq!(wilson.len(), by_task.len());
+    for group in wilson {
+        let label = group["label"]
+            .as_array()
+            .expect("label")
+            .iter()
+            .map(|v| v.as_str().expect("text"))
+            .collect::<Vec<_>>()
+            .join(" / ");
+        let scipy = &by_task[&label];
+        for field in ["successes", "episodes", "episodes_needed"] {
+            assert_eq!(group[field], scipy[field], "{label} {field}");
+        }
+        assert_close(&group["interval"]["low"], &scipy["low"], &label);
+        assert_close(&group["interval"]["high"], &scipy["high"], &label);
+    }
+
+    // Stratified: grouped by augment only (task is the stratum), the IQM is
+    // scipy's and the interval is the library's stratified bootstrap.
+    let stratified = report["summaries"]["stratified_iqm"]["groups"]
+        .as_array()
+        .expect("stratified groups");
+    assert_eq!(stratified.len(), 3);
+    let text = std::fs::read_to_string(&input).expect("the CSV");
+    for group in stratified {
+        let augment = group["label"][0].as_str().expect("augment");
+        assert_close(&group["iqm"], &expected["iqm_by_augment"][augment], augment);
+        let mut tasks: Vec<(String, Vec<f64>)> = Vec::new();
+        for line in text.lines().skip(1) {
+            let cells: Vec<&str> = line.split(',').collect();
+            if cells[1] != augment {
+                continue;
+            }
+            let value: f64 = cells[4].parse().expect("a number");
+            match tasks.iter_mut().find(|(t, _)| t == cells[2]) {
+                Some((_, values)) => values.push(value),
+                None => tasks.push((cells[2].to_string(), vec![value])),
+            }
+        }
+        let slices: Vec<&[f64]> = tasks.iter().map(|(_, v)| v.as_slice()).collect();
+        let config = pvrkit::stats::BootstrapConfig {
+            resamples: 2000,
+            confidence: 0.95,
+            seed: 0,
+        };
+        let interval = pvrkit::stats::stratified_iqm_interval(&slices, &config).expect("interval");
+        assert_eq!(
+            group["interval"]["low"].as_f64(),
+            Some(interval.low),
+            "{augment}"
+        );
+        assert_eq!(
+            group["interval"]["high"].as_f64(),
+            Some(interval.high),
+            "{augment}"
+        );
+        assert_eq!(group["strata"].as_array().map(Vec::len), Some(3));
+    }
+
+    // Without --by: one Wilson row per condition, pooled over tasks.
+    let (_, report) = run_stats(
+        &input,
+        &[
+            "--condition",
+            "augment",
+            "--value",
+            "success",
+            "--wilson",
+            "--episodes",
+            "20",
+        ],
+    );
+    let wilson = report["summaries"]["wilson"]["groups"]
+        .as_array()
+        .expect("Wilson groups");
+    assert_eq!(wilson.len(), 3);
+    for group in wilson {
+        let augment = group["label"][0].as_str().expect("augment");
+        let scipy = &expected["wilson_by_augment"][augment];
+        assert_eq!(
+            group["episodes_needed"], scipy["episodes_needed"],
+            "{augment}"
+        );
+        assert_close(&group["interval"]["low"], &scipy["low"], augment);
+        assert_close(&group["interval"]["high"], &scipy["high"], augment);
+    }
+}
+
+#[test]
+fn summaries_leave_the_paired_table_alone() {
+    let input = fixture("results_long.csv");
+    let (plain, plain_json) = run_stats(&input, &LONG);
+    let mut args = LONG.to_vec();
+    args.extend(["--wilson", "--episodes", "20"]);
+    let (with, with_json) = run_stats(&input, &args);
+    assert!(
+        with.starts_with(&plain),
+        "the paired table comes first, unchanged"
+    );
+    assert!(with.len() > plain.len());
+    assert_eq!(plain_json["groups"], with_json["groups"]);
+    assert!(plain_json.get("summaries").is_none());
+}
+
+#[test]
+fn bad_summary_input_is_named() {
+    let summary = ["--condition", "augment", "--value", "success", "--wilson"];
+    let content = "augment,seed,success\nte,0,0.5\nte,1,0.33\n";
+    let error = stats_error(content, &summary);
+    assert!(
+        error.contains("--episodes N or --episodes-column"),
+        "{error}"
+    );
+
+    let mut with_episodes = summary.to_vec();
+    with_episodes.extend(["--episodes", "20"]);
+    let error = stats_error(content, &with_episodes);
+    assert!(
+        error.contains("row 2, column \"success\": 0.33 is not a success rate over 20 episodes"),
+        "{error}"
+    );
+
+    let content = "augment,seed,success,n\nte,0,0.5,10\nte,1,0.25,0\n";
+    let mut with_column = summary.to_vec();
+    with_column.extend(["--episodes-column", "n"]);
+    let error = stats_error(content, &with_column);
+    assert!(
+        error.contains("row 2, column \"n\": 0 is not a positive whole number of episodes"),
+        "{error}"
+    );
+
+    // Neither a pair nor a summary: clap says what is missing.
+    let error = stats_error(content, &["--condition", "augment", "--value", "success"]);
+    assert!(error.contains("--pair"), "{error}");
+}
+
+#[test]
 fn help_documents_both_layouts() {
     pvrkit()
         .args(["stats", "--help"])
@@ -340,7 +511,9 @@ fn help_documents_both_layouts() {
         .stdout(predicate::str::contains(
             "--condition augment --value success",
         ))
-        .stdout(predicate::str::contains("wide  one row per pair"));
+        .stdout(predicate::str::contains("wide  one row per pair"))
+        .stdout(predicate::str::contains("--wilson --episodes 50"))
+        .stdout(predicate::str::contains("stratified bootstrap"));
 }
 
 /// The subcommand paths of `pvrkit` (`archive info`, …), read from its help.

@@ -67,16 +67,91 @@ pub fn iqm_interval(
     check_finite(TEST, "x", x)?;
     let groups = stratum_members(x.len(), strata, config)?;
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let mut replicates = iqm_replicates(x, config.resamples, |indices| {
+        draw(&groups, &mut rng, indices)
+    });
+    Ok(percentile_interval(&mut replicates, config.confidence))
+}
+
+/// Scores of one condition laid out as rliable's runs × tasks matrix, here
+/// one slice of runs per task (tasks may have different numbers of runs).
+///
+/// Flattened task by task: task t's runs come after those of tasks 0..t, and
+/// the stratum of each value is its task's position. Draws given to
+/// [`iqm_interval_from_draws`] index this order.
+pub fn flatten_tasks(tasks: &[&[f64]]) -> (Vec<f64>, Vec<usize>) {
+    let mut values = Vec::new();
+    let mut strata = Vec::new();
+    for (t, runs) in tasks.iter().enumerate() {
+        values.extend_from_slice(runs);
+        strata.extend(std::iter::repeat_n(t, runs.len()));
+    }
+    (values, strata)
+}
+
+/// rliable's `get_interval_estimates(..., method="percentile")` with its
+/// `StratifiedBootstrap`: every replicate resamples each task's runs with
+/// replacement, independently of the other tasks, and takes the IQM of all
+/// resampled scores together; the interval is the percentile interval of
+/// those IQMs. Seeded like [`iqm_interval`] (which it is, on [`flatten_tasks`]).
+pub fn stratified_iqm_interval(tasks: &[&[f64]], config: &BootstrapConfig) -> Result<Interval> {
+    if let Some(t) = tasks.iter().position(|runs| runs.is_empty()) {
+        return Err(Error::InvalidArgument(format!(
+            "{TEST}: task {t} of the stratified bootstrap has no runs"
+        )));
+    }
+    let (values, strata) = flatten_tasks(tasks);
+    iqm_interval(&values, Some(&strata), config)
+}
+
+/// The percentile interval of IQM(x) over given resamples: each draw lists
+/// the indices into `x` of one replicate. The statistic half of
+/// [`iqm_interval`], so other resampling schemes (or another language's draws,
+/// as in the SciPy fixtures) can be checked against the same code.
+pub fn iqm_interval_from_draws(
+    x: &[f64],
+    draws: &[Vec<usize>],
+    confidence: f64,
+) -> Result<Interval> {
+    check_finite(TEST, "x", x)?;
+    let config = BootstrapConfig {
+        resamples: draws.len(),
+        confidence,
+        seed: 0,
+    };
+    stratum_members(x.len(), None, &config)?;
+    for (r, draw) in draws.iter().enumerate() {
+        if draw.is_empty() {
+            return Err(Error::InvalidArgument(format!("{TEST}: draw {r} is empty")));
+        }
+        if let Some(&i) = draw.iter().find(|&&i| i >= x.len()) {
+            return Err(Error::InvalidArgument(format!(
+                "{TEST}: draw {r} holds index {i}, past the {} values",
+                x.len()
+            )));
+        }
+    }
+    let mut next = draws.iter();
+    let mut replicates = iqm_replicates(x, draws.len(), |indices| {
+        indices.clear();
+        // `resamples` is draws.len(), so there is always a next draw.
+        indices.extend_from_slice(next.next().map_or(&[][..], |d| &d[..]));
+    });
+    Ok(percentile_interval(&mut replicates, confidence))
+}
+
+/// The IQM of each of `resamples` replicates, `fill` giving each one's indices.
+fn iqm_replicates(x: &[f64], resamples: usize, mut fill: impl FnMut(&mut Vec<usize>)) -> Vec<f64> {
     let mut indices = Vec::with_capacity(x.len());
     let mut buffer = Vec::with_capacity(x.len());
-    let mut replicates = Vec::with_capacity(config.resamples);
-    for _ in 0..config.resamples {
-        draw(&groups, &mut rng, &mut indices);
+    let mut replicates = Vec::with_capacity(resamples);
+    for _ in 0..resamples {
+        fill(&mut indices);
         buffer.clear();
         buffer.extend(indices.iter().map(|&i| x[i]));
         replicates.push(trimmed_mean_in_place(&mut buffer, 0.25));
     }
-    Ok(percentile_interval(&mut replicates, config.confidence))
+    replicates
 }
 
 /// Percentile intervals of IQM(a), IQM(b) and IQM(a) − IQM(b), resampling pairs.
@@ -266,6 +341,32 @@ mod tests {
         );
         let unstratified = iqm_interval(&x, None, &config).unwrap();
         assert!(unstratified.low < 0.5 && unstratified.high > 0.5);
+    }
+
+    #[test]
+    fn stratified_is_the_strata_bootstrap_on_flattened_tasks() {
+        let tasks: [&[f64]; 3] = [&[0.1, 0.2, 0.4], &[0.9, 0.8], &[0.5, 0.55, 0.6, 0.7]];
+        let config = BootstrapConfig {
+            resamples: 1_000,
+            ..Default::default()
+        };
+        let ci = stratified_iqm_interval(&tasks, &config).unwrap();
+        let (values, strata) = flatten_tasks(&tasks);
+        assert_eq!(strata, [0, 0, 0, 1, 1, 2, 2, 2, 2]);
+        assert_eq!(ci, iqm_interval(&values, Some(&strata), &config).unwrap());
+        assert!(stratified_iqm_interval(&[&[0.1], &[]], &config).is_err());
+    }
+
+    #[test]
+    fn draws_are_checked_and_identity_draws_give_the_iqm() {
+        let x = [0.1, 0.4, 0.2, 0.9];
+        let identity = vec![vec![0, 1, 2, 3]; 3];
+        let ci = iqm_interval_from_draws(&x, &identity, 0.95).unwrap();
+        let estimate = crate::stats::iqm(&x).unwrap();
+        assert_eq!((ci.low, ci.high), (estimate, estimate));
+        assert!(iqm_interval_from_draws(&x, &[vec![4]], 0.95).is_err());
+        assert!(iqm_interval_from_draws(&x, &[vec![]], 0.95).is_err());
+        assert!(iqm_interval_from_draws(&x, &[], 0.95).is_err());
     }
 
     #[test]

@@ -235,8 +235,89 @@ pub fn student_t_two_sided_p(t: f64, df: f64) -> Result<f64> {
     reg_inc_beta(0.5 * df, 0.5, x, y)
 }
 
+/// Standard normal CDF Φ(x), from the same erfc as [`normal_two_sided_p`].
+fn normal_cdf(x: f64) -> Result<f64> {
+    let tail = 0.5 * normal_two_sided_p(x)?;
+    Ok(if x < 0.0 { tail } else { 1.0 - tail })
+}
+
+/// The standard normal quantile Φ⁻¹(p) for 0 < p < 1 (`scipy.stats.norm.ppf`).
+///
+/// Acklam's rational approximation (relative error 1.2e-9), then two Halley
+/// steps on Φ(x) − p, which bring it to double precision.
+pub fn normal_quantile(p: f64) -> Result<f64> {
+    if !(p > 0.0 && p < 1.0) {
+        return Err(Error::InvalidArgument(format!(
+            "normal quantile: the probability must be strictly between 0 and 1, got {p}"
+        )));
+    }
+    const A: [f64; 6] = [
+        -3.969683028665376e+01,
+        2.209460984245205e+02,
+        -2.759285104469687e+02,
+        1.383577518672690e+02,
+        -3.066479806614716e+01,
+        2.506628277459239e+00,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e+01,
+        1.615858368580409e+02,
+        -1.556989798598866e+02,
+        6.680131188771972e+01,
+        -1.328068155288572e+01,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-03,
+        -3.223964580411365e-01,
+        -2.400758277161838e+00,
+        -2.549732539343734e+00,
+        4.374664141464968e+00,
+        2.938163982698783e+00,
+    ];
+    const D: [f64; 4] = [
+        7.784695709041462e-03,
+        3.224671290700398e-01,
+        2.445134137142996e+00,
+        3.754408661907416e+00,
+    ];
+    const P_LOW: f64 = 0.02425;
+    let tail = |q: f64| {
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    };
+    // Work in the lower half: 1 − p is exact there (p ≥ 1/2), while Φ(x) − p
+    // near 1 would lose the tail to cancellation. Φ⁻¹(p) = −Φ⁻¹(1 − p).
+    if p > 0.5 {
+        return Ok(-normal_quantile(1.0 - p)?);
+    }
+    let mut x = if p < P_LOW {
+        tail((-2.0 * p.ln()).sqrt())
+    } else {
+        let q = p - 0.5;
+        let r = q * q;
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
+    };
+    for _ in 0..2 {
+        let e = normal_cdf(x)? - p;
+        let u = e * (2.0 * std::f64::consts::PI).sqrt() * (0.5 * x * x).exp();
+        x -= u / (1.0 + 0.5 * x * u);
+    }
+    Ok(x)
+}
+
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn normal_quantile_known_values() {
+        // scipy.stats.norm.ppf
+        assert!((normal_quantile(0.975).unwrap() - 1.959963984540054).abs() < 1e-14);
+        assert!((normal_quantile(0.5).unwrap()).abs() < 1e-15);
+        assert!((normal_quantile(0.001).unwrap() + 3.090232306167813).abs() < 1e-13);
+        assert!(normal_quantile(0.0).is_err() && normal_quantile(1.0).is_err());
+        assert!(normal_quantile(f64::NAN).is_err());
+    }
     use super::*;
 
     fn close(actual: f64, expected: f64, rel: f64) {

@@ -1,15 +1,20 @@
 //! The paper's statistics: IQM, bootstrap intervals, Wilcoxon signed-rank, paired t-test, correlations.
 //!
 //! Every test matches SciPy 1.17 (`trim_mean`, `wilcoxon`, `ttest_rel`,
-//! `pearsonr`, `spearmanr`) to 1e-6 on the fixtures that
-//! `scripts/fixtures/make_stats_fixtures.py` writes to `tests/fixtures/stats/`.
+//! `pearsonr`, `spearmanr`, `binomtest(k, n).proportion_ci(method="wilson")`,
+//! `norm.ppf`; the stratified bootstrap on numpy's own resamples) to 1e-6 on
+//! the fixtures that `scripts/fixtures/make_stats_fixtures.py` writes to
+//! `tests/fixtures/stats/`.
 //! All p-values are two-sided. Where SciPy would answer NaN (constant input,
 //! all-zero differences, too few values) pvrkit returns an [`Error`] that
 //! says which case it is; non-finite inputs are errors too.
 //!
 //! - [`iqm()`]: the interquartile mean exactly as rliable / `trim_mean(x, 0.25)`
 //!   (whole values trimmed; the [`iqm`](mod@iqm) module says why not fractional);
-//! - [`bootstrap`]: seeded percentile intervals for IQMs;
+//! - [`bootstrap`]: seeded percentile intervals for IQMs, among them rliable's
+//!   stratified bootstrap over tasks ([`stratified_iqm_interval()`]);
+//! - [`wilson`]: Wilson intervals for a success rate over episodes, and the
+//!   episodes a ±5-point interval needs ([`episodes_for_half_width()`]);
 //! - [`wilcoxon()`], [`ttest_rel()`], [`pearson()`], [`spearman()`];
 //! - [`compare_paired()`]: all of the above for one pair of conditions, and
 //!   [`table`] to read such pairs from CSV/Parquet (`pvrkit stats`).
@@ -20,19 +25,25 @@ pub mod distributions;
 pub mod iqm;
 pub mod paired;
 mod rank;
+pub mod summary;
 pub mod table;
 pub mod ttest;
 pub mod wilcoxon;
+pub mod wilson;
 
 #[cfg(test)]
 mod scipy_fixtures;
 
-pub use bootstrap::{iqm_interval, paired_iqm_intervals, BootstrapConfig, Interval};
+pub use bootstrap::{
+    iqm_interval, iqm_interval_from_draws, paired_iqm_intervals, stratified_iqm_interval,
+    BootstrapConfig, Interval,
+};
 pub use correlation::{pearson, spearman, CorrelationResult};
 pub use iqm::{iqm, trimmed_mean};
 pub use paired::{compare_paired, PairedComparison};
 pub use ttest::{ttest_rel, TTestResult};
 pub use wilcoxon::{wilcoxon, WilcoxonMethod, WilcoxonResult};
+pub use wilson::{episodes_for_half_width, wilson_interval, WilsonInterval};
 
 use crate::{Error, Result};
 

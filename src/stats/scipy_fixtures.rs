@@ -192,3 +192,106 @@ fn trim_mean_of_paired_samples_matches_scipy() {
         );
     }
 }
+
+#[test]
+fn wilson_matches_scipy_and_statsmodels() {
+    let file = load("wilson.json");
+    let intervals = file["intervals"].as_array().expect("intervals");
+    assert!(intervals.len() >= 10);
+    for case in intervals {
+        let k = case["k"].as_u64().expect("k");
+        let n = case["n"].as_u64().expect("n");
+        let confidence = number(case, "confidence");
+        let what = format!("Wilson {k}/{n} at {confidence}");
+        let ours = wilson_interval(k, n, confidence).unwrap_or_else(|e| panic!("{what}: {e}"));
+        assert_close(ours.interval.low, number(case, "low"), &what);
+        assert_close(ours.interval.high, number(case, "high"), &what);
+        if let Some(statsmodels) = case["statsmodels"].as_array() {
+            assert_close(ours.interval.low, statsmodels[0].as_f64().unwrap(), &what);
+            assert_close(ours.interval.high, statsmodels[1].as_f64().unwrap(), &what);
+        }
+    }
+    for case in file["episodes_for_half_width"]
+        .as_array()
+        .expect("episodes")
+    {
+        let (p, w, c) = (
+            number(case, "p"),
+            number(case, "half_width"),
+            number(case, "confidence"),
+        );
+        assert_eq!(
+            episodes_for_half_width(p, w, c).unwrap(),
+            case["episodes"].as_u64().expect("episodes"),
+            "episodes for ±{w} at p={p}, confidence {c}"
+        );
+    }
+    for case in file["normal_quantile"].as_array().expect("quantiles") {
+        let p = number(case, "p");
+        let ours = distributions::normal_quantile(p).unwrap();
+        // Relative: the quantile is far from 0 in the tails.
+        let expected = number(case, "ppf");
+        assert!(
+            (ours - expected).abs() <= 1e-12 * expected.abs().max(1e-3),
+            "norm.ppf({p}): pvrkit {ours:e}, scipy {expected:e}"
+        );
+    }
+}
+
+#[test]
+fn stratified_bootstrap_matches_numpy() {
+    let file = load("stratified_bootstrap.json");
+    for case in cases(&file) {
+        let name = case["name"].as_str().unwrap_or("?");
+        let tasks: Vec<Vec<f64>> = case["tasks"]
+            .as_array()
+            .expect("tasks")
+            .iter()
+            .map(numbers)
+            .collect();
+        let slices: Vec<&[f64]> = tasks.iter().map(Vec::as_slice).collect();
+        let confidence = number(case, "confidence");
+        let (values, strata) = bootstrap::flatten_tasks(&slices);
+        assert_close(iqm(&values).unwrap(), number(case, "iqm"), name);
+
+        // The statistic on numpy's own resamples: exactly numpy's interval.
+        let draws: Vec<Vec<usize>> = case["draws"]
+            .as_array()
+            .expect("draws")
+            .iter()
+            .map(|line| {
+                let line = line.as_str().expect("a line of indices");
+                line.split(' ')
+                    .map(|i| i.parse().expect("an index"))
+                    .collect()
+            })
+            .collect();
+        for draw in &draws {
+            // numpy drew task by task, within each task's runs.
+            for (&i, &stratum) in draw.iter().zip(&strata) {
+                assert_eq!(strata[i], stratum, "{name}: draw leaves its task");
+            }
+        }
+        let expected = numbers(&case["interval_of_draws"]);
+        let ours = iqm_interval_from_draws(&values, &draws, confidence).unwrap();
+        assert_close(ours.low, expected[0], &format!("{name} low"));
+        assert_close(ours.high, expected[1], &format!("{name} high"));
+        for (draw, replicate) in draws.iter().zip(numbers(&case["replicate_iqms"])) {
+            let resampled: Vec<f64> = draw.iter().map(|&i| values[i]).collect();
+            assert_close(iqm(&resampled).unwrap(), replicate, name);
+        }
+
+        // pvrkit's own seeded draws: Monte Carlo agreement with numpy's 20 000.
+        let config = BootstrapConfig {
+            resamples: 10_000,
+            confidence,
+            seed: 0,
+        };
+        let seeded = stratified_iqm_interval(&slices, &config).unwrap();
+        let numpy = numbers(&case["numpy_interval"]);
+        assert!(
+            (seeded.low - numpy[0]).abs() <= 0.015 && (seeded.high - numpy[1]).abs() <= 0.015,
+            "{name}: pvrkit {seeded:?}, numpy {numpy:?}"
+        );
+    }
+}

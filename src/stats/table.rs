@@ -11,6 +11,10 @@
 //! Rows are counted from 1, after the header. CSV cells are read as text and
 //! parsed here, so a bad number is reported with its file, row and column;
 //! `true`/`false` read as 1/0, like Parquet booleans.
+//!
+//! [`read_results`] reads one number per row instead, grouped by label
+//! columns, for per-condition summaries (Wilson intervals, the stratified
+//! IQM interval).
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -521,4 +525,152 @@ fn describe(columns: &[&String], values: &[String]) -> String {
         .map(|(c, v)| format!("{c}={v}"))
         .collect::<Vec<_>>()
         .join(", ")
+}
+
+/// How many episodes each result's success rate is over.
+#[derive(Clone, Debug)]
+pub enum Episodes {
+    /// The same number for every row.
+    Each(u64),
+    /// A column with each row's number.
+    Column(String),
+}
+
+/// What to read for per-condition summaries (`pvrkit stats --wilson` or
+/// `--stratify-by`): one number per row, rows grouped by label columns.
+#[derive(Clone, Debug)]
+pub struct ResultSpec {
+    /// The column with the number (e.g. success).
+    pub value: String,
+    /// Columns whose values make a row's group (e.g. augment, task).
+    pub group: Vec<String>,
+    /// A column whose values are strata within a group (e.g. task).
+    pub stratum: Option<String>,
+    /// With episodes, each value is a success rate and is turned into a whole
+    /// number of successes (an error if rate × episodes is not one).
+    pub episodes: Option<Episodes>,
+}
+
+/// The results of one group, in file order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ResultGroup {
+    /// The `group` values of this group.
+    pub label: Vec<String>,
+    pub values: Vec<f64>,
+    /// Each value's stratum label (empty without a stratum column).
+    pub strata: Vec<String>,
+    /// Each value's successes and episodes (empty without episodes).
+    pub successes: Vec<u64>,
+    pub episodes: Vec<u64>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct ResultTable {
+    /// Groups in order of first appearance in the file.
+    pub groups: Vec<ResultGroup>,
+    /// Data rows in the file.
+    pub rows: usize,
+}
+
+/// Reads `path` (`.csv` or `.parquet`) and groups its results as `spec` says.
+pub fn read_results(path: &Path, spec: &ResultSpec) -> Result<ResultTable> {
+    let mut needed: Vec<String> = spec.group.clone();
+    needed.push(spec.value.clone());
+    needed.extend(spec.stratum.iter().cloned());
+    if let Some(Episodes::Column(column)) = &spec.episodes {
+        needed.push(column.clone());
+    }
+    let mut unique: Vec<String> = Vec::new();
+    for name in needed {
+        if !unique.contains(&name) {
+            unique.push(name);
+        }
+    }
+    let needed = unique;
+    let table = Columns {
+        path: path.to_path_buf(),
+        columns: read_columns(path, &needed)?,
+    };
+    let group_labels: Vec<Vec<Option<String>>> = spec
+        .group
+        .iter()
+        .map(|c| table.labels(c))
+        .collect::<Result<_>>()?;
+    let strata = spec.stratum.as_ref().map(|c| table.labels(c)).transpose()?;
+    let values = table.numbers(&spec.value)?;
+    let episode_numbers = match &spec.episodes {
+        Some(Episodes::Column(column)) => Some(table.numbers(column)?),
+        _ => None,
+    };
+    let mut index: HashMap<Vec<String>, usize> = HashMap::new();
+    let mut groups: Vec<ResultGroup> = Vec::new();
+    for row in 0..table.rows() {
+        let label: Vec<String> = spec
+            .group
+            .iter()
+            .zip(&group_labels)
+            .map(|(column, labels)| table.label(labels, row, column).map(str::to_string))
+            .collect::<Result<_>>()?;
+        let value = table.number(&values, row, &spec.value)?;
+        let next = groups.len();
+        let i = *index.entry(label.clone()).or_insert(next);
+        if i == next {
+            groups.push(ResultGroup {
+                label,
+                values: Vec::new(),
+                strata: Vec::new(),
+                successes: Vec::new(),
+                episodes: Vec::new(),
+            });
+        }
+        let group = &mut groups[i];
+        group.values.push(value);
+        if let (Some(labels), Some(column)) = (&strata, &spec.stratum) {
+            group
+                .strata
+                .push(table.label(labels, row, column)?.to_string());
+        }
+        if let Some(episodes) = &spec.episodes {
+            let n = match (episodes, &episode_numbers) {
+                (Episodes::Column(column), Some(numbers)) => {
+                    let n = table.number(numbers, row, column)?;
+                    if n < 1.0 || n.fract() != 0.0 {
+                        return Err(table.cell_error(
+                            row,
+                            column,
+                            format!("{n} is not a positive whole number of episodes"),
+                        ));
+                    }
+                    n as u64
+                }
+                (Episodes::Each(n), _) => *n,
+                (Episodes::Column(_), None) => unreachable!("episode column read above"),
+            };
+            if n == 0 {
+                return Err(Error::InvalidArgument(
+                    "the number of episodes must be at least 1".into(),
+                ));
+            }
+            // A success rate over n episodes is k/n; allow for its rounding in the
+            // file (4 decimals), but never so much that k would be ambiguous.
+            let k = (value * n as f64).round();
+            let tolerance = (0.25 / n as f64).min(1e-4);
+            if !(0.0..=n as f64).contains(&k) || (value - k / n as f64).abs() > tolerance {
+                return Err(table.cell_error(
+                    row,
+                    &spec.value,
+                    format!("{value} is not a success rate over {n} episodes (k/{n})"),
+                ));
+            }
+            group.successes.push(k as u64);
+            group.episodes.push(n);
+        }
+    }
+    if groups.is_empty() {
+        return Err(table_error(&table.path, "no data rows"));
+    }
+    Ok(ResultTable {
+        groups,
+        rows: table.rows(),
+    })
 }
