@@ -300,12 +300,7 @@ fn dl_error() -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn seeded(len: usize, seed: usize) -> Vec<f32> {
-        (0..len)
-            .map(|i| (((i + 31 * seed) * 7919) % 1000) as f32 / 500.0 - 1.0)
-            .collect()
-    }
+    use crate::kernels::seeded;
 
     #[test]
     fn both_backends_give_the_product_and_accumulate_onto_c() {

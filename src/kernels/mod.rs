@@ -15,3 +15,11 @@ pub use simd::{lane_sum, simd};
 
 /// PyTorch's `nn.LayerNorm` default.
 pub const LAYER_NORM_EPS: f32 = 1e-5;
+
+/// Deterministic values in [-1, 1) for the kernels' tests.
+#[cfg(test)]
+fn seeded(len: usize, seed: usize) -> Vec<f32> {
+    (0..len)
+        .map(|i| (((i + 31 * seed) * 7919) % 1000) as f32 / 500.0 - 1.0)
+        .collect()
+}

@@ -175,12 +175,7 @@ mod avx2 {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn seeded(len: usize, seed: usize) -> Vec<f32> {
-        (0..len)
-            .map(|i| (((i + 31 * seed) * 7919) % 1000) as f32 / 500.0 - 1.0)
-            .collect()
-    }
+    use crate::kernels::seeded;
 
     #[test]
     fn every_row_has_the_same_bits_alone_in_a_batch_and_on_any_path() {
